@@ -1,0 +1,3 @@
+from harvestcli.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""One module per subcommand; each owns a Typer `app` with one command."""

@@ -1,0 +1,66 @@
+"""Terminal output shared by commands: rich tables and progress, one-line JSON summaries."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from typing import Any, Iterable, Iterator, TypeVar
+
+from rich.console import Console
+
+T = TypeVar("T")
+
+
+def stdout_console() -> Console:
+    # Created per call so output follows whatever sys.stdout is now (tests capture it).
+    return Console(file=sys.stdout, highlight=False, soft_wrap=True)
+
+
+def stderr_console() -> Console:
+    return Console(file=sys.stderr, highlight=False, soft_wrap=True)
+
+
+def print_json_line(summary: dict[str, Any]) -> None:
+    """The machine-readable summary: one line of JSON, the last line on stdout."""
+    sys.stdout.write(json.dumps(summary, separators=(",", ":"), default=str) + "\n")
+    sys.stdout.flush()
+
+
+def progress(
+    items: Iterable[T], *, total: int | None, description: str, enabled: bool = True, unit: str = "frames"
+) -> Iterator[T]:
+    """Iterate with a progress display on stderr.
+
+    A live rich bar on a terminal; otherwise (CI, pipes, logs) one plain line per update, at most every
+    2 seconds or 10 % of the total, plus a final line.
+    """
+    if not enabled:
+        yield from items
+        return
+    err = stderr_console()
+    if err.is_terminal:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn(unit),
+                   TimeElapsedColumn(), TimeRemainingColumn()]
+        with Progress(*columns, console=err, transient=False) as bar:
+            task = bar.add_task(description, total=total)
+            for item in items:
+                yield item
+                bar.advance(task)
+        return
+    start = last = time.monotonic()
+    done = 0
+    step = max(1, (total or 0) // 10)
+    for item in items:
+        yield item
+        done += 1
+        now = time.monotonic()
+        if now - last >= 2.0 or (total and done % step == 0 and done != total):
+            last = now
+            rate = done / max(now - start, 1e-9)
+            of = f"/{total}" if total else ""
+            print(f"{description}: {done}{of} {unit} ({rate:.1f}/s)", file=sys.stderr, flush=True)
+    elapsed = time.monotonic() - start
+    print(f"{description}: {done} {unit} done in {elapsed:.1f} s", file=sys.stderr, flush=True)

@@ -1,0 +1,62 @@
+"""Option types shared by commands, so every command spells SOURCE options the same way."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+SOURCE_PANEL = "Source"
+
+SourceArg = Annotated[
+    Path,
+    typer.Argument(
+        help="Image file or folder, COCO .json, ROS1 .bag, ROS2 bag (folder/.db3/.mcap) or MCAP log.",
+        show_default=False,
+    ),
+]
+ColorTopic = Annotated[Optional[str], typer.Option("--color-topic", help="Colour image topic (default: the only one).", rich_help_panel=SOURCE_PANEL)]
+DepthTopic = Annotated[Optional[str], typer.Option("--depth-topic", help="Depth image topic (default: the only one).", rich_help_panel=SOURCE_PANEL)]
+InfoTopic = Annotated[Optional[str], typer.Option("--info-topic", help="CameraInfo topic (default: the one beside the image topic).", rich_help_panel=SOURCE_PANEL)]
+MaxDt = Annotated[float, typer.Option("--max-dt", help="Pair depth with colour within this many seconds.", rich_help_panel=SOURCE_PANEL)]
+DepthDir = Annotated[Optional[Path], typer.Option("--depth-dir", help="Folder of depth images named like the colour images (uint16 mm PNG or .npy metres).", rich_help_panel=SOURCE_PANEL)]
+IntrinsicsFile = Annotated[Optional[Path], typer.Option("--intrinsics", help="ROS camera_info YAML or JSON {fx, fy, cx, cy, width, height}.", rich_help_panel=SOURCE_PANEL)]
+DepthScale = Annotated[float, typer.Option("--depth-scale", help="Metres per unit of a uint16 depth PNG.", rich_help_panel=SOURCE_PANEL)]
+Recursive = Annotated[bool, typer.Option("--recursive", help="Search image folders recursively.", rich_help_panel=SOURCE_PANEL)]
+Every = Annotated[int, typer.Option("--every", min=1, help="Take every N-th frame.", rich_help_panel=SOURCE_PANEL)]
+Start = Annotated[Optional[float], typer.Option("--start", help="Skip frames before S seconds from the recording's start.", rich_help_panel=SOURCE_PANEL)]
+End = Annotated[Optional[float], typer.Option("--end", help="Stop at S seconds from the recording's start.", rich_help_panel=SOURCE_PANEL)]
+Limit = Annotated[Optional[int], typer.Option("--limit", min=0, help="Read at most N frames.", rich_help_panel=SOURCE_PANEL)]
+
+JsonFlag = Annotated[bool, typer.Option("--json", help="Print a one-line JSON summary as the last line on stdout.")]
+NoProgress = Annotated[bool, typer.Option("--no-progress", help="No progress display.")]
+OutDir = Annotated[Path, typer.Option("--out", "-o", help="Output folder.", show_default=False)]
+Resume = Annotated[bool, typer.Option("--resume", help="Skip frames already in the output.")]
+Device = Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")]
+
+
+def source_options(
+    *,
+    color_topic: str | None = None,
+    depth_topic: str | None = None,
+    info_topic: str | None = None,
+    max_dt: float = 0.02,
+    depth_dir: Path | None = None,
+    intrinsics: Path | None = None,
+    depth_scale: float = 0.001,
+    recursive: bool = False,
+    every: int = 1,
+    start: float | None = None,
+    end: float | None = None,
+    limit: int | None = None,
+    require_depth: bool = False,
+):
+    """Build the core SourceOptions from the shared CLI options."""
+    from harvestcli.core.io.sources import SourceOptions
+
+    return SourceOptions(
+        color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt_s=max_dt,
+        depth_dir=depth_dir, intrinsics_path=intrinsics, depth_scale=depth_scale, recursive=recursive,
+        every=every, start_s=start, end_s=end, limit=limit, require_depth=require_depth,
+    )

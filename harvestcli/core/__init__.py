@@ -1,0 +1,1 @@
+"""Core library: records, I/O, geometry, networks, metrics. Never imports commands or typer, never prints."""

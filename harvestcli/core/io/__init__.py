@@ -1,0 +1,1 @@
+"""Reading and writing frames, recordings and label formats."""

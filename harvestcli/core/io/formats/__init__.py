@@ -1,0 +1,1 @@
+"""Label formats: COCO (canonical), YOLO, Pascal VOC, LabelMe, CVAT."""

@@ -1,0 +1,265 @@
+"""COCO JSON: the canonical annotation and prediction format (SPEC §2), with RLE masks via pycocotools.
+
+`load_coco` validates every entry and names the file, the entry index and the problem on bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harvestcli.core.atomic import write_json
+from harvestcli.core.errors import InputError
+from harvestcli.core.records import CATEGORIES, Annotation, Dataset, ImageEntry
+
+_IMAGE_KEYS = {"id", "file_name", "width", "height"}
+_ANN_KEYS = {"id", "image_id", "category_id", "bbox", "score", "segmentation", "iscrowd"}
+
+
+# -- masks --------------------------------------------------------------------------------------------------------
+
+def rle_from_mask(mask: np.ndarray) -> dict[str, Any]:
+    """(H, W) bool/uint8 mask → COCO compressed RLE {'size': [h, w], 'counts': str}."""
+    from pycocotools import mask as mask_utils
+
+    m = np.asfortranarray(mask.astype(np.uint8))
+    rle = mask_utils.encode(m)
+    return {"size": [int(rle["size"][0]), int(rle["size"][1])], "counts": rle["counts"].decode("ascii")}
+
+
+def mask_from_rle(rle: dict[str, Any]) -> np.ndarray:
+    """COCO RLE (compressed string or uncompressed list counts) → (H, W) bool mask."""
+    from pycocotools import mask as mask_utils
+
+    r = _compressed(rle)
+    return mask_utils.decode(r).astype(bool)
+
+
+def _compressed(rle: dict[str, Any]) -> dict[str, Any]:
+    from pycocotools import mask as mask_utils
+
+    h, w = (int(v) for v in rle["size"])
+    counts = rle["counts"]
+    if isinstance(counts, list):
+        return mask_utils.frPyObjects({"size": [h, w], "counts": counts}, h, w)
+    return {"size": [h, w], "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
+
+
+def rle_from_polygons(polygons: list[list[float]], *, height: int, width: int) -> dict[str, Any]:
+    from pycocotools import mask as mask_utils
+
+    rles = mask_utils.frPyObjects(polygons, height, width)
+    rle = mask_utils.merge(rles)
+    return {"size": [int(rle["size"][0]), int(rle["size"][1])], "counts": rle["counts"].decode("ascii")}
+
+
+def rle_area(rle: dict[str, Any]) -> float:
+    from pycocotools import mask as mask_utils
+
+    return float(mask_utils.area(_compressed(rle)))
+
+
+# -- reading ------------------------------------------------------------------------------------------------------
+
+def _num(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _parse_image(i: int, im: Any, path: Path) -> ImageEntry:
+    where = f"images[{i}]"
+    if not isinstance(im, dict):
+        raise InputError(path, f"{where}: expected an object, got {type(im).__name__}")
+    for key in ("id", "file_name", "width", "height"):
+        if key not in im:
+            raise InputError(path, f"{where}: missing key '{key}'")
+    if not isinstance(im["file_name"], str) or not im["file_name"]:
+        raise InputError(path, f"{where}: 'file_name' must be a non-empty string")
+    for key in ("width", "height"):
+        if not _num(im[key]) or int(im[key]) != im[key] or im[key] <= 0:
+            raise InputError(path, f"{where}: '{key}' must be a positive integer, got {im[key]!r}")
+    extra = {k: v for k, v in im.items() if k not in _IMAGE_KEYS}
+    return ImageEntry(id=int(im["id"]), file_name=im["file_name"], width=int(im["width"]), height=int(im["height"]),
+                      extra=extra)
+
+
+def _parse_segmentation(seg: Any, *, where: str, path: Path, image: ImageEntry | None) -> dict[str, Any] | None:
+    if seg is None or seg == []:
+        return None
+    if isinstance(seg, dict):
+        if "size" not in seg or "counts" not in seg:
+            raise InputError(path, f"{where}: RLE segmentation needs 'size' and 'counts'")
+        size = seg["size"]
+        if not (isinstance(size, list) and len(size) == 2 and all(_num(v) for v in size)):
+            raise InputError(path, f"{where}: RLE 'size' must be [height, width], got {size!r}")
+        if image is not None and [int(size[0]), int(size[1])] != [image.height, image.width]:
+            raise InputError(
+                path,
+                f"{where}: mask size {int(size[1])}x{int(size[0])} differs from image "
+                f"{image.file_name!r} ({image.width}x{image.height})",
+            )
+        counts = seg["counts"]
+        if isinstance(counts, list):
+            if sum(int(c) for c in counts) != int(size[0]) * int(size[1]):
+                raise InputError(path, f"{where}: uncompressed RLE counts do not add up to height*width")
+            return rle_from_counts(counts, height=int(size[0]), width=int(size[1]))
+        if not isinstance(counts, str):
+            raise InputError(path, f"{where}: RLE 'counts' must be a string or a list")
+        return {"size": [int(size[0]), int(size[1])], "counts": counts}
+    if isinstance(seg, list):
+        if image is None:
+            raise InputError(path, f"{where}: polygon segmentation needs its image's size")
+        polys = seg if seg and isinstance(seg[0], list) else [seg]
+        for poly in polys:
+            if len(poly) < 6 or len(poly) % 2 or not all(_num(v) for v in poly):
+                raise InputError(path, f"{where}: a polygon needs an even number (>= 6) of coordinates")
+        return rle_from_polygons(polys, height=image.height, width=image.width)
+    raise InputError(path, f"{where}: 'segmentation' must be an RLE object or a list of polygons")
+
+
+def rle_from_counts(counts: list[int], *, height: int, width: int) -> dict[str, Any]:
+    from pycocotools import mask as mask_utils
+
+    rle = mask_utils.frPyObjects({"size": [height, width], "counts": counts}, height, width)
+    return {"size": [height, width], "counts": rle["counts"].decode("ascii")}
+
+
+def _parse_annotation(i: int, ann: Any, *, path: Path, images: dict[int, ImageEntry], category_ids: set[int],
+                      auto_id: int, need_image: bool = True) -> Annotation:
+    where = f"annotations[{i}]"
+    if not isinstance(ann, dict):
+        raise InputError(path, f"{where}: expected an object, got {type(ann).__name__}")
+    for key in ("image_id", "category_id", "bbox"):
+        if key not in ann:
+            raise InputError(path, f"{where}: missing key '{key}'")
+    image = images.get(ann["image_id"])
+    if need_image and image is None:
+        raise InputError(path, f"{where}: image_id {ann['image_id']!r} is not in 'images'")
+    if category_ids and ann["category_id"] not in category_ids:
+        raise InputError(path, f"{where}: category_id {ann['category_id']!r} is not among the categories "
+                         f"{sorted(category_ids)}")
+    box = ann["bbox"]
+    if not (isinstance(box, list) and len(box) == 4 and all(_num(v) for v in box)):
+        raise InputError(path, f"{where}: 'bbox' must be [x, y, w, h], got {box!r}")
+    if not all(math.isfinite(v) for v in box):
+        raise InputError(path, f"{where}: 'bbox' holds a non-finite value {box!r}")
+    if box[2] < 0 or box[3] < 0:
+        raise InputError(path, f"{where}: box has negative size {box[2]}x{box[3]}")
+    score = ann.get("score")
+    if score is not None and (not _num(score) or not math.isfinite(score)):
+        raise InputError(path, f"{where}: 'score' must be a finite number, got {score!r}")
+    rle = _parse_segmentation(ann.get("segmentation"), where=where, path=path, image=image)
+    extra = {k: v for k, v in ann.items() if k not in _ANN_KEYS}
+    return Annotation(
+        id=int(ann.get("id", auto_id)), image_id=int(ann["image_id"]), category_id=int(ann["category_id"]),
+        bbox_xywh=tuple(box), score=score, rle=rle, iscrowd=int(ann.get("iscrowd", 0) or 0), extra=extra,
+    )
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """Parse a JSON file, InputError naming the file, line and column on malformed input."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(p, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(p, "is a folder, expected a JSON file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(p, f"cannot read: {err}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InputError(p, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
+
+
+def dataset_from_dict(data: Any, *, path: Path) -> Dataset:
+    if not isinstance(data, dict):
+        raise InputError(path, "not a COCO dataset: expected an object with 'images' and 'annotations'")
+    if "images" not in data:
+        raise InputError(path, "not a COCO dataset: missing key 'images'")
+    if not isinstance(data["images"], list):
+        raise InputError(path, "'images' must be a list")
+    anns = data.get("annotations", [])
+    if not isinstance(anns, list):
+        raise InputError(path, "'annotations' must be a list")
+    images = [_parse_image(i, im, path) for i, im in enumerate(data["images"])]
+    by_id: dict[int, ImageEntry] = {}
+    for i, im in enumerate(images):
+        if im.id in by_id:
+            raise InputError(path, f"images[{i}]: duplicate image id {im.id}")
+        by_id[im.id] = im
+    cats = data.get("categories")
+    if cats is None:
+        categories = [dict(c) for c in CATEGORIES]
+    else:
+        if not isinstance(cats, list) or not all(isinstance(c, dict) and "id" in c for c in cats):
+            raise InputError(path, "'categories' must be a list of objects with 'id'")
+        categories = cats
+    category_ids = {c["id"] for c in categories}
+    annotations = [
+        _parse_annotation(i, a, path=path, images=by_id, category_ids=category_ids, auto_id=i + 1)
+        for i, a in enumerate(anns)
+    ]
+    info = {k: v for k, v in data.items() if k not in ("images", "annotations", "categories")}
+    return Dataset(images=images, annotations=annotations, categories=categories, info=info, root=path.parent)
+
+
+def load_coco(path: str | os.PathLike[str]) -> Dataset:
+    """Read and validate a COCO dataset-form JSON file."""
+    p = Path(path)
+    return dataset_from_dict(read_json(p), path=p)
+
+
+def results_to_dataset(results: Any, *, gt: Dataset, path: Path) -> Dataset:
+    """A COCO results list `[{image_id, category_id, bbox, score, segmentation?}]` → Dataset with GT's images."""
+    if not isinstance(results, list):
+        raise InputError(path, "a COCO results file must be a list of detections")
+    by_id = {im.id: im for im in gt.images}
+    category_ids = {c["id"] for c in gt.categories}
+    anns = []
+    for i, r in enumerate(results):
+        if isinstance(r, dict) and "score" not in r:
+            raise InputError(path, f"[{i}]: missing key 'score'")
+        anns.append(_parse_annotation(i, r, path=path, images=by_id, category_ids=category_ids, auto_id=i + 1))
+    return Dataset(images=list(gt.images), annotations=anns, categories=list(gt.categories), root=gt.root)
+
+
+# -- writing ------------------------------------------------------------------------------------------------------
+
+def image_to_dict(im: ImageEntry) -> dict[str, Any]:
+    return {"id": im.id, "file_name": im.file_name, "width": im.width, "height": im.height, **dict(im.extra)}
+
+
+def annotation_to_dict(ann: Annotation) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "id": ann.id, "image_id": ann.image_id, "category_id": ann.category_id,
+        "bbox": [float(v) for v in ann.bbox_xywh],
+        "area": float(ann.extra.get("area", rle_area(ann.rle) if ann.rle else ann.bbox_xywh[2] * ann.bbox_xywh[3])),
+        "iscrowd": ann.iscrowd,
+    }
+    if ann.rle is not None:
+        counts = ann.rle["counts"]
+        out["segmentation"] = {"size": list(ann.rle["size"]),
+                               "counts": counts.decode("ascii") if isinstance(counts, bytes) else counts}
+    if ann.score is not None:
+        out["score"] = float(ann.score)
+    out.update({k: v for k, v in ann.extra.items() if k != "area"})
+    return out
+
+
+def dataset_to_dict(ds: Dataset) -> dict[str, Any]:
+    out: dict[str, Any] = dict(ds.info)
+    out["images"] = [image_to_dict(im) for im in ds.images]
+    out["annotations"] = [annotation_to_dict(a) for a in ds.annotations]
+    out["categories"] = [dict(c) for c in ds.categories]
+    return out
+
+
+def save_coco(path: str | os.PathLike[str], ds: Dataset) -> None:
+    """Write a dataset-form COCO JSON atomically."""
+    write_json(path, dataset_to_dict(ds))

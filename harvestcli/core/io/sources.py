@@ -1,0 +1,266 @@
+"""Where frames come from: SOURCE auto-detection and the image-folder and COCO-dataset sources.
+
+Recordings (ROS1 bags, ROS2 bags, MCAP logs) live in `recordings.py`; every source yields `Frame`s lazily
+so memory stays flat however long the input is.
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.records import CameraIntrinsics, Frame
+
+from .images import IMAGE_SUFFIXES, read_color, read_depth
+from .intrinsics import load_intrinsics
+
+RECORDING_KINDS = ("ros1", "ros2", "mcap")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SourceOptions:
+    """How to read a SOURCE. Times are seconds from the start of the recording; `max_dt_s` pairs depth to colour."""
+
+    color_topic: str | None = None
+    depth_topic: str | None = None
+    info_topic: str | None = None
+    max_dt_s: float = 0.02
+    require_depth: bool = False
+    depth_dir: Path | None = None
+    intrinsics_path: Path | None = None
+    depth_scale: float = 0.001  # metres per unit of a uint16 depth PNG (0.001: millimetres)
+    recursive: bool = False
+    every: int = 1
+    start_s: float | None = None
+    end_s: float | None = None
+    limit: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise UsageError(f"--every must be at least 1, got {self.every}")
+        if self.limit is not None and self.limit < 0:
+            raise UsageError(f"--limit must not be negative, got {self.limit}")
+        if self.max_dt_s < 0:
+            raise UsageError(f"--max-dt must not be negative, got {self.max_dt_s}")
+        if self.depth_scale <= 0:
+            raise UsageError(f"--depth-scale must be positive, got {self.depth_scale}")
+        if self.start_s is not None and self.end_s is not None and self.end_s < self.start_s:
+            raise UsageError(f"--end ({self.end_s}) is before --start ({self.start_s})")
+
+
+class Source(abc.ABC):
+    """A readable SOURCE. `frames()` may be called more than once; each call streams from the start."""
+
+    kind: str
+    path: Path
+
+    @abc.abstractmethod
+    def frames(self) -> Iterator[Frame]:
+        """Frames in order, after the selection options (every/start/end/limit) are applied."""
+
+    @abc.abstractmethod
+    def info(self) -> dict[str, Any]:
+        """What the source holds, JSON-able: format, counts, topics, sizes, RGB-D pairing."""
+
+    def count_hint(self) -> int | None:
+        """How many frames `frames()` will yield, when known cheaply (for progress bars)."""
+        return None
+
+
+def select_by_index(frames: Iterator[Frame], options: SourceOptions) -> Iterator[Frame]:
+    """Apply --every and --limit to a frame stream (start/end are applied by timed sources themselves)."""
+    emitted = 0
+    for i, frame in enumerate(frames):
+        if options.limit is not None and emitted >= options.limit:
+            return
+        if i % options.every:
+            continue
+        emitted += 1
+        yield frame
+
+
+def selected_count(total: int, options: SourceOptions) -> int:
+    n = (total + options.every - 1) // options.every
+    return n if options.limit is None else min(n, options.limit)
+
+
+def detect_kind(path: Path) -> str:
+    """'image', 'folder', 'coco', 'ros1', 'ros2' or 'mcap'; InputError for anything else."""
+    if not path.exists():
+        raise InputError(path, "no such file or folder")
+    if path.is_dir():
+        if (path / "metadata.yaml").is_file() or any(path.glob("*.db3")) or any(path.glob("*.mcap")):
+            return "ros2"
+        return "folder"
+    suffix = path.suffix.lower()
+    if suffix in IMAGE_SUFFIXES:
+        return "image"
+    if suffix == ".bag":
+        return "ros1"
+    if suffix == ".db3":
+        return "ros2"
+    if suffix == ".mcap":
+        return "ros2" if (path.parent / "metadata.yaml").is_file() else "mcap"
+    if suffix == ".json":
+        return "coco"
+    raise InputError(path, f"unknown file type {suffix or '(no suffix)'}: expected an image, a folder of images, "
+                     "a COCO .json, a ROS1 .bag, a ROS2 bag (.db3/.mcap/folder) or an .mcap log")
+
+
+def open_source(path: str | os.PathLike[str], options: SourceOptions | None = None) -> Source:
+    """Open SOURCE, detecting its kind from what is on disk."""
+    options = options or SourceOptions()
+    p = Path(path)
+    kind = detect_kind(p)
+    if kind in ("image", "folder"):
+        return ImageFolderSource(p, options)
+    if kind == "coco":
+        return CocoImagesSource(p, options)
+    from .recordings import open_recording
+
+    return open_recording(p, options, kind=kind)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _require_untimed(options: SourceOptions, path: Path) -> None:
+    if options.start_s is not None or options.end_s is not None:
+        raise UsageError(f"{path}: --start/--end select by time and need a recording (bag or MCAP), not images")
+
+
+def _depth_file_for(stem: str, depth_dir: Path) -> Path | None:
+    for suffix in (".png", ".npy", ".tif", ".tiff"):
+        candidate = depth_dir / f"{stem}{suffix}"
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+class _ImageListSource(Source):
+    """Shared by image folders and COCO datasets: a list of (key, path) plus optional depth and intrinsics."""
+
+    def __init__(self, path: Path, options: SourceOptions) -> None:
+        self.path = path
+        self.options = options
+        _require_untimed(options, path)
+        self.intrinsics: CameraIntrinsics | None = (
+            load_intrinsics(options.intrinsics_path) if options.intrinsics_path else None
+        )
+        if options.depth_dir is not None and not Path(options.depth_dir).is_dir():
+            raise InputError(options.depth_dir, "depth folder does not exist")
+        self._items = self._list()
+
+    @abc.abstractmethod
+    def _list(self) -> list[tuple[str, Path]]: ...
+
+    def count_hint(self) -> int:
+        return selected_count(len(self._items), self.options)
+
+    def _frame(self, key: str, image_path: Path) -> Frame:
+        color = read_color(image_path)
+        depth = None
+        if self.options.depth_dir is not None:
+            depth_path = _depth_file_for(Path(key).with_suffix("").as_posix(), Path(self.options.depth_dir))
+            if depth_path is None:
+                depth_path = _depth_file_for(image_path.stem, Path(self.options.depth_dir))
+            if depth_path is None:
+                if self.options.require_depth:
+                    raise InputError(image_path, f"no depth image with stem {image_path.stem!r} in {self.options.depth_dir}")
+            else:
+                depth = read_depth(depth_path, depth_scale=self.options.depth_scale)
+                if depth.shape != color.shape[:2]:
+                    raise InputError(
+                        depth_path,
+                        f"depth is {depth.shape[1]}x{depth.shape[0]} but colour {image_path.name} is "
+                        f"{color.shape[1]}x{color.shape[0]}",
+                    )
+        elif self.options.require_depth:
+            raise InputError(self.path, "depth was asked for: give --depth-dir with depth images for this folder")
+        intr = self.intrinsics
+        if intr is not None and (intr.width, intr.height) != (color.shape[1], color.shape[0]):
+            if intr.width * color.shape[0] == intr.height * color.shape[1]:
+                intr = intr.scaled(width=color.shape[1], height=color.shape[0])
+            else:
+                raise InputError(
+                    self.options.intrinsics_path,
+                    f"intrinsics are for {intr.width}x{intr.height} but {image_path.name} is "
+                    f"{color.shape[1]}x{color.shape[0]}",
+                )
+        return Frame(key=key, stamp_ns=0, color=color, depth=depth, intrinsics=intr, source=str(self.path))
+
+    def frames(self) -> Iterator[Frame]:
+        for index, (key, image_path) in enumerate(self._items):
+            if index % self.options.every:
+                continue
+            if self.options.limit is not None and index // self.options.every >= self.options.limit:
+                return
+            yield self._frame(key, image_path)
+
+    def info(self) -> dict[str, Any]:
+        sizes: dict[str, int] = {}
+        import cv2
+
+        for _, p in self._items[:50]:  # a sample: info must stay fast on big folders
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is not None:
+                size = f"{img.shape[1]}x{img.shape[0]}"
+                sizes[size] = sizes.get(size, 0) + 1
+        return {
+            "format": self.kind,
+            "path": str(self.path),
+            "images": len(self._items),
+            "image_sizes": sizes,
+            "sample_size": min(50, len(self._items)),
+            "depth_dir": str(self.options.depth_dir) if self.options.depth_dir else None,
+            "intrinsics": self.intrinsics.to_dict() if self.intrinsics else None,
+            "rgbd": self.options.depth_dir is not None,
+        }
+
+
+class ImageFolderSource(_ImageListSource):
+    """One image file, or a folder of images sorted by name (`recursive` descends into sub-folders)."""
+
+    kind = "images"
+
+    def _list(self) -> list[tuple[str, Path]]:
+        if self.path.is_file():
+            return [(self.path.name, self.path)]
+        pattern = "**/*" if self.options.recursive else "*"
+        files = sorted(
+            (p for p in self.path.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+            key=lambda p: p.relative_to(self.path).as_posix(),
+        )
+        if not files:
+            hint = "" if self.options.recursive else " (use --recursive to search sub-folders)"
+            raise InputError(self.path, f"folder holds no images ({', '.join(IMAGE_SUFFIXES)}){hint}")
+        return [(p.relative_to(self.path).as_posix(), p) for p in files]
+
+
+class CocoImagesSource(_ImageListSource):
+    """The images of a COCO dataset JSON, `file_name` resolved relative to the JSON's folder."""
+
+    kind = "coco"
+
+    def _list(self) -> list[tuple[str, Path]]:
+        try:
+            data = json.loads(self.path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise InputError(self.path, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise InputError(self.path, f"cannot read: {err}") from None
+        if not isinstance(data, dict) or not isinstance(data.get("images"), list):
+            raise InputError(self.path, "not a COCO dataset: expected an object with an 'images' list")
+        items = []
+        for i, im in enumerate(data["images"]):
+            if not isinstance(im, dict) or not isinstance(im.get("file_name"), str):
+                raise InputError(self.path, f"images[{i}]: missing 'file_name'")
+            items.append((im["file_name"], self.path.parent / im["file_name"]))
+        if not items:
+            raise InputError(self.path, "COCO dataset lists no images")
+        return items

@@ -1,0 +1,65 @@
+import json
+
+import numpy as np
+import pytest
+
+from harvestcli.core.errors import InputError
+from harvestcli.core.io.formats.coco import load_coco, mask_from_rle, rle_from_mask, save_coco
+
+
+def _write(tmp_path, data, name="d.json"):
+    p = tmp_path / name
+    p.write_text(json.dumps(data))
+    return p
+
+
+def _ds(**ann):
+    a = {"id": 1, "image_id": 1, "category_id": 1, "bbox": [1, 2, 3, 4]}
+    a.update(ann)
+    return {"images": [{"id": 1, "file_name": "a.png", "width": 10, "height": 8}], "annotations": [a],
+            "categories": [{"id": 1, "name": "apple"}, {"id": 2, "name": "branch"}]}
+
+
+def test_round_trip_masks_bit_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    mask = rng.random((8, 10)) > 0.5
+    data = _ds(segmentation=rle_from_mask(mask), score=0.25, center_m=[0, 0, 1])
+    p = _write(tmp_path, data)
+    ds = load_coco(p)
+    save_coco(tmp_path / "out.json", ds)
+    back = load_coco(tmp_path / "out.json")
+    assert np.array_equal(mask_from_rle(back.annotations[0].rle), mask)
+    assert back.annotations[0].score == 0.25 and back.annotations[0].extra["center_m"] == [0, 0, 1]
+    assert back.annotations[0].bbox_xywh == (1.0, 2.0, 3.0, 4.0)
+
+
+@pytest.mark.parametrize(
+    "ann, match",
+    [
+        ({"bbox": [0, 0, -1, 2]}, r"annotations\[0\]: box has negative size"),
+        ({"category_id": 7}, r"annotations\[0\]: category_id 7 is not among"),
+        ({"score": float("nan")}, r"annotations\[0\]: 'score'"),
+        ({"image_id": 9}, r"annotations\[0\]: image_id 9"),
+        ({"segmentation": {"size": [4, 4], "counts": "0"}}, r"mask size 4x4 differs"),
+        ({"bbox": [0, 0, 1]}, r"'bbox' must be"),
+    ],
+)
+def test_bad_entries_name_file_and_index(tmp_path, ann, match):
+    p = _write(tmp_path, _ds(**ann))
+    with pytest.raises(InputError, match=match) as info:
+        load_coco(p)
+    assert str(p) in str(info.value)
+
+
+def test_malformed_json(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text('{"images": [')
+    with pytest.raises(InputError, match="malformed JSON at line 1"):
+        load_coco(p)
+
+
+def test_missing_key(tmp_path):
+    data = _ds()
+    del data["annotations"][0]["bbox"]
+    with pytest.raises(InputError, match="missing key 'bbox'"):
+        load_coco(_write(tmp_path, data))

@@ -1,0 +1,95 @@
+import json
+
+import numpy as np
+import pytest
+
+from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.io.images import write_image
+from harvestcli.core.io.sources import SourceOptions, open_source
+
+
+def _folder(tmp_path, n=3, size=(48, 64)):
+    color_dir = tmp_path / "color"
+    depth_dir = tmp_path / "depth"
+    color_dir.mkdir()
+    depth_dir.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        write_image(color_dir / f"f{i:02d}.png", rng.integers(0, 255, (*size, 3), dtype=np.uint8))
+        write_image(depth_dir / f"f{i:02d}.png", np.full(size, 500 + i, np.uint16))
+    return color_dir, depth_dir
+
+
+def test_folder_with_depth_and_intrinsics(tmp_path):
+    color_dir, depth_dir = _folder(tmp_path)
+    intr = tmp_path / "cam.json"
+    intr.write_text(json.dumps({"fx": 50, "fy": 50, "cx": 32, "cy": 24, "width": 64, "height": 48}))
+    src = open_source(color_dir, SourceOptions(depth_dir=depth_dir, intrinsics_path=intr))
+    frames = list(src.frames())
+    assert [f.key for f in frames] == ["f00.png", "f01.png", "f02.png"]
+    assert frames[1].depth is not None and frames[1].depth[0, 0] == pytest.approx(0.501)
+    assert frames[0].intrinsics.fx == 50
+    assert src.count_hint() == 3
+    assert src.info()["images"] == 3
+
+
+def test_every_and_limit(tmp_path):
+    color_dir, _ = _folder(tmp_path, n=5)
+    keys = [f.key for f in open_source(color_dir, SourceOptions(every=2, limit=2)).frames()]
+    assert keys == ["f00.png", "f02.png"]
+    assert open_source(color_dir, SourceOptions(every=2, limit=2)).count_hint() == 2
+
+
+def test_recursive_keys_are_relative(tmp_path):
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    write_image(tmp_path / "a" / "b" / "x.jpg", np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(InputError, match="--recursive"):
+        open_source(tmp_path / "a")
+    keys = [f.key for f in open_source(tmp_path / "a", SourceOptions(recursive=True)).frames()]
+    assert keys == ["b/x.jpg"]
+
+
+@pytest.mark.parametrize(
+    "setup, match",
+    [
+        (lambda p: p / "missing", "no such file"),
+        (lambda p: (p / "empty").mkdir() or p / "empty", "holds no images"),
+        (lambda p: (p / "x.xyz").write_text("?") and p / "x.xyz", "unknown file type"),
+    ],
+)
+def test_bad_paths(tmp_path, setup, match):
+    with pytest.raises(InputError, match=match):
+        open_source(setup(tmp_path))
+
+
+def test_corrupt_and_truncated_images(tmp_path):
+    good = tmp_path / "good.jpg"
+    write_image(good, np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    data = good.read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) // 2])
+    (tmp_path / "junk.png").write_bytes(b"not an image at all")
+    for name, match in (("cut.jpg", "truncated JPEG"), ("junk.png", "cannot decode")):
+        with pytest.raises(InputError, match=match) as info:
+            list(open_source(tmp_path / name).frames())
+        assert name in str(info.value)
+
+
+def test_depth_size_mismatch(tmp_path):
+    color_dir, depth_dir = _folder(tmp_path, n=1)
+    write_image(depth_dir / "f00.png", np.zeros((10, 10), np.uint16))
+    with pytest.raises(InputError, match="depth is 10x10"):
+        list(open_source(color_dir, SourceOptions(depth_dir=depth_dir)).frames())
+
+
+def test_start_end_rejected_for_images(tmp_path):
+    color_dir, _ = _folder(tmp_path, n=1)
+    with pytest.raises(UsageError):
+        open_source(color_dir, SourceOptions(start_s=1.0))
+
+
+def test_coco_dataset_source(tmp_path):
+    color_dir, _ = _folder(tmp_path, n=2)
+    ds = {"images": [{"id": 1, "file_name": "color/f01.png", "width": 64, "height": 48}], "annotations": []}
+    (tmp_path / "ds.json").write_text(json.dumps(ds))
+    frames = list(open_source(tmp_path / "ds.json").frames())
+    assert [f.key for f in frames] == ["color/f01.png"]

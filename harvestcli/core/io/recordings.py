@@ -1,0 +1,432 @@
+"""Recordings as frame sources: ROS1 bags, ROS2 bags (sqlite3/mcap) and plain MCAP logs.
+
+`open_recording` picks the reader (`rosbag.RosbagReader` or `mcap_log.McapLogReader`), chooses the colour,
+depth and CameraInfo topics, and streams `Frame`s: depth pairs with colour by the nearest header stamp
+within `max_dt_s`, looking ahead only a few messages, so memory stays flat however long the recording is.
+
+Intrinsics: `info_topic` when given; otherwise the CameraInfo next to the depth topic for frames that carry
+depth (it describes the depth pixels that get deprojected) and next to the colour topic for the others,
+each falling back to the other. The latest CameraInfo at or before the frame is used (the first one when
+none came yet).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple
+
+from harvestcli.core.errors import InputError
+from harvestcli.core.records import CameraIntrinsics, Frame
+
+from .sources import Source, SourceOptions, selected_count
+
+MAX_PENDING = 16  # colour frames waiting for a later depth message
+MAX_DEPTHS = 32  # depth messages kept for pairing
+LOOKAHEAD_NS = 1_000_000_000  # wait at most this much log time for depth after a colour frame
+
+
+class TopicEntry(NamedTuple):
+    """One topic of a recording; `msgtype` is normalised (`sensor_msgs/Image`, `foxglove.RawImage`, ...)."""
+
+    name: str
+    msgtype: str
+    count: int
+
+
+@dataclass(frozen=True)
+class TopicPlan:
+    """Which topics make the frames."""
+
+    color: str
+    color_type: str
+    depth: str | None = None
+    depth_type: str | None = None
+    info: str | None = None  # given with --info-topic: used for every frame
+    color_info: str | None = None
+    depth_info: str | None = None
+
+
+def open_recording(path: str | os.PathLike[str], options: SourceOptions | None = None, *, kind: str) -> "RecordingSource":
+    """Open a ROS1 bag ('ros1'), a ROS2 bag dir/.db3/.mcap ('ros2') or a plain MCAP log ('mcap')."""
+    if kind not in ("ros1", "ros2", "mcap"):
+        raise ValueError(f"unknown recording kind {kind!r}")
+    return RecordingSource(Path(path), options or SourceOptions(), kind=kind)
+
+
+def _strip(topic: str) -> str:
+    return topic.lstrip("/")
+
+
+class _Pending(NamedTuple):
+    view: Any
+    stamp_ns: int
+    log_ns: int
+    infos: dict[str, CameraIntrinsics | None]
+
+
+class RecordingSource(Source):
+    """Frames of a recording. Construction opens it once to list topics and peek at the first messages."""
+
+    def __init__(self, path: Path, options: SourceOptions, *, kind: str) -> None:
+        self.path = path
+        self.options = options
+        self.kind = kind
+        self.unpaired = 0  # colour frames of the last frames() pass that found no depth within max_dt
+        from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_view, intrinsics_from_info
+
+        with self._open() as reader:
+            self.storage = reader.storage
+            self.compression = reader.compression
+            self.start_ns, self.end_ns, self.message_count = reader.start_ns, reader.end_ns, reader.message_count
+            self.topics = reader.topics()
+            self._types = {t.name: t.msgtype for t in self.topics}
+            self._first_view: dict[str, Any] = {}
+            self._first_info: dict[str, CameraIntrinsics | None] = {}
+            for t in self.topics:
+                if t.count == 0 or t.msgtype not in IMAGE_TYPES | INFO_TYPES:
+                    continue
+                first = self._first_message(reader, t.name)
+                if first is None:
+                    continue
+                if t.msgtype in IMAGE_TYPES:
+                    self._first_view[t.name] = image_view(first, msgtype=t.msgtype)
+                else:
+                    self._first_info[t.name] = intrinsics_from_info(first)
+        try:
+            self._plan: TopicPlan | None = self._resolve()
+            self._plan_error: InputError | None = None
+        except InputError as err:
+            self._plan, self._plan_error = None, err
+
+    # -- reader -------------------------------------------------------------------------------------------
+
+    def _open(self) -> Any:
+        if self.kind == "mcap":
+            from .mcap_log import McapLogReader
+
+            return McapLogReader(self.path)
+        from .rosbag import RosbagReader
+
+        return RosbagReader(self.path, kind=self.kind)
+
+    @staticmethod
+    def _first_message(reader: Any, topic: str) -> Any:
+        stream = reader.messages([topic])
+        try:
+            for name, _, payload in stream:
+                return reader.decoder(name)(payload)
+        finally:
+            stream.close()
+        return None
+
+    # -- topic choice -------------------------------------------------------------------------------------
+
+    def _listing(self) -> str:
+        return ", ".join(f"{t.name} ({t.msgtype or 'no schema'}, {t.count})" for t in self.topics) or "(none)"
+
+    def _find(self, name: str, *, what: str, types: frozenset[str]) -> str:
+        hits = [t.name for t in self.topics if t.name == name] or \
+            [t.name for t in self.topics if _strip(t.name) == _strip(name)]
+        if not hits:
+            raise InputError(self.path, f"no {what} topic {name!r} in this recording; topics: {self._listing()}")
+        found = hits[0]
+        if self._types[found] not in types:
+            raise InputError(self.path, f"topic {found} is {self._types[found] or 'schema-less'}, not {what} "
+                                        f"({', '.join(sorted(types))})")
+        return found
+
+    def _is_depth(self, topic: str) -> bool:
+        from .image_msgs import is_depth_encoding
+
+        view = self._first_view.get(topic)
+        if view is None:
+            return "depth" in topic.lower()
+        return is_depth_encoding(view, topic)
+
+    def _info_next_to(self, image_topic: str | None) -> str | None:
+        from .image_msgs import INFO_TYPES
+
+        if image_topic is None:
+            return None
+        infos = {_strip(t.name): t.name for t in self.topics if t.msgtype in INFO_TYPES and t.count > 0}
+        if not infos:
+            return None
+        parts = _strip(image_topic).split("/")
+        for k in range(len(parts) - 1, -1, -1):
+            prefix = "/".join(parts[:k])
+            for leaf in ("camera_info", "info/camera_info", "calibration", "camera_calibration"):
+                hit = infos.get(f"{prefix}/{leaf}" if prefix else leaf)
+                if hit is not None:
+                    return hit
+        return next(iter(infos.values())) if len(infos) == 1 else None
+
+    def _resolve(self) -> TopicPlan:
+        from .image_msgs import IMAGE_TYPES, INFO_TYPES
+
+        opts = self.options
+        images = [t.name for t in self.topics if t.msgtype in IMAGE_TYPES]
+        if not images:
+            raise InputError(self.path, f"no image topic (sensor_msgs/Image, sensor_msgs/CompressedImage, "
+                                        f"foxglove.RawImage, foxglove.CompressedImage); topics: {self._listing()}")
+        live = [t for t in images if self._types[t] and any(e.name == t and e.count > 0 for e in self.topics)]
+        depth_topics = [t for t in live if self._is_depth(t)]
+        color_topics = [t for t in live if t not in depth_topics]
+        if opts.color_topic:
+            color = self._find(opts.color_topic, what="an image", types=IMAGE_TYPES)
+        elif len(color_topics) == 1:
+            color = color_topics[0]
+        elif not color_topics:
+            if not live:
+                raise InputError(self.path, f"image topics hold no messages: {', '.join(images)}")
+            raise InputError(self.path, f"no colour image topic, only depth: {', '.join(depth_topics)}; "
+                                        "give --color-topic to read one as an image")
+        else:
+            raise InputError(self.path, f"several colour image topics: {', '.join(color_topics)}; "
+                                        "choose one with --color-topic")
+        depth: str | None
+        if opts.depth_topic is not None and opts.depth_topic.strip().lower() in ("", "none"):
+            depth = None
+        elif opts.depth_topic:
+            depth = self._find(opts.depth_topic, what="an image", types=IMAGE_TYPES)
+            if depth == color:
+                raise InputError(self.path, f"--depth-topic and the colour topic are both {color}")
+        else:
+            candidates = [t for t in depth_topics if t != color]
+            if len(candidates) > 1:
+                raise InputError(self.path, f"several depth image topics: {', '.join(candidates)}; choose one "
+                                            "with --depth-topic (or --depth-topic none)")
+            depth = candidates[0] if candidates else None
+        if depth is None and opts.require_depth:
+            raise InputError(self.path, f"depth was asked for but the recording has no depth image topic; "
+                                        f"image topics: {', '.join(images)}")
+        info = self._find(opts.info_topic, what="a camera info", types=INFO_TYPES) if opts.info_topic else None
+        return TopicPlan(
+            color=color, color_type=self._types[color], depth=depth,
+            depth_type=self._types[depth] if depth else None, info=info,
+            color_info=self._info_next_to(color), depth_info=self._info_next_to(depth),
+        )
+
+    def plan(self) -> TopicPlan:
+        """The topics frames come from; InputError when they cannot be chosen (no or ambiguous image topics)."""
+        if self._plan is None:
+            assert self._plan_error is not None
+            raise self._plan_error
+        return self._plan
+
+    # -- Source -------------------------------------------------------------------------------------------
+
+    def count_hint(self) -> int | None:
+        if self._plan is None or self.options.start_s is not None or self.options.end_s is not None:
+            return None
+        total = next(t.count for t in self.topics if t.name == self._plan.color)
+        return selected_count(total, self.options)
+
+    def _window(self) -> tuple[int | None, int | None]:
+        o = self.options
+        start = self.start_ns + int(round(o.start_s * 1e9)) if o.start_s is not None else None
+        stop = self.start_ns + int(round(o.end_s * 1e9)) if o.end_s is not None else None
+        return start, stop
+
+    def frames(self) -> Iterator[Frame]:
+        from .image_msgs import image_view, intrinsics_from_info
+
+        plan = self.plan()
+        opts = self.options
+        every, limit = opts.every, opts.limit
+        max_dt_ns = int(round(opts.max_dt_s * 1e9))
+        info_topics = sorted({t for t in (plan.info, plan.color_info, plan.depth_info) if t})
+        topics = [plan.color] + ([plan.depth] if plan.depth else []) + info_topics
+        start_ns, stop_ns = self._window()
+        self.unpaired = 0
+        if limit == 0:
+            return
+        with self._open() as reader:
+            decode = {t: reader.decoder(t) for t in topics}
+            color_decode, color_type = decode[plan.color], plan.color_type
+            latest: dict[str, CameraIntrinsics | None] = {}
+            pending: deque[_Pending] = deque()
+            depths: deque[tuple[int, Any]] = deque()
+            newest_depth = newest_color = None
+            index = -1
+            emitted = 0
+            for topic, log_ns, payload in reader.messages(topics, start_ns=start_ns, stop_ns=stop_ns):
+                if topic == plan.color:
+                    index += 1
+                    if index % every or (limit is not None and emitted + len(pending) >= limit):
+                        if not pending and limit is not None and emitted >= limit:
+                            return
+                        continue
+                    view = image_view(color_decode(payload), msgtype=color_type)
+                    stamp = view.stamp_ns or log_ns
+                    item = _Pending(view, stamp, log_ns, dict(latest))
+                    newest_color = stamp
+                    if plan.depth is None:
+                        yield self._frame(plan, item, None)
+                        emitted += 1
+                        if limit is not None and emitted >= limit:
+                            return
+                        continue
+                    pending.append(item)
+                elif topic == plan.depth:
+                    view = image_view(decode[topic](payload), msgtype=plan.depth_type)
+                    dstamp = view.stamp_ns or log_ns
+                    depths.append((dstamp, view))
+                    newest_depth = dstamp if newest_depth is None else max(newest_depth, dstamp)
+                    if len(depths) > MAX_DEPTHS:
+                        depths.popleft()
+                else:
+                    latest[topic] = intrinsics_from_info(decode[topic](payload))
+                    continue
+                # finalise colour frames whose depth window has passed
+                while pending and (
+                    len(pending) > MAX_PENDING
+                    or (newest_depth is not None and newest_depth >= pending[0].stamp_ns + max_dt_ns)
+                    or log_ns - pending[0].log_ns > max(LOOKAHEAD_NS, 4 * max_dt_ns)
+                ):
+                    item = pending.popleft()
+                    yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns))
+                    emitted += 1
+                    if limit is not None and emitted >= limit:
+                        return
+                # forget depth too old for any waiting or future colour frame
+                floor = pending[0].stamp_ns if pending else newest_color
+                if floor is not None:
+                    while depths and depths[0][0] < floor - max_dt_ns and len(depths) > 1:
+                        depths.popleft()
+            while pending:
+                item = pending.popleft()
+                yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns))
+                emitted += 1
+                if limit is not None and emitted >= limit:
+                    return
+
+    @staticmethod
+    def _nearest(depths: deque[tuple[int, Any]], stamp_ns: int, max_dt_ns: int) -> tuple[int, Any, int | None]:
+        """(dt, view, nearest dt) of the depth message nearest `stamp_ns`; view None when beyond max_dt."""
+        best = None
+        for dstamp, view in depths:
+            dt = abs(dstamp - stamp_ns)
+            if best is None or dt < best[0]:
+                best = (dt, view)
+        if best is None:
+            return (-1, None, None)
+        if best[0] > max_dt_ns:
+            return (best[0], None, best[0])
+        return (best[0], best[1], best[0])
+
+    def _frame(self, plan: TopicPlan, item: _Pending, match: tuple[int, Any, int | None] | None) -> Frame:
+        from .image_msgs import decode_color, decode_depth
+
+        color = decode_color(item.view, source=self.path, topic=plan.color)
+        depth = None
+        if match is not None:
+            _, dview, nearest = match
+            if dview is None:
+                self.unpaired += 1
+                if self.options.require_depth:
+                    near = f"the nearest is {nearest / 1e6:.1f} ms away" if nearest is not None else \
+                        f"{plan.depth} has no messages near it"
+                    raise InputError(
+                        self.path,
+                        f"colour frame {plan.color}@{item.stamp_ns} has no depth on {plan.depth} within "
+                        f"{self.options.max_dt_s * 1000:g} ms ({near}); raise --max-dt",
+                    )
+            else:
+                depth = decode_depth(dview, source=self.path, topic=plan.depth)
+                if depth.shape != color.shape[:2]:
+                    raise InputError(
+                        self.path,
+                        f"depth on {plan.depth} is {depth.shape[1]}x{depth.shape[0]} but colour on {plan.color} "
+                        f"is {color.shape[1]}x{color.shape[0]} at stamp {item.stamp_ns}: depth must be "
+                        "registered to colour",
+                    )
+        intrinsics = self._intrinsics(plan, item, has_depth=depth is not None, size_wh=(color.shape[1], color.shape[0]))
+        try:
+            return Frame(
+                key=f"{plan.color}@{item.stamp_ns}", stamp_ns=item.stamp_ns, color=color, depth=depth,
+                intrinsics=intrinsics, frame_id=item.view.frame_id, source=str(self.path), topic=plan.color,
+            )
+        except ValueError as err:  # pragma: no cover - decoders return valid arrays
+            raise InputError(self.path, f"{plan.color}@{item.stamp_ns}: {err}") from None
+
+    def _intrinsics(self, plan: TopicPlan, item: _Pending, *, has_depth: bool,
+                    size_wh: tuple[int, int]) -> CameraIntrinsics | None:
+        if plan.info:
+            order = [plan.info]
+        elif has_depth:
+            order = [plan.depth_info, plan.color_info]
+        else:
+            order = [plan.color_info, plan.depth_info]
+        for topic in order:
+            if not topic:
+                continue
+            intr = item.infos.get(topic) or self._first_info.get(topic)
+            if intr is None:
+                continue
+            if (intr.width, intr.height) == size_wh:
+                return intr
+            if intr.width * size_wh[1] == intr.height * size_wh[0]:
+                return intr.scaled(width=size_wh[0], height=size_wh[1])
+            if plan.info:
+                raise InputError(self.path, f"CameraInfo on {topic} is for {intr.width}x{intr.height} but images "
+                                            f"on {plan.color} are {size_wh[0]}x{size_wh[1]}")
+        return None
+
+    # -- info ---------------------------------------------------------------------------------------------
+
+    def info(self) -> dict[str, Any]:
+        from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
+
+        plan = self._plan
+        rows = []
+        for t in self.topics:
+            row: dict[str, Any] = {"topic": t.name, "type": t.msgtype, "count": t.count}
+            if t.msgtype in IMAGE_TYPES:
+                view = self._first_view.get(t.name)
+                row["role"] = "depth" if self._is_depth(t.name) else "color"
+                if view is not None:
+                    row["encoding"] = view.encoding
+                    try:
+                        w, h = image_size(view, source=self.path, topic=t.name)
+                        row["width"], row["height"] = w, h
+                    except InputError as err:
+                        row["problem"] = err.problem
+            elif t.msgtype in INFO_TYPES:
+                row["role"] = "camera_info"
+                intr = self._first_info.get(t.name)
+                if intr is not None:
+                    row["width"], row["height"] = intr.width, intr.height
+                    row["fx"], row["fy"], row["cx"], row["cy"] = intr.fx, intr.fy, intr.cx, intr.cy
+            else:
+                row["role"] = "other"
+            rows.append(row)
+        duration_ns = max(self.end_ns - self.start_ns, 0)
+        out: dict[str, Any] = {
+            "format": self.kind,
+            "path": str(self.path),
+            "storage": self.storage,
+            "compression": self.compression,
+            "message_count": self.message_count,
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "duration_s": round(duration_ns / 1e9, 6),
+            "topics": rows,
+            "rgbd": None,
+            "frames": None,
+            "problem": self._plan_error.problem if self._plan_error else None,
+        }
+        if plan is not None:
+            out["frames"] = next(t.count for t in self.topics if t.name == plan.color)
+            out["color_topic"] = plan.color
+            if plan.depth:
+                out["rgbd"] = {
+                    "color_topic": plan.color,
+                    "depth_topic": plan.depth,
+                    "info_topic": plan.info or plan.depth_info or plan.color_info,
+                    "max_dt_s": self.options.max_dt_s,
+                }
+            out["info_topic"] = plan.info or plan.color_info or plan.depth_info
+        return out

@@ -1,0 +1,206 @@
+"""ROS1 bags and ROS2 bags (sqlite3 or mcap storage) through rosbags' AnyReader: the only module importing rosbags.
+
+ROS2 specifics handled here: split storage files with no metadata.yaml, bags without embedded type
+definitions (a default typestore), and per-message compression (`compression_mode: message`): rosbags
+decompresses zstd itself in recent versions but not lz4, so payloads are checked for a zstd/lz4 frame
+magic and decompressed before CDR decoding whatever the rosbags version did.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from harvestcli.core.errors import BagError
+
+from .image_msgs import normalize_type
+from .recordings import TopicEntry
+
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+_LZ4_MAGIC = b"\x04\x22\x4d\x18"
+
+
+def _natural_key(path: Path) -> list[Any]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def decompress_payload(raw: Any) -> Any:
+    """A zstd- or lz4-framed payload decompressed; anything else returned as is."""
+    head = bytes(raw[:4])
+    if head == _ZSTD_MAGIC:
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(bytes(raw), max_output_size=1 << 31)
+    if head == _LZ4_MAGIC:
+        import lz4.frame
+
+        return lz4.frame.decompress(bytes(raw))
+    return raw
+
+
+def _read_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as ReaderError1
+    from rosbags.rosbag2 import ReaderError as ReaderError2
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
+
+    errors: list[type[BaseException]] = [AnyReaderError, ReaderError1, ReaderError2, SerdeError, TypesysError,
+                                         OSError, KeyError, ValueError, IndexError, struct.error, EOFError]
+    try:
+        import apsw
+
+        errors.append(apsw.Error)
+    except ImportError:  # pragma: no cover - rosbags depends on apsw
+        pass
+    return tuple(errors)
+
+
+class RosbagReader:
+    """An open ROS1/ROS2 bag: topics, counts, time range, raw message stream and decoding."""
+
+    def __init__(self, path: Path, *, kind: str) -> None:
+        self.path = path
+        self.format = kind
+        self._errors = _read_errors()
+        self.compression: str | None = None
+        self._paths, self.storage = self._storage_paths(path, kind)
+        self._reader: Any = None
+
+    # -- opening ------------------------------------------------------------------------------------------
+
+    def _storage_paths(self, path: Path, kind: str) -> tuple[list[Path], str]:
+        if kind == "ros1":
+            return [path], "bag"
+        if path.is_file():
+            return [path], "sqlite3" if path.suffix == ".db3" else "mcap"
+        meta = path / "metadata.yaml"
+        if meta.is_file():
+            import yaml
+
+            try:
+                info = (yaml.safe_load(meta.read_text(encoding="utf-8")) or {}).get("rosbag2_bagfile_information", {})
+            except (yaml.YAMLError, OSError, UnicodeDecodeError, AttributeError) as err:
+                raise BagError(meta, f"unreadable ROS2 metadata.yaml: {' '.join(str(err).split())}") from None
+            storage = str(info.get("storage_identifier", "") or "")
+            mode = str(info.get("compression_mode", "") or "").lower()
+            fmt = str(info.get("compression_format", "") or "").lower()
+            if mode and mode != "none":
+                self.compression = f"{mode}:{fmt}"
+                if fmt not in ("zstd", "lz4"):
+                    raise BagError(meta, f"compression format {fmt!r} is not supported (zstd or lz4)")
+                if mode == "file" and fmt != "zstd":
+                    raise BagError(meta, f"whole-file {fmt} compression is not supported (only zstd)")
+                if mode == "message" and fmt != "zstd":
+                    # rosbags refuses the metadata; read the storage files themselves and decompress here.
+                    files = [path / Path(str(p)).name for p in info.get("relative_file_paths") or []]
+                    missing = [str(f) for f in files if not f.is_file()]
+                    if missing or not files:
+                        raise BagError(path, f"storage files missing: {', '.join(missing) or '(none listed)'}")
+                    return files, storage or "sqlite3"
+            return [path], storage or "sqlite3"
+        files = sorted(path.glob("*.db3"), key=_natural_key)
+        if not files:
+            files = sorted(path.glob("*.mcap"), key=_natural_key)
+        if not files:
+            raise BagError(path, "not a ROS2 bag: no metadata.yaml and no .db3/.mcap storage files")
+        return files, "sqlite3" if files[0].suffix == ".db3" else "mcap"
+
+    def __enter__(self) -> "RosbagReader":
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        what = "ROS1 bag" if self.format == "ros1" else "ROS2 bag"
+        for p in self._paths:
+            if p.is_file() and p.stat().st_size == 0:
+                raise BagError(p, f"empty file (0 bytes), not a {what}")
+        default = get_typestore(Stores.ROS1_NOETIC if self.format == "ros1" else Stores.LATEST)
+        try:
+            reader = AnyReader(self._paths, default_typestore=default)
+            reader.open()
+        except self._errors as err:
+            raise BagError(self.path, f"cannot read as a {what}: {_clean(err)}") from None
+        self._reader = reader
+        if reader.message_count <= 0 or reader.duration < 0:
+            self.__exit__(None, None, None)
+            raise BagError(self.path, f"empty {what}: it holds no messages")
+        self._deser = reader.typestore.deserialize_ros1 if self.format == "ros1" else reader.typestore.deserialize_cdr
+        self._conn_type = {c.id: c.msgtype for c in reader.connections}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._reader is not None:
+            try:
+                self._reader.close()
+            except self._errors:  # pragma: no cover - closing a reader that failed half-way
+                pass
+            self._reader = None
+
+    # -- what is inside -----------------------------------------------------------------------------------
+
+    @property
+    def start_ns(self) -> int:
+        return int(self._reader.start_time)
+
+    @property
+    def end_ns(self) -> int:
+        return int(self._reader.end_time)
+
+    @property
+    def message_count(self) -> int:
+        return int(self._reader.message_count)
+
+    def topics(self) -> list[TopicEntry]:
+        out: dict[str, TopicEntry] = {}
+        for conn in self._reader.connections:
+            prev = out.get(conn.topic)
+            count = max(int(conn.msgcount), 0)
+            if prev is None:
+                out[conn.topic] = TopicEntry(conn.topic, normalize_type(conn.msgtype), count)
+            else:
+                out[conn.topic] = prev._replace(count=prev.count + count)
+        return list(out.values())
+
+    # -- reading ------------------------------------------------------------------------------------------
+
+    def messages(self, topics: list[str], *, start_ns: int | None = None,
+                 stop_ns: int | None = None) -> Iterator[tuple[str, int, Any]]:
+        """(topic, log time ns, payload) in log-time order; decode payloads with `decode`."""
+        wanted = set(topics)
+        conns = [c for c in self._reader.connections if c.topic in wanted]
+        if not conns:
+            return
+        try:
+            for conn, log_ns, raw in self._reader.messages(conns, start=start_ns, stop=stop_ns):
+                yield conn.topic, log_ns, (conn.msgtype, raw)
+        except self._errors as err:
+            raise BagError(self.path, f"corrupt data while reading: {_clean(err)}") from None
+
+    def decoder(self, topic: str) -> Callable[[Any], Any]:
+        """A function payload → message object for messages of `topic`."""
+        deser = self._deser
+        is2 = self.format != "ros1"
+        errors = self._errors
+        path = self.path
+
+        def decode(payload: Any) -> Any:
+            msgtype, raw = payload
+            try:
+                if is2 and raw[:4] in (_ZSTD_MAGIC, _LZ4_MAGIC):
+                    raw = decompress_payload(raw)
+                return deser(raw, msgtype)
+            except errors as err:
+                raise BagError(path, f"topic {topic}: cannot decode a {msgtype} message: {_clean(err)}") from None
+            except Exception as err:  # noqa: BLE001 - zstd/lz4 raise their own classes
+                if type(err).__module__.split(".")[0] in ("zstandard", "lz4", "_lz4"):
+                    raise BagError(path, f"topic {topic}: cannot decompress a message: {err}") from None
+                raise
+
+        return decode
+
+
+def _clean(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text.rstrip(".")

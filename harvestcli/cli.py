@@ -19,6 +19,9 @@ from harvestcli.core.errors import HarvestError
 # Each module owns a Typer app with one working command. Heavy libraries (torch, open3d) are imported
 # inside the command bodies so `harvest --help` stays fast.
 COMMAND_MODULES: tuple[str, ...] = (
+    "info",
+    "extract",
+    "convert",
 )
 
 app = typer.Typer(

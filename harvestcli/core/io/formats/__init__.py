@@ -1,1 +1,239 @@
-"""Label formats: COCO (canonical), YOLO, Pascal VOC, LabelMe, CVAT."""
+"""Label formats: COCO (canonical), YOLO, Pascal VOC, LabelMe, CVAT — one hub (`records.Dataset`), one module
+per format (pure parse/serialize functions plus `load_*`/`save_*` that walk folders).
+
+`detect_format(path)` tells which format a path holds, `load_dataset(path)` reads any of them and
+`save_dataset(ds, out_dir, fmt=...)` writes one, copying or hard-linking the images so the output folder is
+self-contained and reads back with `load_dataset`. Each format module's docstring says what it can and cannot
+carry; `SaveResult.notes` says what a particular write dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.records import Dataset
+
+from ._common import IMAGE_MODES, SaveResult, check_images_exist, output_names, place_image, place_images, safe_relpath
+
+FORMATS = ("coco", "yolo", "voc", "labelme", "cvat")
+COCO_FILE_NAME = "labels.json"
+
+__all__ = ["FORMATS", "IMAGE_MODES", "SaveResult", "detect_format", "load_dataset", "save_dataset"]
+
+
+def _json_kind(path: Path) -> str | None:
+    """'coco', 'labelme', 'results' or None, from the start of a JSON file."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(65536).decode("utf-8", errors="replace")
+    except OSError:
+        return None
+    stripped = head.lstrip()
+    if stripped.startswith("["):
+        return "results"
+    if '"shapes"' in head and '"imagePath"' in head:
+        return "labelme"
+    if '"images"' in head:
+        return "coco"
+    if not stripped.startswith("{"):
+        return None
+    # a small file may keep its keys late; parse it
+    if len(head) < 65536:
+        try:
+            data = json.loads(head)
+        except json.JSONDecodeError:
+            return None
+        if isinstance(data, dict) and "images" in data:
+            return "coco"
+        if isinstance(data, dict) and "shapes" in data:
+            return "labelme"
+    return None
+
+
+def _xml_root_tag(path: Path) -> str | None:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096).decode("utf-8", errors="replace")
+    except OSError:
+        return None
+    for tag in ("annotations", "annotation"):
+        if f"<{tag}>" in head or f"<{tag} " in head:
+            return tag
+    return None
+
+
+def detect_format(path: str | os.PathLike[str]) -> str:
+    """The label format at `path`: 'coco', 'yolo', 'voc', 'labelme' or 'cvat'; InputError when it is none."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(p, "no such file or folder")
+    if p.is_file():
+        suffix = p.suffix.lower()
+        if suffix == ".json":
+            kind = _json_kind(p)
+            if kind == "results":
+                raise InputError(p, "is a COCO results list (no images); convert the predictions file "
+                                 "(dataset form) instead, or pair it with its ground truth in `harvest evaluate`")
+            if kind is None:
+                raise InputError(p, "JSON that is neither a COCO dataset ('images') nor a LabelMe file ('shapes')")
+            return kind
+        if suffix == ".xml":
+            tag = _xml_root_tag(p)
+            if tag == "annotations":
+                return "cvat"
+            if tag == "annotation":
+                return "voc"
+            raise InputError(p, "XML that is neither CVAT (<annotations>) nor Pascal VOC (<annotation>)")
+        if suffix in (".yaml", ".yml"):
+            return "yolo"
+        raise InputError(p, f"unknown label file type {suffix or '(no suffix)'}: expected a COCO/LabelMe .json, "
+                         "a CVAT/VOC .xml, a YOLO data.yaml, or a dataset folder")
+    from .cvat import find_cvat_xml
+    from .yolo import find_yaml
+
+    if find_yaml(p) is not None or ((p / "labels").is_dir() and (p / "images").is_dir()):
+        return "yolo"
+    if (p / "Annotations").is_dir():
+        return "voc"
+    if find_cvat_xml(p) is not None:
+        return "cvat"
+    jsons = sorted(p.glob("*.json"))
+    kinds = {j: _json_kind(j) for j in jsons}
+    if any(k == "labelme" for k in kinds.values()):
+        return "labelme"
+    cocos = [j for j, k in kinds.items() if k == "coco"]
+    if len(cocos) == 1:
+        return "coco"
+    if len(cocos) > 1:
+        raise InputError(p, f"holds several COCO files ({', '.join(j.name for j in cocos)}); pass one of them")
+    xmls = sorted(p.glob("*.xml"))
+    if xmls and _xml_root_tag(xmls[0]) == "annotation":
+        return "voc"
+    if any(f.suffix == ".txt" for f in p.iterdir() if f.is_file()) and (p / "classes.txt").is_file():
+        return "yolo"
+    if any(sorted(p.rglob("*.json"))) and any(_json_kind(j) == "labelme" for j in sorted(p.rglob("*.json"))[:50]):
+        return "labelme"
+    raise InputError(p, "cannot tell the label format: expected a COCO .json, a YOLO folder (data.yaml or "
+                     "images/ + labels/), a VOC folder (Annotations/), a folder of LabelMe .json files, or a "
+                     "CVAT annotations.xml")
+
+
+def _coco_file(p: Path) -> Path:
+    if p.is_file():
+        return p
+    cocos = [j for j in sorted(p.glob("*.json")) if _json_kind(j) == "coco"]
+    if len(cocos) != 1:
+        raise InputError(p, "expected exactly one COCO .json in the folder")
+    return cocos[0]
+
+
+def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_images: bool = False,
+                 notes: list[str] | None = None) -> Dataset:
+    """Read a dataset in any supported format (auto-detected unless `fmt` is given). With `check_images`,
+    an image file that is not there is an InputError naming the label file and the entry."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(p, "no such file or folder")
+    kind = fmt or detect_format(p)
+    if kind == "coco":
+        from .coco import load_coco
+
+        f = _coco_file(p)
+        ds = load_coco(f)
+        if check_images:
+            check_images_exist(ds, label_file=f)
+        return ds
+    if kind == "yolo":
+        from .yolo import load_yolo
+
+        return load_yolo(p, notes=notes)  # YOLO reads every image (for its size) anyway
+    if kind == "voc":
+        from .voc import load_voc
+
+        return load_voc(p, check_images=check_images, notes=notes)
+    if kind == "labelme":
+        from .labelme import load_labelme
+
+        return load_labelme(p, check_images=check_images, notes=notes)
+    if kind == "cvat":
+        from .cvat import load_cvat
+
+        return load_cvat(p, check_images=check_images, notes=notes)
+    raise UsageError(f"unknown label format {kind!r}; choose one of {', '.join(FORMATS)}")
+
+
+def _without_masks(ds: Dataset) -> Dataset:
+    anns = [replace(a, rle=None) if a.rle is not None else a for a in ds.annotations]
+    return Dataset(images=ds.images, annotations=anns, categories=ds.categories, info=ds.info, root=ds.root)
+
+
+def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link") -> SaveResult:
+    """`out_dir/labels.json` with the images beside it at their `file_name` (renamed only when not file-safe)."""
+    from .coco import save_coco
+
+    result = SaveResult(path=out_dir / COCO_FILE_NAME, format="coco", images=len(ds.images),
+                        annotations=len(ds.annotations))
+    out_ds = ds
+    if images != "none":
+        rel = output_names(ds)
+        place_images(ds, out_dir=out_dir, names=rel, mode=images, result=result)
+        new_images = []
+        for im in ds.images:
+            extra = dict(im.extra)
+            sem = extra.get("semantic_file")
+            if isinstance(sem, str) and ds.root is not None:
+                src = ds.root / sem
+                if src.is_file():
+                    sem_rel = safe_relpath(sem)
+                    place_image(src, out_dir / sem_rel, mode=images, result=result)
+                    extra["semantic_file"] = sem_rel
+                else:
+                    extra.pop("semantic_file")
+                    result.notes.append(f"semantic_file {sem!r} of {im.file_name!r} not found; dropped")
+            new_images.append(replace(im, file_name=rel[im.id], extra=extra))
+        renamed = sum(im.file_name != rel[im.id] for im in ds.images)
+        if renamed:
+            result.notes.append(f"{renamed} image file names were not file-safe and were renamed")
+        out_ds = Dataset(images=new_images, annotations=ds.annotations, categories=ds.categories, info=ds.info,
+                         root=out_dir)
+    save_coco(out_dir / COCO_FILE_NAME, out_ds)
+    result.files += 1
+    return result
+
+
+def save_dataset(ds: Dataset, out_dir: str | os.PathLike[str], *, fmt: str, images: str = "link",
+                 masks: bool = True) -> SaveResult:
+    """Write `ds` as `fmt` into `out_dir`. `images`: 'link' (hard-link when possible, else copy), 'copy', or
+    'none' (labels only). `masks=False` drops instance masks (YOLO then writes boxes, not polygons)."""
+    if fmt not in FORMATS:
+        raise UsageError(f"unknown label format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if images not in IMAGE_MODES:
+        raise UsageError(f"images must be one of {', '.join(IMAGE_MODES)}, got {images!r}")
+    out = Path(out_dir)
+    n_masks = sum(a.rle is not None for a in ds.annotations)
+    src = ds if masks else _without_masks(ds)
+    if fmt == "coco":
+        result = save_coco_folder(src, out, images=images)
+    elif fmt == "yolo":
+        from .yolo import save_yolo
+
+        result = save_yolo(src, out, images=images, segments=None if masks else False)
+    elif fmt == "voc":
+        from .voc import save_voc
+
+        result = save_voc(src, out, images=images, masks=masks)
+    elif fmt == "labelme":
+        from .labelme import save_labelme
+
+        result = save_labelme(src, out, images=images, masks=masks)
+    else:
+        from .cvat import save_cvat
+
+        result = save_cvat(src, out, images=images, masks=masks)
+    if not masks and n_masks:
+        result.notes.append(f"{n_masks} masks dropped (masks=False)")
+    return result

@@ -22,6 +22,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "info",
     "extract",
     "convert",
+    "synth",
+    "label",
 )
 
 app = typer.Typer(

@@ -1,0 +1,20 @@
+"""Synthetic RGB-D orchard frames with exact ground truth (`harvest synth`).
+
+- `config`: SynthConfig (frames, seed, format, size, distance range, occlusion level) and the D435-like camera;
+- `scene`: per-frame scene sampling (apples, leaves, branches, ground, background row, sun, exposure);
+- `render`: the vectorised NumPy z-buffer ray caster and deferred shading;
+- `sensor`: the RealSense-like depth model (noise ∝ z², dropouts, range limits);
+- `truth`: masks, boxes, occlusion, approach axes and angles, occupancy voxels from the exact geometry;
+- `robot`: the UR5 set-up written to robot.yaml;
+- `generate`: `run_synth(config, out)` writes a folder or a recording plus every ground-truth file
+  (the layout is described in generate.py).
+
+Determinism: frame i draws from SeedSequence([seed, i, ...]) only, so the same seed and version give
+byte-identical files, and frames can be made in any order (resume, parallel runs).
+"""
+
+from .config import FORMATS, OCCLUSION_LEVELS, SynthConfig, parse_range, parse_size
+from .generate import SynthFrame, file_safe, frame_key, make_frame, run_synth
+
+__all__ = ["FORMATS", "OCCLUSION_LEVELS", "SynthConfig", "SynthFrame", "file_safe", "frame_key", "make_frame",
+           "parse_range", "parse_size", "run_synth"]

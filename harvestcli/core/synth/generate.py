@@ -1,0 +1,266 @@
+"""Making a synthetic data set: frames, ground truth and recordings on disk (the body of `harvest synth`).
+
+Output folder (every file written atomically; same seed and settings → byte-identical files):
+
+    args.yaml           the settings (compared on --resume)
+    camera.yaml         ROS camera_info YAML of the colour camera (depth is aligned to it)
+    robot.yaml          UR5 set-up: T_ee_gripper, T_gripper_camera, T_base_ee (first frame) and
+                        frames: {KEY: {T_base_ee}} for every frame (see robot.py)
+    annotations.json    COCO: apples (category 1) with box, RLE mask of the visible part and the 3D truth
+                        (center_m, radius_m, distance_m, occlusion, approach, theta_rad, phi_rad; see truth.py);
+                        image entries: file_name = frame key, width, height, semantic_file, stamp_ns
+                        (+ source, topic for recordings)
+    fruits_gt.json      the same apples in the fruits.json schema (SPEC §2)
+    occupancy_gt.json   {"frame_id", "voxel_size_m", "frames": [{"key", "voxels": [{"index", "center_m",
+                        "size_m", "class": "branch"|"leaf"}]}]}
+    semantic/KEY.png    uint8 0 background (sky, ground, leaves, stems) / 1 apple / 2 branch and trunk,
+                        named after the frame key made file-safe
+    folder format:      color/NNNNNN.png (RGB), depth/NNNNNN.png (uint16 mm, 0 = invalid); frame key
+                        'color/NNNNNN.png', so `open_source(DIR/'annotations.json')` or
+                        `open_source(DIR/'color', SourceOptions(depth_dir=DIR/'depth', ...))` read it back
+    ros1 / ros2 / mcap: recording.bag, recording/ (ROS2 bag, mcap storage) or recording.mcap (plain MCAP, ROS2
+                        CDR) with /camera/color/image_raw (rgb8), /camera/aligned_depth_to_color/image_raw
+                        (16UC1), both camera_info topics and /tf (base → tool0 → gripper → camera); frame key
+                        '/camera/color/image_raw@STAMP_NS'
+    .parts/NNNNNN.json  per-frame ground truth, the resume cache
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from harvestcli.core.atomic import write_json, write_text, write_yaml
+from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.records import CATEGORIES, Annotation, Dataset, Frame, ImageEntry
+
+from .config import CAMERA_FRAME_ID, MAX_RANGE_M, SynthConfig
+from .render import Rendered, render
+from .robot import BASE_FRAME, EE_FRAME, GRIPPER_FRAME, T_EE_GRIPPER, T_GRIPPER_CAMERA, robot_yaml, sample_T_base_ee
+from .scene import Scene, sample_scene
+from .sensor import sense_depth
+from .truth import VOXEL_M, apple_truth, fruit_record, occupancy_truth
+
+COLOR_TOPIC = "/camera/color/image_raw"
+RECORDING_NAMES = {"ros1": "recording.bag", "ros2": "recording", "mcap": "recording.mcap"}
+WRITER_FORMATS = {"ros1": "ros1", "ros2": "ros2-mcap", "mcap": "mcap"}
+
+
+def _stream(seed: int, index: int, purpose: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), int(index), int(purpose)])))
+
+
+def file_safe(key: str) -> str:
+    """A frame key as a file name stem: path separators, '@' and other odd characters become '_'."""
+    stem = re.sub(r"\.(png|jpe?g|bmp|tiff?)$", "", key, flags=re.IGNORECASE)
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("_") or "frame"
+
+
+def frame_key(config: SynthConfig, index: int) -> str:
+    if config.format == "folder":
+        return f"color/{index:06d}.png"
+    return f"{COLOR_TOPIC}@{config.stamp_ns(index)}"
+
+
+@dataclass
+class SynthFrame:
+    """One generated frame: what the camera sees and the exact truth."""
+
+    index: int
+    key: str
+    stamp_ns: int
+    scene: Scene
+    view: Rendered
+    depth_mm: np.ndarray  # (H, W) uint16, 0 = invalid
+    apples: list[dict[str, Any]]
+    T_base_ee: np.ndarray
+
+    def frame(self, config: SynthConfig) -> Frame:
+        return Frame(key=self.key, stamp_ns=self.stamp_ns, color=self.view.color,
+                     depth=self.depth_mm.astype(np.float32) * np.float32(0.001), intrinsics=config.intrinsics,
+                     frame_id=CAMERA_FRAME_ID)
+
+
+def make_frame(config: SynthConfig, index: int) -> SynthFrame:
+    """Render frame `index` with its ground truth; depends on (config, index) only."""
+    intr = config.intrinsics
+    scene = sample_scene(config, index)
+    view = render(scene, intr, rng=_stream(config.seed, index, 1))
+    depth_mm = sense_depth(view.z_true, view.color, view.specular, rng=_stream(config.seed, index, 2),
+                           max_range_m=MAX_RANGE_M)
+    T_base_ee = sample_T_base_ee(_stream(config.seed, index, 3), canopy_distance_m=scene.canopy_z)
+    return SynthFrame(index=index, key=frame_key(config, index), stamp_ns=config.stamp_ns(index), scene=scene,
+                      view=view, depth_mm=depth_mm, apples=apple_truth(scene, view, intr), T_base_ee=T_base_ee)
+
+
+def _part(config: SynthConfig, sf: SynthFrame) -> dict[str, Any]:
+    """The JSON-able ground truth of one frame (the .parts cache entry)."""
+    from harvestcli.core.io.formats.coco import rle_from_mask
+
+    anns = []
+    for t in sf.apples:
+        anns.append({
+            "bbox": t["bbox"], "segmentation": rle_from_mask(t["mask"]), "area": float(t["n_visible_px"]),
+            **{k: t[k] for k in ("center_m", "radius_m", "distance_m", "occlusion", "approach", "theta_rad",
+                                 "phi_rad", "variety")},
+            "n_visible_px": t["n_visible_px"], "disc_px": t["disc_px"],
+        })
+    voxels = occupancy_truth(sf.scene, config.intrinsics, voxel_m=VOXEL_M, max_range_m=MAX_RANGE_M)
+    return {
+        "index": sf.index, "key": sf.key, "stamp_ns": sf.stamp_ns, "semantic_file": f"semantic/{file_safe(sf.key)}.png",
+        "canopy_distance_m": round(float(sf.scene.canopy_z), 6), "annotations": anns, "voxels": voxels,
+        "T_base_ee": [[round(float(v), 9) for v in row] for row in sf.T_base_ee],
+    }
+
+
+def _write_frame_files(out: Path, config: SynthConfig, sf: SynthFrame) -> dict[str, Any]:
+    from harvestcli.core.io.images import write_image
+
+    part = _part(config, sf)
+    if config.format == "folder":
+        write_image(out / sf.key, sf.view.color)
+        write_image(out / "depth" / f"{sf.index:06d}.png", sf.depth_mm)
+    write_image(out / part["semantic_file"], sf.view.semantic)
+    write_json(out / ".parts" / f"{sf.index:06d}.json", part)
+    return part
+
+
+def _load_part(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _check_resume(out: Path, config: SynthConfig) -> None:
+    import yaml
+
+    args_path = out / "args.yaml"
+    if not args_path.is_file():
+        return
+    try:
+        old = yaml.safe_load(args_path.read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError) as err:
+        raise InputError(args_path, f"cannot read the previous run's settings: {err}") from None
+    new = config.to_args()
+    diff = [k for k in new if k != "frames" and str(old.get(k)) != str(new[k])]
+    if diff:
+        raise UsageError(f"{out} was made with other settings ({', '.join(f'{k}={old.get(k)}' for k in diff)}): "
+                         "--resume needs the same --seed, --size, --distance, --occlusion and --format")
+
+
+def _finish(out: Path, config: SynthConfig, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Assemble the data-set files from the per-frame parts."""
+    from harvestcli.core.io.formats.coco import save_coco
+    from harvestcli.core.io.intrinsics import save_camera_yaml
+
+    intr = config.intrinsics
+    images, annotations, fruit_frames, occ_frames, poses = [], [], [], [], {}
+    ann_id = 0
+    recording = RECORDING_NAMES.get(config.format)
+    for part in parts:
+        image_id = part["index"] + 1
+        extra: dict[str, Any] = {"semantic_file": part["semantic_file"], "stamp_ns": part["stamp_ns"],
+                                 "canopy_distance_m": part["canopy_distance_m"]}
+        if recording:
+            extra.update({"source": recording, "topic": COLOR_TOPIC})
+        images.append(ImageEntry(id=image_id, file_name=part["key"], width=config.width, height=config.height,
+                                 extra=extra))
+        fruits = []
+        for a in part["annotations"]:
+            ann_id += 1
+            keys = ("area", "center_m", "radius_m", "distance_m", "occlusion", "approach", "theta_rad", "phi_rad",
+                    "variety")
+            annotations.append(Annotation(id=ann_id, image_id=image_id, category_id=1, bbox_xywh=tuple(a["bbox"]),
+                                          rle=a["segmentation"], extra={k: a[k] for k in keys}))
+            fruits.append(fruit_record(a, fruit_id=len(fruits) + 1, annotation_id=ann_id))
+        fruit_frames.append({"key": part["key"], "stamp_ns": part["stamp_ns"], "frame_id": CAMERA_FRAME_ID,
+                             "intrinsics": intr.to_dict(), "fruits": fruits})
+        occ_frames.append({"key": part["key"], "stamp_ns": part["stamp_ns"], "voxels": part["voxels"]})
+        poses[part["key"]] = np.array(part["T_base_ee"])
+    info = {"description": "harvest synth: synthetic RGB-D orchard frames with exact ground truth",
+            "synth": config.to_args()}
+    save_coco(out / "annotations.json", Dataset(images=images, annotations=annotations,
+                                                categories=[dict(c) for c in CATEGORIES], info=info))
+    write_json(out / "fruits_gt.json", {"frames": fruit_frames})
+    write_json(out / "occupancy_gt.json", {
+        "frame_id": CAMERA_FRAME_ID, "voxel_size_m": VOXEL_M,
+        "note": "true voxels of leaves and branches in view, grid aligned at multiples of voxel_size_m; "
+                "class branch wins over leaf in a voxel", "frames": occ_frames})
+    save_camera_yaml(out / "camera.yaml", intr)
+    import yaml
+
+    write_text(out / "robot.yaml", yaml.safe_dump(robot_yaml(poses), sort_keys=False, default_flow_style=None))
+    return {"frames": len(parts), "apples": len(annotations),
+            "voxels": sum(len(f["voxels"]) for f in occ_frames)}
+
+
+def _transforms(T_base_ee: np.ndarray):
+    from harvestcli.core.io.record_writers import StampedTransform
+
+    return [StampedTransform(parent_frame_id=BASE_FRAME, child_frame_id=EE_FRAME, T_parent_child=T_base_ee),
+            StampedTransform(parent_frame_id=EE_FRAME, child_frame_id=GRIPPER_FRAME, T_parent_child=T_EE_GRIPPER),
+            StampedTransform(parent_frame_id=GRIPPER_FRAME, child_frame_id=CAMERA_FRAME_ID,
+                             T_parent_child=T_GRIPPER_CAMERA)]
+
+
+def run_synth(config: SynthConfig, out: Path, *, resume: bool = False,
+              progress: Callable[[Iterator[int], int], Iterator[int]] | None = None) -> dict[str, Any]:
+    """Generate the data set into `out`; returns a JSON-able summary. `progress` wraps the frame-index loop."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+    if resume:
+        _check_resume(out, config)
+    out.mkdir(parents=True, exist_ok=True)
+    write_yaml(out / "args.yaml", config.to_args())
+    wrap = progress or (lambda it, total: it)
+    parts: list[dict[str, Any]] = []
+    skipped = 0
+    recording = RECORDING_NAMES.get(config.format)
+    if recording is None:
+        for i in wrap(iter(range(config.frames)), config.frames):
+            cached = _load_part(out / ".parts" / f"{i:06d}.json") if resume else None
+            if cached is not None and cached.get("key") == frame_key(config, i) and (out / cached["key"]).is_file() \
+                    and (out / "depth" / f"{i:06d}.png").is_file() and (out / cached["semantic_file"]).is_file():
+                parts.append(cached)
+                skipped += 1
+                continue
+            parts.append(_write_frame_files(out, config, make_frame(config, i)))
+    else:
+        from harvestcli.core.io.record_writers import write_recording
+
+        target = out / recording
+        cached_all = None
+        if resume and target.exists():
+            cached_all = [_load_part(out / ".parts" / f"{i:06d}.json") for i in range(config.frames)]
+            if not all(p is not None and p.get("key") == frame_key(config, i) for i, p in enumerate(cached_all)):
+                cached_all = None
+        if cached_all is not None:  # the recording is complete: nothing to redo
+            parts = cached_all  # type: ignore[assignment]
+            skipped = config.frames
+        else:
+            poses: list[np.ndarray] = []
+
+            def frames() -> Iterator[Frame]:
+                for i in wrap(iter(range(config.frames)), config.frames):
+                    sf = make_frame(config, i)
+                    parts.append(_write_frame_files(out, config, sf))
+                    poses.append(sf.T_base_ee)
+                    yield sf.frame(config)
+
+            write_recording(target, frames(), format=WRITER_FORMATS[config.format],
+                            transforms=lambda fr: _transforms(poses[-1]), overwrite=True)
+    summary = _finish(out, config, parts)
+    summary.update({"out": str(out), "format": config.format, "skipped": skipped,
+                    "recording": str(out / recording) if recording else None, **config.to_args()})
+    summary["frames"] = len(parts)
+    return summary
+
+
+__all__ = ["SynthFrame", "file_safe", "frame_key", "make_frame", "run_synth"]

@@ -380,3 +380,28 @@ def test_every_color_encoding_writes(tmp_path):
     for i, enc in enumerate(COLOR_ENCODINGS):
         written = write_recording(tmp_path / f"{i}.mcap", make_frames(1, depth=False), format="mcap", color_encoding=enc)
         assert written.frames == 1
+
+
+@pytest.mark.parametrize(("fmt", "name"), [("ros1", "x.bag"), ("ros2-mcap", "y"), ("mcap", "z.mcap")])
+def test_memory_stays_flat(tmp_path, fmt, name):
+    """Writing streams: peak Python memory does not grow with the number of frames (~100 kB each here)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(1)
+    color = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    depth = rng.integers(1, 4000, (120, 160)).astype(np.float32) * np.float32(0.001)
+
+    def gen(n):
+        for i in range(n):
+            yield Frame(key=f"f{i}", stamp_ns=T0 + i * 10_000_000, color=color, depth=depth)
+
+    write_recording(tmp_path / ("warm" + name), gen(2), format=fmt)  # imports and type stores outside the trace
+    peaks = []
+    for n, sub in ((15, "a"), (60, "b")):
+        (tmp_path / sub).mkdir()
+        tracemalloc.start()
+        write_recording(tmp_path / sub / name, gen(n), format=fmt)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    # 60 frames are ~6 MB of messages; buffering them would show. Chunks of ~1 MB are expected.
+    assert peaks[1] < peaks[0] + 1_000_000 and peaks[1] < 4_000_000, peaks

@@ -43,6 +43,9 @@ CONTAINERS = {
     "mcap-foxglove-protobuf": ({"format": "mcap", "mcap_encoding": "foxglove-protobuf"}, "rec.mcap"),
 }
 ROS_CONTAINERS = [c for c in CONTAINERS if "foxglove" not in c]
+# Chunk compression and zstd-on-sqlite3 do not touch payload decoding: a few encodings there keep the suite fast.
+SPOT_CHECKED = {"ros1-lz4-chunks", "ros2-sqlite3-zstd-msg", "mcap-ros2-zstd-chunks"}
+SPOT_ENCODINGS = {"rgb8", "jpeg", "bayer_rggb8", "16UC1", "32FC1", "compressedDepth"}
 
 # Known reader failures, (container, encoding) -> reason; each is a strict xfail so a fix shows up at once.
 KNOWN_READER_GAPS: dict[tuple[str, str], str] = {}
@@ -111,7 +114,12 @@ def check_intrinsics(k: CameraIntrinsics | None) -> None:
 
 # --- colour: every encoding in every container ------------------------------------------------------------------
 
-COLOR_CASES = [pytest.param(c, e, marks=gap(c, e), id=f"{c}-{e}") for c in CONTAINERS for e in COLOR_ENCODINGS]
+COLOR_CASES = [
+    pytest.param(c, e, marks=gap(c, e), id=f"{c}-{e}")
+    for c in CONTAINERS
+    for e in COLOR_ENCODINGS
+    if c not in SPOT_CHECKED or e in SPOT_ENCODINGS
+]
 
 
 @pytest.mark.parametrize(("container", "encoding"), COLOR_CASES)
@@ -138,6 +146,7 @@ DEPTH_CASES = [
     pytest.param(c, e, marks=gap(c, e), id=f"{c}-{e}")
     for c in CONTAINERS
     for e in ("16UC1", "mono16", "32FC1") + (("compressedDepth",) if c in ROS_CONTAINERS else ())
+    if c not in SPOT_CHECKED or e in SPOT_ENCODINGS
 ]
 
 

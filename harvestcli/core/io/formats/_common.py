@@ -65,14 +65,16 @@ _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._+=,()-]+")
 def safe_relpath(file_name: str) -> str:
     """A relative POSIX path for an image's copy: `file_name` itself when it is a clean relative path, else a
     file-safe name (recording keys `TOPIC@STAMP_NS` become `TOPIC_STAMP_NS` with separators made `_`)."""
-    parts = PurePosixPath(file_name.replace("\\", "/")).parts
-    if parts and not file_name.startswith("/") and all(_SAFE_PART.match(p) and p not in (".", "..") for p in parts):
-        return "/".join(parts)
-    if parts and not any(p == ".." for p in parts[:-1]) and Path(file_name).suffix and "@" not in file_name:
-        # absolute or odd path to a real file: keep its base name
+    norm = file_name.replace("\\", "/")
+    parts = PurePosixPath(norm).parts
+    if norm.startswith("/") and "@" not in norm and Path(norm).suffix:
+        # an absolute path to a real file: keep its base name
         base = _UNSAFE_CHARS.sub("_", parts[-1]).strip("_")
         if base:
             return base
+    clean = [p for p in parts if p not in ("", "/", ".", "..")]
+    if clean and "@" not in norm and all(_SAFE_PART.match(p) for p in clean):
+        return "/".join(clean)
     return _UNSAFE_CHARS.sub("_", file_name).strip("_") or "image"
 
 

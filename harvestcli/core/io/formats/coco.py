@@ -215,8 +215,11 @@ def load_coco(path: str | os.PathLike[str]) -> Dataset:
     return dataset_from_dict(read_json(p), path=p)
 
 
-def results_to_dataset(results: Any, *, gt: Dataset, path: Path) -> Dataset:
-    """A COCO results list `[{image_id, category_id, bbox, score, segmentation?}]` → Dataset with GT's images."""
+def results_to_dataset(results: Any, *, gt: Dataset, path: Path, ignore_extra: bool = False) -> Dataset:
+    """A COCO results list `[{image_id, category_id, bbox, score, segmentation?}]` → Dataset with GT's images.
+
+    With `ignore_extra`, entries whose image_id is not among GT's images are skipped instead of rejected.
+    """
     if not isinstance(results, list):
         raise InputError(path, "a COCO results file must be a list of detections")
     by_id = {im.id: im for im in gt.images}
@@ -225,6 +228,8 @@ def results_to_dataset(results: Any, *, gt: Dataset, path: Path) -> Dataset:
     for i, r in enumerate(results):
         if isinstance(r, dict) and "score" not in r:
             raise InputError(path, f"[{i}]: missing key 'score'")
+        if ignore_extra and isinstance(r, dict) and r.get("image_id") not in by_id:
+            continue
         anns.append(_parse_annotation(i, r, path=path, images=by_id, category_ids=category_ids, auto_id=i + 1))
     return Dataset(images=list(gt.images), annotations=anns, categories=list(gt.categories), root=gt.root)
 

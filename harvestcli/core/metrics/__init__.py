@@ -1,0 +1,29 @@
+"""Evaluation metrics on records: detection/instance (P/R/F1, IoU, COCO AP equal to pycocotools), semantic
+(per-class IoU) and fruit models (centre/orientation accuracy). Pure functions; no printing."""
+
+from harvestcli.core.metrics.detection import (
+    box_iou_xywh,
+    coco_ap,
+    conf_curves,
+    counts_at,
+    greedy_match,
+    match_images,
+    prf,
+    summarise_counts,
+)
+from harvestcli.core.metrics.evaluate import Evaluation, evaluate, evaluate_detection, load_predictions
+
+__all__ = [
+    "Evaluation",
+    "box_iou_xywh",
+    "coco_ap",
+    "conf_curves",
+    "counts_at",
+    "evaluate",
+    "evaluate_detection",
+    "greedy_match",
+    "load_predictions",
+    "match_images",
+    "prf",
+    "summarise_counts",
+]

@@ -4,10 +4,10 @@
 depth and CameraInfo topics, and streams `Frame`s: depth pairs with colour by the nearest header stamp
 within `max_dt_s`, looking ahead only a few messages, so memory stays flat however long the recording is.
 
-Intrinsics: `info_topic` when given; otherwise the CameraInfo next to the depth topic for frames that carry
-depth (it describes the depth pixels that get deprojected) and next to the colour topic for the others,
-each falling back to the other. The latest CameraInfo at or before the frame is used (the first one when
-none came yet).
+Intrinsics: `info_topic` when given; otherwise, when a depth topic is read, the CameraInfo next to it (it
+describes the depth pixels that get deprojected; for depth registered to colour it equals the colour one),
+falling back to the colour topic's; without depth, the CameraInfo next to the colour topic. The latest
+CameraInfo at or before the frame is used (the first one when none came yet).
 """
 
 from __future__ import annotations
@@ -343,7 +343,7 @@ class RecordingSource(Source):
                         f"is {color.shape[1]}x{color.shape[0]} at stamp {item.stamp_ns}: depth must be "
                         "registered to colour",
                     )
-        intrinsics = self._intrinsics(plan, item, has_depth=depth is not None, size_wh=(color.shape[1], color.shape[0]))
+        intrinsics = self._intrinsics(plan, item, size_wh=(color.shape[1], color.shape[0]))
         try:
             return Frame(
                 key=f"{plan.color}@{item.stamp_ns}", stamp_ns=item.stamp_ns, color=color, depth=depth,
@@ -352,14 +352,13 @@ class RecordingSource(Source):
         except ValueError as err:  # pragma: no cover - decoders return valid arrays
             raise InputError(self.path, f"{plan.color}@{item.stamp_ns}: {err}") from None
 
-    def _intrinsics(self, plan: TopicPlan, item: _Pending, *, has_depth: bool,
-                    size_wh: tuple[int, int]) -> CameraIntrinsics | None:
+    def _intrinsics(self, plan: TopicPlan, item: _Pending, *, size_wh: tuple[int, int]) -> CameraIntrinsics | None:
         if plan.info:
             order = [plan.info]
-        elif has_depth:
+        elif plan.depth:  # one rule per source, so every frame of it has the same camera
             order = [plan.depth_info, plan.color_info]
         else:
-            order = [plan.color_info, plan.depth_info]
+            order = [plan.color_info]
         for topic in order:
             if not topic:
                 continue
@@ -422,11 +421,18 @@ class RecordingSource(Source):
             out["frames"] = next(t.count for t in self.topics if t.name == plan.color)
             out["color_topic"] = plan.color
             if plan.depth:
+                first_c, first_d = self._first_view.get(plan.color), self._first_view.get(plan.depth)
+                gap = abs(first_c.stamp_ns - first_d.stamp_ns) / 1e9 if first_c and first_d and \
+                    first_c.stamp_ns and first_d.stamp_ns else None
                 out["rgbd"] = {
                     "color_topic": plan.color,
                     "depth_topic": plan.depth,
                     "info_topic": plan.info or plan.depth_info or plan.color_info,
                     "max_dt_s": self.options.max_dt_s,
+                    # how far apart the first colour and depth stamps are: a hint for --max-dt
+                    "first_stamp_dt_s": None if gap is None else round(gap, 6),
                 }
-            out["info_topic"] = plan.info or plan.color_info or plan.depth_info
+                out["info_topic"] = plan.info or plan.depth_info or plan.color_info
+            else:
+                out["info_topic"] = plan.info or plan.color_info
         return out

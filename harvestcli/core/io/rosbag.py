@@ -134,7 +134,7 @@ class RosbagReader:
         if self._reader is not None:
             try:
                 self._reader.close()
-            except self._errors:  # pragma: no cover - closing a reader that failed half-way
+            except Exception:  # noqa: BLE001 - best effort (a generator closed at interpreter exit, a half-open reader)
                 pass
             self._reader = None
 

@@ -1,0 +1,120 @@
+"""`harvest info SOURCE`: what a source holds (format, duration, topics, types, counts, sizes, RGB-D pairing)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import typer
+
+from ._console import print_json_line, stdout_console
+from ._options import (
+    ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, Recursive, SourceArg,
+    source_options,
+)
+
+app = typer.Typer()
+
+
+@app.command("info")
+def info(
+    source: SourceArg,
+    color_topic: ColorTopic = None,
+    depth_topic: DepthTopic = None,
+    info_topic: InfoTopic = None,
+    max_dt: MaxDt = 0.02,
+    depth_dir: DepthDir = None,
+    intrinsics: IntrinsicsFile = None,
+    depth_scale: DepthScale = 0.001,
+    recursive: Recursive = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Show what SOURCE holds: format, duration, topics with types and message counts, image encodings and
+    sizes, and which topics pair as RGB-D (colour + depth + CameraInfo).
+
+    Example: harvest info recording.bag --json
+    """
+    from harvestcli.core.io.sources import open_source
+
+    opts = source_options(
+        color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
+        depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+    )
+    data = open_source(source, opts).info()
+    if json_out:
+        print_json_line(data)
+        return
+    if "topics" in data:
+        _render_recording(data)
+    else:
+        _render_images(data)
+
+
+def _size(row: dict[str, Any]) -> str:
+    return f"{row['width']}x{row['height']}" if "width" in row else ""
+
+
+def _render_recording(data: dict[str, Any]) -> None:
+    import sys
+
+    from rich.console import Console
+    from rich.table import Table
+
+    con = stdout_console()
+    storage = f" ({data['storage']}" + (f", {data['compression']} compression" if data.get("compression") else "") + ")"
+    con.print(f"[bold]{data['path']}[/bold]: {data['format']}{storage}, {data['duration_s']:.3f} s, "
+              f"{data['message_count']} messages, {len(data['topics'])} topics")
+    table = Table(show_edge=False, header_style="bold")
+    for col in ("topic", "type", "count", "role", "encoding", "size"):
+        table.add_column(col, justify="right" if col == "count" else "left", no_wrap=not con.is_terminal)
+    role_style = {"color": "green", "depth": "cyan", "camera_info": "magenta"}
+    rows = sorted(data["topics"], key=lambda r: r["topic"].lstrip("/"))
+    for row in rows:
+        role = row.get("role", "")
+        style = role_style.get(role)
+        table.add_row(row["topic"], row["type"] or "-", str(row["count"]),
+                      f"[{style}]{role}[/{style}]" if style else role, row.get("encoding", ""), _size(row))
+    if con.is_terminal:
+        con.print(table)
+    else:  # logs and pipes: never truncate a topic name
+        need = sum(max([len(c)] + [len(str(r.get(k, ""))) for r in rows]) + 3
+                   for c, k in (("topic", "topic"), ("type", "type"), ("count", "count"), ("role", "role"),
+                                ("encoding", "encoding"), ("size", "width"))) + 12
+        wide = Console(file=sys.stdout, highlight=False, soft_wrap=True, width=max(con.width, need))
+        wide.print(table)
+    if data.get("problem"):
+        con.print(f"[yellow]frames:[/yellow] {data['problem']}")
+        return
+    rgbd = data.get("rgbd")
+    info_topic = data.get("info_topic") or "none (no CameraInfo found: give --info-topic or --intrinsics)"
+    if rgbd:
+        con.print(f"[bold]RGB-D:[/bold] colour {rgbd['color_topic']} + depth {rgbd['depth_topic']} "
+                  f"(nearest stamp within {rgbd['max_dt_s'] * 1000:g} ms), intrinsics from {info_topic}")
+        gap = rgbd.get("first_stamp_dt_s")
+        if gap is not None and gap > rgbd["max_dt_s"]:
+            con.print(f"[yellow]note:[/yellow] the first colour and depth stamps are {gap * 1000:.1f} ms apart, "
+                      f"beyond --max-dt {rgbd['max_dt_s']:g}; frames may come without depth "
+                      f"(try --max-dt {max(gap * 1.2, 0.001):.3g})")
+    else:
+        con.print(f"[bold]frames:[/bold] colour {data['color_topic']} (no depth topic), intrinsics from {info_topic}")
+    con.print(f"{data['frames']} frames")
+
+
+def _render_images(data: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    con = stdout_console()
+    con.print(f"[bold]{data['path']}[/bold]: {data['format']}, {data['images']} images")
+    table = Table(show_edge=False, header_style="bold")
+    table.add_column("size")
+    table.add_column("images", justify="right")
+    for size, n in sorted(data.get("image_sizes", {}).items(), key=lambda kv: -kv[1]):
+        table.add_row(size, str(n))
+    con.print(table)
+    if data.get("sample_size") and data["sample_size"] < data["images"]:
+        con.print(f"(sizes from the first {data['sample_size']} images)")
+    if data.get("depth_dir"):
+        con.print(f"[bold]RGB-D:[/bold] depth from {data['depth_dir']}")
+    if data.get("intrinsics"):
+        k = data["intrinsics"]
+        con.print(f"intrinsics: fx {k['fx']:g} fy {k['fy']:g} cx {k['cx']:g} cy {k['cy']:g} "
+                  f"({k['width']}x{k['height']})")

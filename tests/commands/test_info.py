@@ -1,0 +1,72 @@
+"""`harvest info`: tables and --json for recordings and image folders; bad input exits 3 naming the file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+REALSENSE = "bags/ros1/librealsense_single_depth_color_640x480.bag"
+
+
+def test_realsense_table_and_json(run_cli, shared_data):
+    code, out, err = run_cli("info", shared_data / REALSENSE)
+    assert code == 0, err
+    assert "ros1 (bag)" in out and "135 messages" in out and "70 topics" in out
+    assert "/device_0/sensor_0/Depth_0/image/data" in out and "mono16" in out and "640x480" in out
+    assert "RGB-D: colour /device_0/sensor_1/Color_0/image/data + depth /device_0/sensor_0/Depth_0/image/data" in out
+    assert "101.6 ms apart" in out  # the hint to raise --max-dt
+    code, out, _ = run_cli("info", shared_data / REALSENSE, "--json")
+    data = json.loads(out.strip().splitlines()[-1])
+    assert code == 0 and data["format"] == "ros1" and data["frames"] == 1
+    assert data["rgbd"]["info_topic"] == "/device_0/sensor_0/Depth_0/info/camera_info"
+    by_topic = {t["topic"]: t for t in data["topics"]}
+    assert by_topic["/device_0/sensor_1/Color_0/image/data"]["encoding"] == "rgb8"
+    assert by_topic["/device_0/sensor_0/Depth_0/info/camera_info"]["fx"] == pytest.approx(390.43, abs=0.01)
+
+
+def test_board_611_topic_without_slash(run_cli, shared_data):
+    code, out, _ = run_cli("info", shared_data / "bags/ros1/fiducials_board_611.bag")
+    assert code == 0
+    assert "colour raspicam_node/camera/image/compressed" in out
+    assert "intrinsics from /raspicam_node/camera/camera_info" in out and "1280x720" in out
+
+
+@pytest.mark.parametrize("rel, listed", [
+    ("bags/ros1/rosbagjs_example-lz4.bag", "/turtle1/pose"),
+    ("bags/ros2_db3/rosbag2_talker", "std_msgs/String"),
+    ("bags/ros2_mcap/rosbag2_talker_mcap", "rcl_interfaces/Log"),
+    ("bags/ros2_db3/rosbag2_reindex_multiple_files_no_metadata", "/chatter"),
+])
+def test_recordings_without_images_list_their_topics(run_cli, shared_data, rel, listed):
+    code, out, _ = run_cli("info", shared_data / rel)
+    assert code == 0 and listed in out and "no image topic" in out
+
+
+@pytest.mark.parametrize("rel", [
+    "bags/ros1/rosbagjs_empty-file.bag",
+    "bags/ros2_db3/rosbag2_empty_bag",
+    "bags/mcap/keelson_test_empty.mcap",
+    "bags/mcap/keelson_klog_2024-05-15_crlf_damaged.mcap",
+])
+def test_bad_recordings_exit_3_with_one_line(run_cli, shared_data, rel):
+    code, out, err = run_cli("info", shared_data / rel)
+    assert code == 3 and out == ""
+    assert len(err.strip().splitlines()) == 1 and str(shared_data / rel) in err and "Traceback" not in err
+
+
+def test_image_folder(run_cli, tmp_path):
+    import cv2
+
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((4, 6, 3), np.uint8))
+    code, out, _ = run_cli("info", tmp_path)
+    assert code == 0 and "3 images" in out and "6x4" in out
+    code, out, _ = run_cli("info", tmp_path, "--json")
+    assert json.loads(out.strip().splitlines()[-1])["images"] == 3
+
+
+def test_missing_path(run_cli, tmp_path):
+    code, _, err = run_cli("info", tmp_path / "nope.bag")
+    assert code == 3 and "nope.bag: no such file" in err

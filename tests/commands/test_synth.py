@@ -96,3 +96,17 @@ def test_recordings_read_back(run_cli, tmp_path, fmt, name):
 def test_bad_options_are_usage_errors(run_cli, tmp_path, opt, value):
     code, _, err = run_cli("synth", "--out", tmp_path / "x", "--frames", "1", opt, value)
     assert code == 2 and "harvest: error" in err
+
+
+def test_committed_sample_is_reproducible(run_cli, tmp_path):
+    """samples/synth is exactly what its README command makes (with this version)."""
+    from tests.conftest import SAMPLES
+
+    if not (SAMPLES / "synth" / "annotations.json").is_file():
+        pytest.skip("samples/synth is not present")
+    out = tmp_path / "synth"
+    code, _, err = run_cli("synth", "--out", out, "--frames", "4", "--seed", "0", "--size", "320x240",
+                           "--distance", "0.4-1.0", "--no-progress")
+    assert code == 0, err
+    made = {k: v for k, v in _files(out).items() if not k.startswith(".parts/")}
+    assert made == _files(SAMPLES / "synth")

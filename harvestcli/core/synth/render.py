@@ -234,8 +234,10 @@ def rasterize(scene: Scene, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndar
     dy = ((np.arange(H) - intr.cy) / intr.fy)[:, None] * np.ones((1, W))
     with np.errstate(divide="ignore"):
         zg = np.where(dy > 1e-6, scene.ground_y / dy, np.inf)
-    top = scene.row_top_y + 0.25 * np.sin(np.arange(W) * (7.0 / W) + scene.extra["noise_seed"] % 7) \
-        + 0.12 * np.sin(np.arange(W) * (31.0 / W) + scene.extra["noise_seed"] % 5)
+    top_rng = np.random.Generator(np.random.PCG64(scene.extra["noise_seed"] + 1))
+    coarse = np.interp(np.arange(W), np.linspace(0, W - 1, 6), top_rng.normal(size=6))
+    fine = np.interp(np.arange(W), np.linspace(0, W - 1, 24), top_rng.normal(size=24))
+    top = scene.row_top_y + (0.3 * coarse + 0.06 * fine) * scene.row_z / 4.0
     row_hit = (dy * scene.row_z >= top[None, :]) & (scene.row_z < zg)
     zr = np.where(row_hit, scene.row_z, np.inf)
     zbg = np.minimum(zg, zr)
@@ -323,25 +325,29 @@ def _shadow(scene: Scene, points: np.ndarray, own: np.ndarray) -> np.ndarray:
 
 
 def _row_texture(rng: np.random.Generator, scene: Scene, H: int, W: int) -> np.ndarray:
-    """The far row in image space: many small blurred leaves in dull greens, a few far fruit, (H, W, 3) float32."""
+    """The far row in image space: many small blurred leaves in dull greens, rare far fruit, (H, W, 3) float32.
+
+    Drawn at half resolution (it is out of focus and far away) and upsampled.
+    """
     import cv2
 
-    base = (scene.row_color * 0.8).astype(np.float32)
-    img = np.empty((H, W, 3), dtype=np.float32)
-    img[:] = base
-    img *= (0.75 + 0.35 * _value_noise(rng, (H, W), (max(3, H // 50), max(3, W // 50))))[..., None]
-    n = int(W * H / 90)
-    xs, ys = rng.uniform(0, W, n), rng.uniform(0, H, n)
-    size = np.maximum(1.0, rng.uniform(0.6, 1.4, n) * (0.045 * scene.extra["fx"] / scene.row_z))
+    h, w = max(2, H // 2), max(2, W // 2)
+    img = np.empty((h, w, 3), dtype=np.float32)
+    img[:] = (scene.row_color * 0.8).astype(np.float32)
+    img *= (0.75 + 0.35 * _value_noise(rng, (h, w), (max(3, h // 25), max(3, w // 25))))[..., None]
+    n = int(w * h / 60)
+    xs, ys = rng.uniform(0, w, n), rng.uniform(0, h, n)
+    size = np.maximum(1.0, rng.uniform(0.6, 1.4, n) * (0.045 * scene.extra["fx"] / 2 / scene.row_z))
     ang = rng.uniform(0, 180, n)
-    shade_v = rng.uniform(0.55, 1.5, n)
-    fruit = rng.random(n) < 0.012
-    fruit_col = np.array([0.55, 0.12, 0.1]) if scene.extra["main_variety"] != 2 else np.array([0.62, 0.7, 0.3])
+    shade_v = rng.uniform(0.55, 1.45, n)
+    fruit = rng.random(n) < 0.004
+    fruit_col = np.array([0.45, 0.16, 0.12]) if scene.extra["main_variety"] != 2 else np.array([0.55, 0.62, 0.3])
     for x, y, sz, an, sv, fr in zip(xs, ys, size, ang, shade_v, fruit):
-        col = (fruit_col * min(sv, 1.1)) if fr else (scene.row_color * sv)
-        axes = (int(sz * 1.0) + 1, int(sz * 0.45) + 1) if not fr else (int(sz * 0.9) + 1, int(sz * 0.9) + 1)
+        col = (fruit_col * min(sv, 1.0)) if fr else (scene.row_color * sv)
+        axes = (int(sz) + 1, int(sz * 0.45) + 1) if not fr else (int(sz * 0.8) + 1, int(sz * 0.8) + 1)
         cv2.ellipse(img, (int(x), int(y)), axes, float(an), 0, 360, tuple(float(c) for c in col), -1)
-    return cv2.GaussianBlur(img, (0, 0), 0.9)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)
+    return cv2.resize(img, (W, H), interpolation=cv2.INTER_LINEAR)
 
 
 def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarray, *,
@@ -390,13 +396,13 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
         e1 = _perp(pole)
         e2 = np.cross(pole, e1)
         lon = np.arctan2(np.einsum("ij,ij->i", n, e2), np.einsum("ij,ij->i", n, e1))
-        streak = 0.5 + 0.5 * np.sin(lon * 17.0 + 3.0 * tex + 2.0 * np.sin(lon * 5.0))
+        streak = 0.5 + 0.5 * np.sin(lon * 13.0 + 4.0 * tex + 2.5 * np.sin(lon * 3.0 + 2.0 * cp))
         base, second = S.color[si].astype(f32), S.color2[si].astype(f32)
         var = S.variety[si]
         blush = _smoothstep(-0.5, 0.6, np.einsum("ij,ij->i", n, S.blush_dir[si].astype(f32)) + 0.4 * tex)
         alb = base * (0.92 + 0.12 * tex)[:, None]
         red = var == 0
-        alb[red] = base[red] * (0.86 + 0.22 * streak[red])[:, None]
+        alb[red] = base[red] * (0.9 + 0.15 * streak[red])[:, None]
         bottom = (_smoothstep(-0.1, -0.8, cp[red]) * 0.55 * (1.0 - blush[red]))[:, None]
         alb[red] = alb[red] * (1 - bottom) + second[red] * bottom
         bi = var == 1

@@ -24,7 +24,7 @@ LEAF_GREENS = np.array([
 BARK = np.array([[0.33, 0.24, 0.17], [0.42, 0.36, 0.30], [0.30, 0.26, 0.22], [0.45, 0.40, 0.34], [0.38, 0.27, 0.18]])
 
 CLASS_BACKGROUND, CLASS_APPLE, CLASS_BRANCH = 0, 1, 2
-LEAVES_PER_M2 = {"low": 260.0, "medium": 400.0, "high": 600.0}
+LEAVES_PER_M2 = {"low": 450.0, "medium": 700.0, "high": 1000.0}
 FRONT_LEAVES_PER_APPLE = {"low": 0.3, "medium": 1.0, "high": 2.2}
 
 
@@ -220,8 +220,20 @@ def sample_scene(config: SynthConfig, index: int) -> Scene:
     centers: list[np.ndarray] = []
     radii: list[float] = []
 
+    placed_c = np.zeros((n_target + 1, 3))
+    placed_r = np.zeros(n_target + 1)
+
     def fits(c: np.ndarray, r: float) -> bool:
-        return all(np.linalg.norm(c - c2) >= r + r2 + 0.002 for c2, r2 in zip(centers, radii))
+        n = len(centers)
+        if n == 0:
+            return True
+        return bool(np.all(np.linalg.norm(placed_c[:n] - c, axis=1) >= placed_r[:n] + r + 0.002))
+
+    def place(c: np.ndarray, r: float) -> None:
+        placed_c[len(centers)] = c
+        placed_r[len(centers)] = r
+        centers.append(c)
+        radii.append(r)
 
     tries = 0
     while len(centers) < n_target and tries < n_target * 20:
@@ -240,14 +252,12 @@ def sample_scene(config: SynthConfig, index: int) -> Scene:
             c = np.array([rng.uniform(xlo, xhi), rng.uniform(ylo, yhi), d + rng.uniform(-0.12, 0.12)])
         if c[2] - r < 0.12 or not fits(c, r):
             continue
-        centers.append(c)
-        radii.append(r)
+        place(c, r)
     if not centers or (d < 0.6 and rng.random() < 0.7):  # a fruit near the middle of close-up views
         r = float(rng.uniform(0.035, 0.05))
         c = np.array([rng.uniform(-0.4, 0.4) * half_w, rng.uniform(-0.4, 0.4) * half_h, d - rng.uniform(0.0, 0.08)])
-        if fits(c, r):
-            centers.append(c)
-            radii.append(r)
+        if len(centers) <= n_target and fits(c, r):
+            place(c, r)
     n_apples = len(centers)
     for c, r in zip(centers, radii):
         variety = main_variety if rng.random() < 0.8 else int(rng.choice(3, p=weights))

@@ -169,7 +169,9 @@ def occupancy_truth(scene: Scene, intr: CameraIntrinsics, *, voxel_m: float = VO
             u = intr.cx + intr.fx * pts[:, 0] / z
             v = intr.cy + intr.fy * pts[:, 1] / z
         ok = (z > 0) & (z <= max_range_m) & (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5)
-        idx = np.unique(np.floor(pts[ok] / voxel_m).astype(np.int64), axis=0)
+        ijk = np.floor(pts[ok] / voxel_m).astype(np.int64)
+        packed = np.unique((ijk[:, 0] + 2**20) * 2**42 + (ijk[:, 1] + 2**20) * 2**21 + (ijk[:, 2] + 2**20))
+        idx = np.column_stack([packed // 2**42, (packed // 2**21) % 2**21, packed % 2**21]) - 2**20
         for key in ((int(a), int(b), int(c)) for a, b, c in idx):
             if cls == "branch" or key not in out:
                 out[key] = cls

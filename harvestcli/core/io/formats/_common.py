@@ -320,7 +320,12 @@ def polygon_from_mask(mask: np.ndarray) -> np.ndarray:
     """One polygon (N, 2) float (x, y) tracing a mask's pixel edges; several pieces and holes are joined by
     zero-width axis-aligned bridges (there and back), so even-odd filling reproduces the mask exactly.
     Empty mask → shape (0, 2)."""
-    loops = _loops_from_mask(mask)
+    b = bbox_of_mask(np.asarray(mask, dtype=bool))
+    if b is None:
+        return np.zeros((0, 2), dtype=np.float64)
+    x0, y0, x1, y1 = b
+    offset = np.array([x0, y0], dtype=np.int64)
+    loops = [loop + offset for loop in _loops_from_mask(np.asarray(mask, dtype=bool)[y0:y1 + 1, x0:x1 + 1])]
     if not loops:
         return np.zeros((0, 2), dtype=np.float64)
     first = loops[0]
@@ -373,9 +378,14 @@ def mask_from_polygons(polygons: Sequence[np.ndarray], *, height: int, width: in
     rows = np.concatenate(rows_list)
     xs = np.concatenate(xs_list)
     cols = np.clip(np.ceil(xs - 0.5), 0, width).astype(np.int64)
-    toggles = np.zeros((height, width + 1), dtype=np.int32)
-    np.add.at(toggles, (rows, cols), 1)
-    out = (np.cumsum(toggles, axis=1)[:, :width] & 1).astype(bool)
+    # work inside the rows and columns the crossings span
+    r0, r1 = int(rows.min()), int(rows.max()) + 1
+    c0, c1 = int(cols.min()), int(cols.max()) + 1
+    toggles = np.zeros((r1 - r0, c1 - c0 + 1), dtype=np.int32)
+    np.add.at(toggles, (rows - r0, cols - c0), 1)
+    inside = (np.cumsum(toggles, axis=1)[:, : c1 - c0] & 1).astype(bool)
+    c_end = min(c1, width)
+    out[r0:r1, c0:c_end] = inside[:, : c_end - c0]
     return out
 
 

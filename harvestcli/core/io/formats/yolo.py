@@ -140,11 +140,11 @@ def _is_float(s: str) -> bool:
 
 
 def _clean_box(box: Sequence[float]) -> tuple[float, float, float, float]:
-    # Normalised values written with 8 decimals come back a hair off integers; snap within 1e-6 px.
+    # Normalised values written with 8 decimals come back a hair off integers; snap within 1e-4 px.
     out = []
     for v in box:
         r = round(v)
-        out.append(float(r) if abs(v - r) < 1e-6 else float(v))
+        out.append(float(r) if abs(v - r) < 1e-4 else float(v))
     x, y, w, h = out
     return x, y, max(w, 0.0), max(h, 0.0)
 

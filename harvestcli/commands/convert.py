@@ -31,7 +31,7 @@ def convert(
 ) -> None:
     """Convert a label set to another format, with its images, into a self-contained folder.
 
-    Example: harvest convert labels.json --to yolo --out out/yolo
+    Example: harvest convert samples/orchard/annotations.json --to yolo --out out/yolo
     """
     from harvestcli.core.errors import UsageError
     from harvestcli.core.io.formats import IMAGE_MODES, detect_format, load_dataset, save_dataset

@@ -7,6 +7,7 @@ ROS messages use (x, y, z, w).
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -124,19 +125,25 @@ def to_list(T: np.ndarray) -> list[list[float]]:  # noqa: N803
 
 
 def angles_from_axis(axis: Sequence[float]) -> tuple[float, float]:
-    """Approach axis (unit vector, camera optical frame) → (theta_rad, phi_rad) with Rz(θ)·Ry(φ)·ẑ = axis.
+    """Approach axis (camera optical frame) → (theta_rad, phi_rad) with Rz(θ)·Ry(φ)·ẑ = axis/|axis|.
 
-    Rz(θ)·Ry(φ)·(0, 0, 1) = (cos θ sin φ, sin θ sin φ, cos φ), so φ = arccos(z) ∈ [0, π] and θ = atan2(y, x).
-    For an axis close to +z, θ is ill-defined; it is reported as 0 when sin φ ≈ 0. (SPEC §4: clamp both to ±π/3 is
-    the caller's job.)
+    Rz(θ)·Ry(φ)·(0, 0, 1) = (cos θ sin φ, sin θ sin φ, cos φ). Of the two solutions the one with θ in (-π/2, π/2]
+    and φ signed is taken, so both are 0 for +z and small for near-frontal axes (which is what makes the SPEC's
+    clamp of θ and φ to ±π/3 meaningful):
+        θ = atan(a_y / a_x)   (0 when a_x = a_y = 0; π/2 when a_x = 0 < |a_y|)
+        φ = atan2(a_x cos θ + a_y sin θ, a_z)
+    The synthetic ground truth (`core.synth.truth`) uses this same function.
     """
     a = np.asarray(axis, dtype=np.float64)
     n = np.linalg.norm(a)
     if n < 1e-12:
         raise GeometryError("axis has zero length")
-    x, y, z = a / n
-    phi = float(np.arccos(np.clip(z, -1.0, 1.0)))
-    theta = 0.0 if np.hypot(x, y) < 1e-12 else float(np.arctan2(y, x))
+    ax, ay, az = (float(v) for v in a)  # the angles do not depend on the length
+    if abs(ax) < 1e-12:
+        theta = 0.0 if abs(ay) < 1e-12 else math.pi / 2
+    else:
+        theta = math.atan(ay / ax)
+    phi = math.atan2(ax * math.cos(theta) + ay * math.sin(theta), az)
     return theta, phi
 
 

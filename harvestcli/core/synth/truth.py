@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from harvestcli.core.geometry.transforms import angles_from_axis
 from harvestcli.core.records import CameraIntrinsics
 
 from .config import MAX_RANGE_M
@@ -41,13 +42,7 @@ VOXEL_M = 0.05
 
 def angles_from_approach(a: np.ndarray) -> tuple[float, float]:
     """(theta_rad, phi_rad) with Rz(θ)·Ry(φ)·e_z = a (see the module docstring for the branch choice)."""
-    ax, ay, az = (float(v) for v in a)
-    if abs(ax) < 1e-12:
-        theta = 0.0 if abs(ay) < 1e-12 else math.pi / 2
-    else:
-        theta = math.atan(ay / ax)
-    phi = math.atan2(ax * math.cos(theta) + ay * math.sin(theta), az)
-    return theta, phi
+    return angles_from_axis(a)
 
 
 def rotation_from_angles(theta: float, phi: float) -> np.ndarray:

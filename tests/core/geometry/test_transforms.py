@@ -40,11 +40,15 @@ def test_check_transform_rejects():
 
 
 def test_angles_from_axis():
-    for theta, phi in [(0.3, 0.4), (-1.0, 0.9), (2.0, 0.2)]:
+    for theta, phi in [(0.3, 0.4), (-1.0, 0.9), (2.0, 0.2), (0.5, -0.7)]:
         axis = tf.rotation_from_angles(theta, phi)[:, 2]
         t2, p2 = tf.angles_from_axis(axis)
         assert np.allclose(tf.rotation_from_angles(t2, p2)[:, 2], axis)
+        assert -np.pi / 2 < t2 <= np.pi / 2
     assert tf.angles_from_axis([0, 0, 1]) == (0.0, 0.0)
+    # near-frontal axes give small angles of either sign (so clamping to ±π/3 is meaningful)
+    t, p = tf.angles_from_axis([-0.1, 0.0, 1.0])
+    assert t == 0.0 and p < 0 and abs(p) < 0.11
 
 
 def test_camera_round_trip():

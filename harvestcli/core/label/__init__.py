@@ -1,0 +1,13 @@
+"""The automatic labeller (the thesis's C-RCNN, SPEC §4 "label").
+
+Stages: features.py (pyramid, colour coherence vector + HOG per pixel) → pixels.py (one Gaussian mixture per
+class) → centres.py (patches, circle Hough, anchors, NMS) → roi_filter.py (small CNN, torch) → refine.py (NCC
+template matching). fit.py learns a model from seed boxes; model.py saves and loads it without pickle.
+"""
+
+from .fit import FitConfig, fit, load_seed
+from .model import LabellerModel, LabellerParams, default_model_path, load_model, save_model
+from .pipeline import STAGES, Label, Labeller
+
+__all__ = ["FitConfig", "Label", "Labeller", "LabellerModel", "LabellerParams", "STAGES", "default_model_path",
+           "fit", "load_model", "load_seed", "save_model"]

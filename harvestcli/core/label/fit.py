@@ -1,0 +1,319 @@
+"""`--fit SEED.json`: learn the labeller from a few images with COCO apple boxes.
+
+1. Pixel classes. At every pyramid level, apple samples are pixels near the centre of seed boxes large enough to
+   hold the feature window at that level; the other classes come from pixels whose window misses every box:
+   with named non-apple categories in the seed (boxes of "leaf", "branch", ...) those are the classes,
+   otherwise the outside pixels are clustered by k-means into `n_other` (8) classes. Each class keeps
+   `samples_per_class` samples (default 100; the thesis used 50-100) and gets a diagonal Gaussian mixture of
+   `n_kernels` kernels in the PCA-reduced feature space.
+2. Template: the average foreground map of the seed boxes (see refine.py).
+3. ROI filter (optional, torch): trained on seed boxes vs. the labeller's own misses and random background.
+4. Score threshold: the NCC score that maximises the mean per-image F1 (IoU 0.5) on the seed images.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harvestcli.core.errors import InputError
+from harvestcli.core.records import CATEGORY_IDS
+
+from .features import FEATURE_DIM, pyramid_features
+from .model import LabellerModel, LabellerParams
+from .pixels import PixelModel, fit_mixture, fit_pca
+from .refine import build_template
+
+
+@dataclass(kw_only=True)
+class SeedImage:
+    key: str
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+    boxes_xyxy: np.ndarray  # (N, 4) apple boxes in pixels
+    other_boxes: dict[str, np.ndarray]  # named non-apple classes' boxes
+
+
+@dataclass(kw_only=True)
+class FitConfig:
+    samples_per_class: int = 100
+    n_other: int = 8
+    n_kernels: int = 3
+    pca_dim: int = 16
+    train_filter: bool = True
+    filter_epochs: int = 12
+    threads: int = 2
+    seed: int = 0
+
+
+def _resolve_image(root: Path, file_name: str) -> Path | None:
+    for candidate in (root / file_name, root / "images" / file_name):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def load_seed(path: str | os.PathLike[str]) -> list[SeedImage]:
+    """Images and boxes of a seed COCO file (file names relative to its folder, or its `images/` folder)."""
+    from harvestcli.core.io.formats.coco import load_coco
+    from harvestcli.core.io.images import read_color
+
+    p = Path(path)
+    ds = load_coco(p)
+    names = {int(c["id"]): str(c.get("name", "")) for c in ds.categories}
+    apple_ids = {cid for cid, name in names.items() if name == "apple"} or {CATEGORY_IDS["apple"]}
+    by_image = ds.annotations_by_image()
+    index = {id(a): i for i, a in enumerate(ds.annotations)}
+    if not any(a.category_id in apple_ids for a in ds.annotations):
+        raise InputError(p, "the seed holds no apple boxes: --fit needs a few images with their apples boxed")
+    out: list[SeedImage] = []
+    for im in ds.images:
+        anns = by_image.get(im.id, [])
+        if not anns:
+            continue
+        for a in anns:
+            x0, y0, x1, y1 = a.box_xyxy
+            if x0 < -1 or y0 < -1 or x1 > im.width + 1 or y1 > im.height + 1 or a.bbox_xywh[2] < 1 or a.bbox_xywh[3] < 1:
+                raise InputError(p, f"annotations[{index[id(a)]}]: box {list(a.bbox_xywh)} is empty or outside image "
+                                    f"{im.file_name!r} ({im.width}x{im.height})")
+        image_path = _resolve_image(ds.root or p.parent, im.file_name)
+        if image_path is None:
+            raise InputError(p, f"image {im.file_name!r} not found next to the seed file (nor in its images/ folder)")
+        image = read_color(image_path)
+        if (image.shape[1], image.shape[0]) != (im.width, im.height):
+            raise InputError(image_path, f"is {image.shape[1]}x{image.shape[0]} but the seed says {im.width}x{im.height}")
+        apples = np.array([a.box_xyxy for a in anns if a.category_id in apple_ids], np.float64).reshape(-1, 4)
+        others: dict[str, list] = {}
+        for a in anns:
+            if a.category_id not in apple_ids:
+                others.setdefault(names.get(a.category_id) or f"class{a.category_id}", []).append(a.box_xyxy)
+        out.append(SeedImage(key=im.file_name, image=image, boxes_xyxy=apples,
+                             other_boxes={k: np.array(v, np.float64) for k, v in others.items()}))
+    return out
+
+
+def _box_mask(shape: tuple[int, int], boxes_xyxy: np.ndarray, *, scale: float, grow_px: float) -> np.ndarray:
+    """(h, w) bool: level pixels covered by any box (full-res boxes scaled by 1/scale, grown by grow_px)."""
+    mask = np.zeros(shape, bool)
+    h, w = shape
+    for x0, y0, x1, y1 in boxes_xyxy:
+        a0 = max(0, int(np.floor(x0 / scale - grow_px)))
+        b0 = max(0, int(np.floor(y0 / scale - grow_px)))
+        a1 = min(w, int(np.ceil(x1 / scale + grow_px)))
+        b1 = min(h, int(np.ceil(y1 / scale + grow_px)))
+        mask[b0:b1, a0:a1] = True
+    return mask
+
+
+def _inner_pixels(boxes_xyxy: np.ndarray, *, scale: float, window_px: int, shape: tuple[int, int],
+                  inner: float = 0.35) -> list[tuple[int, int]]:
+    """Level pixels near the centres of boxes that can hold the feature window at this level."""
+    h, w = shape
+    out = []
+    for x0, y0, x1, y1 in boxes_xyxy:
+        bw, bh = (x1 - x0) / scale, (y1 - y0) / scale
+        if min(bw, bh) < 0.8 * window_px:
+            continue
+        cx, cy = (x0 + x1) / 2 / scale, (y0 + y1) / 2 / scale
+        rx, ry = max(0.5, inner * bw / 2), max(0.5, inner * bh / 2)
+        for yy in range(int(np.floor(cy - ry)), int(np.ceil(cy + ry)) + 1):
+            for xx in range(int(np.floor(cx - rx)), int(np.ceil(cx + rx)) + 1):
+                if 0 <= yy < h and 0 <= xx < w:
+                    out.append((yy, xx))
+    return out
+
+
+def _pick(rng: np.random.Generator, x: np.ndarray, n: int) -> np.ndarray:
+    if len(x) <= n:
+        return x
+    return x[rng.choice(len(x), n, replace=False)]
+
+
+def collect_samples(seeds: list[SeedImage], *, params: LabellerParams, config: FitConfig
+                    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Raw feature samples: (apple (n, F), {other class name: (n, F)}) pooled over images and levels."""
+    rng = np.random.default_rng(config.seed)
+    apple: list[np.ndarray] = []
+    named: dict[str, list[np.ndarray]] = {}
+    outside: list[np.ndarray] = []
+    for seed in seeds:
+        feats = pyramid_features(seed.image, window_px=params.window_px, scales=params.scales)
+        for f, s in zip(feats, params.scales):
+            shape = f.shape[:2]
+            px = _inner_pixels(seed.boxes_xyxy, scale=s, window_px=params.window_px, shape=shape)
+            if px:
+                rows, cols = np.array(px).T
+                apple.append(f[rows, cols])
+            covered = _box_mask(shape, seed.boxes_xyxy, scale=s, grow_px=params.window_px / 2)
+            for name, boxes in seed.other_boxes.items():
+                inside = _box_mask(shape, boxes, scale=s, grow_px=0) & ~covered
+                named.setdefault(name, []).append(_pick(rng, f[inside], 4 * config.samples_per_class))
+                covered |= _box_mask(shape, boxes, scale=s, grow_px=0)
+            if not seed.other_boxes:
+                free = f[~covered]
+                outside.append(_pick(rng, free, max(50, 3 * config.samples_per_class * config.n_other // len(seeds))))
+    if not apple:
+        raise InputError(None, "no seed box is large enough to sample apple pixels from (boxes under ~5 px)")
+    apples = np.concatenate(apple)
+    others: dict[str, np.ndarray] = {}
+    if named:
+        others = {k: np.concatenate(v) for k, v in named.items() if sum(len(x) for x in v)}
+    else:
+        pool = np.concatenate(outside) if outside else np.zeros((0, FEATURE_DIM), np.float32)
+        if len(pool) < config.n_other * 10:
+            raise InputError(None, "the seed images leave too little background outside their boxes to sample")
+        others = _cluster(pool, k=config.n_other, seed=config.seed)
+    return apples, others
+
+
+def _cluster(pool: np.ndarray, *, k: int, seed: int) -> dict[str, np.ndarray]:
+    """Split unnamed background samples into k classes with cv2.kmeans (standardised features)."""
+    import cv2
+
+    z = ((pool - pool.mean(0)) / (pool.std(0) + 1e-3)).astype(np.float32)
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    _, assign, _ = cv2.kmeans(z, k, None, crit, 3, cv2.KMEANS_PP_CENTERS)
+    assign = assign.ravel()
+    return {f"background-{i + 1}": pool[assign == i] for i in range(k) if (assign == i).sum() >= 2}
+
+
+def fit_pixel_model(apples: np.ndarray, others: dict[str, np.ndarray], *, config: FitConfig) -> PixelModel:
+    rng = np.random.default_rng(config.seed)
+    classes = {"apple": _pick(rng, apples, config.samples_per_class)}
+    for name, x in others.items():
+        classes[name] = _pick(rng, x, config.samples_per_class)
+    pooled = np.concatenate(list(classes.values()))
+    mean, std, proj = fit_pca(pooled, dim=config.pca_dim)
+    names = list(classes)
+    kc, km, kv = [], [], []
+    for c, name in enumerate(names):
+        z = ((classes[name] - mean) / std) @ proj
+        means, variances = fit_mixture(z, n_kernels=config.n_kernels, seed=config.seed)
+        kc += [c] * len(means)
+        km.append(means)
+        kv.append(variances)
+    return PixelModel(class_names=names, feat_mean=mean, feat_std=std, projection=proj,
+                      kernel_class=np.array(kc, np.int32), kernel_mean=np.concatenate(km).astype(np.float32),
+                      kernel_var=np.concatenate(kv).astype(np.float32))
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) IoU of xyxy boxes."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = ix * iy
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
+
+
+def _filter_samples(seeds: list[SeedImage], labeller: Any, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    from .roi_filter import crops
+
+    xs, ys = [], []
+    for seed in seeds:
+        H, W = seed.image.shape[:2]
+        gt = seed.boxes_xyxy
+        pos = []
+        for x0, y0, x1, y1 in gt:
+            w, h = x1 - x0, y1 - y0
+            pos.append((x0, y0, x1, y1))
+            for _ in range(3):  # jittered copies, as the labeller's candidates never sit exactly on the box
+                dx, dy = rng.normal(0, 0.08, 2) * (w, h)
+                s = np.exp(rng.normal(0, 0.1))
+                cx, cy = (x0 + x1) / 2 + dx, (y0 + y1) / 2 + dy
+                pos.append((cx - s * w / 2, cy - s * h / 2, cx + s * w / 2, cy + s * h / 2))
+        fg = labeller.foreground_maps(seed.image)
+        cands = np.array([c.box_xyxy for c in labeller.candidates(seed.image, fg)], np.float64).reshape(-1, 4)
+        neg = []
+        if len(cands):
+            iou = box_iou(cands, gt).max(axis=1) if len(gt) else np.zeros(len(cands))
+            neg += [tuple(b) for b in cands[iou < 0.3]]
+        sizes = np.sqrt((gt[:, 2] - gt[:, 0]) * (gt[:, 3] - gt[:, 1])) if len(gt) else np.array([48.0])
+        tries = 0
+        want = max(len(pos), 2 * len(neg)) - len(neg)
+        while want > 0 and tries < 50 * max(want, 1):
+            tries += 1
+            s = float(rng.choice(sizes)) * np.exp(rng.normal(0, 0.2))
+            x0, y0 = rng.uniform(-0.2 * s, W - 0.8 * s), rng.uniform(-0.2 * s, H - 0.8 * s)
+            b = np.array([[x0, y0, x0 + s, y0 + s]])
+            if len(gt) and box_iou(b, gt).max() >= 0.2:
+                continue
+            neg.append(tuple(b[0]))
+            want -= 1
+        for boxes, y in ((pos, 1), (neg, 0)):
+            if boxes:
+                xs.append(crops(seed.image, np.array(boxes, np.float64)))
+                ys.append(np.full(len(boxes), y, np.int64))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def per_image_f1(pred_boxes: list[np.ndarray], pred_scores: list[np.ndarray], gt_boxes: list[np.ndarray], *,
+                 threshold: float, iou: float = 0.5) -> float:
+    """Mean over images of F1 with greedy score-ordered matching at `iou` (used to pick the score threshold)."""
+    f1s = []
+    for pb, ps, gb in zip(pred_boxes, pred_scores, gt_boxes):
+        keep = ps >= threshold
+        pb, ps = pb[keep], ps[keep]
+        if len(gb) == 0 and len(pb) == 0:
+            f1s.append(1.0)
+            continue
+        tp = 0
+        if len(pb) and len(gb):
+            m = box_iou(pb[np.argsort(-ps)], gb)
+            used = np.zeros(len(gb), bool)
+            for row in m:
+                row = np.where(used, -1.0, row)
+                j = int(row.argmax())
+                if row[j] >= iou:
+                    used[j] = True
+                    tp += 1
+        f1s.append(2 * tp / (len(pb) + len(gb)))
+    return float(np.mean(f1s)) if f1s else 0.0
+
+
+def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = None,
+        config: FitConfig | None = None) -> LabellerModel:
+    """Fit a labeller on a seed COCO file."""
+    from .pipeline import Labeller
+
+    params = params or LabellerParams()
+    config = config or FitConfig()
+    seeds = load_seed(seed_path)
+    try:
+        apples, others = collect_samples(seeds, params=params, config=config)
+    except InputError as err:
+        raise InputError(seed_path, err.problem) from None
+    pixels = fit_pixel_model(apples, others, config=config)
+    model = LabellerModel(pixels=pixels, template=np.zeros((1, 1), np.float32), params=params)
+    labeller = Labeller(model, use_filter=False)
+    fine_maps = [labeller.foreground_maps(s.image)[0] for s in seeds]
+    model.template = build_template(fine_maps, [s.boxes_xyxy for s in seeds], map_scale=params.scales[0])
+    if config.train_filter:
+        from .roi_filter import train_filter
+
+        rng = np.random.default_rng(config.seed)
+        x, y = _filter_samples(seeds, labeller, rng=rng)
+        model.filter_state = train_filter(x, y, epochs=config.filter_epochs, seed=config.seed, threads=config.threads)
+    labeller = Labeller(model, use_filter=config.train_filter, threads=config.threads)
+    preds = [labeller.label(s.image, min_score=-1.0) for s in seeds]
+    pb = [np.array([p.box_xyxy for p in ps], np.float64).reshape(-1, 4) for ps in preds]
+    sc = [np.array([p.score for p in ps], np.float64) for ps in preds]
+    gts = [s.boxes_xyxy for s in seeds]
+    grid = np.round(np.arange(0.0, 0.96, 0.05), 2)
+    f1 = [per_image_f1(pb, sc, gts, threshold=t) for t in grid]
+    best = int(np.argmax(f1))
+    model.score_threshold = float(grid[best])
+    model.info = {
+        "seed": str(seed_path), "seed_images": len(seeds), "seed_boxes": int(sum(len(g) for g in gts)),
+        "samples_per_class": config.samples_per_class, "n_kernels": config.n_kernels, "pca_dim": pixels.dim,
+        "classes": {n: int((pixels.kernel_class == i).sum()) for i, n in enumerate(pixels.class_names)},
+        "fit_f1_at_threshold": round(f1[best], 4), "roi_filter": bool(config.train_filter),
+    }
+    return model

@@ -24,7 +24,6 @@ COMMAND_MODULES: tuple[str, ...] = (
     "convert",
     "synth",
     "label",
-    "evaluate",
 )
 
 app = typer.Typer(

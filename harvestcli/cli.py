@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "convert",
     "synth",
     "label",
+    "evaluate",
 )
 
 app = typer.Typer(

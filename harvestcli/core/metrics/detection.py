@@ -364,7 +364,7 @@ def conf_curves(matches: Sequence[ImageMatches], *, grid: np.ndarray = CONF_GRID
     with np.errstate(divide="ignore", invalid="ignore"):
         pp = np.where(NP > 0, TP / NP, np.nan)
         rp = np.where(NG > 0, TP / NG, np.nan) * np.ones(k)
-        den = TP + NP + NG  # 2TP + FP + FN
+        den = NP + NG  # = 2TP + FP + FN
         fpool = np.where(den > 0, 2 * TP / den, np.nan)
     f_mean = _nanmean(f_img)
     curves = ConfCurves(conf=np.asarray(grid, dtype=np.float64), f1=f_mean, precision=_nanmean(p_img),
@@ -398,6 +398,21 @@ def pr_curves(matches: Sequence[ImageMatches]) -> dict[int, tuple[np.ndarray, np
         precision = ctp / np.maximum(n, 1)
         out[cat] = (recall, precision)
     return out
+
+
+def operating_points(matches: Sequence[ImageMatches], *, conf_thr: float) -> dict[int, tuple[float, float]]:
+    """Per category with ground truth: pooled (recall, precision) at conf_thr (precision 1 with no prediction)."""
+    tp: dict[int, int] = {}
+    n_pred: dict[int, int] = {}
+    n_gt: dict[int, int] = {}
+    for m in matches:
+        for a in m.gt:
+            n_gt[a.category_id] = n_gt.get(a.category_id, 0) + 1
+        keep = (m.scores >= conf_thr) & ~m.ignored
+        for c, t in zip(m.category_ids[keep], m.tp[keep]):
+            n_pred[int(c)] = n_pred.get(int(c), 0) + 1
+            tp[int(c)] = tp.get(int(c), 0) + int(t)
+    return {c: (tp.get(c, 0) / g, tp.get(c, 0) / n_pred[c] if n_pred.get(c) else 1.0) for c, g in n_gt.items()}
 
 
 # -- COCO AP ------------------------------------------------------------------------------------------------------

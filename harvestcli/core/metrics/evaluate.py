@@ -36,6 +36,7 @@ class Evaluation:
     by_rows: list[dict[str, Any]] = field(default_factory=list)
     curves: det.ConfCurves | None = None
     category_names: dict[int, str] = field(default_factory=dict)
+    operating_points: dict[int, tuple[float, float]] = field(default_factory=dict)  # category → (recall, precision)
 
 
 @dataclass
@@ -217,6 +218,7 @@ def _evaluate_detection(gt: Dataset, pred: Dataset, *, task: str, iou_thr: float
     metrics.update(det.coco_ap(gt, pred, max_dets=max_dets, masks=segment))
     ev = Evaluation(task=task, metrics=metrics, per_image=[], by=by,
                     category_names={int(c["id"]): str(c.get("name", c["id"])) for c in gt.categories})
+    ev.operating_points = det.operating_points(matches, conf_thr=conf_thr)
     if curves:
         ev.curves = det.conf_curves(matches)
         metrics["best_conf"] = ev.curves.best_conf

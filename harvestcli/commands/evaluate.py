@@ -85,8 +85,13 @@ def _render(ev: Any, out: Path) -> None:
 
     console = stdout_console()
     m = ev.metrics
-    title = (f"harvest evaluate · {ev.task} · IoU ≥ {m['iou_thr']:g}, conf ≥ {m['conf_thr']:g}, "
-             f"max_dets {m['max_dets']}")
+    if ev.task in ("detect", "segment"):
+        title = (f"harvest evaluate · {ev.task} · IoU ≥ {m['iou_thr']:g}, conf ≥ {m['conf_thr']:g}, "
+                 f"max_dets {m['max_dets']}")
+    elif ev.task == "fruits":
+        title = "harvest evaluate · fruits · centre ≤ 5 cm, orientation ≤ 10°, by GT distance"
+    else:
+        title = "harvest evaluate · semantic · pixel IoU over all images"
     if ev.task == "fruits":
         from harvestcli.core.metrics.bins import DISTANCE_BINS
 
@@ -106,7 +111,15 @@ def _render(ev: Any, out: Path) -> None:
             if key in m:
                 table.add_row(label, _fmt(m[key]))
     console.print(table)
-    if ev.by_rows:
+    if ev.by_rows and ev.task == "fruits":
+        by_table = Table(title=f"fruits by {ev.by}")
+        by_table.add_column("metric")
+        for r in ev.by_rows:
+            by_table.add_column(str(r["bin"]), justify="right")
+        for key, label in _FRUIT_ROWS:
+            by_table.add_row(label, *[_fmt(r.get(key)) for r in ev.by_rows])
+        console.print(by_table)
+    elif ev.by_rows:
         cols = list(ev.by_rows[0].keys())
         for r in ev.by_rows[1:]:
             cols += [k for k in r if k not in cols]

@@ -122,7 +122,7 @@ def test_by_distance_and_size(run_cli, files):
     code, stdout, err = run_cli("evaluate", files["pred"], "--gt", files["gt"], "--by", "distance", "--out", out)
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
-    assert m["recall_0.5-0.7m"] == 1.0 and m["recall_0.7m" if False else "recall_>0.7m"] == 0.5
+    assert m["recall_0.5-0.7m"] == 1.0 and m["recall_>0.7m"] == 0.5
     assert "by distance" in stdout
     code, stdout, _ = run_cli("evaluate", files["pred"], "--gt", files["gt"], "--by", "size", "--out", out)
     assert code == 0 and "small" in stdout

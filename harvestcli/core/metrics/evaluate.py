@@ -273,8 +273,8 @@ def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf
 
         if by == "size":
             raise UsageError("--by size applies to boxes (detect, segment); fruits split by distance or occlusion")
-        gt_frames = parse_fruits(read_json(gt_path), path=gt_path, ground_truth=True)
-        pred_frames = parse_fruits(read_json(pred_path), path=pred_path, ground_truth=False)
+        gt_frames = parse_fruits(read_json(gt_path), path=gt_path)
+        pred_frames = parse_fruits(read_json(pred_path), path=pred_path)
         res = evaluate_fruits(gt_frames, pred_frames, pred_path=pred_path, ignore_extra=ignore_extra, by=by,
                               gt_path=gt_path)
         return Evaluation(task=task, metrics={**res.metrics, **settings}, per_image=res.per_frame, by=by,

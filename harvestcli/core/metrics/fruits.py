@@ -58,7 +58,7 @@ def approach_axis_from_angles(theta_rad: float, phi_rad: float) -> np.ndarray:
                      math.cos(phi_rad)])
 
 
-def _parse_fruit(f: Any, *, where: str, path: Path, ground_truth: bool) -> FruitRecord:
+def _parse_fruit(f: Any, *, where: str, path: Path) -> FruitRecord:
     if not isinstance(f, dict):
         raise InputError(path, f"{where}: expected an object, got {type(f).__name__}")
     status = f.get("status", "ok")
@@ -100,7 +100,7 @@ def _parse_fruit(f: Any, *, where: str, path: Path, ground_truth: bool) -> Fruit
                        radius_m=float(r), axis=axis / norm, occlusion=occlusion)
 
 
-def parse_fruits(data: Any, *, path: Path, ground_truth: bool) -> list[FruitFrame]:
+def parse_fruits(data: Any, *, path: Path) -> list[FruitFrame]:
     """fruits.json (or fruits_gt.json) → frames, validated; InputError names the file, entry and problem."""
     if not isinstance(data, dict) or "frames" not in data:
         raise InputError(path, "not a fruits file: expected an object with 'frames'")
@@ -124,7 +124,7 @@ def parse_fruits(data: Any, *, path: Path, ground_truth: bool) -> list[FruitFram
             raise InputError(path, f"{where}: 'fruits' must be a list")
         fruits = []
         for j, f in enumerate(fr["fruits"]):
-            rec = _parse_fruit(f, where=f"{where}.fruits[{j}]", path=path, ground_truth=ground_truth)
+            rec = _parse_fruit(f, where=f"{where}.fruits[{j}]", path=path)
             fruits.append(FruitRecord(index=j, annotation_id=rec.annotation_id, ok=rec.ok, center_m=rec.center_m,
                                       radius_m=rec.radius_m, axis=rec.axis, occlusion=rec.occlusion))
         frames.append(FruitFrame(index=i, key=fr["key"], fruits=tuple(fruits)))

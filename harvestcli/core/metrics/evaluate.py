@@ -65,7 +65,7 @@ def load_predictions(path: Path, *, gt: Dataset, gt_path: Path, ignore_extra: bo
     if isinstance(data, list):
         ds = results_to_dataset(data, gt=gt, path=path, ignore_extra=ignore_extra)
         gt_ids = {im.id for im in gt.images}
-        n_extra = sum(1 for r in data if isinstance(r, dict) and r.get("image_id") not in gt_ids)
+        n_extra = len({str(r.get("image_id")) for r in data if isinstance(r, dict) and r.get("image_id") not in gt_ids})
         if need_masks:
             for i, r in enumerate(data):
                 if r.get("image_id") in gt_ids and not r.get("segmentation"):

@@ -1,0 +1,83 @@
+"""`harvest build-octree`: the workspace's occupied space (branches, leaves) as an octree and obstacle boxes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ._console import print_json_line, progress, stdout_console
+from ._options import (
+    ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
+    NoProgress, OutDir, Recursive, SourceArg, Start, source_options,
+)
+
+app = typer.Typer()
+
+
+@app.command("build-octree")
+def build_octree(
+    source: SourceArg,
+    predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (or ground truth) with apple masks and semantic_file entries.", show_default=False)],
+    out: OutDir,
+    fruits: Annotated[Optional[Path], typer.Option("--fruits", help="fruits.json from model-fruits: fruit centres and radii for the clearance.")] = None,
+    voxel: Annotated[float, typer.Option("--voxel", help="Leaf voxel edge in metres.")] = 0.05,
+    min_points: Annotated[int, typer.Option("--min-points", help="Points a voxel needs in one frame to be occupied.")] = 50,
+    clearance: Annotated[float, typer.Option("--clearance", help="Remove voxels within this many metres of a fruit's surface.")] = 0.10,
+    mode: Annotated[str, typer.Option("--mode", help="count (the thesis's binary rule) or logodds (OctoMap sensor model with ray-cast free space).")] = "count",
+    poses: Annotated[Optional[str], typer.Option("--poses", help="robot.yaml with per-frame T_base_ee (or tf_topic), or 'tf' for the recording's /tf: fuse all frames in the base frame.")] = None,
+    base_frame: Annotated[str, typer.Option("--base-frame", help="Reference frame for --poses tf.")] = "base",
+    max_range: Annotated[float, typer.Option("--max-range", help="Ignore depth beyond this many metres.")] = 1.5,
+    canopy_band: Annotated[float, typer.Option("--canopy-band", help="Leaf points must lie within this many metres of the canopy's median depth (0: off).")] = 0.5,
+    per_frame: Annotated[bool, typer.Option("--per-frame", help="One model per frame in DIR/frames/KEY/ (independent views, no poses).")] = False,
+    mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate cubes (obstacles, voxels, fruit) to this MCAP file.")] = None,
+    color_topic: ColorTopic = None,
+    depth_topic: DepthTopic = None,
+    info_topic: InfoTopic = None,
+    max_dt: MaxDt = 0.02,
+    depth_dir: DepthDir = None,
+    intrinsics: IntrinsicsFile = None,
+    depth_scale: DepthScale = 0.001,
+    recursive: Recursive = False,
+    every: Every = 1,
+    start: Start = None,
+    end: End = None,
+    limit: Limit = None,
+    no_progress: NoProgress = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Build the occupied-space model of branches and leaves from RGB-D frames and their masks: a 5 cm octree
+    (a voxel is occupied with at least --min-points points), voxels near fruit removed, obstacle boxes merged.
+    Writes octree.json, octree.ply, cloud.ply and octree.bt (OctoMap binary: octovis, octomap_server, MoveIt).
+
+    Example: harvest build-octree samples/synth/annotations.json --predictions samples/synth/annotations.json
+    --depth-dir samples/synth/depth --intrinsics samples/synth/camera.yaml --limit 1 --out ws
+    """
+    from harvestcli.core.workspace import run_build_octree
+    from harvestcli.core.workspace import WorkspaceConfig
+
+    config = WorkspaceConfig(voxel_m=voxel, min_points=min_points, clearance_m=clearance, mode=mode,
+                             max_range_m=max_range, canopy_band_m=canopy_band if canopy_band > 0 else None)
+    opts = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
+                          depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+                          every=every, start=start, end=end, limit=limit, require_depth=True)
+    args = {"source": str(source), "predictions": str(predictions), "fruits": str(fruits) if fruits else None,
+            "out": str(out), **config.to_dict(), "poses": poses, "base_frame": base_frame, "per_frame": per_frame,
+            "mcap_out": str(mcap_out) if mcap_out else None}
+
+    def wrap(it, total):
+        return progress(it, total=total, description="build-octree", enabled=not no_progress)
+
+    summary = run_build_octree(source=source, options=opts, predictions=predictions, fruits=fruits, out=out,
+                               config=config, poses=poses, base_frame=base_frame, per_frame=per_frame,
+                               mcap_out=mcap_out, args=args, progress=wrap)
+    if json_out:
+        print_json_line(summary)
+        return
+    con = stdout_console()
+    con.print(f"{summary['frames']} frames → {summary['occupied']} occupied {voxel:g} m voxels "
+              f"({summary['removed_by_clearance']} removed near {summary['fruits']} fruit), "
+              f"{summary['obstacles']} obstacle boxes → {out}")
+    if summary.get("skipped"):
+        con.print(f"skipped {summary['skipped']} frames without an entry in {predictions}")

@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "synth",
     "label",
     "evaluate",
+    "build_octree",
 )
 
 app = typer.Typer(

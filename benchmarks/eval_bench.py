@@ -111,7 +111,7 @@ def main() -> int:
         n_gt, n_dt = len(gt_dict["annotations"]), len(dts)
         settings = f"images={args.images} gt={n_gt} pred={n_dt} max_dets={args.max_dets} iou=0.5 conf=0.5"
 
-        t_pc = t_core = t_pc_files = t_files = float("inf")
+        t_pc = t_core = t_pc_files = t_files = t_ap = float("inf")
         for _ in range(args.repeat):
             # in memory: pycocotools from dicts vs harvest's core on loaded Datasets (all metrics + curves)
             g, d = copy.deepcopy(gt_dict), copy.deepcopy(dts)
@@ -120,6 +120,10 @@ def main() -> int:
             t0 = time.perf_counter()
             ev = evaluate_detection(gt_ds, pred_ds, max_dets=args.max_dets)
             t_core = min(t_core, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            with det.gc_paused():
+                det.coco_ap(gt_ds, pred_ds, max_dets=args.max_dets)
+            t_ap = min(t_ap, time.perf_counter() - t0)
             # from files: COCO(file)+loadRes(file) vs `harvest evaluate`'s core (load_coco with validation + all)
             ref_f, t = pycocotools_ap(gt_path, res_path, max_dets=args.max_dets)
             t_pc_files = min(t_pc_files, t)
@@ -130,6 +134,7 @@ def main() -> int:
     print(f"eval_bench: {settings}")
     print(f"core (in memory): pycocotools COCOeval {t_pc:.3f} s, harvest evaluate_detection {t_core:.3f} s "
           f"(AP + per-image/pooled F1 + IoU + F1-vs-conf curve), speed-up {t_pc / t_core:.2f}x (target >= 5x)")
+    print(f"of which AP alone (faster-coco-eval on harvest's records) {t_ap:.3f} s: {t_pc / t_ap:.2f}x pycocotools")
     print(f"from files: pycocotools COCO+loadRes+COCOeval {t_pc_files:.3f} s, harvest evaluate() {t_files:.3f} s, "
           f"speed-up {t_pc_files / t_files:.2f}x")
     d1, d2 = max_diff(ev.metrics, ref), max_diff(ev_f.metrics, ref_f)

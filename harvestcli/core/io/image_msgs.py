@@ -115,8 +115,11 @@ def info_stamp_ns(msg: Any) -> int:
     return _stamp_ns(header.stamp if header is not None else getattr(msg, "timestamp", None))
 
 
-def intrinsics_from_info(msg: Any) -> CameraIntrinsics | None:
-    """CameraInfo / CameraCalibration → intrinsics; None when uncalibrated (K all zero, no size)."""
+def intrinsics_from_info(msg: Any, *, cache: dict[Any, CameraIntrinsics | None] | None = None) -> CameraIntrinsics | None:
+    """CameraInfo / CameraCalibration → intrinsics; None when uncalibrated (K all zero, no size).
+
+    `cache` maps the calibration's contents to the intrinsics already built, for streams that repeat them.
+    """
     def field(*names: str) -> Any:
         for n in names:
             v = msg.get(n) if isinstance(msg, dict) else getattr(msg, n, None)
@@ -127,19 +130,26 @@ def intrinsics_from_info(msg: Any) -> CameraIntrinsics | None:
     k = field("k", "K")
     if k is None:
         return None
-    k = [float(v) for v in k]
+    k = tuple(float(v) for v in k)
     width, height = int(field("width") or 0), int(field("height") or 0)
-    if len(k) != 9 or k[0] <= 0 or k[4] <= 0 or width <= 0 or height <= 0:
-        return None
     d = field("d", "D")
-    try:
-        return CameraIntrinsics(
-            fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=width, height=height,
-            distortion_model=str(field("distortion_model") or "plumb_bob"),
-            distortion=tuple(float(v) for v in (d if d is not None else ())),
-        )
-    except ValueError:
-        return None
+    d = tuple(float(v) for v in (d if d is not None else ()))
+    model = str(field("distortion_model") or "plumb_bob")
+    key = (k, d, width, height, model)
+    if cache is not None and key in cache:
+        return cache[key]
+    intr = None
+    if len(k) == 9 and k[0] > 0 and k[4] > 0 and width > 0 and height > 0:
+        try:
+            intr = CameraIntrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=width, height=height,
+                                    distortion_model=model, distortion=d)
+        except ValueError:
+            intr = None
+    if cache is not None:
+        if len(cache) > 64:
+            cache.clear()
+        cache[key] = intr
+    return intr
 
 
 def is_depth_encoding(view: ImageView, topic: str = "") -> bool:
@@ -260,7 +270,9 @@ def decode_depth(view: ImageView, *, source: object, topic: str) -> np.ndarray:
         out = arr.astype(np.float32, copy=True)
         out[~np.isfinite(out)] = 0.0
         return out
-    return arr.astype(np.float32) * np.float32(0.001)
+    out = arr.astype(np.float32)
+    out *= np.float32(0.001)
+    return out
 
 
 def _decode_compressed_depth(view: ImageView, *, source: object, topic: str) -> np.ndarray:

@@ -64,7 +64,7 @@ class _Pending(NamedTuple):
     view: Any
     stamp_ns: int
     log_ns: int
-    infos: dict[str, CameraIntrinsics | None]
+    info: tuple[Any, Any] | None  # (decoder, payload) of the newest CameraInfo when the frame arrived
 
 
 class RecordingSource(Source):
@@ -75,31 +75,30 @@ class RecordingSource(Source):
         self.options = options
         self.kind = kind
         self.unpaired = 0  # colour frames of the last frames() pass that found no depth within max_dt
-        from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_view, intrinsics_from_info
+        from .image_msgs import IMAGE_TYPES
 
-        with self._open() as reader:
+        self._open_reader: Any = None
+        reader = self._open().__enter__()
+        try:
             self.storage = reader.storage
             self.compression = reader.compression
             self.start_ns, self.end_ns, self.message_count = reader.start_ns, reader.end_ns, reader.message_count
             self.topics = reader.topics()
             self._types = {t.name: t.msgtype for t in self.topics}
-            self._first_view: dict[str, Any] = {}
+            self._first_view: dict[str, Any] = {}  # topic -> ImageView of its first message (peeked lazily)
             self._first_info: dict[str, CameraIntrinsics | None] = {}
-            for t in self.topics:
-                if t.count == 0 or t.msgtype not in IMAGE_TYPES | INFO_TYPES:
-                    continue
-                first = self._first_message(reader, t.name)
-                if first is None:
-                    continue
-                if t.msgtype in IMAGE_TYPES:
-                    self._first_view[t.name] = image_view(first, msgtype=t.msgtype)
-                else:
-                    self._first_info[t.name] = intrinsics_from_info(first)
+            if not (options.color_topic and options.depth_topic):  # choosing topics needs their encodings
+                self._peek(reader, [t.name for t in self.topics if t.msgtype in IMAGE_TYPES and t.count > 0])
+        except BaseException:
+            reader.__exit__(None, None, None)
+            raise
+        self._open_reader = reader  # the first frames() pass reuses it: opening a bag twice costs
         try:
             self._plan: TopicPlan | None = self._resolve()
             self._plan_error: InputError | None = None
         except InputError as err:
             self._plan, self._plan_error = None, err
+            self.close()
 
     # -- reader -------------------------------------------------------------------------------------------
 
@@ -111,6 +110,31 @@ class RecordingSource(Source):
         from .rosbag import RosbagReader
 
         return RosbagReader(self.path, kind=self.kind)
+
+    def _peek(self, reader: Any, topics: list[str]) -> None:
+        """Remember the first message of each topic (image fields or intrinsics); costs a read per topic."""
+        from .image_msgs import IMAGE_TYPES, image_view, intrinsics_from_info
+
+        for name in topics:
+            if name in self._first_view or name in self._first_info:
+                continue
+            first = self._first_message(reader, name)
+            if self._types[name] in IMAGE_TYPES:
+                self._first_view[name] = None if first is None else image_view(first, msgtype=self._types[name])
+            else:
+                self._first_info[name] = None if first is None else intrinsics_from_info(first)
+
+    def _peek_separately(self, topics: list[str]) -> None:
+        """Peek with a reader of its own (safe while a frames() pass streams from another)."""
+        todo = [t for t in topics if t not in self._first_view and t not in self._first_info]
+        if todo:
+            with self._open() as reader:
+                self._peek(reader, todo)
+
+    def _first_intrinsics(self, topic: str) -> CameraIntrinsics | None:
+        if topic not in self._first_info:
+            self._peek_separately([topic])
+        return self._first_info.get(topic)
 
     @staticmethod
     def _first_message(reader: Any, topic: str) -> Any:
@@ -230,28 +254,49 @@ class RecordingSource(Source):
         stop = self.start_ns + int(round(o.end_s * 1e9)) if o.end_s is not None else None
         return start, stop
 
+    def _info_order(self, plan: TopicPlan) -> list[str]:
+        """CameraInfo topics to take intrinsics from, best first: one rule per source, so all its frames agree."""
+        if plan.info:
+            order = [plan.info]
+        elif plan.depth:
+            order = [plan.depth_info, plan.color_info]
+        else:
+            order = [plan.color_info]
+        return [t for i, t in enumerate(order) if t and t not in order[:i]]
+
     def frames(self) -> Iterator[Frame]:
-        from .image_msgs import image_view, intrinsics_from_info
+        from .image_msgs import image_view
 
         plan = self.plan()
         opts = self.options
         every, limit = opts.every, opts.limit
         max_dt_ns = int(round(opts.max_dt_s * 1e9))
-        info_topics = sorted({t for t in (plan.info, plan.color_info, plan.depth_info) if t})
-        topics = [plan.color] + ([plan.depth] if plan.depth else []) + info_topics
+        info_order = self._info_order(plan)
+        # only the preferred CameraInfo is streamed; a fallback topic serves with its first message
+        info_topic = info_order[0] if info_order else None
+        topics = [plan.color] + ([plan.depth] if plan.depth else []) + ([info_topic] if info_topic else [])
         start_ns, stop_ns = self._window()
         self.unpaired = 0
+        self._parsed_info = (None, None)
+        self._intrinsics_cache: dict[Any, CameraIntrinsics | None] = {}
         if limit == 0:
             return
-        with self._open() as reader:
+        reader, self._open_reader = self._open_reader, None
+        if reader is None:
+            reader = self._open().__enter__()
+        try:
             decode = {t: reader.decoder(t) for t in topics}
             color_decode, color_type = decode[plan.color], plan.color_type
-            latest: dict[str, CameraIntrinsics | None] = {}
+            depth_decode = decode.get(plan.depth)
+            info_decode = decode.get(info_topic)
+            latest_info = None  # (decode, payload) of the newest CameraInfo, parsed only when a frame uses it
+            self._stream_first_info = None  # the first CameraInfo of this pass: for frames that came before it
             pending: deque[_Pending] = deque()
             depths: deque[tuple[int, Any]] = deque()
             newest_depth = newest_color = None
             index = -1
             emitted = 0
+            lookahead_ns = max(LOOKAHEAD_NS, 4 * max_dt_ns)
             for topic, log_ns, payload in reader.messages(topics, start_ns=start_ns, stop_ns=stop_ns):
                 if topic == plan.color:
                     index += 1
@@ -261,69 +306,86 @@ class RecordingSource(Source):
                         continue
                     view = image_view(color_decode(payload), msgtype=color_type)
                     stamp = view.stamp_ns or log_ns
-                    item = _Pending(view, stamp, log_ns, dict(latest))
+                    item = _Pending(view, stamp, log_ns, latest_info)
                     newest_color = stamp
-                    if plan.depth is None:
-                        yield self._frame(plan, item, None)
+                    if depth_decode is None:
+                        yield self._frame(plan, item, None, info_order)
                         emitted += 1
                         if limit is not None and emitted >= limit:
                             return
                         continue
                     pending.append(item)
-                elif topic == plan.depth:
-                    view = image_view(decode[topic](payload), msgtype=plan.depth_type)
+                elif topic == info_topic:
+                    latest_info = (info_decode, payload)
+                    if self._stream_first_info is None:
+                        self._stream_first_info = latest_info
+                    continue
+                else:
+                    view = image_view(depth_decode(payload), msgtype=plan.depth_type)
                     dstamp = view.stamp_ns or log_ns
                     depths.append((dstamp, view))
-                    newest_depth = dstamp if newest_depth is None else max(newest_depth, dstamp)
+                    if newest_depth is None or dstamp > newest_depth:
+                        newest_depth = dstamp
                     if len(depths) > MAX_DEPTHS:
                         depths.popleft()
-                else:
-                    latest[topic] = intrinsics_from_info(decode[topic](payload))
-                    continue
-                # finalise colour frames whose depth window has passed
+                # finalise colour frames that no later depth can pair better: depth stamps grow, so once one
+                # at or after the colour stamp has come, every later one is farther away
                 while pending and (
                     len(pending) > MAX_PENDING
-                    or (newest_depth is not None and newest_depth >= pending[0].stamp_ns + max_dt_ns)
-                    or log_ns - pending[0].log_ns > max(LOOKAHEAD_NS, 4 * max_dt_ns)
+                    or (newest_depth is not None and newest_depth >= pending[0].stamp_ns)
+                    or log_ns - pending[0].log_ns > lookahead_ns
                 ):
                     item = pending.popleft()
-                    yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns))
+                    yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns), info_order)
                     emitted += 1
                     if limit is not None and emitted >= limit:
                         return
                 # forget depth too old for any waiting or future colour frame
                 floor = pending[0].stamp_ns if pending else newest_color
                 if floor is not None:
-                    while depths and depths[0][0] < floor - max_dt_ns and len(depths) > 1:
+                    while depths and depths[0][0] < floor - max_dt_ns:
                         depths.popleft()
             while pending:
                 item = pending.popleft()
-                yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns))
+                yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns), info_order)
                 emitted += 1
                 if limit is not None and emitted >= limit:
                     return
+        finally:
+            reader.__exit__(None, None, None)
+
+    def close(self) -> None:
+        """Release the reader kept open since construction (frames() reuses it once, then opens its own)."""
+        reader, self._open_reader = self._open_reader, None
+        if reader is not None:
+            reader.__exit__(None, None, None)
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
     @staticmethod
-    def _nearest(depths: deque[tuple[int, Any]], stamp_ns: int, max_dt_ns: int) -> tuple[int, Any, int | None]:
-        """(dt, view, nearest dt) of the depth message nearest `stamp_ns`; view None when beyond max_dt."""
-        best = None
+    def _nearest(depths: deque[tuple[int, Any]], stamp_ns: int, max_dt_ns: int) -> tuple[Any, int | None]:
+        """(view, |dt|) of the depth message nearest `stamp_ns`; view None when beyond max_dt or none at all."""
+        best_dt, best = None, None
         for dstamp, view in depths:
             dt = abs(dstamp - stamp_ns)
-            if best is None or dt < best[0]:
-                best = (dt, view)
-        if best is None:
-            return (-1, None, None)
-        if best[0] > max_dt_ns:
-            return (best[0], None, best[0])
-        return (best[0], best[1], best[0])
+            if best_dt is None or dt < best_dt:
+                best_dt, best = dt, view
+        if best_dt is None or best_dt > max_dt_ns:
+            return None, best_dt
+        return best, best_dt
 
-    def _frame(self, plan: TopicPlan, item: _Pending, match: tuple[int, Any, int | None] | None) -> Frame:
+    def _frame(self, plan: TopicPlan, item: _Pending, match: tuple[Any, int | None] | None,
+               info_order: list[str]) -> Frame:
         from .image_msgs import decode_color, decode_depth
 
         color = decode_color(item.view, source=self.path, topic=plan.color)
         depth = None
         if match is not None:
-            _, dview, nearest = match
+            dview, nearest = match
             if dview is None:
                 self.unpaired += 1
                 if self.options.require_depth:
@@ -343,7 +405,7 @@ class RecordingSource(Source):
                         f"is {color.shape[1]}x{color.shape[0]} at stamp {item.stamp_ns}: depth must be "
                         "registered to colour",
                     )
-        intrinsics = self._intrinsics(plan, item, size_wh=(color.shape[1], color.shape[0]))
+        intrinsics = self._intrinsics(plan, item, info_order, size_wh=(color.shape[1], color.shape[0]))
         try:
             return Frame(
                 key=f"{plan.color}@{item.stamp_ns}", stamp_ns=item.stamp_ns, color=color, depth=depth,
@@ -352,17 +414,24 @@ class RecordingSource(Source):
         except ValueError as err:  # pragma: no cover - decoders return valid arrays
             raise InputError(self.path, f"{plan.color}@{item.stamp_ns}: {err}") from None
 
-    def _intrinsics(self, plan: TopicPlan, item: _Pending, *, size_wh: tuple[int, int]) -> CameraIntrinsics | None:
-        if plan.info:
-            order = [plan.info]
-        elif plan.depth:  # one rule per source, so every frame of it has the same camera
-            order = [plan.depth_info, plan.color_info]
-        else:
-            order = [plan.color_info]
-        for topic in order:
-            if not topic:
-                continue
-            intr = item.infos.get(topic) or self._first_info.get(topic)
+    def _latest_intrinsics(self, latest: tuple[Any, Any] | None) -> CameraIntrinsics | None:
+        from .image_msgs import intrinsics_from_info
+
+        if latest is None:
+            return None
+        key, parsed = self._parsed_info
+        if key is not latest[1]:
+            parsed = intrinsics_from_info(latest[0](latest[1]), cache=self._intrinsics_cache)
+            self._parsed_info = (latest[1], parsed)
+        return parsed
+
+    def _intrinsics(self, plan: TopicPlan, item: _Pending, info_order: list[str], *,
+                    size_wh: tuple[int, int]) -> CameraIntrinsics | None:
+        for i, topic in enumerate(info_order):
+            intr = None
+            if i == 0:
+                intr = self._latest_intrinsics(item.info or self._stream_first_info)
+            intr = intr or self._first_intrinsics(topic)
             if intr is None:
                 continue
             if (intr.width, intr.height) == size_wh:
@@ -380,6 +449,7 @@ class RecordingSource(Source):
         from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
 
         plan = self._plan
+        self._peek_separately([t.name for t in self.topics if t.count > 0 and t.msgtype in IMAGE_TYPES | INFO_TYPES])
         rows = []
         for t in self.topics:
             row: dict[str, Any] = {"topic": t.name, "type": t.msgtype, "count": t.count}

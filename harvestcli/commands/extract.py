@@ -142,6 +142,10 @@ def _extract(src: Any, *, out: Path, resume: bool, show_progress: bool) -> dict[
             extra["depth_file"] = depth_rel
         images.append(ImageEntry(id=len(images) + 1, file_name=color_rel, width=frame.width, height=frame.height,
                                  extra=extra))
+    if not images:
+        from harvestcli.core.errors import InputError
+
+        raise InputError(src.path, "no frames in the selection (check --start/--end/--every/--limit and the topics)")
     if camera is not None:
         save_camera_yaml(out / "camera.yaml", camera)
     save_coco(out / "images.json", Dataset(images=images, annotations=[], root=out))

@@ -117,3 +117,19 @@ def test_realsense_rgbd(run_cli, shared_data, tmp_path):
 def test_bad_sources_exit_3(run_cli, shared_data, tmp_path, rel):
     code, _, err = run_cli("extract", shared_data / rel, "--out", tmp_path / "x")
     assert code == 3 and str(shared_data / rel) in err and len(err.strip().splitlines()) == 1
+
+
+def test_image_folder_keeps_names_and_empty_selection_fails(run_cli, tmp_path):
+    src = tmp_path / "imgs"
+    (src / "sub").mkdir(parents=True)
+    rgb = np.random.default_rng(2).integers(0, 256, (H, W, 3), dtype=np.uint8)
+    cv2.imwrite(str(src / "a.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(src / "sub" / "b.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    code, _, err = run_cli("extract", src, "--out", tmp_path / "o", "--recursive", "--no-progress")
+    assert code == 0, err
+    names = [im["file_name"] for im in json.loads((tmp_path / "o" / "images.json").read_text())["images"]]
+    assert names == ["color/a.png", "color/sub/b.png"]
+    assert np.array_equal(cv2.imread(str(tmp_path / "o" / "color/sub/b.png"))[..., ::-1], rgb)
+    write_rgbd_bag(tmp_path / "rec.bag", n=2)
+    code, _, err = run_cli("extract", tmp_path / "rec.bag", "--out", tmp_path / "e", "--start", "5")
+    assert code == 3 and "no frames in the selection" in err

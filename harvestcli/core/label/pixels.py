@@ -60,7 +60,8 @@ class PixelModel:
         from scipy.special import gammaincc
 
         d2 = self._d2(features)
-        lik = self._per_class(gammaincc(0.5 * self.dim, 0.5 * d2).astype(np.float32))  # chi2 survival
+        # the chi2 survival is decreasing in d2, so the max over a class's kernels is the survival of their min d2
+        lik = gammaincc(0.5 * self.dim, 0.5 * -self._per_class(-d2)).astype(np.float32)
         log_norm = -0.5 * np.log(self.kernel_var).sum(axis=1)  # kernel volume (constants cancel)
         dens = self._per_class((log_norm[None] - 0.5 * d2).astype(np.float32))
         return lik, dens

@@ -53,7 +53,12 @@ def open_recording(path: str | os.PathLike[str], options: SourceOptions | None =
     """Open a ROS1 bag ('ros1'), a ROS2 bag dir/.db3/.mcap ('ros2') or a plain MCAP log ('mcap')."""
     if kind not in ("ros1", "ros2", "mcap"):
         raise ValueError(f"unknown recording kind {kind!r}")
-    return RecordingSource(Path(path), options or SourceOptions(), kind=kind)
+    p = Path(path)
+    if kind == "ros2" and p.is_dir() and not (p / "metadata.yaml").is_file() and not any(p.glob("*.db3")):
+        logs = sorted(p.glob("*.mcap"))
+        if len(logs) == 1:  # a folder holding one MCAP file: read it as a log, whatever its profile
+            p, kind = logs[0], "mcap"
+    return RecordingSource(p, options or SourceOptions(), kind=kind)
 
 
 def _strip(topic: str) -> str:

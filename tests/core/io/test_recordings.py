@@ -515,3 +515,11 @@ def test_real_bad_recordings(shared_data, rel, problem):
     with pytest.raises(InputError) as err:
         open_source(path)
     assert err.value.path == str(path) and problem in err.value.problem
+
+
+def test_folder_with_one_mcap_log_and_no_metadata(tmp_path):
+    (tmp_path / "logs").mkdir()
+    msgs, colors, _ = rgbd_messages(TS2, n=2)
+    write(tmp_path / "logs" / "only.mcap", "mcap-ros2", msgs)
+    src = open_source(tmp_path / "logs")
+    assert src.kind == "mcap" and np.array_equal(next(src.frames()).color, colors[0])

@@ -16,6 +16,7 @@ from typing import Any, Iterator
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.records import CameraIntrinsics, Frame
 
+from .formats.coco import resolve_image_file
 from .images import IMAGE_SUFFIXES, read_color, read_depth
 from .intrinsics import load_intrinsics
 
@@ -121,7 +122,7 @@ def open_source(path: str | os.PathLike[str], options: SourceOptions | None = No
         return ImageFolderSource(p, options)
     if kind == "coco":
         return CocoImagesSource(p, options)
-    from .recordings import open_recording
+    from .recordings import open_recording  # noqa: PLC0415 - rosbags/mcap only when a recording is read
 
     return open_recording(p, options, kind=kind)
 
@@ -260,7 +261,11 @@ class CocoImagesSource(_ImageListSource):
         for i, im in enumerate(data["images"]):
             if not isinstance(im, dict) or not isinstance(im.get("file_name"), str):
                 raise InputError(self.path, f"images[{i}]: missing 'file_name'")
-            items.append((im["file_name"], self.path.parent / im["file_name"]))
+            items.append((im["file_name"], resolve_image_file(self.path.parent, im["file_name"])))
         if not items:
             raise InputError(self.path, "COCO dataset lists no images")
+        missing = [key for key, p in items if not p.is_file()]
+        if missing:
+            raise InputError(self.path, f"{len(missing)} of {len(items)} images not found beside the JSON or in its "
+                             f"images/ folder, e.g. {missing[0]!r}")
         return items

@@ -93,3 +93,15 @@ def test_coco_dataset_source(tmp_path):
     (tmp_path / "ds.json").write_text(json.dumps(ds))
     frames = list(open_source(tmp_path / "ds.json").frames())
     assert [f.key for f in frames] == ["color/f01.png"]
+
+
+def test_coco_dataset_images_subfolder_and_missing(tmp_path):
+    (tmp_path / "images").mkdir()
+    write_image(tmp_path / "images" / "a.png", np.zeros((8, 8, 3), np.uint8))
+    ds = {"images": [{"id": 1, "file_name": "a.png", "width": 8, "height": 8}], "annotations": []}
+    (tmp_path / "ds.json").write_text(json.dumps(ds))
+    assert [f.key for f in open_source(tmp_path / "ds.json").frames()] == ["a.png"]
+    ds["images"].append({"id": 2, "file_name": "gone.png", "width": 8, "height": 8})
+    (tmp_path / "ds.json").write_text(json.dumps(ds))
+    with pytest.raises(InputError, match="1 of 2 images not found.*gone.png"):
+        open_source(tmp_path / "ds.json")

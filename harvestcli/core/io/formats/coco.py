@@ -64,6 +64,16 @@ def rle_area(rle: dict[str, Any]) -> float:
     return float(mask_utils.area(_compressed(rle)))
 
 
+def resolve_image_file(root: Path, file_name: str) -> Path:
+    """Where a COCO `file_name` lives: relative to the JSON's folder, or in its `images/` sub-folder (the common
+    COCO layout, e.g. `annotations.json` beside `images/`). Returns the first that exists, else the first form."""
+    direct = root / file_name
+    if direct.exists():
+        return direct
+    nested = root / "images" / file_name
+    return nested if nested.exists() else direct
+
+
 # -- reading ------------------------------------------------------------------------------------------------------
 
 def _num(value: Any) -> bool:

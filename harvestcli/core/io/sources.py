@@ -205,11 +205,16 @@ class _ImageListSource(Source):
 
     def info(self) -> dict[str, Any]:
         sizes: dict[str, int] = {}
-        import cv2
+        from .images import _cv2
 
+        cv2 = _cv2()  # quiet: a missing file is counted, not warned about
+
+        unreadable = 0
         for _, p in self._items[:50]:  # a sample: info must stay fast on big folders
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is not None:
+            if img is None:
+                unreadable += 1
+            else:
                 size = f"{img.shape[1]}x{img.shape[0]}"
                 sizes[size] = sizes.get(size, 0) + 1
         return {
@@ -218,6 +223,7 @@ class _ImageListSource(Source):
             "images": len(self._items),
             "image_sizes": sizes,
             "sample_size": min(50, len(self._items)),
+            "unreadable_in_sample": unreadable,
             "depth_dir": str(self.options.depth_dir) if self.options.depth_dir else None,
             "intrinsics": self.intrinsics.to_dict() if self.intrinsics else None,
             "rgbd": self.options.depth_dir is not None,

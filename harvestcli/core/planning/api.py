@@ -1,0 +1,63 @@
+"""The body of `harvest plan`: files in, plan.json document out."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from .collision import Obstacles
+from .inputs import FruitFrame, PoseSource, load_fruits, load_obstacles, obstacles_in_base
+from .planner import Pick, camera_pose, finish_plan, plan_frame
+from .robot import RobotConfig, load_robot
+
+
+@dataclass
+class PlanResult:
+    doc: dict[str, Any]
+    robot: RobotConfig
+    obstacles: Obstacles  # in the base frame
+    frames: list[FruitFrame]
+
+
+def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
+               obstacles: str | os.PathLike[str] | None = None, recording: str | os.PathLike[str] | None = None,
+               progress: Callable[[Iterable[FruitFrame], int], Iterator[FruitFrame]] | None = None) -> PlanResult:
+    """Plan every fruit of a fruits.json against an octree.json's obstacles with a robot.yaml."""
+    cfg = load_robot(robot)
+    frames = load_fruits(fruits)
+    poses = PoseSource(cfg, recording=Path(recording) if recording is not None else None)
+    if cfg.T_ee_gripper is None or cfg.T_gripper_camera is None:  # from the tf topic; they are fixed
+        stamp = frames[0].stamp_ns if frames else 0
+        T_eg, T_gc = poses.fixed_transforms(stamp)  # noqa: N806
+        cfg = dataclasses.replace(cfg, T_ee_gripper=T_eg, T_gripper_camera=T_gc)
+        poses.robot = cfg
+    if cfg.camera_frame is None and frames:
+        cfg = dataclasses.replace(cfg, camera_frame=frames[0].frame_id or None)
+        poses.robot = cfg
+    obs_base, obs_frame = Obstacles.empty(), "none"
+    if obstacles is not None:
+        obs_base, obs_frame = obstacles_in_base(load_obstacles(obstacles), robot=cfg, poses=poses, frames=frames)
+    picks: list[Pick] = []
+    frame_docs = []
+    first_ee: np.ndarray | None = None
+    wrap = progress or (lambda it, total: iter(it))
+    for fr in wrap(frames, len(frames)):
+        T_base_ee = poses.T_base_ee(fr.key, fr.stamp_ns)  # noqa: N806
+        if first_ee is None:
+            first_ee = T_base_ee
+        picks.extend(plan_frame(cfg, targets=fr.targets, T_base_ee=T_base_ee, obstacles=obs_base))
+        frame_docs.append({"key": fr.key, "stamp_ns": fr.stamp_ns,
+                           "T_base_ee": [[round(float(v), 9) for v in row] for row in T_base_ee],
+                           "T_base_camera": [[round(float(v), 9) for v in row] for row in camera_pose(cfg, T_base_ee)]})
+    doc = finish_plan(cfg, picks, obstacles=obs_base, frames=frame_docs, home_T_base_ee=first_ee)
+    doc["summary"]["frames"] = len(frames)
+    doc["summary"]["obstacles_frame"] = obs_frame
+    return PlanResult(doc=doc, robot=cfg, obstacles=obs_base, frames=frames)
+
+
+__all__ = ["PlanResult", "plan_files"]

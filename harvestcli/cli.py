@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "label",
     "evaluate",
     "build_octree",
+    "model_fruits",
 )
 
 app = typer.Typer(

@@ -200,20 +200,24 @@ class _Evaluation:
         limits = r.joint_limits_rad
         n = len(idx)
         home = np.broadcast_to(r.home_joints, (n, 6))
-        q_obs, ok_obs, _ = ur5.nearest_solutions(*ur5.inverse_all(T_arm_base @ self.E_observe[idx]),
-                                                 reference=home, limits=limits)
-        q_app, ok_app, _ = ur5.nearest_solutions(*ur5.inverse_all(T_arm_base @ self.E_approach[idx]),
+        # every pose in one IK call: observe, pre-grasp, then LINE_STEPS steps of the straight line to the grasp
+        line = np.repeat(self.E_approach[idx][:, None], LINE_STEPS, axis=1)
+        u = (np.arange(1, LINE_STEPS + 1) / LINE_STEPS)[None, :, None]
+        line[:, :, :3, 3] = (1 - u) * self.E_approach[idx][:, None, :3, 3] + u * self.E_grasp[idx][:, None, :3, 3]
+        poses = np.concatenate([self.E_observe[idx][:, None], self.E_approach[idx][:, None], line], axis=1)
+        sols, valid = ur5.inverse_all(T_arm_base @ poses.reshape(-1, 4, 4))
+        sols = sols.reshape(n, LINE_STEPS + 2, 8, 6)
+        valid = valid.reshape(n, LINE_STEPS + 2, 8)
+        q_obs, ok_obs, _ = ur5.nearest_solutions(sols[:, 0], valid[:, 0], reference=home, limits=limits)
+        q_app, ok_app, _ = ur5.nearest_solutions(sols[:, 1], valid[:, 1],
                                                  reference=np.where(ok_obs[:, None], q_obs, home), limits=limits)
         ok = ok_obs & ok_app
-        # the straight line pre-grasp → grasp, in LINE_STEPS steps, each IK nearest the previous
+        # the straight line pre-grasp → grasp: each step's IK nearest the previous, no big joint jumps
         prev = np.where(ok_app[:, None], q_app, home)
         line_ok = ok.copy()
         n_sol = np.zeros(n, dtype=int)
         for s in range(1, LINE_STEPS + 1):
-            u = s / LINE_STEPS
-            E = self.E_approach[idx].copy()  # noqa: N806
-            E[:, :3, 3] = (1 - u) * self.E_approach[idx][:, :3, 3] + u * self.E_grasp[idx][:, :3, 3]
-            q, found, count = ur5.nearest_solutions(*ur5.inverse_all(T_arm_base @ E), reference=prev, limits=limits)
+            q, found, count = ur5.nearest_solutions(sols[:, s + 1], valid[:, s + 1], reference=prev, limits=limits)
             step = np.abs(np.where(found[:, None], q, prev) - prev).max(axis=1)
             if s == LINE_STEPS:
                 ok = ok & found

@@ -1,0 +1,88 @@
+"""`harvest model-fruits`: fruit centre, radius and grasp orientation from RGB-D and instance masks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ._console import print_json_line, progress, stdout_console
+from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag,
+                       Limit, MaxDt, NoProgress, Recursive, Resume, SourceArg, Start, source_options)
+
+app = typer.Typer()
+
+
+def _parse_radius_range(text: str) -> tuple[float, float]:
+    from harvestcli.core.errors import UsageError
+
+    s = str(text).strip()
+    try:
+        i = s.index("-", 1)
+        lo, hi = float(s[:i]), float(s[i + 1:])
+    except ValueError:
+        raise UsageError(f"--radius-range must look like 0.035-0.05 (metres), got {text!r}") from None
+    return lo, hi
+
+
+@app.command("model-fruits")
+def model_fruits(
+    source: SourceArg,
+    predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (segment's output or synth's annotations.json); file_name = frame key.", show_default=False, exists=True, dir_okay=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="fruits.json to write.", show_default=False)],
+    method: Annotated[str, typer.Option("--method", help="hough (3D sphere Hough), ransac or lsq (plain least squares).")] = "hough",
+    radius_range: Annotated[str, typer.Option("--radius-range", help="Apple radii searched, metres LOW-HIGH.")] = "0.035-0.05",
+    conf: Annotated[float, typer.Option("--conf", help="Skip predictions scored below this (annotations without a score are kept).")] = 0.5,
+    min_points: Annotated[int, typer.Option("--min-points", help="Reject fruits with fewer depth points.")] = 20,
+    clamp: Annotated[str, typer.Option("--clamp", help="Approach limit: 'angles' (SPEC: |θ|, |φ| <= π/3, nearest allowed axis), 'cone' (tilt from +z <= π/3) or 'none'.")] = "angles",
+    ply: Annotated[Optional[Path], typer.Option("--ply", help="Write each frame's fruit points and fitted spheres as PLY into this folder.")] = None,
+    mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
+    resume: Resume = False,
+    color_topic: ColorTopic = None,
+    depth_topic: DepthTopic = None,
+    info_topic: InfoTopic = None,
+    max_dt: MaxDt = 0.02,
+    depth_dir: DepthDir = None,
+    intrinsics: IntrinsicsFile = None,
+    depth_scale: DepthScale = 0.001,
+    recursive: Recursive = False,
+    every: Every = 1,
+    start: Start = None,
+    end: End = None,
+    limit: Limit = None,
+    no_progress: NoProgress = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Fit each fruit's centre and radius (3D sphere Hough transform over its mask's depth points) and its grasp
+    orientation (approach axis, θ, φ, T_camera_fruit) → fruits.json. Needs depth and intrinsics.
+
+    Example: harvest model-fruits synth/color --depth-dir synth/depth --intrinsics synth/camera.yaml
+    --predictions synth/annotations.json --out fruits.json --ply fruits_ply
+    """
+    from harvestcli.core.errors import UsageError
+    from harvestcli.core.fruits import FruitConfig
+    from harvestcli.core.fruits.run import run_model_fruits
+
+    if clamp not in ("angles", "cone", "none"):
+        raise UsageError(f"--clamp must be angles, cone or none, got {clamp!r}")
+    config = FruitConfig(method=method, radius_range_m=_parse_radius_range(radius_range), min_points=min_points,
+                         clamp=clamp)
+    options = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
+                             depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+                             every=every, start=start, end=end, limit=limit, require_depth=True)
+
+    def wrap(it, total):
+        return progress(it, total=total, description="model-fruits", enabled=not no_progress)
+
+    summary = run_model_fruits(source, predictions_path=predictions, out_path=out, config=config,
+                               source_options=options, ply_dir=ply, mcap_out=mcap_out, resume=resume,
+                               min_score=conf, progress=wrap)
+    if json_out:
+        print_json_line(summary)
+        return
+    con = stdout_console()
+    timing = f", {summary['fit_ms_per_fruit']:.1f} ms per fruit" if summary["fit_ms_per_fruit"] is not None else ""
+    con.print(f"{summary['frames']} frames ({summary['resumed']} resumed, {summary['unmatched_frames']} without "
+              f"predictions): {summary['ok']} fruits modelled, {summary['rejected']} rejected "
+              f"({summary['method']}{timing}) → {summary['out']}")

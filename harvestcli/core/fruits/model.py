@@ -1,0 +1,173 @@
+"""One fruit and one frame: points → denoise → fit → orientation → the fruits.json records (SPEC §2)."""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from harvestcli.core.errors import GeometryError, UsageError
+from harvestcli.core.geometry.transforms import to_list
+from harvestcli.core.records import Annotation, CameraIntrinsics
+
+from .orientation import CLAMP_MODES, MAX_ANGLE_RAD, approach_axis, fruit_pose
+from .points import denoise, instance_pixels, voxel_downsample
+from .sphere import METHODS, fit_sphere
+
+
+@dataclass(frozen=True, kw_only=True)
+class FruitConfig:
+    """Settings of the fruit modelling. Lengths in metres.
+
+    - `radius_range_m`: apple radii searched (35–50 mm: 70–100 mm apples);
+    - `inlier_radius_m`: denoising keeps points this close to the cloud's centre (default 1.5 x the largest radius);
+    - `min_points`, `max_aspect`: rejection below that many points, or above that extent ratio (see `points.denoise`);
+    - `voxel_m`, `max_fit_points`: the fit uses one point per voxel, at most that many (a seeded subsample);
+    - `depth_sigma_at_1m_m`: depth noise sigma at 1 m, scaled with z² (RealSense D4xx-like); sets the shell
+      tolerance `max(min_tol_m, tol_sigmas · sigma(z))`;
+    - `clamp`, `max_angle_rad`: the approach limit (see `orientation`): "angles" (the SPEC's |θ|, |φ| <= π/3),
+      "cone" (the axis within π/3 of +z) or "none";
+    - `use_rays`: mask pixels without depth join the orientation through their rays (see `approach_axis`);
+    - `polish`: the Hough cell is polished by least squares on its shell's points (see `sphere.fit_hough`);
+    - `seed`: seeds the subsampling and RANSAC per fruit (same input, same output).
+    """
+
+    method: str = "hough"
+    radius_range_m: tuple[float, float] = (0.035, 0.05)
+    inlier_radius_m: float | None = None
+    min_points: int = 20
+    max_aspect: float = 8.0
+    voxel_m: float = 0.003
+    max_fit_points: int = 300
+    depth_sigma_at_1m_m: float = 0.008
+    tol_sigmas: float = 2.0
+    min_tol_m: float = 0.0015
+    clamp: str = "angles"
+    use_rays: bool = True
+    polish: bool = True
+    max_angle_rad: float = MAX_ANGLE_RAD
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.clamp, bool):
+            object.__setattr__(self, "clamp", "angles" if self.clamp else "none")
+        if self.clamp not in CLAMP_MODES:
+            raise UsageError(f"--clamp must be one of {', '.join(CLAMP_MODES)}, got {self.clamp!r}")
+        if self.method not in METHODS:
+            raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        lo, hi = self.radius_range_m
+        if not (0 < lo <= hi < 1.0):
+            raise UsageError(f"--radius-range must be LOW-HIGH metres with 0 < LOW <= HIGH < 1, got {lo}-{hi}")
+        if self.min_points < 4:
+            raise UsageError(f"min_points must be at least 4, got {self.min_points}")
+        if self.max_aspect <= 1:
+            raise UsageError(f"max_aspect must exceed 1, got {self.max_aspect}")
+        if self.voxel_m < 0 or self.max_fit_points < 8:
+            raise UsageError("voxel_m must be >= 0 and max_fit_points >= 8")
+        if not (0 < self.max_angle_rad <= math.pi / 2):
+            raise UsageError(f"max_angle_rad must be in (0, π/2], got {self.max_angle_rad}")
+
+    @property
+    def inlier_radius(self) -> float:
+        return self.inlier_radius_m if self.inlier_radius_m is not None else 1.5 * self.radius_range_m[1]
+
+    def tolerance_m(self, z_m: float) -> float:
+        return max(self.min_tol_m, self.tol_sigmas * self.depth_sigma_at_1m_m * z_m * z_m)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"method": self.method, "radius_range_m": list(self.radius_range_m),
+                "inlier_radius_m": self.inlier_radius, "min_points": self.min_points, "max_aspect": self.max_aspect,
+                "voxel_m": self.voxel_m, "max_fit_points": self.max_fit_points,
+                "depth_sigma_at_1m_m": self.depth_sigma_at_1m_m, "tol_sigmas": self.tol_sigmas,
+                "min_tol_m": self.min_tol_m, "clamp": self.clamp, "max_angle_rad": self.max_angle_rad,
+                "seed": self.seed}
+
+
+@dataclass
+class FruitResult:
+    """A fitted (or rejected) fruit; `record()` is its fruits.json entry. Points are kept for PLY/MCAP output."""
+
+    id: int
+    annotation_id: int | None
+    status: str
+    reason: str = ""
+    center: np.ndarray | None = None
+    radius: float | None = None
+    theta: float = 0.0
+    phi: float = 0.0
+    T_camera_fruit: np.ndarray | None = None  # noqa: N815
+    n_points: int = 0
+    votes: int = 0
+    clamped: bool = False
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    def record(self) -> dict[str, Any]:
+        ok = self.status == "ok"
+        rec: dict[str, Any] = {
+            "id": self.id, "annotation_id": self.annotation_id, "status": self.status, "reason": self.reason,
+            "center_m": [round(float(v), 6) for v in self.center] if ok else None,
+            "radius_m": round(float(self.radius), 6) if ok else None,
+            "theta_rad": round(self.theta, 6) if ok else None,
+            "phi_rad": round(self.phi, 6) if ok else None,
+            "T_camera_fruit": [[round(v, 9) for v in row] for row in to_list(self.T_camera_fruit)] if ok else None,
+            "n_points": int(self.n_points), "votes": int(self.votes),
+        }
+        if ok:
+            rec["approach"] = [round(float(v), 6) for v in self.T_camera_fruit[:3, 2]]
+            rec["clamped"] = bool(self.clamped)
+        return rec
+
+
+def _fruit_rng(config: FruitConfig, key: str, annotation_id: int | None, index: int) -> np.random.Generator:
+    tag = zlib.crc32(f"{key}#{annotation_id}#{index}".encode())
+    return np.random.default_rng(np.random.SeedSequence([config.seed, tag]))
+
+
+def model_points(points: np.ndarray, *, config: FruitConfig, fruit_id: int = 1, annotation_id: int | None = None,
+                 rays: np.ndarray | None = None, rng: np.random.Generator | None = None) -> FruitResult:
+    """Model one fruit from its (N, 3) camera-frame points (and the (M, 3) viewing rays of its mask pixels
+    without depth, which only take part in the orientation)."""
+    rng = rng or np.random.default_rng(config.seed)
+    den = denoise(points, inlier_radius_m=config.inlier_radius, min_points=config.min_points,
+                  max_aspect=config.max_aspect)
+    if not den.ok:
+        return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected", reason=den.reason,
+                           n_points=len(den.points), points=den.points)
+    pts = den.points
+    fit_pts = voxel_downsample(pts, config.voxel_m)
+    if len(fit_pts) > config.max_fit_points:
+        fit_pts = fit_pts[np.sort(rng.choice(len(fit_pts), size=config.max_fit_points, replace=False))]
+    if len(fit_pts) < 4:
+        return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected",
+                           reason=f"too few points: {len(fit_pts)} after voxel down-sampling", n_points=len(pts),
+                           points=pts)
+    z = float(np.median(pts[:, 2]))
+    tol = config.tolerance_m(z)
+    try:
+        fit = fit_sphere(fit_pts, method=config.method, radius_range_m=config.radius_range_m, tol_m=tol, rng=rng,
+                         polish_points=pts if config.polish else fit_pts)
+    except GeometryError as err:
+        return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected", reason=f"fit failed: {err}",
+                           n_points=len(pts), points=pts)
+    if not (np.all(np.isfinite(fit.center)) and math.isfinite(fit.radius) and fit.radius > 0):
+        return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected",
+                           reason="fit failed: non-finite sphere", n_points=len(pts), points=pts)
+    axis = approach_axis(pts, fit.center, fit.radius, rays=rays if config.use_rays else None, max_miss_m=tol)
+    theta, phi, T, clamped = fruit_pose(fit.center, axis, clamp=config.clamp, limit_rad=config.max_angle_rad)  # noqa: N806
+    return FruitResult(id=fruit_id, annotation_id=annotation_id, status="ok", center=fit.center, radius=fit.radius,
+                       theta=theta, phi=phi, T_camera_fruit=T, n_points=len(pts), votes=fit.votes, clamped=clamped,
+                       points=pts)
+
+
+def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances: Sequence[tuple[Annotation, np.ndarray]],
+                    *, config: FruitConfig, key: str = "") -> list[FruitResult]:
+    """Model every (annotation, (H, W) bool mask) of one frame; ids 1.. in the given order."""
+    out = []
+    for i, (ann, mask) in enumerate(instances):
+        pts, rays = instance_pixels(depth_m, intrinsics, mask, box_xywh=ann.bbox_xywh)
+        out.append(model_points(pts, config=config, fruit_id=i + 1, annotation_id=ann.id, rays=rays,
+                                rng=_fruit_rng(config, key, ann.id, i)))
+    return out

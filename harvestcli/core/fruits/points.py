@@ -1,0 +1,117 @@
+"""A fruit's points: mask ∩ valid depth → camera-frame points, denoising (SPEC §4) and voxel down-sampling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from harvestcli.core.geometry.camera import points_from_depth
+from harvestcli.core.records import CameraIntrinsics
+
+
+def instance_pixels(depth_m: np.ndarray, intrinsics: CameraIntrinsics, mask: np.ndarray, *,
+                    box_xywh: tuple[float, float, float, float] | None = None,
+                    max_depth_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """The mask's pixels: ((N, 3) camera-frame points of those with valid depth (0/NaN/inf are invalid),
+    (M, 3) unit viewing rays of those without).
+
+    `box_xywh` (the annotation's box, grown by 2 px) only narrows the pixels looked at when the mask lies in it.
+    """
+    H, W = depth_m.shape  # noqa: N806
+    x0, y0, x1, y1 = 0, 0, W, H
+    if box_xywh is not None:
+        x, y, w, h = box_xywh
+        bx0, by0 = max(int(np.floor(x)) - 2, 0), max(int(np.floor(y)) - 2, 0)
+        bx1, by1 = min(int(np.ceil(x + w)) + 2, W), min(int(np.ceil(y + h)) + 2, H)
+        if bx1 > bx0 and by1 > by0 and mask[by0:by1, bx0:bx1].sum() == mask.sum():
+            x0, y0, x1, y1 = bx0, by0, bx1, by1
+    m = mask[y0:y1, x0:x1].astype(bool)
+    z = depth_m[y0:y1, x0:x1]
+    valid = np.isfinite(z) & (z > 1e-3) & (z < max_depth_m)
+    v, u = np.nonzero(m & valid)
+    k = intrinsics
+    zz = z[v, u].astype(np.float64)
+    pts = np.stack([(u + x0 - k.cx) / k.fx * zz, (v + y0 - k.cy) / k.fy * zz, zz], axis=1)
+    v, u = np.nonzero(m & ~valid)
+    rays = np.stack([(u + x0 - k.cx) / k.fx, (v + y0 - k.cy) / k.fy, np.ones(len(u))], axis=1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return pts, rays
+
+
+def instance_points(depth_m: np.ndarray, intrinsics: CameraIntrinsics, mask: np.ndarray, *,
+                    box_xywh: tuple[float, float, float, float] | None = None,
+                    max_depth_m: float = np.inf) -> np.ndarray:
+    """(N, 3) camera-frame points of the mask's pixels that hold valid depth (`geometry.camera.points_from_depth`)."""
+    pts, _ = points_from_depth(depth_m, intrinsics, mask=mask, max_depth_m=max_depth_m)
+    del box_xywh
+    return pts
+
+
+def _shifted(k: CameraIntrinsics, x0: int, y0: int, w: int, h: int) -> CameraIntrinsics:
+    return CameraIntrinsics(fx=k.fx, fy=k.fy, cx=k.cx - x0, cy=k.cy - y0, width=w, height=h)
+
+
+@dataclass(frozen=True)
+class Denoised:
+    """The inlier points, or the reason the fruit is rejected (points then holds what was left)."""
+
+    points: np.ndarray
+    reason: str = ""
+    extent_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def ok(self) -> bool:
+        return not self.reason
+
+
+def denoise(points: np.ndarray, *, inlier_radius_m: float, min_points: int, max_aspect: float) -> Denoised:
+    """SPEC §4: keep the points within `inlier_radius_m` (Euclidean) of the cloud's centre (the per-axis median,
+    robust to the background a loose mask takes in), recentred once on the kept points; reject fruits with fewer
+    than `min_points` or badly unbalanced extent.
+
+    The extent is the 2nd–98th percentile range along X, Y and Z. "Unbalanced": the larger lateral (X/Y) extent
+    is more than `max_aspect` times the smaller (a thin strip: the sliver of a hidden fruit or a branch), or the
+    Z extent is more than `max_aspect` times the larger lateral one (a streak of flying pixels along a ray);
+    a visible cap of a sphere is never either.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < min_points:
+        return Denoised(p, f"too few points: {len(p)} with valid depth < {min_points}")
+    keep = np.ones(len(p), dtype=bool)
+    for _ in range(2):
+        centre = np.median(p[keep], axis=0)
+        keep = np.einsum("ij,ij->i", p - centre, p - centre) <= inlier_radius_m**2
+        if keep.sum() < min_points:
+            break
+    p = p[keep]
+    if len(p) < min_points:
+        return Denoised(p, f"too few points: {len(p)} within {inlier_radius_m:.3f} m of the centre < {min_points}")
+    lo, hi = np.percentile(p, [2.0, 98.0], axis=0)
+    ex, ey, ez = (float(v) for v in hi - lo)
+    extent = (ex, ey, ez)
+    lateral_min, lateral_max = min(ex, ey), max(ex, ey)
+    floor = 1e-4  # 0.1 mm: a single row of pixels still has some width
+    if lateral_max > max_aspect * max(lateral_min, floor):
+        return Denoised(p, f"unbalanced extent: x {ex:.3f} m, y {ey:.3f} m (ratio {lateral_max / max(lateral_min, floor):.1f} "
+                        f"> {max_aspect:g})", extent)
+    if ez > max_aspect * max(lateral_max, floor):
+        return Denoised(p, f"unbalanced extent: z {ez:.3f} m against x {ex:.3f} m, y {ey:.3f} m "
+                        f"(ratio {ez / max(lateral_max, floor):.1f} > {max_aspect:g})", extent)
+    return Denoised(p, "", extent)
+
+
+def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point per occupied voxel (the centroid of its points), voxels of `voxel_m` aligned at multiples of it;
+    in order of the voxels' first points."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0 or voxel_m <= 0:
+        return p.copy()
+    idx = np.floor(p / voxel_m).astype(np.int64)
+    idx -= idx.min(axis=0)
+    dims = idx.max(axis=0) + 1
+    flat = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    _, first, inverse, counts = np.unique(flat, return_index=True, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=p[:, k], minlength=len(counts)) for k in range(3)], axis=1)
+    out = sums / counts[:, None]
+    return out[np.argsort(first, kind="stable")]

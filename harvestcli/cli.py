@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "evaluate",
     "build_octree",
     "model_fruits",
+    "plan",
 )
 
 app = typer.Typer(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -22,6 +22,9 @@ def synth(
     size: Annotated[str, typer.Option("--size", help="Image size WIDTHxHEIGHT (D435-like intrinsics scaled to it).")] = "640x480",
     distance: Annotated[str, typer.Option("--distance", help="Canopy distance range in metres, LOW-HIGH.")] = "0.3-1.5",
     occlusion: Annotated[str, typer.Option("--occlusion", help="Leaf density in front of the fruit: low, medium or high.")] = "medium",
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, show_default=False,
+                                                   help="Processes rendering frames [default: min(2, CPUs)]; "
+                                                        "the files do not depend on it.")] = None,
     resume: Resume = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
@@ -30,9 +33,9 @@ def synth(
     truth: COCO annotations with visible-part masks and 3D fruit centres, semantic PNGs, fruits_gt.json,
     occupancy_gt.json, camera.yaml and a UR5 robot.yaml. Same seed, same bytes.
 
-    Example: harvest synth --out synth --frames 20 --seed 1 --format ros2 --occlusion high
+    Example: harvest synth --out synth --frames 20 --seed 1 --format ros2 --occlusion high --workers 2
     """
-    from harvestcli.core.synth import SynthConfig, parse_range, parse_size, run_synth
+    from harvestcli.core.synth import SynthConfig, default_workers, parse_range, parse_size, run_synth
 
     width, height = parse_size(size)
     config = SynthConfig(frames=frames, seed=seed, format=fmt, width=width, height=height,
@@ -41,7 +44,7 @@ def synth(
     def wrap(it, total):
         return progress(it, total=total, description="synth", enabled=not no_progress)
 
-    summary = run_synth(config, Path(out), resume=resume, progress=wrap)
+    summary = run_synth(config, Path(out), resume=resume, workers=workers or default_workers(), progress=wrap)
     if json_out:
         print_json_line(summary)
         return

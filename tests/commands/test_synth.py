@@ -1,4 +1,4 @@
-"""`harvest synth`: outputs, read-back through the sources, determinism, resume, bad options."""
+"""`harvest synth`: outputs, read-back through the sources, determinism, workers, resume, bad options."""
 
 from __future__ import annotations
 
@@ -65,6 +65,54 @@ def test_same_seed_same_bytes_and_resume(run_cli, tmp_path):
     assert code == 2 and "seed" in err
 
 
+def test_worker_count_does_not_change_the_files(run_cli, tmp_path):
+    args3 = [x if x != "2" else "3" for x in ARGS]
+    made = {}
+    for fmt in ("folder", "mcap"):
+        for n in (1, 2, 3):
+            out = tmp_path / f"{fmt}{n}"
+            code, stdout, err = run_cli("synth", "--out", out, *args3, "--format", fmt, "--workers", str(n), "--json")
+            assert code == 0, err
+            assert json.loads(stdout.splitlines()[-1])["workers"] == n
+            assert not (out / ".parts").exists()  # a finished run keeps no resume cache
+            made[fmt, n] = _files(out)
+        assert made[fmt, 1] == made[fmt, 2] == made[fmt, 3]
+    code, _, err = run_cli("synth", "--out", tmp_path / "w0", *ARGS, "--workers", "0")
+    assert code == 2
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_interrupted_run_resumes_from_its_parts(tmp_path, workers):
+    from harvestcli.core.synth import SynthConfig, run_synth
+
+    config = SynthConfig(frames=4, seed=3, width=96, height=72, distance_m=(0.4, 0.9))
+
+    def stop_after_one(it, total):
+        for k, item in enumerate(it):
+            if k == 1:
+                raise KeyboardInterrupt
+            yield item
+
+    out, fresh = tmp_path / "a", tmp_path / "b"
+    with pytest.raises(KeyboardInterrupt):
+        run_synth(config, out, workers=workers, progress=stop_after_one)
+    assert (out / ".parts" / "000000.json").is_file() and not (out / "annotations.json").exists()
+    summary = run_synth(config, out, workers=workers, resume=True)
+    assert summary["skipped"] >= 1 and summary["frames"] == 4
+    assert not (out / ".parts").exists()
+    run_synth(config, fresh, workers=1)
+    assert _files(out) == _files(fresh)
+
+
+def test_finished_recording_resumes_without_rendering(run_cli, tmp_path):
+    out = tmp_path / "r"
+    assert run_cli("synth", "--out", out, *ARGS, "--format", "ros1")[0] == 0
+    before = _files(out)
+    code, stdout, _ = run_cli("synth", "--out", out, *ARGS, "--format", "ros1", "--resume", "--json")
+    assert code == 0 and json.loads(stdout.splitlines()[-1])["skipped"] == 2
+    assert _files(out) == before
+
+
 @pytest.mark.parametrize("fmt,name", [("ros1", "recording.bag"), ("ros2", "recording"), ("mcap", "recording.mcap")])
 def test_recordings_read_back(run_cli, tmp_path, fmt, name):
     from harvestcli.core.io.formats.coco import load_coco
@@ -108,5 +156,4 @@ def test_committed_sample_is_reproducible(run_cli, tmp_path):
     code, _, err = run_cli("synth", "--out", out, "--frames", "4", "--seed", "0", "--size", "320x240",
                            "--distance", "0.4-1.0", "--no-progress")
     assert code == 0, err
-    made = {k: v for k, v in _files(out).items() if not k.startswith(".parts/")}
-    assert made == _files(SAMPLES / "synth")
+    assert _files(out) == _files(SAMPLES / "synth")

@@ -22,7 +22,12 @@ Output folder (every file written atomically; same seed and settings → byte-id
                         CDR) with /camera/color/image_raw (rgb8), /camera/aligned_depth_to_color/image_raw
                         (16UC1), both camera_info topics and /tf (base → tool0 → gripper → camera); frame key
                         '/camera/color/image_raw@STAMP_NS'
-    .parts/NNNNNN.json  per-frame ground truth, the resume cache
+    .parts/NNNNNN.json  per-frame ground truth, the resume cache of an unfinished run; deleted once the run
+                        completes (a finished run resumes from annotations.json, occupancy_gt.json and robot.yaml)
+
+Workers: frames are rendered by a pool of `workers` processes (each frame depends on (seed, index) only, so the
+files are the same for any worker count); at most 2 frames per worker are in flight, and results are taken in
+frame order, so recordings are written in order and memory stays flat.
 """
 
 from __future__ import annotations
@@ -137,6 +142,116 @@ def _load_part(path: Path) -> dict[str, Any] | None:
         return None
 
 
+_ANN_KEYS = ("center_m", "radius_m", "distance_m", "occlusion", "approach", "theta_rad", "phi_rad", "variety")
+
+
+def _parts_from_outputs(out: Path, config: SynthConfig) -> dict[int, dict[str, Any]]:
+    """The parts of a finished run, rebuilt from its annotations.json, occupancy_gt.json and robot.yaml ({} if any
+    is missing or unreadable). `disc_px` is not kept there (None): the data-set files do not use it."""
+    import yaml
+
+    try:
+        coco = json.loads((out / "annotations.json").read_text(encoding="utf-8"))
+        occupancy = json.loads((out / "occupancy_gt.json").read_text(encoding="utf-8"))
+        robot = yaml.safe_load((out / "robot.yaml").read_text(encoding="utf-8"))
+        voxels = {f["key"]: f["voxels"] for f in occupancy["frames"]}
+        poses = {k: v["T_base_ee"] for k, v in robot["frames"].items()}
+        by_image: dict[int, list[dict[str, Any]]] = {}
+        for a in coco["annotations"]:
+            by_image.setdefault(a["image_id"], []).append({
+                "bbox": a["bbox"], "segmentation": a["segmentation"], "area": a["area"],
+                **{k: a[k] for k in _ANN_KEYS}, "n_visible_px": int(a["area"]), "disc_px": None})
+        parts = {}
+        for im in coco["images"]:
+            index, key = int(im["id"]) - 1, im["file_name"]
+            if index < 0 or key != frame_key(config, index) or key not in voxels or key not in poses:
+                continue
+            parts[index] = {"index": index, "key": key, "stamp_ns": im["stamp_ns"],
+                            "semantic_file": im["semantic_file"], "canopy_distance_m": im["canopy_distance_m"],
+                            "annotations": by_image.get(im["id"], []), "voxels": voxels[key],
+                            "T_base_ee": poses[key]}
+        return parts
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, yaml.YAMLError):
+        return {}
+
+
+def _cached_parts(out: Path, config: SynthConfig) -> dict[int, dict[str, Any]]:
+    """Parts usable on --resume: the .parts cache of an unfinished run over those of a finished one."""
+    parts = _parts_from_outputs(out, config)
+    for i in range(config.frames):
+        p = _load_part(out / ".parts" / f"{i:06d}.json")
+        if p is not None and p.get("key") == frame_key(config, i):
+            parts[i] = p
+    return {i: p for i, p in parts.items() if i < config.frames}
+
+
+@dataclass
+class _Made:
+    """What a (worker) process hands back for one frame: its part, and the pixels a recording needs."""
+
+    index: int
+    part: dict[str, Any]
+    color: np.ndarray | None = None
+    depth_mm: np.ndarray | None = None
+    T_base_ee: np.ndarray | None = None
+
+
+def _make_and_write(config: SynthConfig, index: int, out: Path) -> _Made:
+    """Render frame `index`, write its image files and .parts entry; the pixels come back only for recordings."""
+    sf = make_frame(config, index)
+    part = _write_frame_files(out, config, sf)
+    if config.format == "folder":
+        return _Made(index=index, part=part)
+    return _Made(index=index, part=part, color=sf.view.color, depth_mm=sf.depth_mm, T_base_ee=sf.T_base_ee)
+
+
+def _worker_init() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one process per core already
+
+
+def default_workers() -> int:
+    """min(2, the CPUs this process may use)."""
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(2, n))
+
+
+def _made_in_order(config: SynthConfig, out: Path, indices: list[int], workers: int) -> Iterator[_Made]:
+    """Frames `indices` made by `workers` processes, yielded in order, at most 2 per worker in flight."""
+    if workers <= 1 or len(indices) <= 1:
+        for i in indices:
+            yield _make_and_write(config, i, out)
+        return
+    import multiprocessing
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    # forkserver: workers do not inherit this process's threads (progress display, torch/OpenMP pools)
+    ctx = multiprocessing.get_context("forkserver")
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(indices)), mp_context=ctx, initializer=_worker_init)
+    pending: deque = deque()
+    todo = iter(indices)
+    try:
+        for i in todo:
+            pending.append(pool.submit(_make_and_write, config, i, out))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            made = pending.popleft().result()
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append(pool.submit(_make_and_write, config, nxt, out))
+            yield made
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _check_resume(out: Path, config: SynthConfig) -> None:
     import yaml
 
@@ -209,14 +324,20 @@ def _transforms(T_base_ee: np.ndarray):
                              T_parent_child=T_GRIPPER_CAMERA)]
 
 
-def run_synth(config: SynthConfig, out: Path, *, resume: bool = False,
-              progress: Callable[[Iterator[int], int], Iterator[int]] | None = None) -> dict[str, Any]:
-    """Generate the data set into `out`; returns a JSON-able summary. `progress` wraps the frame-index loop."""
+def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: int = 1,
+              progress: Callable[[Iterator[Any], int], Iterator[Any]] | None = None) -> dict[str, Any]:
+    """Generate the data set into `out` with `workers` processes; returns a JSON-able summary. `progress` wraps the
+    iterator of finished frames (one item per frame, in order). The files do not depend on `workers`."""
+    import shutil
+
     out = Path(out)
+    if workers < 1:
+        raise UsageError(f"--workers must be at least 1, got {workers}")
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a folder")
     if resume:
         _check_resume(out, config)
+    cached = _cached_parts(out, config) if resume else {}
     out.mkdir(parents=True, exist_ok=True)
     write_yaml(out / "args.yaml", config.to_args())
     wrap = progress or (lambda it, total: it)
@@ -224,43 +345,51 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False,
     skipped = 0
     recording = RECORDING_NAMES.get(config.format)
     if recording is None:
-        for i in wrap(iter(range(config.frames)), config.frames):
-            cached = _load_part(out / ".parts" / f"{i:06d}.json") if resume else None
-            if cached is not None and cached.get("key") == frame_key(config, i) and (out / cached["key"]).is_file() \
-                    and (out / "depth" / f"{i:06d}.png").is_file() and (out / cached["semantic_file"]).is_file():
-                parts.append(cached)
-                skipped += 1
-                continue
-            parts.append(_write_frame_files(out, config, make_frame(config, i)))
+        def have(i: int) -> bool:
+            p = cached.get(i)
+            return p is not None and (out / p["key"]).is_file() and (out / "depth" / f"{i:06d}.png").is_file() \
+                and (out / p["semantic_file"]).is_file()
+
+        reuse = {i for i in range(config.frames) if have(i)}
+        made = _made_in_order(config, out, [i for i in range(config.frames) if i not in reuse], workers)
+
+        def all_frames() -> Iterator[dict[str, Any]]:
+            for i in range(config.frames):
+                yield cached[i] if i in reuse else next(made).part
+
+        try:
+            for part in wrap(all_frames(), config.frames):
+                parts.append(part)
+        finally:
+            made.close()  # stops the pool if the loop ends early
+        skipped = len(reuse)
     else:
         from harvestcli.core.io.record_writers import write_recording
 
         target = out / recording
-        cached_all = None
-        if resume and target.exists():
-            cached_all = [_load_part(out / ".parts" / f"{i:06d}.json") for i in range(config.frames)]
-            if not all(p is not None and p.get("key") == frame_key(config, i) for i, p in enumerate(cached_all)):
-                cached_all = None
-        if cached_all is not None:  # the recording is complete: nothing to redo
-            parts = cached_all  # type: ignore[assignment]
+        if target.exists() and len(cached) == config.frames:  # the recording is complete: nothing to redo
+            parts = [cached[i] for i in range(config.frames)]
             skipped = config.frames
         else:
             poses: list[np.ndarray] = []
 
             def frames() -> Iterator[Frame]:
-                for i in wrap(iter(range(config.frames)), config.frames):
-                    sf = make_frame(config, i)
-                    parts.append(_write_frame_files(out, config, sf))
-                    poses.append(sf.T_base_ee)
-                    yield sf.frame(config)
+                for m in wrap(_made_in_order(config, out, list(range(config.frames)), workers), config.frames):
+                    parts.append(m.part)
+                    poses.append(m.T_base_ee)
+                    yield Frame(key=m.part["key"], stamp_ns=m.part["stamp_ns"], color=m.color,
+                                depth=m.depth_mm.astype(np.float32) * np.float32(0.001),
+                                intrinsics=config.intrinsics, frame_id=CAMERA_FRAME_ID)
 
             write_recording(target, frames(), format=WRITER_FORMATS[config.format],
                             transforms=lambda fr: _transforms(poses[-1]), overwrite=True)
     summary = _finish(out, config, parts)
+    shutil.rmtree(out / ".parts", ignore_errors=True)  # complete: the data-set files now hold every part
     summary.update({"out": str(out), "format": config.format, "skipped": skipped,
                     "recording": str(out / recording) if recording else None, **config.to_args()})
     summary["frames"] = len(parts)
+    summary["workers"] = workers
     return summary
 
 
-__all__ = ["SynthFrame", "file_safe", "frame_key", "make_frame", "run_synth"]
+__all__ = ["SynthFrame", "default_workers", "file_safe", "frame_key", "make_frame", "run_synth"]

@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "convert",
     "synth",
     "label",
+    "train",
     "evaluate",
     "build_octree",
     "model_fruits",

@@ -1,0 +1,135 @@
+"""`harvest train`: train a detector (LedNet with an LW-net/ResNet/Darknet backbone) on labelled datasets."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from ._console import print_json_line, stderr_console, stdout_console
+from ._options import Device, JsonFlag, NoProgress, OutDir
+
+app = typer.Typer()
+
+
+class _Reporter:
+    """Renders the trainer's events: a rich bar on a terminal, else one plain line per update (at most every
+    10 s) and one line per epoch, on stderr."""
+
+    def __init__(self, *, enabled: bool) -> None:
+        self.enabled = enabled
+        self.err = stderr_console()
+        self.bar = None
+        self.task = None
+        self.last = 0.0
+
+    def __call__(self, ev: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        kind = ev["event"]
+        if kind == "start":
+            self.err.print(f"train: {ev['train_images']} training / {ev['val_images']} validation images, "
+                           f"{ev['parameters'] / 1e6:.2f} M parameters, {ev['device']}"
+                           f"{' x' + str(ev['world_size']) if ev['world_size'] > 1 else ''}, epochs "
+                           f"{ev['start_epoch'] + 1}-{ev['epochs']}, {ev['batches']} batches each")
+            if self.err.is_terminal:
+                from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+                self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                    TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=self.err)
+                self.bar.start()
+        elif kind == "anchors":
+            fit = ev.get("mean_best_iou")
+            self.err.print(f"anchors: {ev['anchors']}" + (f" (mean best IoU {fit:.3f})" if fit else ""))
+        elif kind == "batch":
+            if self.bar is not None:
+                if self.task is None or ev["batch"] == 1:
+                    if self.task is not None:
+                        self.bar.remove_task(self.task)
+                    self.task = self.bar.add_task(f"epoch {ev['epoch']}", total=ev["batches"], info="")
+                self.bar.update(self.task, completed=ev["batch"], info=f"loss {ev['loss']:.3f}")
+            else:
+                now = time.monotonic()
+                if now - self.last >= 10 or ev["batch"] == ev["batches"]:
+                    self.last = now
+                    print(f"epoch {ev['epoch']}: batch {ev['batch']}/{ev['batches']} loss {ev['loss']:.4f} "
+                          f"lr {ev['lr']:.2e}", file=sys.stderr, flush=True)
+        elif kind == "epoch":
+            r = ev["row"]
+
+            def f(k: str) -> str:
+                v = r.get(k)
+                return "-" if v is None else f"{v:.3f}"
+
+            line = (f"epoch {r['epoch']}/{ev['epochs']}: loss {r['loss']:.4f} (box {r['loss_box']:.3f} obj "
+                    f"{r['loss_obj']:.3f} cls {r['loss_cls']:.3f})  val F1 {f('f1')} P {f('precision')} "
+                    f"R {f('recall')} AP50 {f('ap50')} best-F1 {f('best_f1')}@{f('best_conf')}  "
+                    f"[{r['train_s']:.0f}+{r.get('val_s', 0):.0f} s] best epoch {ev['best_epoch']}")
+            if self.bar is not None:
+                self.bar.console.print(line)
+            else:
+                print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+@app.command("train")
+def train(
+    datasets: Annotated[list[Path], typer.Argument(help="Training datasets: COCO .json, YOLO/VOC/LabelMe/CVAT folders, "
+                                                   "or folders written by `harvest synth`/`harvest label`.",
+                                                   show_default=False)],
+    out: OutDir,
+    val: Annotated[Optional[list[Path]], typer.Option("--val", help="Validation dataset (repeatable). Default: "
+                                                      "15% of the training photos, split by photo.")] = None,
+    model: Annotated[str, typer.Option("--model", help="lednet (dasnet-v1/v2: issue 7).")] = "lednet",
+    backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
+    pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
+                                                       "ResNet state dict); never downloaded.")] = None,
+    epochs: Annotated[int, typer.Option("--epochs", min=1, help="Epochs.")] = 30,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Images per step (per process).")] = 8,
+    imgsz: Annotated[int, typer.Option("--imgsz", min=32, help="Training size in pixels (square).")] = 320,
+    val_imgsz: Annotated[Optional[int], typer.Option("--val-imgsz", min=32, help="Validation size (default: --imgsz).")] = None,
+    lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (x0.9 per epoch).")] = 1e-3,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed: the same seed gives the same run.")] = 0,
+    workers: Annotated[int, typer.Option("--workers", min=0, help="DataLoader worker processes.")] = 0,
+    threads: Annotated[Optional[int], typer.Option("--threads", min=1, help="torch CPU threads.")] = None,
+    amp: Annotated[Optional[str], typer.Option("--amp", help="bf16 autocast (faster on CPUs with bf16); default fp32.")] = None,
+    width: Annotated[float, typer.Option("--width", help="LW-net channel multiplier.")] = 1.0,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue RUN from weights/last.pt, bit-for-bit.")] = False,
+    device: Device = "auto",
+    no_progress: NoProgress = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Train a detector; writes RUN/weights/{best,last}.pt, metrics.csv (one row per epoch), metrics.json and
+    args.yaml. Under `torchrun --nproc-per-node N` the same command trains with DistributedDataParallel.
+
+    Example: harvest train synth/labels.json --out runs/apples --epochs 30 --imgsz 320
+    """
+    import os
+
+    from harvestcli.core.nn.train import TrainConfig, train as run_train
+
+    config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
+                         model=model, backbone=backbone, width=width,
+                         pretrained=str(pretrained) if pretrained else None, epochs=epochs, batch=batch,
+                         imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
+                         amp=amp, threads=threads)
+    rank = int(os.environ.get("RANK", 0))
+    reporter = _Reporter(enabled=not no_progress and rank == 0)
+    try:
+        summary = run_train(config, resume=resume, callback=reporter)
+    finally:
+        reporter.close()
+    if rank != 0:
+        return
+    if json_out:
+        print_json_line(summary)
+        return
+    f1 = summary.get("best_f1")
+    stdout_console().print(f"trained {summary['epochs']} epochs → {summary['out']} (best epoch "
+                           f"{summary['best_epoch']}, val F1 {'-' if f1 is None else f'{f1:.3f}'})")

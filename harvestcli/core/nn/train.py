@@ -1,0 +1,432 @@
+"""Training: `train(config, callback=...)` -> run folder with weights/{best,last}.pt, metrics.csv,
+metrics.json and args.yaml. Resumes bit-for-bit; runs under torchrun as DistributedDataParallel.
+
+Schedule (the thesis): Adam, lr `lr` multiplied by `lr_decay` after every epoch, with a linear warm-up over
+the first `warmup_iters` steps. The learning rate is a pure function of (epoch, step), so resuming needs only
+the epoch and step counters besides the optimiser's moments.
+
+Every epoch: the training losses and, on the validation images, the metrics of `harvestcli.core.metrics`
+(thesis per-image F1, pooled F1, precision, recall at `conf_thr`; AP50/AP; best F1 over thresholds). The
+best epoch by validation `f1` is `weights/best.pt`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from harvestcli.core.atomic import write_json, write_text
+from harvestcli.core.errors import InputError, ModelError, UsageError
+from harvestcli.core.nn.anchors import anchors_per_level, kmeans_anchors, mean_best_iou
+from harvestcli.core.nn.backbone import BACKBONES, load_pretrained
+from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from harvestcli.core.nn.data import (AugmentConfig, Sample, TrainDataset, collate, epoch_order, resolve_image_path,
+                                     samples_from_dataset,
+                                     split_by_photo, training_box_sizes)
+from harvestcli.core.nn.inference import predict_samples, predictions_dataset
+from harvestcli.core.nn.losses import NEG_FORMS, LossConfig, yolo_loss
+from harvestcli.core.nn.model import MODELS, ModelConfig, build_model, count_parameters
+from harvestcli.core.records import Dataset
+
+Callback = Callable[[dict[str, Any]], None]
+CSV_COLUMNS = ("epoch", "lr", "loss", "loss_box", "loss_obj", "loss_cls", "f1", "precision", "recall", "f1_pooled",
+               "ap50", "ap", "best_f1", "best_conf", "iou_box", "train_s", "val_s")
+
+
+@dataclass(kw_only=True)
+class TrainConfig:
+    data: list[str]
+    out: str
+    val: list[str] = field(default_factory=list)
+    model: str = "lednet"
+    backbone: str = "lwnet"
+    width: float = 1.0
+    pretrained: str | None = None
+    epochs: int = 30
+    batch: int = 8  # per process
+    imgsz: int = 320
+    val_imgsz: int | None = None  # default: imgsz
+    lr: float = 1e-3
+    lr_decay: float = 0.9
+    warmup_iters: int = 100
+    seed: int = 0
+    workers: int = 0
+    device: str = "auto"
+    amp: str | None = None  # None (fp32) or "bf16"
+    threads: int | None = None
+    val_fraction: float = 0.15  # without `val`: this share of the training photos validates
+    conf_thr: float = 0.5
+    iou_thr: float = 0.5
+    nms_iou: float = 0.45
+    max_dets: int = 300
+    val_conf: float = 0.01  # predictions kept for AP
+    alpha: float = 1.0
+    beta: float = 0.5
+    gamma: float = 2.0
+    neg_form: str = "square"
+    box_weight: float = 2.0
+    anchors: list[list[list[float]]] | None = None  # None: k-means on the training boxes
+    neck_channels: int = 64
+    category_ids: list[int] = field(default_factory=lambda: [1])
+    max_train_images: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            if self.model in ("dasnet-v1", "dasnet-v2"):
+                raise UsageError(f"--model {self.model} is not available yet (issue 7); use --model lednet")
+            raise UsageError(f"unknown --model {self.model!r}; choose lednet")
+        if self.backbone not in BACKBONES:
+            raise UsageError(f"unknown --backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        if self.neg_form not in NEG_FORMS:
+            raise UsageError(f"neg_form must be one of {', '.join(NEG_FORMS)}")
+        if self.amp not in (None, "bf16"):
+            raise UsageError(f"--amp must be bf16 (or omitted for fp32), got {self.amp!r}")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise UsageError(f"--device must be auto, cpu or cuda, got {self.device!r}")
+        if self.imgsz % 32:
+            raise UsageError(f"--imgsz must be a multiple of 32, got {self.imgsz}")
+        if not self.data:
+            raise UsageError("give at least one training DATASET")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+# -- setup --------------------------------------------------------------------------------------------------------
+
+def _dist_env() -> tuple[int, int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def resolve_device(name: str, *, local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda: no CUDA device is available (use --device cpu or auto)")
+        return torch.device(f"cuda:{local_rank}") if name == "cuda" else torch.device(name)
+    return torch.device("cpu")
+
+
+def _load(paths: list[str]) -> list[tuple[str, Dataset]]:
+    from harvestcli.core.io.formats import load_dataset
+
+    return [(p, load_dataset(p)) for p in paths]
+
+
+def merge_datasets(parts: list[Dataset]) -> Dataset:
+    """One Dataset with fresh image/annotation ids; file names made absolute (the parts' roots differ)."""
+    from dataclasses import replace
+
+    images, anns = [], []
+    for ds in parts:
+        root = ds.root or Path(".")
+        new_id = {}
+        for im in ds.images:
+            new_id[im.id] = len(images) + 1
+            images.append(replace(im, id=new_id[im.id], file_name=str(resolve_image_path(root, im.file_name).resolve())))
+        for a in ds.annotations:
+            if a.image_id in new_id:
+                anns.append(replace(a, id=len(anns) + 1, image_id=new_id[a.image_id]))
+    cats = parts[0].categories if parts else []
+    return Dataset(images=images, annotations=anns, categories=list(cats), root=Path("/"))
+
+
+def _check_images(ds: Dataset, label: str) -> None:
+    missing = [im.file_name for im in ds.images if not resolve_image_path(ds.root, im.file_name).is_file()]
+    if missing:
+        raise InputError(label, f"{len(missing)} image files not found, e.g. {missing[0]}")
+
+
+def prepare_data(config: TrainConfig) -> tuple[Dataset, Dataset | None]:
+    """(train, val) datasets, merged over the given paths; without `val`, whole photos of the training data
+    (`val_fraction`) are split off (seeded)."""
+    trains = _load(config.data)
+    for p, ds in trains:
+        _check_images(ds, p)
+    if config.val:
+        vals = _load(config.val)
+        for p, ds in vals:
+            _check_images(ds, p)
+        return merge_datasets([d for _, d in trains]), merge_datasets([d for _, d in vals])
+    tr, va = [], []
+    for _, ds in trains:
+        if config.val_fraction > 0:
+            parts = split_by_photo(ds, fractions={"train": 1 - config.val_fraction, "val": config.val_fraction},
+                                   seed=config.seed)
+            if not parts["train"].images:
+                parts = {"train": ds, "val": parts["train"]}
+            tr.append(parts["train"])
+            va.append(parts["val"])
+        else:
+            tr.append(ds)
+    train = merge_datasets(tr)
+    val = merge_datasets(va) if va and any(v.images for v in va) else None
+    return train, val
+
+
+def lr_at(config: TrainConfig, *, epoch: int, step: int) -> float:
+    warm = min(1.0, 0.1 + 0.9 * (step + 1) / config.warmup_iters) if config.warmup_iters > 0 else 1.0
+    return config.lr * config.lr_decay ** epoch * warm
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    st: dict[str, Any] = {"torch": torch.get_rng_state(),
+                          "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
+                          "numpy_pos": int(np_state[2]), "python": json.dumps(random.getstate())}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def _set_rng_state(st: dict[str, Any]) -> None:
+    torch.set_rng_state(st["torch"])
+    np.random.set_state(("MT19937", st["numpy_keys"].numpy().astype(np.uint32), st["numpy_pos"], 0, 0.0))
+    py = json.loads(st["python"])
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2 ** 32))
+    torch.manual_seed(seed)
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r[k]))
+                    for k in CSV_COLUMNS})
+    write_text(path, buf.getvalue())
+
+
+def _write_yaml(path: Path, obj: Any) -> None:
+    import yaml
+
+    write_text(path, yaml.safe_dump(obj, sort_keys=False))
+
+
+# -- validation ---------------------------------------------------------------------------------------------------
+
+def validate(model: torch.nn.Module, *, gt: Dataset, samples: list[Sample], model_config: ModelConfig,
+             config: TrainConfig, callback: Callback | None = None) -> dict[str, Any]:
+    """Metrics of `model` on the validation images (rank 0 only)."""
+    from harvestcli.core.metrics import evaluate_detection
+
+    def on_batch(i: int, n: int) -> None:
+        if callback:
+            callback({"event": "val_batch", "batch": i, "batches": n})
+
+    dets = predict_samples(model, samples, config=model_config, imgsz=config.val_imgsz or config.imgsz,
+                           batch=config.batch, conf_thr=config.val_conf, iou_thr=config.nms_iou,
+                           max_det=config.max_dets, workers=config.workers, amp=config.amp, on_batch=on_batch)
+    pred = predictions_dataset(gt, samples, dets, category_ids=model_config.category_ids)
+    ev = evaluate_detection(gt, pred, iou_thr=config.iou_thr, conf_thr=config.conf_thr, max_dets=config.max_dets)
+    return dict(ev.metrics)
+
+
+# -- the loop -----------------------------------------------------------------------------------------------------
+
+def train(config: TrainConfig, *, resume: bool = False, callback: Callback | None = None) -> dict[str, Any]:
+    """Train (or resume) into `config.out`; returns a summary. Under torchrun (WORLD_SIZE > 1) every process
+    calls this; rank 0 writes the outputs."""
+    rank, world, local_rank = _dist_env()
+    out = Path(config.out)
+    last_path, best_path = out / "weights" / "last.pt", out / "weights" / "best.pt"
+    ckpt = None
+    if resume:
+        if not last_path.is_file():
+            raise InputError(last_path, "nothing to resume: no last.pt in the run folder")
+        ckpt = load_checkpoint(last_path)
+        if "train_config" not in ckpt or "optimizer" not in ckpt:
+            raise InputError(last_path, "holds no training state (exported weights?); cannot resume from it")
+        saved = TrainConfig.from_dict(json.loads(ckpt["train_config"]))
+        saved.epochs = max(saved.epochs, config.epochs) if config.epochs else saved.epochs
+        saved.out, saved.workers, saved.device, saved.threads = config.out, config.workers, config.device, config.threads
+        config = saved
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = resolve_device(config.device, local_rank=local_rank)
+    dist = world > 1
+    if dist:
+        import torch.distributed as tdist
+
+        if not tdist.is_initialized():
+            tdist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+    _seed_all(config.seed)
+    cb = callback if rank == 0 else None
+
+    train_ds, val_ds = prepare_data(config)
+    train_samples = samples_from_dataset(train_ds, category_ids=config.category_ids)
+    if config.max_train_images:
+        train_samples = train_samples[: config.max_train_images]
+    if not train_samples:
+        raise InputError(config.data[0], "no training images")
+    val_samples = samples_from_dataset(val_ds, category_ids=config.category_ids) if val_ds else []
+    aug = AugmentConfig()
+
+    if ckpt is not None:
+        model_config: ModelConfig = ckpt["model_config"]
+        model = model_from_checkpoint(ckpt, path=last_path)
+    else:
+        anchors = config.anchors
+        anchor_fit = None
+        if anchors is None:
+            wh = training_box_sizes(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug)
+            if len(wh) >= 6:
+                a = kmeans_anchors(wh, k=6, seed=config.seed)
+                anchors = anchors_per_level(a)
+                anchor_fit = mean_best_iou(wh, a)
+        model_config = ModelConfig(model=config.model, backbone=config.backbone, width=config.width,
+                                   num_classes=len(config.category_ids), category_ids=list(config.category_ids),
+                                   category_names=[{1: "apple", 2: "branch"}.get(c, str(c)) for c in config.category_ids],
+                                   imgsz=config.imgsz, neck_channels=config.neck_channels,
+                                   **({"anchors": anchors} if anchors else {}))
+        model = build_model(model_config)
+        if config.pretrained:
+            load_pretrained(model.backbone, config.pretrained)
+        if cb:
+            cb({"event": "anchors", "anchors": model_config.anchors, "mean_best_iou": anchor_fit})
+    model = model.to(device).to(memory_format=torch.channels_last)
+    net: torch.nn.Module = model
+    if dist:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    start_epoch, step = 0, 0
+    rows: list[dict[str, Any]] = []
+    best_f1, best_epoch = -1.0, None
+    if ckpt is not None:
+        opt.load_state_dict(ckpt["optimizer"])
+        start_epoch, step = int(ckpt["epoch"]), int(ckpt["step"])
+        hist = json.loads(ckpt["metrics"])
+        rows, best_f1, best_epoch = hist["rows"], hist["best_f1"], hist["best_epoch"]
+        _set_rng_state(ckpt["rng"])
+    loss_cfg = LossConfig(alpha=config.alpha, beta=config.beta, gamma=config.gamma, neg_form=config.neg_form,
+                          box_weight=config.box_weight)
+    dataset = TrainDataset(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug)
+    per_rank = len(dataset) // world
+    n_batches = max(1, per_rank // config.batch) if per_rank >= config.batch else 1
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_yaml(out / "args.yaml", {**asdict(config), "resume": resume, "world_size": world,
+                                        "model_config": json.loads(model_config.to_json())})
+    if cb:
+        cb({"event": "start", "epochs": config.epochs, "start_epoch": start_epoch, "batches": n_batches,
+            "train_images": len(train_samples), "val_images": len(val_samples), "device": str(device),
+            "world_size": world, "parameters": count_parameters(model)})
+    for epoch in range(start_epoch, config.epochs):
+        t0 = time.monotonic()
+        net.train()
+        dataset.set_epoch(epoch)
+        order = epoch_order(len(dataset), seed=config.seed, epoch=epoch)[rank * per_rank:(rank + 1) * per_rank]
+        sampler = [order[i * config.batch:(i + 1) * config.batch] for i in range(n_batches)]
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=config.workers,
+                                             collate_fn=collate, pin_memory=device.type == "cuda")
+        sums = {"loss": 0.0, "box": 0.0, "obj": 0.0, "cls": 0.0}
+        for bi, (imgs, targets) in enumerate(loader):
+            lr = lr_at(config, epoch=epoch, step=step)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            x = imgs.to(device, non_blocking=True).float().contiguous(memory_format=torch.channels_last)
+            if config.amp == "bf16":
+                with torch.autocast(device.type, dtype=torch.bfloat16):
+                    raw = net(x)
+            else:
+                raw = net(x)
+            loss, parts = yolo_loss([r.float() for r in raw], targets.to(device), anchors=model_config.anchors,
+                                    strides=model_config.strides, config=loss_cfg)
+            if not torch.isfinite(loss):
+                raise ModelError(f"training diverged at epoch {epoch + 1}, batch {bi + 1} (loss {float(loss)}); "
+                                 "try a lower --lr")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            step += 1
+            sums["loss"] += float(loss.detach())
+            for k in ("box", "obj", "cls"):
+                sums[k] += parts[k]
+            if cb:
+                cb({"event": "batch", "epoch": epoch + 1, "batch": bi + 1, "batches": n_batches,
+                    "loss": float(loss.detach()), "lr": lr})
+        means = {k: v / n_batches for k, v in sums.items()}
+        if dist:
+            import torch.distributed as tdist
+
+            t = torch.tensor([means[k] for k in ("loss", "box", "obj", "cls")], dtype=torch.float64, device=device)
+            tdist.all_reduce(t)
+            means = dict(zip(("loss", "box", "obj", "cls"), (t / world).tolist()))
+        train_s = time.monotonic() - t0
+        row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr_at(config, epoch=epoch, step=step - 1),
+                               "loss": means["loss"], "loss_box": means["box"], "loss_obj": means["obj"],
+                               "loss_cls": means["cls"], "train_s": round(train_s, 2)}
+        if rank == 0:
+            t1 = time.monotonic()
+            metrics = validate(model, gt=val_ds, samples=val_samples, model_config=model_config, config=config,
+                               callback=cb) if val_samples else {}
+            row.update({k: metrics.get(k) for k in ("f1", "precision", "recall", "f1_pooled", "ap50", "ap",
+                                                    "best_f1", "best_conf", "iou_box")})
+            row["val_s"] = round(time.monotonic() - t1, 2)
+            rows.append(row)
+            f1 = row.get("f1")
+            improved = (f1 is not None and f1 > best_f1) or best_epoch is None
+            if improved:
+                best_f1, best_epoch = (f1 if f1 is not None else -1.0), epoch + 1
+            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            extra = {"optimizer": opt.state_dict(), "epoch": epoch + 1, "step": step, "rng": _rng_state(),
+                     "train_config": json.dumps(asdict(config), sort_keys=True),
+                     "metrics": json.dumps({"rows": rows, "best_f1": best_f1, "best_epoch": best_epoch})}
+            save_checkpoint(last_path, model_config=model_config, model_state=state, extra=extra)
+            if improved:
+                save_checkpoint(best_path, model_config=model_config, model_state=state, extra=extra)
+            _write_csv(out / "metrics.csv", rows)
+            best_row = next(r for r in rows if r["epoch"] == best_epoch)
+            write_json(out / "metrics.json", _metrics_json(best_row, rows, config=config), indent=2)
+            if cb:
+                cb({"event": "epoch", "row": row, "best_epoch": best_epoch, "epochs": config.epochs})
+        else:
+            rows.append(row)
+        if dist:
+            import torch.distributed as tdist
+
+            tdist.barrier()
+    summary = {"out": str(out), "epochs": config.epochs, "best_epoch": best_epoch,
+               "best": str(best_path), "last": str(last_path), "train_images": len(train_samples),
+               "val_images": len(val_samples), "world_size": world}
+    if rows:
+        summary.update({k: rows[-1].get(k) for k in ("loss", "f1", "ap50")})
+        summary["best_f1"] = best_f1 if best_f1 >= 0 else None
+    if dist:
+        import torch.distributed as tdist
+
+        tdist.destroy_process_group()
+    return summary
+
+
+def _metrics_json(best_row: dict[str, Any], rows: list[dict[str, Any]], *, config: TrainConfig) -> dict[str, Any]:
+    out = {k: best_row.get(k) for k in CSV_COLUMNS if k not in ("train_s", "val_s")}
+    out.update({"best_epoch": best_row["epoch"], "epochs_done": len(rows), "iou_thr": config.iou_thr,
+                "conf_thr": config.conf_thr, "max_dets": config.max_dets,
+                "val_imgsz": config.val_imgsz or config.imgsz, "imgsz": config.imgsz})
+    del out["epoch"]
+    return out

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The recipe of the bundled default detector (harvestcli/data/lednet_lwnet.pt): LedNet(LW-net) trained on the
+# real orchard tiles of ../shared/data/orchard-rgb/{applebbch81,applebbch76}-dev.
+#
+# Split BY PHOTO (the `photo` field of each tile; tiles overlap by 30%, so tiles of one photo never straddle
+# parts), separately per set, seed 0: 70% of the photos train, 15% validate (best epoch by validation F1),
+# 15% are the held-out test split, used only for the final figures.
+#
+#   scripts/train_default_detector.sh [RUN_DIR] [EPOCHS]
+# CPU: 1 torch thread + 1 data worker (on the shared 2-core machine 1 thread beat 2 by 2-5x); ~2.5 min per epoch there.
+set -euo pipefail
+RUN=${1:-runs/default-detector}
+EPOCHS=${2:-25}
+DATA=${HARVEST_SHARED_DATA:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data}/orchard-rgb
+SEED=0
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
+mkdir -p "$RUN/splits"
+
+# 1. splits (COCO files with absolute image paths) + the photo lists
+python3 - "$DATA" "$RUN/splits" "$SEED" <<'PY'
+import json, sys
+from dataclasses import replace
+from pathlib import Path
+from harvestcli.core.io.formats.coco import load_coco, save_coco
+from harvestcli.core.nn.data import image_group, resolve_image_path, split_by_photo
+data, out, seed = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+record = {"seed": seed, "fractions": {"train": 0.70, "val": 0.15, "test": 0.15}, "sets": {}}
+for name in ("applebbch81-dev", "applebbch76-dev"):
+    ds = load_coco(data / name / "annotations.json")
+    parts = split_by_photo(ds, fractions=record["fractions"], seed=seed)
+    record["sets"][name] = {}
+    for part, sub in parts.items():
+        sub.images = [replace(im, file_name=str(resolve_image_path(ds.root, im.file_name).resolve())) for im in sub.images]
+        save_coco(out / f"{name}-{part}.json", sub)
+        record["sets"][name][part] = {
+            "photos": sorted({image_group(dict(im.extra), im.file_name) for im in sub.images}),
+            "tiles": len(sub.images), "boxes": len(sub.annotations)}
+(out / "split.json").write_text(json.dumps(record, indent=1))
+print({n: {p: (len(v["photos"]), v["tiles"]) for p, v in s.items()} for n, s in record["sets"].items()})
+PY
+
+# 2. train
+S="$RUN/splits"
+${HARVEST:-harvest} train "$S/applebbch81-dev-train.json" "$S/applebbch76-dev-train.json" \
+  --val "$S/applebbch81-dev-val.json" --val "$S/applebbch76-dev-val.json" \
+  --out "$RUN" --model lednet --backbone lwnet --epochs "$EPOCHS" --batch 8 --imgsz 320 --val-imgsz 640 \
+  --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16

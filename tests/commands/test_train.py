@@ -1,0 +1,67 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _tiny(root: Path, n: int = 4, size: int = 64) -> Path:
+    import cv2
+
+    rng = np.random.default_rng(0)
+    root.mkdir(parents=True)
+    images, anns = [], []
+    for i in range(n):
+        img = np.full((size, size, 3), (50, 120, 60), np.uint8)
+        cx, cy = rng.uniform(16, size - 16, 2)
+        cv2.circle(img, (int(cx), int(cy)), 8, (30, 30, 200), -1)
+        cv2.imwrite(str(root / f"{i}.png"), img)
+        images.append({"id": i + 1, "file_name": f"{i}.png", "width": size, "height": size})
+        anns.append({"id": i + 1, "image_id": i + 1, "category_id": 1, "bbox": [cx - 8, cy - 8, 16, 16]})
+    (root / "labels.json").write_text(json.dumps({"images": images, "annotations": anns,
+                                                 "categories": [{"id": 1, "name": "apple"}]}))
+    return root / "labels.json"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_train_one_epoch_writes_run(tmp_path, run_cli):
+    data = _tiny(tmp_path / "d")
+    out = tmp_path / "run"
+    code, stdout, stderr = run_cli("train", data, "--val", data, "--out", out, "--epochs", "1", "--batch", "2",
+                                   "--imgsz", "64", "--width", "0.25", "--device", "cpu", "--json")
+    assert code == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["epochs"] == 1 and summary["best_epoch"] == 1
+    for f in ("weights/best.pt", "weights/last.pt", "metrics.csv", "metrics.json", "args.yaml"):
+        assert (out / f).is_file(), f
+    assert (out / "metrics.csv").read_text().splitlines()[0].startswith("epoch,lr,loss")
+    assert "epoch 1/1" in stderr
+    # resume past the end extends the run
+    code, stdout, stderr = run_cli("train", data, "--out", out, "--epochs", "2", "--batch", "2", "--imgsz", "64",
+                                   "--width", "0.25", "--resume", "--json", "--no-progress")
+    assert code == 0, stderr
+    assert json.loads(stdout.strip().splitlines()[-1])["epochs"] == 2
+    assert len((out / "metrics.csv").read_text().splitlines()) == 3
+
+
+def test_train_rejects_bad_input(tmp_path, run_cli):
+    data = _tiny(tmp_path / "d", n=2)
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v2")
+    assert code == 2 and "issue 7" in err
+    code, _, err = run_cli("train", tmp_path / "missing.json", "--out", tmp_path / "r")
+    assert code == 3 and "missing.json" in err
+    (tmp_path / "r2" / "weights").mkdir(parents=True)
+    (tmp_path / "r2" / "weights" / "last.pt").write_bytes(b"garbage")
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r2", "--resume")
+    assert code == 3 and "last.pt" in err and "not a harvestcli checkpoint" in err

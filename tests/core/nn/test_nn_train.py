@@ -1,0 +1,120 @@
+"""Training: a tiny model overfits; resume equals an uninterrupted run; checkpoints; torchrun/gloo."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.nn.checkpoint import export_weights, load_checkpoint, load_model
+from harvestcli.core.nn.train import TrainConfig, train
+
+TINY = dict(epochs=2, batch=2, imgsz=64, width=0.25, warmup_iters=2, threads=1, val_fraction=0.34, seed=1)
+
+
+def test_tiny_model_overfits(tmp_path, make_dataset):
+    """Loss, targets and decoding agree: a handful of synthetic images are learnt to F1 >= 0.9."""
+    from harvestcli.core.io.formats import load_dataset
+    from harvestcli.core.metrics import evaluate_detection
+    from harvestcli.core.nn.data import TrainDataset, collate, samples_from_dataset
+    from harvestcli.core.nn.inference import predict_samples, predictions_dataset
+    from harvestcli.core.nn.losses import LossConfig, yolo_loss
+    from harvestcli.core.nn.model import ModelConfig, build_model
+
+    ds = load_dataset(make_dataset(tmp_path / "d", n=4, size=64, seed=2))
+    samples = samples_from_dataset(ds, category_ids=[1])
+    imgs, targets = collate([TrainDataset(samples, imgsz=64, seed=0, augment_images=False)[i] for i in range(4)])
+    cfg = ModelConfig(width=0.5, anchors=[[[6, 6], [9, 9]], [[12, 12], [16, 16]], [[24, 24], [32, 32]]])
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    x = imgs.float()
+    for _ in range(100):
+        loss, _ = yolo_loss(model(x), targets, anchors=cfg.anchors, strides=cfg.strides, config=LossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dets = predict_samples(model, samples, config=cfg, imgsz=64, conf_thr=0.01)
+    ev = evaluate_detection(ds, predictions_dataset(ds, samples, dets, category_ids=[1]), conf_thr=0.5)
+    assert ev.metrics["f1"] >= 0.9, ev.metrics
+
+
+def _state(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def test_resume_is_bit_exact(tmp_path, tiny_dataset):
+    straight = tmp_path / "straight"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(straight), **TINY))
+    part = tmp_path / "part"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(part), **{**TINY, "epochs": 1}))
+    assert _state(part / "weights" / "last.pt")["epoch"] == 1
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(part), **TINY), resume=True)
+    a, b = _state(straight / "weights" / "last.pt"), _state(part / "weights" / "last.pt")
+    assert a["epoch"] == b["epoch"] == 2 and a["step"] == b["step"]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    for pid, st in a["optimizer"]["state"].items():
+        for k, v in st.items():
+            assert torch.equal(v, b["optimizer"]["state"][pid][k]), (pid, k)
+    rows_a = (straight / "metrics.csv").read_text().splitlines()
+    rows_b = (part / "metrics.csv").read_text().splitlines()
+    strip = lambda rows: [",".join(r.split(",")[:-2]) for r in rows]  # noqa: E731 - drop the timing columns
+    assert len(rows_a) == 3 and strip(rows_a) == strip(rows_b)
+    for f in ("args.yaml", "metrics.json", "weights/best.pt"):
+        assert (straight / f).is_file()
+    m = json.loads((straight / "metrics.json").read_text())
+    assert {"f1", "precision", "recall", "ap50", "best_epoch", "iou_thr", "conf_thr"} <= set(m)
+
+
+def test_checkpoints_load_and_reject_foreign_files(tmp_path, tiny_dataset):
+    run = tmp_path / "run"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(run), **{**TINY, "epochs": 1}))
+    model, cfg = load_model(run / "weights" / "best.pt")
+    assert not model.training and cfg.width == 0.25 and len(cfg.anchors) == 3
+    small = tmp_path / "w16.pt"
+    export_weights(run / "weights" / "best.pt", small, half=True, meta={"note": "test"})
+    ck = load_checkpoint(small)
+    assert ck["dtype"] == "float16" and all(v.dtype != torch.float32 for v in ck["model"].values())
+    m16, _ = load_model(small)
+    assert next(m16.parameters()).dtype == torch.float32
+    x = torch.rand(1, 3, 64, 64) * 255
+    with torch.no_grad():
+        a, b = model(x), m16(x)
+    assert all(torch.allclose(u, v, atol=0.05) for u, v in zip(a, b))
+    (tmp_path / "junk.pt").write_bytes(b"\x00not torch")
+    with pytest.raises(InputError, match="junk.pt.*not a harvestcli checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"conv.weight": torch.zeros(1)}, tmp_path / "bare.pt")
+    with pytest.raises(InputError, match="bare.pt.*not a harvestcli checkpoint") as err:
+        load_checkpoint(tmp_path / "bare.pt")
+    assert err.value.exit_code == 3
+    with pytest.raises(InputError, match="nothing to resume"):
+        train(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "empty"), **TINY), resume=True)
+
+
+def test_config_rejects_unknown_choices(tiny_dataset):
+    with pytest.raises(UsageError, match="issue 7"):
+        TrainConfig(data=[str(tiny_dataset)], out="x", model="dasnet-v1")
+    with pytest.raises(UsageError, match="backbone"):
+        TrainConfig(data=[str(tiny_dataset)], out="x", backbone="vgg16")
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes(tmp_path, tiny_dataset):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[3])}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m",
+           "harvestcli", "train", str(tiny_dataset), "--out", str(out), "--epochs", "1", "--batch", "2",
+           "--imgsz", "64", "--width", "0.25", "--device", "cpu", "--threads", "1", "--json"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["world_size"] == 2 and (out / "weights" / "last.pt").is_file()
+    assert (out / "metrics.csv").read_text().count("\n") == 2

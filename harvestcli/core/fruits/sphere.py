@@ -54,6 +54,9 @@ def _grid(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
     return np.stack([a.ravel() for a in g], axis=1)
 
 
+_OFFSETS = np.stack(np.meshgrid(*[np.arange(-2.0, 3.0)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)  # 5x5x5 cells
+
+
 def _accumulate(q: np.ndarray, rays: np.ndarray, along: np.ndarray, centres: np.ndarray, *, r_min: float,
                 r_max: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """Soft Hough votes. q (N, 3) points, rays (N, 3) their unit viewing rays, along (N,) = q·ray, centres (G, 3),
@@ -104,9 +107,14 @@ def _accumulate(q: np.ndarray, rays: np.ndarray, along: np.ndarray, centres: np.
 
 
 def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m: float, top_k: int = 3,
-              final_step_m: float = 0.001, coarse_points: int = 128, fine_points: int = 200,
-              polish_points: np.ndarray | None = None, rng: np.random.Generator | None = None) -> SphereFit:
+              final_step_m: float = 0.0015, coarse_points: int = 96, fine_points: int = 200,
+              polish_points: np.ndarray | None = None, lateral_prior: float = 0.05,
+              rng: np.random.Generator | None = None) -> SphereFit:
     """3D sphere Hough transform, coarse to fine (see the module docstring), then a least-squares polish.
+
+    `lateral_prior`: votes are scaled by `1 - lateral_prior·(s / r_max)²`, s the centre's distance from the
+    median point's viewing ray, so that among spheres the points fit about equally well (a small patch seen
+    through a gap in the leaves fits many) the one behind the patch wins.
 
     `tol_m`: the shell half-thickness at the finest level (about 2 sigma of the depth noise). The coarse grid has
     cells of r_max/5; each level halves the cell around the best `top_k` (then the best) cell until `final_step_m`.
@@ -132,18 +140,21 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
     lo = np.array([-1.1 * r_max, -1.1 * r_max, -0.25 * r_max])
     hi = np.array([1.1 * r_max, 1.1 * r_max, 1.25 * r_max])
     centres = _grid(lo, hi, step)
+    centres = centres[np.hypot(centres[:, 0], centres[:, 1]) <= 1.1 * r_max + 1e-9]  # a cylinder about the ray
     sub = pick(coarse_points)
     votes, _ = _accumulate(q[sub], rays[sub], along[sub], centres, r_min=r_min, r_max=r_max,
                            tol=max(tol_m, 0.9 * step))
+    votes *= _prior(centres, r_max, lateral_prior)
     seeds = centres[np.argsort(-votes, kind="stable")[:top_k]]
     sub = pick(fine_points)
     qs, rs, al = q[sub], rays[sub], along[sub]
     best_c, best_r = seeds[0], 0.5 * (r_min + r_max)
     while True:
         step /= 2.0
-        offs = _grid(np.full(3, -2 * step), np.full(3, 2 * step), step)
+        offs = _OFFSETS * step
         cand = (seeds[:, None, :] + offs[None, :, :]).reshape(-1, 3)
         votes, radii = _accumulate(qs, rs, al, cand, r_min=r_min, r_max=r_max, tol=max(tol_m, 0.9 * step))
+        votes *= _prior(cand, r_max, lateral_prior)
         i = int(np.argmax(votes))
         best_c, best_r = cand[i], float(radii[i])
         seeds = best_c[None, :]
@@ -154,6 +165,11 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
     pp = p if polish_points is None else np.asarray(polish_points, dtype=np.float64)
     center, radius = _polish(pp, center, radius, tol_m=tol_m, r_min=r_min, r_max=r_max)
     return SphereFit(center=center, radius=radius, votes=shell_count(pp, center, radius, tol_m))
+
+
+def _prior(local_centres: np.ndarray, r_max: float, weight: float) -> np.ndarray:
+    s2 = (local_centres[:, 0] ** 2 + local_centres[:, 1] ** 2) / (r_max * r_max)
+    return 1.0 - weight * np.minimum(s2, 4.0)
 
 
 def _polish(p: np.ndarray, center: np.ndarray, radius: float, *, tol_m: float, r_min: float, r_max: float,

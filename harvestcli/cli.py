@@ -26,6 +26,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "label",
     "train",
     "evaluate",
+    "detect",
+    "export",
     "build_octree",
     "model_fruits",
     "plan",

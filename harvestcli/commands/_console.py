@@ -42,8 +42,15 @@ def progress(
     if err.is_terminal:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+        from rich.progress import ProgressColumn
+        from rich.text import Text
+
+        class _Rate(ProgressColumn):
+            def render(self, task):  # items per second, once rich has a speed estimate
+                return Text(f"{task.speed:.1f}/s" if task.speed else "")
+
         columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn(unit),
-                   TimeElapsedColumn(), TimeRemainingColumn()]
+                   _Rate(), TimeElapsedColumn(), TimeRemainingColumn()]
         with Progress(*columns, console=err, transient=False) as bar:
             task = bar.add_task(description, total=total)
             for item in items:

@@ -1,0 +1,169 @@
+"""`harvest detect SOURCE --out DIR`: apple boxes on every frame → DIR/predictions.json (COCO dataset form).
+
+Optional outputs: DIR/overlays/NAME.jpg (boxes and scores drawn), and an MCAP log (`--mcap-out`) with the source
+images as foxglove.CompressedImage (or RawImage) and foxglove.ImageAnnotations on the same stamps, which
+opens in Foxglove's Image panel.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from ._console import print_json_line, progress, stdout_console
+from ._options import (
+    ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
+    source_options,
+)
+
+app = typer.Typer()
+
+DEFAULT_WEIGHTS_NAME = "lednet_lwnet.pt"
+MCAP_IMAGE_FORMATS = ("jpeg", "png", "raw")
+IMAGE_SOURCE_PERIOD_NS = 100_000_000  # image folders have no stamps: frames are laid 0.1 s apart in the MCAP
+
+
+def default_weights() -> Path:
+    return Path(__file__).resolve().parents[1] / "data" / DEFAULT_WEIGHTS_NAME
+
+
+@app.command("detect")
+def detect(
+    source: SourceArg,
+    out: OutDir,
+    weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).")] = None,
+    conf: Annotated[float, typer.Option("--conf", help="Keep boxes scoring at least this.")] = 0.5,
+    iou: Annotated[float, typer.Option("--iou", help="NMS IoU threshold.")] = 0.45,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Frames per forward pass.")] = 4,
+    max_det: Annotated[int, typer.Option("--max-det", min=1, help="At most this many boxes per frame.")] = 300,
+    overlays: Annotated[bool, typer.Option("--overlays", help="Draw boxes and scores into DIR/overlays/*.jpg.")] = False,
+    mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + foxglove.ImageAnnotations.")] = None,
+    mcap_images: Annotated[str, typer.Option("--mcap-images", help="Image messages in --mcap-out: jpeg, png (CompressedImage) or raw (RawImage rgb8).")] = "jpeg",
+    device: Device = "auto",
+    half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA): faster, slightly different scores.")] = False,
+    resume: Resume = False,
+    color_topic: ColorTopic = None,
+    recursive: Recursive = False,
+    every: Every = 1,
+    start: Start = None,
+    end: End = None,
+    limit: Limit = None,
+    no_progress: NoProgress = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Detect apples in every frame of SOURCE; boxes → DIR/predictions.json (COCO, with scores).
+
+    Example:
+
+        harvest detect samples/orchard/images --out runs/detect --overlays
+
+        harvest detect samples/synth_ros1/recording.bag --out runs/bag --mcap-out runs/bag/detections.mcap
+    """
+    from harvestcli.core.errors import InputError, UsageError
+    from harvestcli.core.io.sources import open_source
+    from harvestcli.core.predict import Detector, PredictConfig, PredictionsWriter, model_summary
+
+    if mcap_images not in MCAP_IMAGE_FORMATS:
+        raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
+    config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
+                           max_det=max_det)
+    if weights is None:
+        weights = default_weights()
+        if not weights.is_file():
+            raise InputError(weights, "the bundled default detector is not installed; pass --weights W "
+                             "(a checkpoint from `harvest train`)")
+    src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
+                                             end=end, limit=limit))
+    detector = Detector.load(weights, config=config)
+    settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": detector.imgsz,
+                "half": half, "max_det": max_det}
+    writer = PredictionsWriter(out, settings=settings, resume=resume)
+
+    from harvestcli.core.atomic import write_yaml
+
+    write_yaml(out / "args.yaml", {
+        "command": "detect", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf, "iou": iou,
+        "imgsz": detector.imgsz, "batch": batch, "max_det": max_det, "overlays": overlays,
+        "mcap_out": str(mcap_out) if mcap_out else None, "mcap_images": mcap_images, "device": device, "half": half,
+        "resume": resume, "color_topic": color_topic, "recursive": recursive, "every": every, "start": start,
+        "end": end, "limit": limit,
+    })
+
+    overlay_dir = out / "overlays" if overlays else None
+    log = None
+    if mcap_out is not None:
+        from harvestcli.core.io.foxglove import FoxgloveMcapWriter
+
+        log = FoxgloveMcapWriter(mcap_out)
+    names = {int(c): n for c, n in zip(detector.category_ids, detector.model_config.category_names)}
+    n_new = n_skipped = n_boxes = 0
+    t0 = time.perf_counter()
+    try:
+        stream = detector.stream(src.frames(), skip=writer.previous if resume else None)
+        for index, det in enumerate(progress(stream, total=src.count_hint(), description="detect",
+                                             enabled=not no_progress, unit="images")):
+            is_new = det.frame.key not in writer.done
+            if is_new:
+                writer.add(det)
+                n_new += 1
+                n_boxes += len(det)
+            else:
+                n_skipped += 1
+            if overlay_dir is not None:
+                from harvestcli.core.render import draw_detections, overlay_name, write_overlay
+
+                path = overlay_dir / overlay_name(det.frame.key)
+                if is_new or not path.is_file():
+                    labels = [names.get(int(c), str(c)) for c in det.category_ids] if len(names) > 1 else None
+                    write_overlay(path, draw_detections(det.frame.color, det.boxes_xyxy, det.scores, labels=labels))
+            if log is not None:
+                _log_frame(log, det, index=index, image_format=mcap_images)
+        elapsed = time.perf_counter() - t0
+        counts = writer.finish(info={"description": "harvest detect", "model": model_summary(detector)})
+        if log is not None:
+            log.close()
+    except BaseException:
+        writer.close()
+        if log is not None:
+            log.abort()
+        raise
+    t = detector.timings
+    summary: dict[str, Any] = {
+        "command": "detect", "predictions": str(writer.path), "images": n_new, "skipped": n_skipped,
+        "annotations": n_boxes, "total_images": counts["images"], "total_annotations": counts["annotations"],
+        "weights": str(weights), **model_summary(detector), "conf": conf, "iou": iou, "batch": batch,
+        "seconds": round(elapsed, 3), "images_per_s": round(n_new / elapsed, 2) if n_new and elapsed > 0 else None,
+        "timings_s": t.as_dict(), "overlays": str(overlay_dir) if overlay_dir else None,
+        "mcap": str(mcap_out) if mcap_out else None,
+    }
+    if json_out:
+        print_json_line(summary)
+    else:
+        rate = f" ({summary['images_per_s']} images/s)" if summary["images_per_s"] else ""
+        skipped = f", {n_skipped} already done" if n_skipped else ""
+        stdout_console().print(f"detected {n_boxes} apples in {n_new} images{skipped}{rate} → {writer.path}")
+        if overlay_dir is not None:
+            stdout_console().print(f"overlays → {overlay_dir}")
+        if mcap_out is not None:
+            stdout_console().print(f"Foxglove MCAP → {mcap_out}")
+
+
+def _log_frame(log, det, *, index: int, image_format: str) -> None:
+    from harvestcli.core.io import foxglove as fx
+
+    frame = det.frame
+    stamp = frame.stamp_ns if frame.topic else index * IMAGE_SOURCE_PERIOD_NS
+    topic = frame.topic or "/camera/image"
+    frame_id = frame.frame_id or "camera"
+    if image_format == "raw":
+        log.write(topic, fx.raw_image(frame.color, stamp_ns=stamp, frame_id=frame_id), schema_name="foxglove.RawImage",
+                  stamp_ns=stamp)
+    else:
+        log.write(topic, fx.compressed_image(frame.color, stamp_ns=stamp, frame_id=frame_id, fmt=image_format),
+                  schema_name="foxglove.CompressedImage", stamp_ns=stamp)
+    log.write(f"{topic.rstrip('/')}/annotations", fx.detection_annotations(det.boxes_xyxy, det.scores, stamp_ns=stamp),
+              schema_name="foxglove.ImageAnnotations", stamp_ns=stamp)

@@ -35,7 +35,7 @@ def model_fruits(
     radius_range: Annotated[str, typer.Option("--radius-range", help="Apple radii searched, metres LOW-HIGH.")] = "0.035-0.05",
     conf: Annotated[float, typer.Option("--conf", help="Skip predictions scored below this (annotations without a score are kept).")] = 0.5,
     min_points: Annotated[int, typer.Option("--min-points", help="Reject fruits with fewer depth points.")] = 20,
-    clamp: Annotated[str, typer.Option("--clamp", help="Approach limit: 'angles' (SPEC: |θ|, |φ| <= π/3, nearest allowed axis), 'cone' (tilt from +z <= π/3) or 'none'.")] = "angles",
+    clamp: Annotated[str, typer.Option("--clamp", help="Approach limit: 'cone' (the axis within π/3 of the camera's +z), 'angles' (the literal |θ|, |φ| <= π/3, nearest allowed axis) or 'none'.")] = "cone",
     ply: Annotated[Optional[Path], typer.Option("--ply", help="Write each frame's fruit points and fitted spheres as PLY into this folder.")] = None,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
     resume: Resume = False,

@@ -28,8 +28,8 @@ class FruitConfig:
     - `voxel_m`, `max_fit_points`: the fit uses one point per voxel, at most that many (a seeded subsample);
     - `depth_sigma_at_1m_m`: depth noise sigma at 1 m, scaled with z² (RealSense D4xx-like); sets the shell
       tolerance `max(min_tol_m, tol_sigmas · sigma(z))`;
-    - `clamp`, `max_angle_rad`: the approach limit (see `orientation`): "angles" (the SPEC's |θ|, |φ| <= π/3),
-      "cone" (the axis within π/3 of +z) or "none";
+    - `clamp`, `max_angle_rad`: the approach limit (see `orientation`): "cone" (default: the axis within π/3 of +z),
+      "angles" (the literal |θ|, |φ| <= π/3) or "none";
     - `use_rays`: mask pixels without depth join the orientation through their rays (see `approach_axis`);
     - `polish`: the Hough cell is polished by least squares on its shell's points (see `sphere.fit_hough`);
     - `seed`: seeds the subsampling and RANSAC per fruit (same input, same output).
@@ -45,7 +45,7 @@ class FruitConfig:
     depth_sigma_at_1m_m: float = 0.008
     tol_sigmas: float = 2.0
     min_tol_m: float = 0.0015
-    clamp: str = "angles"
+    clamp: str = "cone"
     use_rays: bool = True
     polish: bool = True
     max_angle_rad: float = MAX_ANGLE_RAD
@@ -53,7 +53,7 @@ class FruitConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.clamp, bool):
-            object.__setattr__(self, "clamp", "angles" if self.clamp else "none")
+            object.__setattr__(self, "clamp", "cone" if self.clamp else "none")
         if self.clamp not in CLAMP_MODES:
             raise UsageError(f"--clamp must be one of {', '.join(CLAMP_MODES)}, got {self.clamp!r}")
         if self.method not in METHODS:

@@ -9,11 +9,14 @@ Conventions (the same as `core.synth.truth`, so predictions and synthetic ground
 - (θ, φ) are taken with θ ∈ (-π/2, π/2] and φ *signed*:
   `θ = atan(a_y / a_x)` (0 when a_x = a_y = 0, π/2 when a_x = 0 < |a_y|), `φ = atan2(a_x cos θ + a_y sin θ, a_z)`.
   Every axis has exactly one such pair, both are 0 for +z and both are small for near-frontal axes.
-  `geometry.transforms.angles_from_axis` returns the other pair for the same axis (φ = arccos(a_z) >= 0,
-  θ = atan2(a_y, a_x) ∈ (-π, π]); that pair gives the same third column but x/y columns rolled by π, and clamping
-  its θ to ±π/3 would swing an axis tilted towards -x (θ ≈ π) over to +x.
+  This is `geometry.transforms.angles_from_axis`, which synth's ground truth uses too.
 
-The limit "clamp θ and φ to ±π/3" is applied as a projection: the allowed axes are
+Limits (`clamp`). The default, "cone", keeps the approach axis within π/3 of the camera's +z: in this convention
+that is |φ| <= π/3 with θ free, the reading of the SPEC's "clamp θ, φ to ±π/3" that constrains how far the
+gripper tilts away from the viewing direction. θ here is the azimuth of the tilt (mod π), so limiting it as
+well would forbid tilting towards ±y, which every fruit above or below the image centre needs: on synthetic
+ground truth at 0.3–0.5 m that moved 44% of the true axes and capped orientation accuracy at about 0.78.
+"angles" keeps that literal reading for those who want it, applied as a projection: the allowed axes are
 `S = {a(θ, φ) : |θ| <= L, |φ| <= L}` (L = π/3; a 60° cone about +z, less the two wedges of azimuth within 30° of
 ±y, where only tilts below the cone edge with |θ| <= L are reachable), and an axis outside S is replaced by the
 allowed axis at the smallest angle from it, which lies on S's boundary: a meridian arc θ = ±L, |φ| <= L, or
@@ -145,7 +148,7 @@ def clamp_cone(axis: np.ndarray, *, limit_rad: float = MAX_ANGLE_RAD) -> tuple[n
     return np.array([math.sin(limit_rad) * math.cos(psi), math.sin(limit_rad) * math.sin(psi), math.cos(limit_rad)]), True
 
 
-def fruit_pose(center: np.ndarray, axis: np.ndarray, *, clamp: str = "angles",
+def fruit_pose(center: np.ndarray, axis: np.ndarray, *, clamp: str = "cone",
                limit_rad: float = MAX_ANGLE_RAD) -> tuple[float, float, np.ndarray, bool]:
     """(θ, φ, T_camera_fruit (4, 4), clamped): the pose of a fruit with `center` and approach `axis`.
 

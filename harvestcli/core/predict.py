@@ -167,11 +167,19 @@ class Detector:
         from harvestcli.core.nn.data import letterbox
 
         shape = self.input_shape(*images[0].shape[:2])
-        batch = np.empty((len(images), shape[0], shape[1], 3), np.uint8)
         params = np.empty((len(images), 3), np.float32)
+        one = images[0]
+        if len(images) == 1 and one.shape[:2] == shape and one.flags.c_contiguous and one.flags.writeable:
+            params[0] = (1.0, 0.0, 0.0)  # already the network's size (640x480 at imgsz 640): no copy at all
+            return one[None], params
+        batch = np.empty((len(images), shape[0], shape[1], 3), np.uint8)
         for i, img in enumerate(images):
             if self.input_shape(*img.shape[:2]) != shape:
                 raise ValueError("preprocess: images of one batch must share a network input shape")
+            if img.shape[:2] == shape:
+                batch[i] = img  # what letterbox would return (scale 1, no padding), without its extra copy
+                params[i] = (1.0, 0.0, 0.0)
+                continue
             lb, k, (px, py) = letterbox(img, size_hw=shape)
             batch[i] = lb
             params[i] = (k, px, py)
@@ -258,6 +266,11 @@ class Detector:
         self.timings.pre += time.perf_counter() - t0
         return frames, batch, params
 
+    def _result(self, frame: Frame, det: tuple) -> FrameDetections:
+        """A frame's result from one item of `postprocess` (subclasses that return more build more)."""
+        b, s, c = det
+        return FrameDetections(frame=frame, boxes_xyxy=b, scores=s, category_ids=c)
+
     def stream(self, frames: Iterable[Frame], *,
                skip: Callable[[Frame], FrameDetections | None] | None = None) -> Iterator[FrameDetections]:
         """Detections frame by frame, in source order; memory stays flat (one or two batches in flight).
@@ -287,8 +300,8 @@ class Detector:
                 t.post += time.perf_counter() - t1
                 t.frames += len(group)
                 t.batches += 1
-                for frame, (b, s, c) in zip(group, dets):
-                    yield FrameDetections(frame=frame, boxes_xyxy=b, scores=s, category_ids=c)
+                for frame, det in zip(group, dets):
+                    yield self._result(frame, det)
         finally:
             close = getattr(batches, "close", None)
             if close is not None:

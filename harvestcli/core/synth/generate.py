@@ -205,10 +205,26 @@ def _make_and_write(config: SynthConfig, index: int, out: Path) -> _Made:
     return _Made(index=index, part=part, color=sf.view.color, depth_mm=sf.depth_mm, T_base_ee=sf.T_base_ee)
 
 
+def _one_blas_thread():
+    """BLAS on one thread while frames are made: the renderer's only BLAS calls are (N, 3) @ (3,) products, which
+    run many times slower split over threads on a busy machine; the results are the same."""
+    import contextlib
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a dependency; without it only the speed differs
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+_WORKER_LIMITS: list[Any] = []
+
+
 def _worker_init() -> None:
     import cv2
 
     cv2.setNumThreads(1)  # one process per core already
+    _WORKER_LIMITS.append(_one_blas_thread())  # kept for the worker's life
 
 
 def default_workers() -> int:
@@ -225,8 +241,9 @@ def default_workers() -> int:
 def _made_in_order(config: SynthConfig, out: Path, indices: list[int], workers: int) -> Iterator[_Made]:
     """Frames `indices` made by `workers` processes, yielded in order, at most 2 per worker in flight."""
     if workers <= 1 or len(indices) <= 1:
-        for i in indices:
-            yield _make_and_write(config, i, out)
+        with _one_blas_thread():
+            for i in indices:
+                yield _make_and_write(config, i, out)
         return
     import multiprocessing
     from collections import deque

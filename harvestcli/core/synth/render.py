@@ -69,6 +69,69 @@ def _expand(u0, u1, v0, v1):
     return idx, u0[idx] + k % wi, v0[idx] + k // wi
 
 
+def _expand_rows(v0, v1):
+    """(primitive index, row v) for every row of each primitive's range [v0, v1)."""
+    n = np.maximum(v1 - v0, 0)
+    idx = np.repeat(np.arange(len(n)), n)
+    return idx, np.arange(int(n.sum()), dtype=np.int64) + np.repeat(v0 - (np.cumsum(n) - n), n)
+
+
+def _expand_spans(idx, v, a, b):
+    """All (idx, u, v) with a <= u < b on each span's row, in span order, u ascending."""
+    n = np.maximum(b - a, 0)
+    sp = np.repeat(np.arange(len(n)), n)
+    return idx[sp], np.arange(int(n.sum()), dtype=np.int64) + (a - (np.cumsum(n) - n))[sp], v[sp]
+
+
+def _real_spans(qa, qh, qc, intr: CameraIntrinsics, *, inside_positive: bool):
+    """Per row, the real u interval where qa·dx² + 2·qh·dx + qc is >= 0 (inside_positive, qa < 0) or <= 0
+    (qa > 0), dx = (u - cx) / fx; an empty row gives the vertex twice (a tangent row keeps its pixel)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        disc = qh * qh - qa * qc
+        vertex = -qh / qa
+        sq = np.sqrt(np.maximum(disc, 0.0)) / np.abs(qa)
+    lo, hi = vertex - sq, vertex + sq
+    return intr.cx + intr.fx * lo, intr.cx + intr.fx * hi
+
+
+def _sphere_row_spans(center, radius, idx, v, intr: CameraIntrinsics):
+    """Per (sphere, row v): the real u interval of the rays that meet the sphere (spheres in front of the camera)."""
+    c = center[idx]
+    dy = (v - intr.cy) / intr.fy
+    cc = np.einsum("ij,ij->i", c, c) - radius[idx] ** 2
+    B = dy * c[:, 1] + c[:, 2]
+    # (dx·c0 + B)² - (dx² + dy² + 1)·cc >= 0; the dx² coefficient r² - c1² - c2² is negative in front
+    return _real_spans(c[:, 0] * c[:, 0] - cc, c[:, 0] * B, B * B - (dy * dy + 1.0) * cc, intr, inside_positive=True)
+
+
+def _int_spans(lo, hi, u0, u1, *, pad: int):
+    """Integer [a, b) covering the real interval [lo, hi] widened by `pad` pixels, within [u0, u1)."""
+    a = np.floor(np.nan_to_num(lo, nan=1e9, posinf=1e9, neginf=-1e9)).astype(np.int64) - pad
+    b = np.ceil(np.nan_to_num(hi, nan=-1e9, posinf=1e9, neginf=-1e9)).astype(np.int64) + pad + 1
+    return np.maximum(a, u0), np.minimum(b, u1)
+
+
+def _leaf_row_spans(center, axis, normal, a, b, idx, v, intr: CameraIntrinsics, u0, u1):
+    """Per (leaf, row v): integer u spans holding every pixel whose ray meets the leaf's ellipse s1² + s2² <= 1
+    (the tapered leaf lies inside it), padded by a pixel; the whole box row where the conic is ill-conditioned."""
+    e2 = np.cross(normal, axis)
+    e1a, e2b = axis / a[:, None], e2 / b[:, None]
+    nc = np.einsum("ij,ij->i", normal, center)
+    c1, c2 = np.einsum("ij,ij->i", e1a, center), np.einsum("ij,ij->i", e2b, center)
+    n, f1, f2, k0, k1, k2 = normal[idx], e1a[idx], e2b[idx], nc[idx], c1[idx], c2[idx]
+    dy = (v - intr.cy) / intr.fy
+    # s_i = N_i / D with D = n·d and N_i = (n·c)(f_i·d) - (c·f_i)(n·d), d = (dx, dy, 1): linear in dx per row
+    a3, b3 = n[:, 0], n[:, 1] * dy + n[:, 2]
+    a1, b1 = k0 * f1[:, 0] - k1 * a3, k0 * (f1[:, 1] * dy + f1[:, 2]) - k1 * b3
+    a2, b2 = k0 * f2[:, 0] - k2 * a3, k0 * (f2[:, 1] * dy + f2[:, 2]) - k2 * b3
+    qa = a1 * a1 + a2 * a2 - a3 * a3
+    lo, hi = _real_spans(qa, a1 * b1 + a2 * b2 - a3 * b3, b1 * b1 + b2 * b2 - b3 * b3, intr, inside_positive=False)
+    s0, s1 = _int_spans(lo, hi, u0[idx], u1[idx], pad=1)
+    weak = ~(qa > 1e-9 * (a1 * a1 + a2 * a2 + a3 * a3)) | ~np.isfinite(lo) | ~np.isfinite(hi)
+    s0[weak], s1[weak] = u0[idx][weak], u1[idx][weak]
+    return s0, s1
+
+
 def _rays(u, v, intr: CameraIntrinsics):
     return (u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy
 
@@ -124,9 +187,10 @@ def _disc_bounds(center, axis, normal, a, b, intr: CameraIntrinsics):
 def _leaf_coords(center, axis, normal, a, b, idx, px, py, pz):
     """Leaf-plane coordinates (s1 along the major axis, s2 across), both scaled to the semi-axes."""
     e2 = np.cross(normal, axis)
-    qx, qy, qz = px - center[idx, 0], py - center[idx, 1], pz - center[idx, 2]
-    s1 = (qx * axis[idx, 0] + qy * axis[idx, 1] + qz * axis[idx, 2]) / a[idx]
-    s2 = (qx * e2[idx, 0] + qy * e2[idx, 1] + qz * e2[idx, 2]) / b[idx]
+    col = [np.ascontiguousarray(m[:, j]) for m in (center, axis, e2) for j in range(3)]
+    qx, qy, qz = px - col[0][idx], py - col[1][idx], pz - col[2][idx]
+    s1 = (qx * col[3][idx] + qy * col[4][idx] + qz * col[5][idx]) / a[idx]
+    s2 = (qx * col[6][idx] + qy * col[7][idx] + qz * col[8][idx]) / b[idx]
     return s1, s2
 
 
@@ -149,14 +213,15 @@ def _leaf_params(center, axis, normal, a, b) -> np.ndarray:
 
 def hit_discs(center, axis, normal, a, b, idx, u, v, intr: CameraIntrinsics):
     """Depth of each fragment's ray on its leaf, inf where it misses (float32 arithmetic, float64 result)."""
-    p = _leaf_params(center, axis, normal, a, b)[idx]
+    pT = np.ascontiguousarray(_leaf_params(center, axis, normal, a, b).T)
+    p = [col[idx] for col in pT]  # per fragment: 12 gathers from small contiguous columns
     dx = ((u - intr.cx) / intr.fx).astype(np.float32)
     dy = ((v - intr.cy) / intr.fy).astype(np.float32)
-    denom = p[:, 0] * dx + p[:, 1] * dy + p[:, 2]
+    denom = p[0] * dx + p[1] * dy + p[2]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t = p[:, 3] / denom
-        s1 = t * (p[:, 4] * dx + p[:, 5] * dy + p[:, 6]) - p[:, 7]
-        s2 = t * (p[:, 8] * dx + p[:, 9] * dy + p[:, 10]) - p[:, 11]
+        t = p[3] / denom
+        s1 = t * (p[4] * dx + p[5] * dy + p[6]) - p[7]
+        s2 = t * (p[8] * dx + p[9] * dy + p[10]) - p[11]
         inside = (t > 0) & (np.abs(denom) > 1e-6) & _leaf_inside(s1, s2)
     out = np.full(len(idx), np.inf)
     out[inside] = t[inside]
@@ -170,21 +235,60 @@ def _cone_bounds(start, axis, length, r0, r1, intr: CameraIntrinsics):
     return (np.minimum(b0[0], b1[0]), np.maximum(b0[1], b1[1]), np.minimum(b0[2], b1[2]), np.maximum(b0[3], b1[3]))
 
 
+def _cone_piece_ranges(start, axis, length, r0, r1, intr: CameraIntrinsics, *, width: int, height: int):
+    """Pixel ranges of each cone cut into pieces about 1.5 radii long (a thin slanted branch fills little of its
+    whole box): (cone index, u0, u1, v0, v1) per piece, each within the whole cone's range."""
+    whole = _pixel_ranges(*_cone_bounds(start, axis, length, r0, r1, intr), width=width, height=height)
+    n_p = np.clip(np.ceil(length / (1.5 * np.maximum(np.maximum(r0, r1), 1e-4))), 1, 12).astype(np.int64)
+    ci = np.repeat(np.arange(len(length)), n_p)
+    j = np.arange(len(ci)) - np.repeat(np.cumsum(n_p) - n_p, n_p)
+    f0, f1 = j / n_p[ci], (j + 1) / n_p[ci]
+    ends = []
+    for f in (f0, f1):
+        ends.append(sphere_bounds(start[ci] + axis[ci] * (f * length[ci])[:, None], r0[ci] + (r1[ci] - r0[ci]) * f,
+                                  intr))
+    b = (np.minimum(ends[0][0], ends[1][0]), np.maximum(ends[0][1], ends[1][1]),
+         np.minimum(ends[0][2], ends[1][2]), np.maximum(ends[0][3], ends[1][3]))
+    pu0, pu1, pv0, pv1 = _pixel_ranges(*b, width=width, height=height)
+    wu0, wu1, wv0, wv1 = (w[ci] for w in whole)
+    return ci, np.maximum(pu0, wu0), np.minimum(pu1, wu1), np.maximum(pv0, wv0), np.minimum(pv1, wv1)
+
+
+def _cone_fragments(start, axis, length, r0, r1, intr: CameraIntrinsics, *, width: int, height: int):
+    """(cone, u, v) fragments: per cone and row, the span of its pieces' ranges on that row (cone-major,
+    row-major, u ascending, as a box expansion orders them)."""
+    ci, u0, u1, v0, v1 = _cone_piece_ranges(start, axis, length, r0, r1, intr, width=width, height=height)
+    keep = u1 > u0
+    ci, u0, u1, v0, v1 = ci[keep], u0[keep], u1[keep], v0[keep], v1[keep]
+    pi, rows = _expand_rows(v0, v1)
+    if len(pi) == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e
+    key = ci[pi] * height + rows
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    first = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    a = np.minimum.reduceat(u0[pi][order], first)
+    b = np.maximum.reduceat(u1[pi][order], first)
+    return _expand_spans(key[first] // height, key[first] % height, a, b)
+
+
 def hit_cones(start, axis, length, r0, r1, idx, u, v, intr: CameraIntrinsics):
     """Near intersection of each ray with its tapered cylinder's side (caps are covered by the joint spheres)."""
     dx, dy = _rays(u, v, intr)
-    A, w = start[idx], axis[idx]
-    L = length[idx]
-    k = (r1[idx] - r0[idx]) / L
-    ds = dx * w[:, 0] + dy * w[:, 1] + w[:, 2]
-    as_ = np.einsum("ij,ij->i", A, w)
-    dpx, dpy, dpz = dx - ds * w[:, 0], dy - ds * w[:, 1], 1.0 - ds * w[:, 2]
-    ap = A - as_[:, None] * w
-    alpha = r0[idx] - k * as_
+    # per cone first, then gathered per fragment (the same arithmetic as per fragment, done once per cone)
+    k_c = (r1 - r0) / length
+    as_c = np.einsum("ij,ij->i", start, axis)
+    ap_c = start - as_c[:, None] * axis
+    alpha_c = r0 - k_c * as_c
+    qc_c = np.einsum("ij,ij->i", ap_c, ap_c) - alpha_c * alpha_c
+    w0, w1, w2 = axis[:, 0][idx], axis[:, 1][idx], axis[:, 2][idx]
+    as_, alpha, qc, L, k = as_c[idx], alpha_c[idx], qc_c[idx], length[idx], k_c[idx]
+    ds = dx * w0 + dy * w1 + w2
+    dpx, dpy, dpz = dx - ds * w0, dy - ds * w1, 1.0 - ds * w2
     beta = k * ds
     qa = dpx * dpx + dpy * dpy + dpz * dpz - beta * beta
-    qb = dpx * ap[:, 0] + dpy * ap[:, 1] + dpz * ap[:, 2] + alpha * beta
-    qc = np.einsum("ij,ij->i", ap, ap) - alpha * alpha
+    qb = dpx * ap_c[:, 0][idx] + dpy * ap_c[:, 1][idx] + dpz * ap_c[:, 2][idx] + alpha * beta
     disc = qb * qb - qa * qc
     ok = (disc >= 0) & (qa > 1e-12)
     t = np.full(len(idx), np.inf)
@@ -210,14 +314,19 @@ def rasterize(scene: Scene, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndar
         id_parts.append(idx[keep] + offset)
 
     if n_s:
-        idx, u, v = _expand(*_pixel_ranges(*sphere_bounds(S.center, S.radius, intr), width=W, height=H))
+        u0, u1, v0, v1 = _pixel_ranges(*sphere_bounds(S.center, S.radius, intr), width=W, height=H)
+        si, rows = _expand_rows(v0, v1)
+        s0, s1 = _int_spans(*_sphere_row_spans(S.center, S.radius, si, rows, intr), u0[si], u1[si], pad=1)
+        idx, u, v = _expand_spans(si, rows, s0, s1)
         add(idx, u, v, hit_spheres(S.center, S.radius, idx, u, v, intr), 0)
     if n_d:
-        idx, u, v = _expand(*_pixel_ranges(*_disc_bounds(D.center, D.axis, D.normal, D.a, D.b, intr), width=W, height=H))
+        u0, u1, v0, v1 = _pixel_ranges(*_disc_bounds(D.center, D.axis, D.normal, D.a, D.b, intr), width=W, height=H)
+        li, rows = _expand_rows(v0, v1)
+        s0, s1 = _leaf_row_spans(D.center, D.axis, D.normal, D.a, D.b, li, rows, intr, u0, u1)
+        idx, u, v = _expand_spans(li, rows, s0, s1)
         add(idx, u, v, hit_discs(D.center, D.axis, D.normal, D.a, D.b, idx, u, v, intr), n_s)
     if len(C.length):
-        idx, u, v = _expand(*_pixel_ranges(*_cone_bounds(C.start, C.axis, C.length, C.r0, C.r1, intr),
-                                          width=W, height=H))
+        idx, u, v = _cone_fragments(C.start, C.axis, C.length, C.r0, C.r1, intr, width=W, height=H)
         add(idx, u, v, hit_cones(C.start, C.axis, C.length, C.r0, C.r1, idx, u, v, intr), n_s + n_d)
 
     zbuf = np.full(H * W, np.inf)
@@ -250,10 +359,27 @@ def rasterize(scene: Scene, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndar
     if scene.n_apples:
         na = scene.n_apples
         c, r = S.center[:na], S.radius[:na]
-        idx, u, v = _expand(*_pixel_ranges(*sphere_bounds(c, r, intr), width=None, height=None))
-        t = hit_spheres(c, r, idx, u, v, intr)
-        disc_pixels = np.bincount(idx[np.isfinite(t)], minlength=na).astype(np.int64)
+        disc_pixels = _disc_pixel_counts(c, r, intr)
     return zbuf, ids, disc_pixels
+
+
+def _disc_pixel_counts(center, radius, intr: CameraIntrinsics) -> np.ndarray:
+    """Pixel centres whose ray meets each sphere, on the unbounded image plane, row by row: the pixels two or more
+    inside a row's exact interval count without a test, the three at each end are tested like the z-buffer's."""
+    u0, u1, v0, v1 = _pixel_ranges(*sphere_bounds(center, radius, intr), width=None, height=None)
+    si, rows = _expand_rows(v0, v1)
+    lo, hi = _sphere_row_spans(center, radius, si, rows, intr)
+    a = np.floor(np.nan_to_num(lo, nan=0.0)).astype(np.int64)
+    b = np.ceil(np.nan_to_num(hi, nan=0.0)).astype(np.int64)
+    lo_u, hi_u = u0[si], u1[si] - 1
+    inner = np.maximum(np.minimum(b - 2, hi_u) - np.maximum(a + 2, lo_u) + 1, 0)
+    cand = np.concatenate([a[:, None] + np.arange(-1, 2), b[:, None] + np.arange(-1, 2)], axis=1)  # (rows, 6)
+    ok = (cand >= lo_u[:, None]) & (cand <= hi_u[:, None])
+    ok[:, 3:] &= cand[:, 3:] > (a + 1)[:, None]  # the two ends overlap on a short row: test each pixel once
+    ri, col = np.nonzero(ok)
+    t = hit_spheres(center, radius, si[ri], cand[ri, col], rows[ri], intr)
+    hits = np.bincount(si[ri[np.isfinite(t)]], minlength=len(radius))
+    return (hits + np.bincount(si, weights=inner, minlength=len(radius)).astype(np.int64)).astype(np.int64)
 
 
 # -- shading --------------------------------------------------------------------------------------------------------
@@ -309,11 +435,13 @@ def _shadow(scene: Scene, points: np.ndarray, own: np.ndarray) -> np.ndarray:
     g1, g2 = (q1 - lo1) / cell, (q2 - lo2) / cell
     gr = orad / cell
     sel = np.flatnonzero(relevant)
-    idx, gu, gv = _expand(*_pixel_ranges(g1[sel] - gr[sel], g1[sel] + gr[sel], g2[sel] - gr[sel], g2[sel] + gr[sel],
-                                         width=gw, height=gh))
+    u0, u1, v0, v1 = _pixel_ranges(g1[sel] - gr[sel], g1[sel] + gr[sel], g2[sel] - gr[sel], g2[sel] + gr[sel],
+                                   width=gw, height=gh)
+    ri, gv = _expand_rows(v0, v1)
+    a, b = _circle_row_spans(g1[sel][ri], (gv - g2[sel][ri]) ** 2, gr[sel][ri] ** 2, u0[ri], u1[ri])
+    idx, gu, gv = _expand_spans(ri, gv, a, b)
     oi = sel[idx]
-    inside = (gu - g1[oi]) ** 2 + (gv - g2[oi]) ** 2 <= gr[oi] ** 2
-    oi, cellidx = oi[inside], (gv * gw + gu)[inside]
+    cellidx = gv * gw + gu
     hmap = np.full(gw * gh, -np.inf)
     np.maximum.at(hmap, cellidx, h[oi])
     idmap = np.full(gw * gh, -1, dtype=np.int64)
@@ -324,10 +452,37 @@ def _shadow(scene: Scene, points: np.ndarray, own: np.ndarray) -> np.ndarray:
     return np.where(shadowed, 0.0, 1.0)
 
 
-def _row_texture(rng: np.random.Generator, scene: Scene, H: int, W: int) -> np.ndarray:
+def _circle_row_spans(c, dv2, r2, u0, u1):
+    """Per row, the integer span [a, b) of u in [u0, u1) with (u - c)**2 + dv2 <= r2, exactly as that test rounds:
+    the test grows with |u - c| (so the pixels that pass are one run), the run's ends are the real roots rounded
+    inwards, checked, and searched among the neighbours where the check fails (rare)."""
+    def test(u):
+        return (u - c) ** 2 + dv2 <= r2
+
+    half = np.sqrt(np.maximum(r2 - dv2, 0.0))
+    a = np.ceil(c - half).astype(np.int64)
+    b = np.floor(c + half).astype(np.int64)
+    live = r2 >= dv2  # otherwise no pixel passes, whatever the rounding: the test's sum is >= dv2 > r2
+    bad = np.flatnonzero(live & ~(test(a) & ~test(a - 1) & test(b) & ~test(b + 1)))
+    if len(bad):
+        cb, dvb, rb = c[bad], dv2[bad], r2[bad]
+        lo, hi = np.full(len(bad), np.int64(1 << 40)), np.full(len(bad), -np.int64(1 << 40))
+        for k in range(3, -4, -1):  # the smallest passing pixel wins
+            u = a[bad] + k
+            lo = np.where((u - cb) ** 2 + dvb <= rb, u, lo)
+        for k in range(-3, 4):  # the largest passing pixel wins
+            u = b[bad] + k
+            hi = np.where((u - cb) ** 2 + dvb <= rb, u, hi)
+        a[bad], b[bad] = lo, hi
+    b = np.where(live, b, a - 1)
+    return np.maximum(a, u0), np.minimum(b + 1, u1)
+
+
+def _row_texture(rng: np.random.Generator, scene: Scene, H: int, W: int, need: np.ndarray | None = None) -> np.ndarray:
     """The far row in image space: many small blurred leaves in dull greens, rare far fruit, (H, W, 3) float32.
 
-    Drawn at half resolution (it is out of focus and far away) and upsampled.
+    Drawn at half resolution (it is out of focus and far away) and upsampled. With `need` ((H, W) bool), only the
+    leaves that can reach those pixels through the blur and the upsampling are drawn: the same values there.
     """
     import cv2
 
@@ -342,10 +497,27 @@ def _row_texture(rng: np.random.Generator, scene: Scene, H: int, W: int) -> np.n
     shade_v = rng.uniform(0.55, 1.45, n)
     fruit = rng.random(n) < 0.004
     fruit_col = np.array([0.45, 0.16, 0.12]) if scene.extra["main_variety"] != 2 else np.array([0.55, 0.62, 0.3])
-    for x, y, sz, an, sv, fr in zip(xs, ys, size, ang, shade_v, fruit):
-        col = (fruit_col * min(sv, 1.0)) if fr else (scene.row_color * sv)
-        axes = (int(sz) + 1, int(sz * 0.45) + 1) if not fr else (int(sz * 0.8) + 1, int(sz * 0.8) + 1)
-        cv2.ellipse(img, (int(x), int(y)), axes, float(an), 0, 360, tuple(float(c) for c in col), -1)
+    cols = np.where(fruit[:, None], fruit_col[None, :] * np.minimum(shade_v, 1.0)[:, None],
+                    scene.row_color[None, :] * shade_v[:, None])
+    ax0 = np.where(fruit, (size * 0.8).astype(np.int64) + 1, size.astype(np.int64) + 1)
+    ax1 = np.where(fruit, (size * 0.8).astype(np.int64) + 1, (size * 0.45).astype(np.int64) + 1)
+    cu, cv_ = xs.astype(np.int64), ys.astype(np.int64)
+    draw = np.ones(n, dtype=bool)
+    if need is not None:
+        # half-resolution pixels the needed ones interpolate from (within 1), widened by the blur's radius (3) + 1
+        hv, hu = np.nonzero(need)
+        near = np.zeros((h, w), dtype=np.uint8)
+        near[np.minimum(hv * h // H, h - 1), np.minimum(hu * w // W, w - 1)] = 1
+        near = cv2.dilate(near, np.ones((11, 11), np.uint8))
+        ii = np.zeros((h + 1, w + 1), dtype=np.int64)
+        ii[1:, 1:] = near.cumsum(0).cumsum(1)
+        rad = np.maximum(ax0, ax1) + 2
+        x0, x1 = np.clip(cu - rad, 0, w), np.clip(cu + rad + 1, 0, w)
+        y0, y1 = np.clip(cv_ - rad, 0, h), np.clip(cv_ + rad + 1, 0, h)
+        draw = (ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]) > 0
+    for k in np.flatnonzero(draw).tolist():
+        cv2.ellipse(img, (int(cu[k]), int(cv_[k])), (int(ax0[k]), int(ax1[k])), float(ang[k]), 0, 360,
+                    tuple(cols[k].tolist()), -1)
     img = cv2.GaussianBlur(img, (0, 0), 0.7)
     return cv2.resize(img, (W, H), interpolation=cv2.INTER_LINEAR)
 
@@ -425,7 +597,7 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
     if m.any():
         pi, li = obj[m], gid[m] - n_s
         Pm = P[m]
-        n = D.normal[li].astype(f32)
+        n = D.normal.astype(f32)[li]
         flip = np.einsum("ij,ij->i", n, Pm.astype(f32)) > 0  # facing away from the camera
         n[flip] *= -1
         normal[pi] = n
@@ -433,7 +605,7 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
         s1, s2 = s1.astype(f32), s2.astype(f32)
         vein = 1.0 + 0.3 * _smoothstep(0.1, 0.0, np.abs(s2)) + 0.07 * np.sin(s1 * 11.0 + np.abs(s2) * 7.0)
         edge = 1.0 - 0.12 * _smoothstep(0.7, 1.0, s1 * s1 + s2 * s2)
-        albedo[pi] = D.color[li].astype(f32) * (vein * edge)[:, None] * np.where(flip, 0.8, 1.0).astype(f32)[:, None]
+        albedo[pi] = D.color.astype(f32)[li] * (vein * edge)[:, None] * np.where(flip, 0.8, 1.0).astype(f32)[:, None]
         spec_k[pi] = 0.28
         spec_n[pi] = 12.0
         translucent[pi] = 0.45
@@ -453,7 +625,7 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
         ang = np.arctan2(np.einsum("ij,ij->i", rn, pa), np.einsum("ij,ij->i", rn, np.cross(ax.astype(f32), pa)))
         s = s.astype(f32)
         bark = 0.85 + 0.12 * np.sin(s * 90.0 + 2.0 * np.sin(ang * 3.0)) + 0.08 * np.sin(ang * 7.0 + s * 23.0)
-        albedo[pi] = C.color[ci].astype(f32) * bark[:, None]
+        albedo[pi] = C.color.astype(f32)[ci] * bark[:, None]
         spec_k[pi] = 0.03
         semantic[pi] = C.cls[ci]
 
@@ -467,10 +639,10 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
         normal[g] = [0.0, -1.0, 0.0]
     rpx = np.flatnonzero(flat_ids == ROW)
     if len(rpx):
-        albedo[rpx] = _row_texture(noise_rng, scene, H, W).reshape(-1, 3)[rpx]
+        albedo[rpx] = _row_texture(noise_rng, scene, H, W, need=(flat_ids == ROW).reshape(H, W)).reshape(-1, 3)[rpx]
         normal[rpx] = [0.0, -0.5, -0.85]
 
-    # lighting: on whole-frame arrays (the sky is overwritten afterwards)
+    # lighting: on whole-frame arrays (the sky is overwritten afterwards), the specular term on objects only
     L = scene.sun.astype(f32)
     sh = np.ones(n_px, dtype=f32)
     if len(obj):
@@ -478,20 +650,25 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
     sh = cv2.GaussianBlur(sh.reshape(H, W), (0, 0), 1.2).ravel()
     ndl = normal @ L
     diffuse = np.maximum(ndl, 0.0) + translucent * np.maximum(-ndl, 0.0)
-    view = np.empty((n_px, 3), dtype=f32)
-    view[:, 0], view[:, 1], view[:, 2] = -dx, -dy, -1.0
-    view /= np.sqrt(dx * dx + dy * dy + 1.0)[:, None]
-    half = view + L
-    half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
-    nh = np.maximum(np.einsum("ij,ij->i", normal, half), 1e-6)
-    spec = np.where(ndl > 0, spec_k * np.exp(spec_n * np.log(nh)) * sh, f32(0.0))
+    # the specular term: only objects have spec_k > 0 (it is exactly 0 on ground, row and sky)
+    spec = np.zeros(n_px, dtype=f32)
+    if len(obj):
+        odx, ody = dx[obj], dy[obj]
+        view = np.empty((len(obj), 3), dtype=f32)
+        view[:, 0], view[:, 1], view[:, 2] = -odx, -ody, -1.0
+        view /= np.sqrt(odx * odx + ody * ody + 1.0)[:, None]
+        half = view + L
+        half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
+        nh = np.maximum(np.einsum("ij,ij->i", normal[obj], half), 1e-6)
+        spec[obj] = np.where(ndl[obj] > 0, spec_k[obj] * np.exp(spec_n[obj] * np.log(nh)) * sh[obj], f32(0.0))
     is_obj = flat_ids >= 0
     depth_in = np.clip((np.where(is_obj, zf, 0.0).astype(f32) - f32(scene.canopy_z - 0.15)) / f32(0.5), 0.0, 1.0)
     ao = np.where(is_obj, 1.0 - 0.5 * depth_in, np.where(flat_ids == ROW, f32(0.6), f32(0.9))).astype(f32)
     sky_light = 0.8 + 0.2 * np.clip(-normal[:, 1], 0.0, 1.0)
     light = f32(scene.ambient) * ao * sky_light + f32(scene.sun_strength) * diffuse * sh * (0.6 + 0.4 * ao)
-    color = albedo * light[:, None] + spec[:, None] * np.array([1.0, 0.98, 0.92], dtype=f32)
-    spec[sky] = 0.0
+    color = albedo * light[:, None]
+    if len(obj):
+        color[obj] += spec[obj][:, None] * np.array([1.0, 0.98, 0.92], dtype=f32)
     spec_full = spec
     if sky.any():
         tvert = np.clip(np.broadcast_to(np.arange(H, dtype=f32)[:, None] / H, (H, W)).ravel()[sky], 0.0, 1.0)[:, None]

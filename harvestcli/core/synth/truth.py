@@ -128,47 +128,57 @@ def _disc_samples(scene: Scene, spacing: float) -> np.ndarray:
 
 
 def _cone_samples(scene: Scene, spacing: float) -> np.ndarray:
+    """Points through the volume of every branch cylinder: per cylinder an (along, angle, radial fraction) grid of
+    max(2, ceil(L/spacing)+1) x max(6, ceil(2π·rmax/spacing)) x max(2, ceil(rmax/spacing)+1) samples, all cylinders
+    at once (the values np.linspace would give per cylinder)."""
     C = scene.cones
     sel = np.flatnonzero(C.cls == CLASS_BRANCH)
     if len(sel) == 0:
         return np.zeros((0, 3))
-    parts = []
-    for i in sel:  # a few hundred segments at most
-        L, r0, r1 = C.length[i], C.r0[i], C.r1[i]
-        w = C.axis[i]
-        e1 = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(w, e1)
-        s = np.linspace(0.0, L, max(2, int(np.ceil(L / spacing)) + 1))
-        rmax = max(r0, r1)
-        n_ang = max(6, int(np.ceil(2 * np.pi * rmax / spacing)))
-        ang = np.linspace(0, 2 * np.pi, n_ang, endpoint=False)
-        fr = np.linspace(0.0, 1.0, max(2, int(np.ceil(rmax / spacing)) + 1))
-        S, A, F = np.meshgrid(s, ang, fr, indexing="ij")
-        rad = (r0 + (r1 - r0) * S / L) * F
-        pts = (C.start[i] + S[..., None] * w + (rad * np.cos(A))[..., None] * e1 + (rad * np.sin(A))[..., None] * e2)
-        parts.append(pts.reshape(-1, 3))
-    return np.concatenate(parts)
+    L, r0, r1, w, start = C.length[sel], C.r0[sel], C.r1[sel], C.axis[sel], C.start[sel]
+    helper = np.where((np.abs(w[:, 0]) < 0.9)[:, None], np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = np.cross(w, helper)
+    e1 /= np.sqrt(e1[:, 0] * e1[:, 0] + e1[:, 1] * e1[:, 1] + e1[:, 2] * e1[:, 2])[:, None]
+    e2 = np.cross(w, e1)
+    rmax = np.maximum(r0, r1)
+    n_s = np.maximum(2, np.ceil(L / spacing).astype(np.int64) + 1)
+    n_a = np.maximum(6, np.ceil(2 * np.pi * rmax / spacing).astype(np.int64))
+    n_f = np.maximum(2, np.ceil(rmax / spacing).astype(np.int64) + 1)
+    per = n_s * n_a * n_f
+    ci = np.repeat(np.arange(len(sel)), per)
+    k = np.arange(int(per.sum()), dtype=np.int64) - np.repeat(np.cumsum(per) - per, per)
+    naf = (n_a * n_f)[ci]
+    i_s, rest = k // naf, k % naf
+    i_a, i_f = rest // n_f[ci], rest % n_f[ci]
+    Lc = L[ci]
+    S = np.where(i_s == n_s[ci] - 1, Lc, i_s * (Lc / (n_s[ci] - 1)))  # np.linspace(0, L, n_s)
+    A = i_a * (2 * np.pi / n_a[ci])  # np.linspace(0, 2π, n_a, endpoint=False)
+    F = np.where(i_f == n_f[ci] - 1, 1.0, i_f * (1.0 / (n_f[ci] - 1)))  # np.linspace(0, 1, n_f)
+    rad = (r0[ci] + (r1 - r0)[ci] * S / Lc) * F
+    return (start[ci] + S[:, None] * w[ci] + (rad * np.cos(A))[:, None] * e1[ci]
+            + (rad * np.sin(A))[:, None] * e2[ci])
+
+
+def _voxel_keys(pts: np.ndarray, intr: CameraIntrinsics, *, voxel_m: float, max_range_m: float) -> np.ndarray:
+    """Sorted unique packed (i, j, k) keys of the voxels holding the samples that lie in view."""
+    z = pts[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intr.cx + intr.fx * pts[:, 0] / z
+        v = intr.cy + intr.fy * pts[:, 1] / z
+    ok = (z > 0) & (z <= max_range_m) & (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5)
+    ijk = np.floor(pts[ok] / voxel_m).astype(np.int64)
+    return np.unique((ijk[:, 0] + 2**20) * 2**42 + (ijk[:, 1] + 2**20) * 2**21 + (ijk[:, 2] + 2**20))
 
 
 def occupancy_truth(scene: Scene, intr: CameraIntrinsics, *, voxel_m: float = VOXEL_M,
                     max_range_m: float = MAX_RANGE_M) -> list[dict[str, Any]]:
     """Occupied voxels of leaves and branches in view (see the module docstring), sorted by index."""
     spacing = min(0.01, voxel_m / 5)
-    out: dict[tuple[int, int, int], str] = {}
-    for cls, pts in (("leaf", _disc_samples(scene, spacing)), ("branch", _cone_samples(scene, spacing))):
-        if len(pts) == 0:
-            continue
-        z = pts[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = intr.cx + intr.fx * pts[:, 0] / z
-            v = intr.cy + intr.fy * pts[:, 1] / z
-        ok = (z > 0) & (z <= max_range_m) & (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5)
-        ijk = np.floor(pts[ok] / voxel_m).astype(np.int64)
-        packed = np.unique((ijk[:, 0] + 2**20) * 2**42 + (ijk[:, 1] + 2**20) * 2**21 + (ijk[:, 2] + 2**20))
-        idx = np.column_stack([packed // 2**42, (packed // 2**21) % 2**21, packed % 2**21]) - 2**20
-        for key in ((int(a), int(b), int(c)) for a, b, c in idx):
-            if cls == "branch" or key not in out:
-                out[key] = cls
-    return [{"index": list(k), "center_m": [_r((i + 0.5) * voxel_m) for i in k], "size_m": voxel_m, "class": c}
-            for k, c in sorted(out.items())]
+    leaf = _voxel_keys(_disc_samples(scene, spacing), intr, voxel_m=voxel_m, max_range_m=max_range_m)
+    branch = _voxel_keys(_cone_samples(scene, spacing), intr, voxel_m=voxel_m, max_range_m=max_range_m)
+    packed = np.union1d(leaf, branch)  # sorted: packed order is (i, j, k) order
+    is_branch = np.isin(packed, branch)
+    idx = np.column_stack([packed // 2**42, (packed // 2**21) % 2**21, packed % 2**21]) - 2**20
+    centers = ((idx + 0.5) * voxel_m).tolist()
+    return [{"index": k, "center_m": [_r(c) for c in cen], "size_m": voxel_m, "class": "branch" if b else "leaf"}
+            for k, cen, b in zip(idx.tolist(), centers, is_branch.tolist())]

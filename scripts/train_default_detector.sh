@@ -7,6 +7,10 @@
 # 15% are the held-out test split, used only for the final figures.
 #
 #   scripts/train_default_detector.sh [RUN_DIR] [EPOCHS]
+#
+# The shipped run validated epochs 1-4 at --val-imgsz 640 and was then resumed (`--resume --val-imgsz 320`):
+# validation never changes the weights' trajectory (resume is bit-exact), only which epoch is picked; at
+# 640 the tiles' fruit are twice the size the network mostly trains on and F1 there was far lower.
 # CPU: 1 torch thread + 1 data worker (on the shared 2-core machine 1 thread beat 2 by 2-5x); ~2.5 min per epoch there.
 set -euo pipefail
 RUN=${1:-runs/default-detector}
@@ -43,5 +47,38 @@ PY
 S="$RUN/splits"
 ${HARVEST:-harvest} train "$S/applebbch81-dev-train.json" "$S/applebbch76-dev-train.json" \
   --val "$S/applebbch81-dev-val.json" --val "$S/applebbch76-dev-val.json" \
-  --out "$RUN" --model lednet --backbone lwnet --epochs "$EPOCHS" --batch 8 --imgsz 320 --val-imgsz 640 \
+  --out "$RUN" --model lednet --backbone lwnet --epochs "$EPOCHS" --batch 8 --imgsz 320 --val-imgsz 320 \
   --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16
+
+# 3. figures on the held-out test photos (never trained on, never used for selection), on the validation
+#    photos, and on a synthetic set; ship weights/best.pt as float16 with a JSON sidecar
+${HARVEST:-harvest} synth --out "$RUN/synth-test" --frames 30 --seed 7 --no-progress
+python3 - "$RUN" "$(cd "$(dirname "$0")/.." && pwd)/harvestcli/data/lednet_lwnet.pt" <<'PY'
+import csv, json, subprocess, sys, torch
+from pathlib import Path
+from harvestcli.core.nn.release import evaluate_weights, package_weights
+torch.set_num_threads(1)
+run, dst = Path(sys.argv[1]), Path(sys.argv[2])
+best, s = run / "weights" / "best.pt", run / "splits"
+ev = lambda *d: evaluate_weights(best, [str(x) for x in d], imgsz=320, amp="bf16")
+figures = {
+    "test_applebbch81": ev(s / "applebbch81-dev-test.json"),
+    "test_applebbch76": ev(s / "applebbch76-dev-test.json"),
+    "test_both": ev(s / "applebbch81-dev-test.json", s / "applebbch76-dev-test.json"),
+    "val_applebbch81": ev(s / "applebbch81-dev-val.json"),
+    "val_applebbch76": ev(s / "applebbch76-dev-val.json"),
+    "synthetic_seed7_30frames": ev(run / "synth-test"),
+}
+sidecar = {
+    "recipe": "scripts/train_default_detector.sh (seed 0)",
+    "command": (run / "args.yaml").read_text(),
+    "split": json.loads((s / "split.json").read_text()),
+    "training": list(csv.DictReader((run / "metrics.csv").open())),
+    "best_epoch": json.loads((run / "metrics.json").read_text())["best_epoch"],
+    "figures": figures,
+    "notes": "F1 = thesis per-image F1 at IoU 0.5, score 0.5 (harvestcli.core.metrics); tiles letterboxed to 320 (the training and validation size)",
+}
+info = package_weights(best, dst, sidecar=sidecar)
+print(json.dumps({k: {m: v.get(m) for m in ("f1", "ap50", "best_f1", "best_conf")} for k, v in figures.items()}))
+print(info["file"]["name"], info["file"]["bytes"])
+PY

@@ -57,8 +57,8 @@ def test_train_one_epoch_writes_run(tmp_path, run_cli):
 
 def test_train_rejects_bad_input(tmp_path, run_cli):
     data = _tiny(tmp_path / "d", n=2)
-    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v2")
-    assert code == 2 and "issue 7" in err
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v9")
+    assert code == 2 and "--model" in err
     code, _, err = run_cli("train", tmp_path / "missing.json", "--out", tmp_path / "r")
     assert code == 3 and "missing.json" in err
     (tmp_path / "r2" / "weights").mkdir(parents=True)

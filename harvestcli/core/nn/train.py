@@ -260,8 +260,13 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             raise InputError(last_path, "holds no training state (exported weights?); cannot resume from it")
         saved = TrainConfig.from_dict(json.loads(ckpt["train_config"]))
         saved.epochs = max(saved.epochs, config.epochs) if config.epochs else saved.epochs
+        # settings that do not change the training trajectory may change on resume
         saved.out, saved.workers, saved.device, saved.threads = config.out, config.workers, config.device, config.threads
+        if config.val_imgsz:
+            saved.val_imgsz = config.val_imgsz
         config = saved
+    if config.val_imgsz is None:
+        config.val_imgsz = config.imgsz
     if config.threads:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device, local_rank=local_rank)

@@ -100,8 +100,8 @@ def test_checkpoints_load_and_reject_foreign_files(tmp_path, tiny_dataset):
 
 
 def test_config_rejects_unknown_choices(tiny_dataset):
-    with pytest.raises(UsageError, match="issue 7"):
-        TrainConfig(data=[str(tiny_dataset)], out="x", model="dasnet-v1")
+    with pytest.raises(UsageError, match="--model"):
+        TrainConfig(data=[str(tiny_dataset)], out="x", model="dasnet-v3")
     with pytest.raises(UsageError, match="backbone"):
         TrainConfig(data=[str(tiny_dataset)], out="x", backbone="vgg16")
 

@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "train",
     "evaluate",
     "detect",
+    "segment",
     "export",
     "build_octree",
     "model_fruits",

@@ -68,6 +68,9 @@ class _Reporter:
                     f"{r['loss_obj']:.3f} cls {r['loss_cls']:.3f})  val F1 {f('f1')} P {f('precision')} "
                     f"R {f('recall')} AP50 {f('ap50')} best-F1 {f('best_f1')}@{f('best_conf')}  "
                     f"[{r['train_s']:.0f}+{r.get('val_s', 0):.0f} s] best epoch {ev['best_epoch']}")
+            if "loss_mask" in r:  # DaSNet
+                line += (f"  mask {r['loss_mask']:.3f} sem {r['loss_sem']:.3f}  IoU mask {f('iou_mask')} "
+                         f"branch {f('iou_branch')}")
             if self.bar is not None:
                 self.bar.console.print(line)
             else:
@@ -86,7 +89,16 @@ def train(
     out: OutDir,
     val: Annotated[Optional[list[Path]], typer.Option("--val", help="Validation dataset (repeatable). Default: "
                                                       "15% of the training photos, split by photo.")] = None,
-    model: Annotated[str, typer.Option("--model", help="lednet (dasnet-v1/v2: issue 7).")] = "lednet",
+    model: Annotated[str, typer.Option("--model", help="lednet (boxes), dasnet-v1 or dasnet-v2 (boxes, apple masks, "
+                                       "branches; trains on synth frames and box-only tiles alike).")] = "lednet",
+    variant: Annotated[str, typer.Option("--variant", help="dasnet-v1: A shares GFPN+ASPP between the tasks, B the GFPN "
+                                         "only, C nothing.")] = "B",
+    schedule: Annotated[str, typer.Option("--schedule", help="dasnet-v1: M1 joint; M2 detection first, then "
+                                          "segmentation with backbone and detection frozen.")] = "M1",
+    freeze_epochs: Annotated[Optional[int], typer.Option("--freeze-epochs", min=0, help="dasnet-v2: backbone frozen "
+                                                         "for the first N epochs (default 2/3 of --epochs with "
+                                                         "--pretrained, else 0); dasnet-v1 M2: detection-only epochs "
+                                                         "(default 2/3).")] = None,
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
     pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
                                                        "ResNet state dict); never downloaded.")] = None,
@@ -109,6 +121,8 @@ def train(
     args.yaml. Under `torchrun --nproc-per-node N` the same command trains with DistributedDataParallel.
 
     Example: harvest train synth/labels.json --out runs/apples --epochs 30 --imgsz 320
+
+    Example: harvest train synth/annotations.json tiles.json --model dasnet-v2 --out runs/seg --epochs 12
     """
     import os
 
@@ -118,7 +132,7 @@ def train(
                          model=model, backbone=backbone, width=width,
                          pretrained=str(pretrained) if pretrained else None, epochs=epochs, batch=batch,
                          imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
-                         amp=amp, threads=threads)
+                         amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs)
     rank = int(os.environ.get("RANK", 0))
     reporter = _Reporter(enabled=not no_progress and rank == 0)
     try:

@@ -18,7 +18,7 @@ from harvestcli.core.nn.backbone import BACKBONES, build_backbone
 from harvestcli.core.nn.heads import YoloHead
 from harvestcli.core.nn.neck import ASPP, FPN
 
-MODELS = ("lednet",)
+MODELS = ("lednet", "dasnet-v1", "dasnet-v2")  # DaSNets: core/nn/dasnet.py
 # Anchors (w, h) in input pixels per level (stride 8, 16, 32); replaced by k-means on the training boxes.
 DEFAULT_ANCHORS = (((12.0, 12.0), (20.0, 20.0)), ((30.0, 30.0), (44.0, 44.0)), ((64.0, 64.0), (100.0, 100.0)))
 
@@ -41,6 +41,9 @@ class ModelConfig:
     imgsz: int = 320  # training size (square, letterboxed)
     pixel_mean: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     pixel_std: list[float] = field(default_factory=lambda: [255.0, 255.0, 255.0])
+    variant: str = ""  # dasnet-v1: A, B or C (what detection and segmentation share)
+    mask_size: int = 28  # dasnet-v2: side of the box-relative instance masks
+    mask_dim: int = 32  # dasnet-v2: per-anchor embedding size fed to the shared mask decoder
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -82,6 +85,10 @@ class LedNet(nn.Module):
 
 def build_model(config: ModelConfig) -> LedNet:
     """A fresh (randomly initialised) model for `config`."""
+    if config.model != "lednet":
+        from harvestcli.core.nn.dasnet import build_dasnet
+
+        return build_dasnet(config)
     backbone = build_backbone(config.backbone, width=config.width)
     nc = config.neck_channels if config.width == 1.0 else max(int(round(config.neck_channels * config.width / 8)) * 8, 8)
     bc = config.aspp_branch_channels if config.width == 1.0 else max(int(round(config.aspp_branch_channels * config.width / 4)) * 4, 4)

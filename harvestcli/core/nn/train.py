@@ -80,12 +80,20 @@ class TrainConfig:
     neck_channels: int = 64
     category_ids: list[int] = field(default_factory=lambda: [1])
     max_train_images: int | None = None
+    # DaSNet (nn.seg_train): v1's sharing variant and schedule, v2's backbone-frozen epochs, loss weights
+    variant: str = "B"
+    schedule: str = "M1"
+    freeze_epochs: int | None = None
+    mask_weight: float = 1.0
+    sem_weight: float = 2.0
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
-            if self.model in ("dasnet-v1", "dasnet-v2"):
-                raise UsageError(f"--model {self.model} is not available yet (issue 7); use --model lednet")
-            raise UsageError(f"unknown --model {self.model!r}; choose lednet")
+            raise UsageError(f"unknown --model {self.model!r}; choose one of {', '.join(MODELS)}")
+        if self.model != "lednet":
+            from harvestcli.core.nn.seg_train import check_options
+
+            check_options(self)
         if self.backbone not in BACKBONES:
             raise UsageError(f"unknown --backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         if self.neg_form not in NEG_FORMS:
@@ -137,7 +145,11 @@ def merge_datasets(parts: list[Dataset]) -> Dataset:
         new_id = {}
         for im in ds.images:
             new_id[im.id] = len(images) + 1
-            images.append(replace(im, id=new_id[im.id], file_name=str(resolve_image_path(root, im.file_name).resolve())))
+            extra = im.extra
+            if isinstance(extra.get("semantic_file"), str) and extra["semantic_file"]:  # DaSNet's semantic maps
+                extra = {**extra, "semantic_file": str((root / extra["semantic_file"]).resolve())}
+            images.append(replace(im, id=new_id[im.id], file_name=str(resolve_image_path(root, im.file_name).resolve()),
+                                  extra=extra))
         for a in ds.annotations:
             if a.image_id in new_id:
                 anns.append(replace(a, id=len(anns) + 1, image_id=new_id[a.image_id]))
@@ -208,13 +220,13 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+def _write_csv(path: Path, rows: list[dict[str, Any]], *, columns: tuple[str, ...] = CSV_COLUMNS) -> None:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), extrasaction="ignore", lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for r in rows:
         w.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r[k]))
-                    for k in CSV_COLUMNS})
+                    for k in columns})
     write_text(path, buf.getvalue())
 
 
@@ -280,9 +292,15 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             torch.cuda.set_device(device)
     _seed_all(config.seed)
     cb = callback if rank == 0 else None
+    task = None
+    if config.model != "lednet":  # DaSNet-v1/v2: its data, freezing, loss and validation (nn.seg_train)
+        from harvestcli.core.nn.seg_train import SegTask
+
+        task = SegTask(config)
+    columns = CSV_COLUMNS + (task.csv_columns if task else ())
 
     train_ds, val_ds = prepare_data(config)
-    train_samples = samples_from_dataset(train_ds, category_ids=config.category_ids)
+    train_samples = task.samples(train_ds) if task else samples_from_dataset(train_ds, category_ids=config.category_ids)
     if config.max_train_images:
         train_samples = train_samples[: config.max_train_images]
     if not train_samples:
@@ -297,7 +315,8 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
         anchors = config.anchors
         anchor_fit = None
         if anchors is None:
-            wh = training_box_sizes(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug)
+            wh = (task.box_sizes(train_samples, seed=config.seed) if task else
+                  training_box_sizes(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug))
             if len(wh) >= 6:
                 a = kmeans_anchors(wh, k=6, seed=config.seed)
                 anchors = anchors_per_level(a)
@@ -306,7 +325,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
                                    num_classes=len(config.category_ids), category_ids=list(config.category_ids),
                                    category_names=[{1: "apple", 2: "branch"}.get(c, str(c)) for c in config.category_ids],
                                    imgsz=config.imgsz, neck_channels=config.neck_channels,
-                                   **({"anchors": anchors} if anchors else {}))
+                                   **({"anchors": anchors} if anchors else {}), **(task.model_fields() if task else {}))
         model = build_model(model_config)
         if config.pretrained:
             load_pretrained(model.backbone, config.pretrained)
@@ -315,7 +334,8 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     model = model.to(device).to(memory_format=torch.channels_last)
     net: torch.nn.Module = model
     if dist:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                                        find_unused_parameters=task is not None)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_epoch, step = 0, 0
     rows: list[dict[str, Any]] = []
@@ -328,7 +348,11 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
         _set_rng_state(ckpt["rng"])
     loss_cfg = LossConfig(alpha=config.alpha, beta=config.beta, gamma=config.gamma, neg_form=config.neg_form,
                           box_weight=config.box_weight)
-    dataset = TrainDataset(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug)
+    if task:
+        loss_cfg = task.loss_config()
+        dataset = task.dataset(train_samples, imgsz=config.imgsz, seed=config.seed)
+    else:
+        dataset = TrainDataset(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug)
     per_rank = len(dataset) // world
     n_batches = max(1, per_rank // config.batch) if per_rank >= config.batch else 1
     if rank == 0:
@@ -342,12 +366,15 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     for epoch in range(start_epoch, config.epochs):
         t0 = time.monotonic()
         net.train()
+        if task:
+            task.begin_epoch(model, epoch)
         dataset.set_epoch(epoch)
         order = epoch_order(len(dataset), seed=config.seed, epoch=epoch)[rank * per_rank:(rank + 1) * per_rank]
         sampler = [order[i * config.batch:(i + 1) * config.batch] for i in range(n_batches)]
         loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=config.workers,
-                                             collate_fn=collate, pin_memory=device.type == "cuda")
-        sums = {"loss": 0.0, "box": 0.0, "obj": 0.0, "cls": 0.0}
+                                             collate_fn=task.collate if task else collate,
+                                             pin_memory=device.type == "cuda")
+        sums = {"loss": 0.0, **{k: 0.0 for k in (task.loss_keys if task else ("box", "obj", "cls"))}}
         for bi, (imgs, targets) in enumerate(loader):
             lr = lr_at(config, epoch=epoch, step=step)
             for g in opt.param_groups:
@@ -358,8 +385,11 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
                     raw = net(x)
             else:
                 raw = net(x)
-            loss, parts = yolo_loss([r.float() for r in raw], targets.to(device), anchors=model_config.anchors,
-                                    strides=model_config.strides, config=loss_cfg)
+            if task:
+                loss, parts = task.loss(raw, targets, model=model, model_config=model_config, loss_config=loss_cfg)
+            else:
+                loss, parts = yolo_loss([r.float() for r in raw], targets.to(device), anchors=model_config.anchors,
+                                        strides=model_config.strides, config=loss_cfg)
             if not torch.isfinite(loss):
                 raise ModelError(f"training diverged at epoch {epoch + 1}, batch {bi + 1} (loss {float(loss)}); "
                                  "try a lower --lr")
@@ -369,8 +399,9 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             opt.step()
             step += 1
             sums["loss"] += float(loss.detach())
-            for k in ("box", "obj", "cls"):
-                sums[k] += parts[k]
+            for k in sums:
+                if k != "loss":
+                    sums[k] += parts[k]
             if cb:
                 cb({"event": "batch", "epoch": epoch + 1, "batch": bi + 1, "batches": n_batches,
                     "loss": float(loss.detach()), "lr": lr})
@@ -385,10 +416,16 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
         row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr_at(config, epoch=epoch, step=step - 1),
                                "loss": means["loss"], "loss_box": means["box"], "loss_obj": means["obj"],
                                "loss_cls": means["cls"], "train_s": round(train_s, 2)}
+        if task:
+            row.update({"loss_mask": means["mask"], "loss_sem": means["sem"]})
         if rank == 0:
             t1 = time.monotonic()
-            metrics = validate(model, gt=val_ds, samples=val_samples, model_config=model_config, config=config,
-                               callback=cb) if val_samples else {}
+            if task:
+                metrics = task.validate(model, gt=val_ds, model_config=model_config, callback=cb) if val_samples else {}
+                row.update({k: metrics.get(k) for k in task.metric_keys})
+            else:
+                metrics = validate(model, gt=val_ds, samples=val_samples, model_config=model_config, config=config,
+                                   callback=cb) if val_samples else {}
             row.update({k: metrics.get(k) for k in ("f1", "precision", "recall", "f1_pooled", "ap50", "ap",
                                                     "best_f1", "best_conf", "iou_box")})
             row["val_s"] = round(time.monotonic() - t1, 2)
@@ -404,9 +441,9 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             save_checkpoint(last_path, model_config=model_config, model_state=state, extra=extra)
             if improved:
                 save_checkpoint(best_path, model_config=model_config, model_state=state, extra=extra)
-            _write_csv(out / "metrics.csv", rows)
+            _write_csv(out / "metrics.csv", rows, columns=columns)
             best_row = next(r for r in rows if r["epoch"] == best_epoch)
-            write_json(out / "metrics.json", _metrics_json(best_row, rows, config=config), indent=2)
+            write_json(out / "metrics.json", _metrics_json(best_row, rows, config=config, columns=columns), indent=2)
             if cb:
                 cb({"event": "epoch", "row": row, "best_epoch": best_epoch, "epochs": config.epochs})
         else:
@@ -428,8 +465,9 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     return summary
 
 
-def _metrics_json(best_row: dict[str, Any], rows: list[dict[str, Any]], *, config: TrainConfig) -> dict[str, Any]:
-    out = {k: best_row.get(k) for k in CSV_COLUMNS if k not in ("train_s", "val_s")}
+def _metrics_json(best_row: dict[str, Any], rows: list[dict[str, Any]], *, config: TrainConfig,
+                  columns: tuple[str, ...] = CSV_COLUMNS) -> dict[str, Any]:
+    out = {k: best_row.get(k) for k in columns if k not in ("train_s", "val_s")}
     out.update({"best_epoch": best_row["epoch"], "epochs_done": len(rows), "iou_thr": config.iou_thr,
                 "conf_thr": config.conf_thr, "max_dets": config.max_dets,
                 "val_imgsz": config.val_imgsz or config.imgsz, "imgsz": config.imgsz})

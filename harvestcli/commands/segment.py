@@ -1,0 +1,165 @@
+"""`harvest segment SOURCE --out DIR`: apple boxes, apple instance masks and branch masks on every frame.
+
+Writes DIR/predictions.json (COCO dataset form: boxes, scores, RLE `segmentation`; image entries with
+`semantic_file`), DIR/semantic/NAME.png (0 background, 1 apple, 2 branch, the frame's size), optionally
+DIR/overlays/NAME.jpg (each apple in its own colour, branches in one colour) and an MCAP log (`--mcap-out`) with
+the source images and the masks as foxglove.ImageAnnotations.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from ._console import print_json_line, progress, stdout_console
+from ._options import (
+    ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
+    source_options,
+)
+
+app = typer.Typer()
+
+DEFAULT_WEIGHTS_NAME = "dasnet_v2_lwnet.pt"
+IMAGE_SOURCE_PERIOD_NS = 100_000_000  # image folders have no stamps: frames are laid 0.1 s apart in the MCAP
+
+
+def default_weights() -> Path:
+    return Path(__file__).resolve().parents[1] / "data" / DEFAULT_WEIGHTS_NAME
+
+
+@app.command("segment")
+def segment(
+    source: SourceArg,
+    out: OutDir,
+    weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")] = None,
+    conf: Annotated[float, typer.Option("--conf", help="Keep apples scoring at least this.")] = 0.5,
+    iou: Annotated[float, typer.Option("--iou", help="NMS IoU threshold.")] = 0.45,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Frames per forward pass.")] = 4,
+    max_det: Annotated[int, typer.Option("--max-det", min=1, help="At most this many apples per frame.")] = 300,
+    overlays: Annotated[bool, typer.Option("--overlays", help="Draw masks into DIR/overlays/*.jpg.")] = False,
+    mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + masks as foxglove.ImageAnnotations.")] = None,
+    device: Device = "auto",
+    half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,
+    resume: Resume = False,
+    color_topic: ColorTopic = None,
+    recursive: Recursive = False,
+    every: Every = 1,
+    start: Start = None,
+    end: End = None,
+    limit: Limit = None,
+    no_progress: NoProgress = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Segment apples (boxes + instance masks) and branches in every frame of SOURCE → DIR/predictions.json
+    (COCO with RLE masks) and DIR/semantic/*.png.
+
+    Example:
+
+        harvest segment samples/synth/annotations.json --out runs/seg --overlays
+
+        harvest segment samples/synth_ros1/recording.bag --out runs/bag --mcap-out runs/bag/masks.mcap
+    """
+    from harvestcli.core.atomic import write_yaml
+    from harvestcli.core.errors import InputError
+    from harvestcli.core.io.sources import open_source
+    from harvestcli.core.predict import PredictConfig, model_summary
+    from harvestcli.core.segment import Segmenter, SegmentationWriter
+
+    config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
+                           max_det=max_det)
+    if weights is None:
+        weights = default_weights()
+        if not weights.is_file():
+            raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
+                             "(a checkpoint from `harvest train --model dasnet-v2`)")
+    src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
+                                             end=end, limit=limit))
+    segmenter = Segmenter.load(weights, config=config)
+    settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": segmenter.imgsz,
+                "half": half, "max_det": max_det}
+    writer = SegmentationWriter(out, settings=settings, resume=resume)
+    write_yaml(out / "args.yaml", {
+        "command": "segment", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf,
+        "iou": iou, "imgsz": segmenter.imgsz, "batch": batch, "max_det": max_det, "overlays": overlays,
+        "mcap_out": str(mcap_out) if mcap_out else None, "device": device, "half": half, "resume": resume,
+        "color_topic": color_topic, "recursive": recursive, "every": every, "start": start, "end": end,
+        "limit": limit,
+    })
+    overlay_dir = out / "overlays" if overlays else None
+    log = None
+    if mcap_out is not None:
+        from harvestcli.core.io.foxglove import FoxgloveMcapWriter
+
+        log = FoxgloveMcapWriter(mcap_out)
+    n_new = n_skipped = n_apples = 0
+    t0 = time.perf_counter()
+    try:
+        stream = segmenter.stream(src.frames(), skip=writer.previous if resume else None)
+        for index, seg in enumerate(progress(stream, total=src.count_hint(), description="segment",
+                                             enabled=not no_progress, unit="images")):
+            is_new = seg.frame.key not in writer.done
+            if is_new:
+                writer.add(seg)
+                n_new += 1
+                n_apples += len(seg)
+            else:
+                n_skipped += 1
+            if overlay_dir is not None:
+                from harvestcli.core.render import overlay_name, write_overlay
+                from harvestcli.core.render.segmentation import draw_segmentation
+
+                path = overlay_dir / overlay_name(seg.frame.key)
+                if is_new or not path.is_file():
+                    write_overlay(path, draw_segmentation(seg.frame.color, masks=seg.masks, boxes_xyxy=seg.boxes_xyxy,
+                                                          scores=seg.scores, semantic=seg.semantic))
+            if log is not None:
+                _log_frame(log, seg, index=index)
+        elapsed = time.perf_counter() - t0
+        counts = writer.finish(info={"description": "harvest segment", "model": model_summary(segmenter)})
+        if log is not None:
+            log.close()
+    except BaseException:
+        writer.close()
+        if log is not None:
+            log.abort()
+        raise
+    summary: dict[str, Any] = {
+        "command": "segment", "predictions": str(writer.path), "semantic_dir": str(out / "semantic"),
+        "images": n_new, "skipped": n_skipped, "annotations": n_apples, "total_images": counts["images"],
+        "total_annotations": counts["annotations"], "weights": str(weights), **model_summary(segmenter),
+        "conf": conf, "iou": iou, "batch": batch, "seconds": round(elapsed, 3),
+        "images_per_s": round(n_new / elapsed, 2) if n_new and elapsed > 0 else None,
+        "timings_s": segmenter.timings.as_dict(), "overlays": str(overlay_dir) if overlay_dir else None,
+        "mcap": str(mcap_out) if mcap_out else None,
+    }
+    if json_out:
+        print_json_line(summary)
+        return
+    rate = f" ({summary['images_per_s']} images/s)" if summary["images_per_s"] else ""
+    skipped = f", {n_skipped} already done" if n_skipped else ""
+    con = stdout_console()
+    con.print(f"segmented {n_apples} apples in {n_new} images{skipped}{rate} → {writer.path}, "
+              f"semantic masks → {out / 'semantic'}")
+    if overlay_dir is not None:
+        con.print(f"overlays → {overlay_dir}")
+    if mcap_out is not None:
+        con.print(f"Foxglove MCAP → {mcap_out}")
+
+
+def _log_frame(log, seg, *, index: int) -> None:
+    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.render.segmentation import segmentation_annotations
+
+    frame = seg.frame
+    stamp = frame.stamp_ns if frame.topic else index * IMAGE_SOURCE_PERIOD_NS
+    topic = frame.topic or "/camera/image"
+    log.write(topic, fx.compressed_image(frame.color, stamp_ns=stamp, frame_id=frame.frame_id or "camera"),
+              schema_name="foxglove.CompressedImage", stamp_ns=stamp)
+    log.write(f"{topic.rstrip('/')}/annotations",
+              segmentation_annotations(masks=seg.masks, boxes_xyxy=seg.boxes_xyxy, scores=seg.scores,
+                                       semantic=seg.semantic, stamp_ns=stamp),
+              schema_name="foxglove.ImageAnnotations", stamp_ns=stamp)

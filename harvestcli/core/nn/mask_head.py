@@ -1,0 +1,128 @@
+"""DaSNet-v2's instance masks: a per-anchor embedding at every cell, one shared decoder that reconstructs a
+fixed-size mask (e.g. 28x28) from the single positive cell's embedding (SPRNet-style), and the geometry that
+maps such a box-relative mask into the image (`paste_masks`) and back (`box_mask_targets`).
+
+Box-relative mask convention: an m x m mask covers the box (x0, y0, x1, y1) exactly; mask pixel (u, v) (centre
+at u + 0.5) sits at image x = x0 + (u + 0.5) * (x1 - x0) / m, i.e. image pixel centres x + 0.5. Both directions
+use this one affine map, so a mask resampled from the image and pasted back lands on the same pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from harvestcli.core.nn.backbone import ConvBNAct
+
+
+class MaskEmbedHead(nn.Module):
+    """Per level: 3x3 conv + 1x1 conv giving `num_anchors * dim` channels (anchor-major: channel a * dim + k),
+    the embedding each anchor's positive cell hands to the decoder."""
+
+    def __init__(self, in_channels: tuple[int, ...], *, dim: int, num_anchors: int = 2) -> None:
+        super().__init__()
+        self.dim = dim
+        self.num_anchors = num_anchors
+        self.convs = nn.ModuleList(ConvBNAct(c, c, 3) for c in in_channels)
+        self.preds = nn.ModuleList(nn.Conv2d(c, num_anchors * dim, 1) for c in in_channels)
+
+    def forward(self, feats: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
+        return [p(c(f)) for c, p, f in zip(self.convs, self.preds, feats)]
+
+
+def gather_embeddings(embeds: list[torch.Tensor], *, level: int, b: torch.Tensor, a: torch.Tensor, gy: torch.Tensor,
+                      gx: torch.Tensor, num_anchors: int) -> torch.Tensor:
+    """Embeddings (n, dim) of the cells (b, a, gy, gx) of one level's raw embedding map (B, A*dim, H, W)."""
+    e = embeds[level]
+    bsz, ch, h, w = e.shape
+    e = e.view(bsz, num_anchors, ch // num_anchors, h, w)
+    return e[b, a, :, gy, gx]
+
+
+class MaskDecoder(nn.Module):
+    """Shared decoder: embedding (n, dim) -> mask logits (n, size, size).
+
+    Linear to a (c, size/4, size/4) seed, then two x2 (bilinear) upsampling stages of 3x3 convs and a 1x1 conv to
+    one logit per pixel. No batch norm: the number of positives varies from batch to batch."""
+
+    def __init__(self, dim: int, *, size: int = 28, channels: int = 32) -> None:
+        super().__init__()
+        if size % 4:
+            raise ValueError(f"mask size must be a multiple of 4, got {size}")
+        self.size = size
+        self.seed_hw = size // 4
+        self.channels = channels
+        self.fc = nn.Linear(dim, channels * self.seed_hw * self.seed_hw)
+        act = nn.LeakyReLU(0.1, inplace=True)
+        self.stage1 = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), act)
+        self.stage2 = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
+        self.stage3 = nn.Sequential(nn.Conv2d(channels, channels // 2, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
+        self.out = nn.Conv2d(channels // 2, 1, 1)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        n = z.shape[0]
+        x = F.leaky_relu(self.fc(z), 0.1).view(n, self.channels, self.seed_hw, self.seed_hw)
+        x = self.stage1(x)
+        x = self.stage2(F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False))
+        x = self.stage3(F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False))
+        return self.out(x)[:, 0]
+
+
+# -- geometry (numpy + OpenCV) ------------------------------------------------------------------------------------
+
+def _mask_to_image_affine(box_xyxy: np.ndarray, m: int, *, ox: int = 0, oy: int = 0) -> np.ndarray:
+    """2x3 affine taking mask pixel coordinates to pixel coordinates of an image region starting at (ox, oy)."""
+    x0, y0, x1, y1 = (float(v) for v in box_xyxy)
+    sx, sy = (x1 - x0) / m, (y1 - y0) / m
+    # x_img + 0.5 = x0 + (u + 0.5) * sx  ->  x_img = sx * u + (x0 + 0.5 * sx - 0.5)
+    return np.array([[sx, 0.0, x0 + 0.5 * sx - 0.5 - ox], [0.0, sy, y0 + 0.5 * sy - 0.5 - oy]], np.float64)
+
+
+def paste_masks(masks: np.ndarray, boxes_xyxy: np.ndarray, *, height: int, width: int,
+                threshold: float = 0.5) -> np.ndarray:
+    """Box-relative mask probabilities (N, m, m) -> full-image boolean masks (N, height, width): each mask is
+    resampled (bilinear) into its box and thresholded; nothing lands outside the box or the image."""
+    import cv2
+
+    masks = np.asarray(masks, np.float32)
+    boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
+    out = np.zeros((len(boxes), height, width), bool)
+    if not len(boxes):
+        return out
+    m = masks.shape[-1]
+    for i, (mk, box) in enumerate(zip(masks, boxes)):
+        x0 = int(np.clip(np.floor(box[0]), 0, width))
+        y0 = int(np.clip(np.floor(box[1]), 0, height))
+        x1 = int(np.clip(np.ceil(box[2]), 0, width))
+        y1 = int(np.clip(np.ceil(box[3]), 0, height))
+        if x1 <= x0 or y1 <= y0 or box[2] <= box[0] or box[3] <= box[1]:
+            continue
+        a = _mask_to_image_affine(box, m, ox=x0, oy=y0)
+        region = cv2.warpAffine(mk, a, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # pixels whose centre lies outside the box stay off
+        xs = np.arange(x0, x1) + 0.5
+        ys = np.arange(y0, y1) + 0.5
+        inside = ((ys >= box[1]) & (ys <= box[3]))[:, None] & ((xs >= box[0]) & (xs <= box[2]))[None, :]
+        out[i, y0:y1, x0:x1] = (region >= threshold) & inside
+    return out
+
+
+def box_mask_targets(masks: np.ndarray, boxes_xyxy: np.ndarray, *, size: int) -> np.ndarray:
+    """Full-image masks (N, H, W) bool/float -> box-relative soft targets (N, size, size) float32 in [0, 1], by
+    the inverse of `paste_masks`' mapping (the box is supersampled 2x per mask pixel, so large boxes average)."""
+    import cv2
+
+    masks = np.asarray(masks)
+    boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
+    out = np.zeros((len(boxes), size, size), np.float32)
+    for i, (mk, box) in enumerate(zip(masks, boxes)):
+        if box[2] <= box[0] or box[3] <= box[1]:
+            continue
+        fine = 2 * size
+        a = _mask_to_image_affine(box, fine)
+        sampled = cv2.warpAffine(mk.astype(np.float32), a, (fine, fine), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        out[i] = cv2.resize(sampled, (size, size), interpolation=cv2.INTER_AREA)
+    return np.clip(out, 0.0, 1.0)

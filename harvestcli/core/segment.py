@@ -1,0 +1,306 @@
+"""Streaming instance + semantic segmentation with a DaSNet checkpoint, and the predictions file it writes.
+
+    segmenter = Segmenter.load("dasnet.pt", config=PredictConfig(conf_thr=0.5))
+    for seg in segmenter.stream(open_source("frames/").frames()):
+        seg.boxes_xyxy, seg.scores, seg.masks (N, H, W) bool, seg.semantic (H, W) uint8 0/1/2
+
+`Segmenter` is `core.predict.Detector` with DaSNet's forward and decoding: the same letterbox, batching,
+prefetching and streaming. Decoding per image (`decode_outputs`):
+- boxes: the YOLO levels through `nn.postprocess` (score threshold, top-k, class-wise NMS), mapped back to the
+  image's pixels;
+- DaSNet-v2 masks: each kept box's embedding (its cell and anchor) through the shared decoder -> an m x m mask
+  -> pasted into the box (in image pixels, bilinear, threshold 0.5);
+- DaSNet-v1 masks: the semantic map's apple pixels inside each box, boxes taken by descending score (a pixel
+  belongs to the first box that claims it);
+- semantic map: the logits of the image's region of the letterboxed input, resized to the image (bilinear),
+  argmax. v1: its classes directly (0 background, 1 apple, 2 branch). v2: 2 where the branch head says
+  branch, then 1 on the union of the instance masks.
+
+`SegmentationWriter` extends `PredictionsWriter`: annotations carry COCO RLE `segmentation`, image entries a
+`semantic_file` (relative to the predictions file's folder) written to DIR/semantic/NAME.png; resumable the
+same way (part file; a frame whose PNG is missing is done again).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from harvestcli.core.errors import InputError
+from harvestcli.core.predict import (Detector, FrameDetections, PredictConfig, PredictionsWriter, _Done,
+                                     detections_rows, image_record)
+from harvestcli.core.records import CATEGORIES, Frame
+
+SEMANTIC_DIR = "semantic"
+
+
+@dataclass(frozen=True, eq=False)
+class FrameSegmentation(FrameDetections):
+    """Detections plus masks (N, H, W) bool in the frame's pixels and the semantic map (H, W) uint8."""
+
+    masks: np.ndarray = None  # type: ignore[assignment]
+    semantic: np.ndarray = None  # type: ignore[assignment]
+
+
+def semantic_name(key: str) -> str:
+    """DIR-relative path of a frame's semantic PNG: 'semantic/' + the key made file-safe + '.png'."""
+    from harvestcli.core.synth.generate import file_safe
+
+    return f"{SEMANTIC_DIR}/{file_safe(key)}.png"
+
+
+# -- decoding -----------------------------------------------------------------------------------------------------
+
+def _flat_embeddings(mask_embed, *, num_anchors: int):
+    """Per-level (B, A*D, H, W) -> (B, N, D) in `nn.postprocess.decode`'s prediction order (level, anchor, y, x)."""
+    import torch
+
+    out = []
+    for e in mask_embed:
+        b, ch, h, w = e.shape
+        out.append(e.view(b, num_anchors, ch // num_anchors, h, w).permute(0, 1, 3, 4, 2).reshape(b, -1, ch // num_anchors))
+    return torch.cat(out, 1)
+
+
+def _select(boxes, scores, labels, *, conf_thr: float, iou_thr: float, max_det: int, pre_nms_topk: int = 1000):
+    """Indices (into the flat predictions of one image) kept by threshold, top-k and class-wise NMS, best first."""
+    import torch
+
+    from harvestcli.core.nn.postprocess import batched_nms
+
+    idx = torch.nonzero(scores >= conf_thr).flatten()
+    if len(idx) > pre_nms_topk:
+        idx = idx[torch.topk(scores[idx], pre_nms_topk).indices]
+    keep = batched_nms(boxes[idx], scores[idx], labels[idx], iou_thr=iou_thr)[:max_det]
+    return idx[keep]
+
+
+def semantic_from_logits(logits, *, params: Sequence[float], size_hw: tuple[int, int]) -> np.ndarray:
+    """(C, Hn, Wn) logits of a letterboxed input -> (H, W) uint8 argmax over the image's own region."""
+    import torch
+    import torch.nn.functional as F
+
+    k, px, py = (float(v) for v in params)
+    h, w = size_hw
+    hn, wn = logits.shape[-2:]
+    y0, x0 = int(round(py)), int(round(px))
+    y1, x1 = min(hn, y0 + max(1, int(round(h * k)))), min(wn, x0 + max(1, int(round(w * k))))
+    region = logits[None, :, y0:y1, x0:x1].float()
+    with torch.inference_mode():
+        full = F.interpolate(region, size=(h, w), mode="bilinear", align_corners=False)[0]
+    return full.argmax(0).to(torch.uint8).cpu().numpy()
+
+
+def v1_instance_masks(semantic: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarray:
+    """DaSNet-v1: apple pixels of the semantic map inside each box (boxes best first; first claim wins)."""
+    h, w = semantic.shape
+    apple = semantic == 1
+    free = apple.copy()
+    out = np.zeros((len(boxes_xyxy), h, w), bool)
+    for i, b in enumerate(np.asarray(boxes_xyxy, np.float64)):
+        x0, y0 = int(np.clip(np.floor(b[0]), 0, w)), int(np.clip(np.floor(b[1]), 0, h))
+        x1, y1 = int(np.clip(np.ceil(b[2]), 0, w)), int(np.clip(np.ceil(b[3]), 0, h))
+        out[i, y0:y1, x0:x1] = free[y0:y1, x0:x1]
+        free[y0:y1, x0:x1] = False
+    return out
+
+
+def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
+                   conf_thr: float, iou_thr: float, max_det: int, masks_from: float | None = None,
+                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Raw `DaSNetOutput` of a letterboxed batch -> per image (boxes (N, 4) xyxy image px, scores (N,), 0-based
+    labels (N,), masks (N, H, W) bool, semantic (H, W) uint8). `masks_from`: masks only for scores at least this
+    (the others get empty masks; validation keeps low-score boxes for AP without pasting their masks)."""
+    import torch
+
+    from harvestcli.core.nn.mask_head import paste_masks
+    from harvestcli.core.nn.postprocess import decode
+
+    v2 = model_config.model == "dasnet-v2"
+    n_a = len(model_config.anchors[0])
+    with torch.inference_mode():
+        det = [r.float() for r in out.det]
+        boxes, scores, labels = decode(det, anchors=model_config.anchors, strides=model_config.strides)
+        emb = _flat_embeddings([e.float() for e in out.mask_embed], num_anchors=n_a) if v2 else None
+    results = []
+    for i, ((k, px, py), (h, w)) in enumerate(zip(params, sizes_hw)):
+        keep = _select(boxes[i], scores[i], labels[i], conf_thr=conf_thr, iou_thr=iou_thr, max_det=max_det)
+        b = boxes[i][keep].cpu().numpy().astype(np.float64)
+        b = (b - np.array([px, py, px, py])) / float(k)  # unclipped: the mask is relative to this box
+        sc = scores[i][keep].cpu().numpy().astype(np.float32)
+        lab = labels[i][keep].cpu().numpy().astype(np.int64)
+        sem = semantic_from_logits(out.semantic[i], params=(k, px, py), size_hw=(h, w))
+        with_mask = np.ones(len(sc), bool) if masks_from is None else sc >= masks_from
+        if v2:
+            masks = np.zeros((len(sc), h, w), bool)
+            if with_mask.any():
+                sel = keep[torch.as_tensor(with_mask)]
+                with torch.inference_mode():
+                    probs = model.mask_decoder(emb[i][sel]).sigmoid().cpu().numpy()
+                masks[with_mask] = paste_masks(probs, b[with_mask], height=h, width=w)
+            sem = np.where(sem == 1, np.uint8(2), np.uint8(0))
+            if len(masks):
+                sem[masks.any(0)] = 1
+        else:
+            masks = v1_instance_masks(sem, b)
+            masks[~with_mask] = False
+        bc = b.astype(np.float32)
+        np.clip(bc, 0.0, np.array([w, h, w, h], np.float32), out=bc)
+        results.append((bc, sc, lab, masks, sem.astype(np.uint8)))
+    return results
+
+
+class Segmenter(Detector):
+    """A loaded DaSNet: `detect(images)` for arrays (5-tuples per image), `stream(frames)` -> FrameSegmentation."""
+
+    @classmethod
+    def load(cls, weights: str | Path, *, config: PredictConfig | None = None) -> "Segmenter":
+        from harvestcli.core.nn.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(weights)
+        model = ckpt["model_config"].model
+        if not model.startswith("dasnet"):
+            raise InputError(weights, f"is a {model} detector checkpoint; harvest segment needs DaSNet weights "
+                             "(harvest train --model dasnet-v2), or use harvest detect")
+        return super().load(weights, config=config)
+
+    def forward(self, batch_nhwc: np.ndarray):
+        import torch
+
+        from harvestcli.core.nn.dasnet import DaSNetOutput
+
+        x = torch.from_numpy(batch_nhwc).permute(0, 3, 1, 2).to(self.device, non_blocking=True).float()
+        with torch.inference_mode():
+            if self.amp_dtype is not None:
+                with torch.autocast(self.device.type, dtype=self.amp_dtype):
+                    out = self.model(x)
+            else:
+                out = self.model(x)
+        return DaSNetOutput(det=[r.float() for r in out.det], mask_embed=[e.float() for e in out.mask_embed],
+                            semantic=out.semantic.float())
+
+    def postprocess(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]):
+        cfg = self.config
+        dets = decode_outputs(raw, model=self.model, model_config=self.model_config, params=params,
+                              sizes_hw=sizes_hw, conf_thr=cfg.conf_thr, iou_thr=cfg.iou_thr, max_det=cfg.max_det)
+        return [(b, s, self.category_ids[lab], m, sem) for b, s, lab, m, sem in dets]
+
+    def _result(self, frame: Frame, det: tuple) -> FrameSegmentation:
+        b, s, c, m, sem = det
+        return FrameSegmentation(frame=frame, boxes_xyxy=b, scores=s, category_ids=c, masks=m, semantic=sem)
+
+
+# -- the predictions file -----------------------------------------------------------------------------------------
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    from harvestcli.core.atomic import write_bytes
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover
+        raise ValueError("OpenCV could not encode the semantic mask")
+    write_bytes(path, buf.tobytes())
+
+
+class SegmentationWriter(PredictionsWriter):
+    """DIR/predictions.json with RLE masks and `semantic_file`s, DIR/semantic/*.png; resumable."""
+
+    def _load_previous(self) -> None:
+        if self.path.is_file():
+            from harvestcli.core.io.formats.coco import load_coco
+
+            ds = load_coco(self.path)
+            info = ds.info.get("info")
+            self._check_settings(info.get("settings") if isinstance(info, dict) else None, self.path)
+            by_image = ds.annotations_by_image()
+            for im in ds.images:
+                image = {"file_name": im.file_name, "width": im.width, "height": im.height, **dict(im.extra)}
+                dets = [[*a.bbox_xywh, float(a.score if a.score is not None else 1.0), a.category_id,
+                         dict(a.rle) if a.rle is not None else None] for a in by_image.get(im.id, [])]
+                self._add_loaded(image, dets)
+        if self.part.is_file():
+            with open(self.part, encoding="utf-8") as fh:
+                lines = fh.read().splitlines()
+            for n, line in enumerate(lines):
+                try:
+                    obj = json.loads(line)
+                except ValueError:
+                    if n == len(lines) - 1:
+                        break  # the line being written when the run stopped
+                    raise InputError(self.part, f"line {n + 1}: not JSON; delete the file to start afresh") from None
+                if "settings" in obj:
+                    self._check_settings(obj["settings"], self.part)
+                elif isinstance(obj.get("image"), dict) and isinstance(obj.get("dets"), list):
+                    self._add_loaded(obj["image"], obj["dets"])
+                else:
+                    raise InputError(self.part, f"line {n + 1}: expected {{image, dets}}; delete the file to start afresh")
+
+    def _semantic_ok(self, rec: _Done) -> bool:
+        rel = rec.image.get("semantic_file")
+        return isinstance(rel, str) and (self.out_dir / rel).is_file()
+
+    def previous(self, frame: Frame) -> FrameSegmentation | None:
+        from harvestcli.core.io.formats.coco import mask_from_rle
+
+        if frame.key not in self.done:
+            return None
+        rec = self._by_key[frame.key]
+        if not self._semantic_ok(rec):  # do the frame again
+            self.done.discard(frame.key)
+            self.records.remove(rec)
+            del self._by_key[frame.key]
+            return None
+        import cv2
+
+        rows = rec.dets
+        d = np.asarray([r[:6] for r in rows], np.float64).reshape(-1, 6)
+        boxes = np.concatenate([d[:, :2], d[:, :2] + d[:, 2:4]], 1).astype(np.float32)
+        masks = np.zeros((len(rows), frame.height, frame.width), bool)
+        for i, r in enumerate(rows):
+            if len(r) > 6 and r[6] is not None:
+                masks[i] = mask_from_rle(r[6])
+        sem = cv2.imread(str(self.out_dir / rec.image["semantic_file"]), cv2.IMREAD_UNCHANGED)
+        return FrameSegmentation(frame=frame, boxes_xyxy=boxes, scores=d[:, 4].astype(np.float32),
+                                 category_ids=d[:, 5].astype(np.int64), masks=masks, semantic=sem)
+
+    def add(self, det: FrameSegmentation) -> None:  # type: ignore[override]
+        from harvestcli.core.io.formats.coco import rle_from_mask
+
+        image = image_record(det.frame)
+        rel = semantic_name(det.frame.key)
+        _write_png(self.out_dir / rel, det.semantic)
+        image["semantic_file"] = rel
+        rows = [row + [rle_from_mask(m)] for row, m in zip(detections_rows(det), det.masks)]
+        key = image["file_name"]
+        if key in self._by_key:  # re-done on resume
+            self.records.remove(self._by_key[key])
+        self.done.add(key)
+        self.records.append(_Done(image=image, dets=rows))
+        self._by_key[key] = self.records[-1]
+        self._fh.write(json.dumps({"image": image, "dets": rows}) + "\n")
+        self._fh.flush()
+
+    def dataset_dict(self, *, info: dict[str, Any] | None = None) -> dict[str, Any]:
+        from harvestcli.core.io.formats.coco import rle_area
+
+        images, annotations = [], []
+        for i, rec in enumerate(self.records, 1):
+            images.append({"id": i, **rec.image})
+            for row in rec.dets:
+                x, y, w, h, score, cat = row[:6]
+                ann = {"id": len(annotations) + 1, "image_id": i, "category_id": int(cat), "bbox": [x, y, w, h],
+                       "area": round(w * h, 4), "iscrowd": 0, "score": score}
+                if len(row) > 6 and row[6] is not None:
+                    ann["segmentation"] = row[6]
+                    ann["area"] = rle_area(row[6])
+                annotations.append(ann)
+        return {"info": {**(info or {}), "settings": self.settings}, "images": images, "annotations": annotations,
+                "categories": [dict(c) for c in CATEGORIES]}
+
+
+__all__ = ["FrameSegmentation", "Segmenter", "SegmentationWriter", "decode_outputs", "semantic_name"]

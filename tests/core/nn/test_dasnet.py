@@ -1,0 +1,382 @@
+"""DaSNet-v1/v2: shapes, mask decoder and paste-into-box, losses masked by label availability, M2 / backbone
+freezing, semantic decoding, mixed-label training data, a tiny model overfitting a few frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from harvestcli.core.nn.model import ModelConfig, build_model  # noqa: E402
+
+ANCHORS = [[[6, 6], [9, 9]], [[12, 12], [16, 16]], [[24, 24], [32, 32]]]
+
+
+def _cfg(model: str, **kw) -> ModelConfig:
+    extra = {"aspp_dilations": [1, 2, 4]} if model == "dasnet-v2" else {"aspp_branch_channels": 64}
+    return ModelConfig(model=model, width=kw.pop("width", 0.25), anchors=kw.pop("anchors", ANCHORS), **extra, **kw)
+
+
+def make_seg_dataset(root: Path, *, n: int = 4, size: int = 64, seed: int = 0, with_masks: bool = True) -> Path:
+    """n frames of red discs (apples, with RLE masks) and brown bars (branches) on green, plus semantic PNGs;
+    `with_masks=False`: the same kind of images with boxes only (a real-tile-like set)."""
+    import cv2
+
+    from harvestcli.core.io.formats.coco import rle_from_mask
+
+    rng = np.random.default_rng(seed)
+    (root / "semantic").mkdir(parents=True, exist_ok=True)
+    images, anns = [], []
+    for i in range(n):
+        img = np.clip(rng.normal([60, 120, 50], 10, (size, size, 3)), 0, 255).astype(np.uint8)
+        sem = np.zeros((size, size), np.uint8)
+        x = int(rng.integers(size // 4, 3 * size // 4))
+        cv2.rectangle(img, (x, 0), (x + 4, size - 1), (110, 70, 30), -1)
+        sem[:, x:x + 5] = 2
+        placed = []
+        for _ in range(int(rng.integers(1, 3))):
+            r = float(rng.uniform(size * 0.1, size * 0.16))
+            for _try in range(20):
+                cx, cy = rng.uniform(r + 1, size - r - 1, 2)
+                if all(np.hypot(cx - px, cy - py) > r + pr + 2 for px, py, pr in placed):
+                    break
+            placed.append((cx, cy, r))
+            m = np.zeros((size, size), np.uint8)
+            cv2.circle(m, (int(round(cx)), int(round(cy))), int(round(r)), 1, -1)
+            img[m > 0] = (200, 30, 40)
+            sem[m > 0] = 1
+            ys, xs = np.nonzero(m)
+            ann = {"id": len(anns) + 1, "image_id": i + 1, "category_id": 1,
+                   "bbox": [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)],
+                   "area": float(m.sum()), "iscrowd": 0}
+            if with_masks:
+                ann["segmentation"] = rle_from_mask(m)
+            anns.append(ann)
+        fname = f"img_{i:03d}.png"
+        cv2.imwrite(str(root / fname), img[..., ::-1])
+        entry = {"id": i + 1, "file_name": fname, "width": size, "height": size}
+        if with_masks:
+            cv2.imwrite(str(root / "semantic" / f"img_{i:03d}.png"), sem)
+            entry["semantic_file"] = f"semantic/img_{i:03d}.png"
+        images.append(entry)
+    path = root / "annotations.json"
+    path.write_text(json.dumps({"images": images, "annotations": anns,
+                                "categories": [{"id": 1, "name": "apple"}, {"id": 2, "name": "branch"}]}))
+    return path
+
+
+# -- shapes ---------------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("hw", [(320, 320), (480, 640)])
+@pytest.mark.parametrize("model,variant", [("dasnet-v1", "A"), ("dasnet-v1", "B"), ("dasnet-v1", "C"), ("dasnet-v2", "")])
+def test_output_shapes(model, variant, hw):
+    torch.manual_seed(0)
+    net = build_model(_cfg(model, variant=variant)).eval()
+    h, w = hw
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, h, w) * 255)
+    assert [tuple(r.shape) for r in out.det] == [(1, 12, h // s, w // s) for s in (8, 16, 32)]
+    if model == "dasnet-v2":
+        assert [tuple(e.shape) for e in out.mask_embed] == [(1, 2 * 32, h // s, w // s) for s in (8, 16, 32)]
+        assert tuple(out.semantic.shape) == (1, 2, h, w)
+    else:
+        assert out.mask_embed == []
+        assert tuple(out.semantic.shape) == (1, 3, h, w)
+
+
+def test_variants_share_what_they_say():
+    nets = {v: build_model(_cfg("dasnet-v1", variant=v)) for v in "ABC"}
+    assert nets["A"].seg_fpn is None and nets["A"].seg_aspp is None
+    assert nets["B"].seg_fpn is None and nets["B"].seg_aspp is not None
+    assert nets["C"].seg_fpn is not None and nets["C"].seg_aspp is not None
+    n = {v: sum(p.numel() for p in m.parameters()) for v, m in nets.items()}
+    assert n["A"] < n["B"] < n["C"]
+    # the gated FPN's gates are sigmoid-weighted learnable parameters
+    g = nets["B"].det_fpn
+    assert g.gate_lateral.shape == (3, g.out_channels[0]) and g.gate_lateral.requires_grad
+
+
+# -- mask decoder and paste -----------------------------------------------------------------------------------------
+
+def test_mask_decoder_shape():
+    from harvestcli.core.nn.mask_head import MaskDecoder
+
+    dec = MaskDecoder(16, size=28)
+    assert tuple(dec(torch.randn(5, 16)).shape) == (5, 28, 28)
+    assert tuple(dec(torch.randn(0, 16)).shape) == (0, 28, 28)
+
+
+def test_box_targets_and_paste_round_trip():
+    import cv2
+
+    from harvestcli.core.nn.mask_head import box_mask_targets, paste_masks
+
+    h, w = 120, 160
+    disc = np.zeros((h, w), np.uint8)
+    cv2.circle(disc, (70, 50), 21, 1, -1)
+    ys, xs = np.nonzero(disc)
+    box = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], np.float64)
+    t = box_mask_targets(disc[None].astype(bool), box, size=28)
+    assert t.shape == (1, 28, 28) and 0 <= t.min() and t.max() <= 1
+    assert t[0, 14, 14] > 0.99 and t[0, 0, 0] < 0.05  # centre in, corner out
+    back = paste_masks(t, box, height=h, width=w)[0]
+    iou = (back & (disc > 0)).sum() / (back | (disc > 0)).sum()
+    assert iou > 0.95
+
+
+def test_paste_stays_in_box_and_image():
+    from harvestcli.core.nn.mask_head import paste_masks
+
+    ones = np.ones((2, 28, 28), np.float32)
+    boxes = np.array([[10.0, 20.0, 30.0, 25.0], [-5.0, 90.0, 20.0, 130.0]])
+    out = paste_masks(ones, boxes, height=100, width=50)
+    assert out.shape == (2, 100, 50)
+    ys, xs = np.nonzero(out[0])
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (10, 29, 20, 24)  # pixel centres inside [x0, x1] x [y0, y1]
+    ys, xs = np.nonzero(out[1])
+    assert xs.min() == 0 and ys.max() == 99 and ys.min() == 90  # clipped to the image
+    empty = paste_masks(np.zeros((1, 28, 28), np.float32), boxes[:1], height=100, width=50)
+    assert not empty.any()
+
+
+# -- data -----------------------------------------------------------------------------------------------------------
+
+def test_training_examples_carry_label_flags(tmp_path):
+    from harvestcli.core.io.formats import load_dataset
+    from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
+
+    synth = seg_samples_from_dataset(load_dataset(make_seg_dataset(tmp_path / "s", n=2)), category_ids=[1])
+    tiles = seg_samples_from_dataset(load_dataset(make_seg_dataset(tmp_path / "t", n=2, seed=5, with_masks=False)),
+                                     category_ids=[1])
+    assert synth[0].has_masks and synth[0].semantic_path is not None
+    assert not tiles[0].has_masks and tiles[0].semantic_path is None
+    ds = SegTrainDataset(synth + tiles, imgsz=64, seed=0, augment_images=False)
+    ex = ds[0]
+    assert ex["has_semantic"] and ex["mask_valid"].all() and ex["masks"].shape[1:] == (28, 28)
+    assert set(np.unique(ex["semantic"])) <= {0, 1, 2}
+    # un-augmented, the mask targets are the discs: their centres on, corners off
+    assert (ex["masks"][:, 14, 14] > 0.9).all() and (ex["masks"][:, 0, 0] < 0.1).all()
+    ex_t = ds[2]
+    assert not ex_t["has_semantic"] and not ex_t["mask_valid"].any() and (ex_t["semantic"] == 255).all()
+    images, labels = seg_collate([ds[i] for i in range(4)])
+    assert images.shape == (4, 3, 64, 64)
+    n_syn = len(ex["targets"]) + len(ds[1]["targets"])
+    assert labels["mask_valid"].tolist() == [True] * n_syn + [False] * (len(labels["targets"]) - n_syn)
+    assert labels["has_semantic"].tolist() == [True, True, False, False]
+    # augmented: masks and boxes move together (every target's mask is non-empty at its box)
+    aug = SegTrainDataset(synth, imgsz=64, seed=3)
+    for epoch in range(3):
+        aug.set_epoch(epoch)
+        e = aug[0]
+        if len(e["targets"]):
+            assert (e["masks"][e["mask_valid"]].reshape(len(e["targets"]), -1).max(1) > 0.5).all()
+
+
+# -- losses ---------------------------------------------------------------------------------------------------------
+
+def _labels(bsz: int, *, masks: bool, semantic: bool, size: int = 64) -> dict:
+    targets = torch.tensor([[0, 0, 10, 10, 30, 30], [bsz - 1, 0, 30, 20, 50, 44]], dtype=torch.float32)
+    return {"targets": targets, "masks": torch.rand(2, 28, 28), "mask_valid": torch.tensor([masks, masks]),
+            "semantic": torch.randint(0, 3, (bsz, size, size)), "has_semantic": torch.tensor([semantic] * bsz)}
+
+
+@pytest.mark.parametrize("model", ["dasnet-v1", "dasnet-v2"])
+def test_losses_only_where_labels_exist(model):
+    from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
+
+    torch.manual_seed(0)
+    cfg = _cfg(model)
+    net = build_model(cfg)
+    x = torch.rand(2, 3, 64, 64) * 255
+    dec = getattr(net, "mask_decoder", None)
+    sem_head = net.branch_head if model == "dasnet-v2" else net.semantic_head
+
+    def run(**kw):
+        net.zero_grad()
+        loss, parts = dasnet_loss(net(x), _labels(2, **kw), decoder=dec, anchors=cfg.anchors, strides=cfg.strides,
+                                  config=SegLossConfig(branch_only=model == "dasnet-v2"))
+        loss.backward()
+        grads = [p.grad for p in sem_head.cls.parameters()]
+        return parts, any(g is not None and g.abs().sum() > 0 for g in grads)
+
+    parts, sem_grad = run(masks=False, semantic=False)
+    assert parts["box"] > 0 and parts["obj"] > 0
+    assert parts["mask"] == 0 and parts["n_mask"] == 0 and parts["sem"] == 0 and not sem_grad
+    parts, sem_grad = run(masks=True, semantic=True)
+    assert parts["sem"] > 0 and sem_grad
+    if model == "dasnet-v2":
+        assert parts["mask"] > 0 and parts["n_mask"] == 2
+    else:
+        assert parts["n_mask"] == 0  # v1 has no mask decoder: its masks come from the semantic map
+
+
+def test_v2_detection_loss_is_the_focal_form():
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig
+
+    c = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2")).loss_config()
+    assert (c.det.alpha, c.det.beta, c.det.gamma, c.det.neg_form) == (8.0, 0.5, 2.0, "focal") and c.branch_only
+    c1 = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1")).loss_config()
+    assert c1.det.neg_form == "square" and not c1.branch_only
+
+
+def test_branch_only_targets():
+    from harvestcli.core.nn.seg_losses import semantic_targets
+
+    s = torch.tensor([[0, 1, 2, 255]])
+    assert semantic_targets(s, branch_only=True).tolist() == [[0, 0, 1, 255]]
+    assert semantic_targets(s, branch_only=False).tolist() == [[0, 1, 2, 255]]
+
+
+# -- freezing -------------------------------------------------------------------------------------------------------
+
+def _trainable(modules) -> bool:
+    return all(p.requires_grad for m in modules for p in m.parameters())
+
+
+def _frozen(modules) -> bool:
+    return not any(p.requires_grad for m in modules for p in m.parameters())
+
+
+def test_m2_schedule_freezes_in_two_phases():
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig
+
+    net = build_model(_cfg("dasnet-v1", variant="B"))
+    task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
+    task.begin_epoch(net, 0)
+    assert task.detection_on and not task.segmentation_on
+    assert _trainable([net.backbone, *net.detection_modules()]) and _frozen(net.segmentation_modules())
+    task.begin_epoch(net, 2)
+    assert task.segmentation_on and not task.detection_on
+    assert _frozen([net.backbone, *net.detection_modules()]) and _trainable(net.segmentation_modules())
+    assert not net.backbone.training and net.semantic_head.training  # frozen batch norms keep their statistics
+    # M1: everything trains, both tasks
+    m1 = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M1", epochs=3))
+    m1.begin_epoch(net, 2)
+    assert m1.detection_on and m1.segmentation_on and _trainable([net])
+
+
+def test_v2_backbone_frozen_for_the_first_epochs():
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig
+
+    net = build_model(_cfg("dasnet-v2"))
+    task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6, pretrained="bb.pt"))
+    assert task.freeze_epochs == 4  # 2/3 of the epochs with a pretrained backbone
+    task.begin_epoch(net, 3)
+    assert _frozen([net.backbone]) and _trainable([net.head, net.mask_decoder, net.branch_head])
+    assert task.detection_on and task.segmentation_on
+    task.begin_epoch(net, 4)
+    assert _trainable([net])
+    assert SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6)).freeze_epochs == 0
+
+
+def test_bad_dasnet_options():
+    from harvestcli.core.errors import UsageError
+    from harvestcli.core.nn.train import TrainConfig
+
+    with pytest.raises(UsageError, match="variant"):
+        TrainConfig(data=["x"], out="o", model="dasnet-v1", variant="D")
+    with pytest.raises(UsageError, match="M2"):
+        TrainConfig(data=["x"], out="o", model="dasnet-v2", schedule="M2")
+    with pytest.raises(UsageError, match="freeze-epochs"):
+        TrainConfig(data=["x"], out="o", model="dasnet-v2", epochs=2, freeze_epochs=3)
+
+
+# -- semantic decoding ----------------------------------------------------------------------------------------------
+
+def test_semantic_decode_undoes_the_letterbox():
+    from harvestcli.core.segment import semantic_from_logits, v1_instance_masks
+
+    # a 40x80 image letterboxed into 64x64 at scale 0.8: rows 16..48 hold it
+    logits = torch.zeros(3, 64, 64)
+    logits[0] = 1.0
+    logits[2, 16:48, 32:] = 5.0  # branch: the image's right half
+    sem = semantic_from_logits(logits, params=(0.8, 0.0, 16.0), size_hw=(40, 80))
+    assert sem.shape == (40, 80) and sem.dtype == np.uint8
+    assert (sem[:, :38] == 0).all() and (sem[:, 42:] == 2).all()
+    apple = np.zeros((20, 20), np.uint8)
+    apple[2:8, 2:8] = 1
+    apple[10:16, 10:16] = 1
+    m = v1_instance_masks(apple, np.array([[0, 0, 9, 9], [0, 0, 20, 20]], float))
+    assert m[0].sum() == 36 and m[1].sum() == 36 and not (m[0] & m[1]).any()  # first claim wins
+
+
+def test_v2_semantic_composes_branches_and_apple_masks():
+    from harvestcli.core.segment import decode_outputs
+    from harvestcli.core.nn.dasnet import DaSNetOutput
+
+    torch.manual_seed(0)
+    cfg = _cfg("dasnet-v2")
+    net = build_model(cfg).eval()
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, 64, 64) * 255)
+    # one confident box at the stride-32 level, cell (1, 1), anchor 1; branch head says branch on the left
+    det = [torch.full_like(r, -10.0) for r in out.det]
+    det[2].view(1, 2, 6, 2, 2)[0, 1, :4, 1, 1] = 0.0
+    det[2].view(1, 2, 6, 2, 2)[0, 1, 4:, 1, 1] = 10.0
+    sem = torch.zeros(1, 2, 64, 64)
+    sem[0, 1, :, :8] = 5.0
+    raw = DaSNetOutput(det=det, mask_embed=out.mask_embed, semantic=sem)
+    with torch.no_grad():
+        net.mask_decoder.out.bias.fill_(20.0)  # the decoder says "all mask"
+    (b, s, lab, masks, semantic), = decode_outputs(raw, model=net, model_config=cfg, params=np.array([[1.0, 0, 0]]),
+                                                   sizes_hw=[(64, 64)], conf_thr=0.5, iou_thr=0.45, max_det=10)
+    assert len(s) == 1 and masks.shape == (1, 64, 64) and masks[0].sum() > 0
+    assert (semantic[masks[0]] == 1).all()
+    assert (semantic[:, :8][~masks[0][:, :8]] == 2).all()
+    assert set(np.unique(semantic)) <= {0, 1, 2}
+
+
+# -- learning -------------------------------------------------------------------------------------------------------
+
+def test_tiny_v2_overfits_masks(tmp_path):
+    """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames to mask IoU >= 0.8."""
+    from harvestcli.core.io.formats import load_dataset
+    from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
+    from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
+    from harvestcli.core.nn.losses import LossConfig
+    from harvestcli.core.nn.seg_train import validate_segmentation
+
+    ds = load_dataset(make_seg_dataset(tmp_path / "d", n=3, size=64, seed=1))
+    samples = seg_samples_from_dataset(ds, category_ids=[1])
+    images, labels = seg_collate([SegTrainDataset(samples, imgsz=64, seed=0, augment_images=False)[i] for i in range(3)])
+    cfg = _cfg("dasnet-v2", width=0.5)
+    torch.manual_seed(0)
+    net = build_model(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    lc = SegLossConfig(det=LossConfig(alpha=8.0, neg_form="focal"), branch_only=True)
+    x = images.float()
+    for _ in range(100):
+        loss, parts = dasnet_loss(net(x), labels, decoder=net.mask_decoder, anchors=cfg.anchors, strides=cfg.strides,
+                                  config=lc)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    m = validate_segmentation(net, gt=ds, model_config=cfg, imgsz=64, batch=3)
+    assert m["f1"] >= 0.85 and m["iou_mask"] >= 0.8, m
+    assert m["iou_branch"] > 0.5, m
+
+
+def test_train_loop_on_mixed_labels(tmp_path):
+    """`train` with --model dasnet-v2 on synthetic-like frames + box-only tiles: runs, writes the DaSNet columns."""
+    from harvestcli.core.nn.checkpoint import load_model
+    from harvestcli.core.nn.train import TrainConfig, train
+
+    synth = make_seg_dataset(tmp_path / "s", n=3)
+    tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)
+    out = tmp_path / "run"
+    s = train(TrainConfig(data=[str(synth), str(tiles)], val=[str(synth)], out=str(out), model="dasnet-v2", epochs=1,
+                          batch=2, imgsz=64, width=0.25, warmup_iters=1, threads=1, seed=0))
+    assert s["epochs"] == 1
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert {"loss_mask", "loss_sem", "iou_mask", "iou_branch"} <= set(header)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["iou_branch"] is not None
+    model, cfg = load_model(out / "weights" / "best.pt")
+    assert cfg.model == "dasnet-v2" and hasattr(model, "mask_decoder")

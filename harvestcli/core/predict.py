@@ -197,6 +197,7 @@ class Detector:
                     raw = self.model(x)
             else:
                 raw = self.model(x)
+        raw = getattr(raw, "det", raw)  # a DaSNet's outputs: its detection levels
         return [r.float() for r in raw]
 
     def postprocess(self, raw, *, params: np.ndarray,

@@ -91,8 +91,15 @@ def semantic_from_logits(logits, *, params: Sequence[float], size_hw: tuple[int,
     y1, x1 = min(hn, y0 + max(1, int(round(h * k)))), min(wn, x0 + max(1, int(round(w * k))))
     region = logits[None, :, y0:y1, x0:x1].float()
     with torch.inference_mode():
-        full = F.interpolate(region, size=(h, w), mode="bilinear", align_corners=False)[0]
-    return full.argmax(0).to(torch.uint8).cpu().numpy()
+        full = region[0] if (y1 - y0, x1 - x0) == (h, w) else F.interpolate(
+            region, size=(h, w), mode="bilinear", align_corners=False)[0]
+        # argmax over classes by running comparisons (torch's argmax over the leading dim is ~20x slower here)
+        best, label = full[0], torch.zeros((h, w), dtype=torch.uint8, device=full.device)
+        for c in range(1, full.shape[0]):
+            better = full[c] > best
+            label[better] = c
+            best = torch.maximum(best, full[c])
+    return label.cpu().numpy()
 
 
 def v1_instance_masks(semantic: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarray:

@@ -156,3 +156,10 @@ def test_bad_weights_exit_3(run_cli, tmp_path):
 def test_help_has_an_example(run_cli):
     code, out, _ = run_cli("segment", "--help")
     assert code == 0 and "Example" in out and "--mcap-out" in out
+
+
+def test_detect_takes_dasnet_weights_for_boxes(run_cli, weights, tmp_path):
+    code, out, err = run_cli("detect", SAMPLES / "synth" / "color", "--weights", weights, "--out", tmp_path / "d",
+                             "--limit", "1", "--device", "cpu", "--no-progress", "--json")
+    assert code == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["annotations"] > 0

@@ -27,6 +27,7 @@ def predict_batch(model: torch.nn.Module, images: torch.Tensor, *, config: Model
             raw = model(x)
     else:
         raw = model(x)
+    raw = getattr(raw, "det", raw)  # a DaSNet's outputs: its detection levels
     out = postprocess([r.float() for r in raw], anchors=config.anchors, strides=config.strides, conf_thr=conf_thr,
                       iou_thr=iou_thr, max_det=max_det)
     return [tuple(t.cpu() for t in o) for o in out]

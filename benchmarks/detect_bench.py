@@ -18,22 +18,24 @@ else a random initialisation (said in the output; a random model finds few boxes
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import torch  # noqa: E402
 
-from harvestcli.core.io.sources import open_source  # noqa: E402
-from harvestcli.core.predict import Detector, PredictConfig  # noqa: E402
-
+torch: Any = None  # imported in main(), after the OpenMP settings are in the environment
+open_source: Any = None
+Detector: Any = None
+PredictConfig: Any = None
 BUNDLED = ROOT / "harvestcli" / "data" / "lednet_lwnet.pt"
 
 
@@ -89,6 +91,7 @@ def time_forward(detector: Detector, *, n: int, batch: int) -> float:
 
 
 def main() -> None:
+    global torch, open_source, Detector, PredictConfig
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=32)
     ap.add_argument("--rounds", type=int, default=5)
@@ -99,7 +102,16 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--conf", type=float, default=0.5)
     ap.add_argument("--backbones", default="", help="comma-separated other backbones to time (bare forward)")
+    ap.add_argument("--omp-wait", choices=("passive", "active", "unset"), default="passive",
+                    help="OpenMP wait policy (harvest detect uses passive unless OMP_WAIT_POLICY is set)")
     args = ap.parse_args()
+    if args.omp_wait != "unset":
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait.upper()
+    import torch
+
+    from harvestcli.core.io.sources import open_source
+    from harvestcli.core.predict import Detector, PredictConfig
+
     torch.set_num_threads(args.threads)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,8 +123,8 @@ def main() -> None:
         config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, half=args.half, device=args.device)
         detector = Detector.load(weights, config=config)
         dtype = "bf16-autocast" if args.half else "fp32"
-        settings = (f"threads={args.threads} batch={args.batch} dtype={dtype} channels_last=1 imgsz=640 "
-                    f"frames={args.frames} 640x480 jpeg, weights={origin}, device={detector.device}")
+        settings = (f"threads={args.threads} omp_wait={args.omp_wait} batch={args.batch} dtype={dtype} "
+                    f"channels_last=1 imgsz=640 frames={args.frames} 640x480 jpeg, weights={origin}, device={detector.device}")
         # warm-up: oneDNN builds its kernels for each shape on first use
         time_e2e(detector, folder)
         time_forward(detector, n=args.batch * 2, batch=args.batch)

@@ -26,6 +26,22 @@ MCAP_IMAGE_FORMATS = ("jpeg", "png", "raw")
 IMAGE_SOURCE_PERIOD_NS = 100_000_000  # image folders have no stamps: frames are laid 0.1 s apart in the MCAP
 
 
+def prefer_passive_openmp() -> str:
+    """Make OpenMP threads sleep, not spin, while they wait (unless OMP_WAIT_POLICY is set already); returns the
+    policy in force. Must run before torch is imported to take effect.
+
+    On a machine whose cores other processes also use (a shared 2-core box, a robot computer running ROS nodes)
+    spinning threads steal the cores their team-mates need: a 2-thread LW-net forward pass measured 2-5 s instead
+    of 0.08 s with the passive policy under a load of 10 (benchmarks/detect_bench.py --omp-wait compares both).
+    """
+    import os
+    import sys
+
+    if "torch" in sys.modules:
+        return os.environ.get("OMP_WAIT_POLICY", "default (torch already loaded)")
+    return os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def default_weights() -> Path:
     return Path(__file__).resolve().parents[1] / "data" / DEFAULT_WEIGHTS_NAME
 
@@ -40,6 +56,8 @@ def detect(
     imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
     batch: Annotated[int, typer.Option("--batch", min=1, help="Frames per forward pass.")] = 4,
     max_det: Annotated[int, typer.Option("--max-det", min=1, help="At most this many boxes per frame.")] = 300,
+    tile: Annotated[Optional[int], typer.Option("--tile", help="Cut frames larger than this many pixels into overlapping tiles (e.g. 640 for full-resolution photos), merged with NMS.")] = None,
+    tile_overlap: Annotated[float, typer.Option("--tile-overlap", help="Fraction of a tile its neighbours share.")] = 0.25,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw boxes and scores into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + foxglove.ImageAnnotations.")] = None,
     mcap_images: Annotated[str, typer.Option("--mcap-images", help="Image messages in --mcap-out: jpeg, png (CompressedImage) or raw (RawImage rgb8).")] = "jpeg",
@@ -62,7 +80,10 @@ def detect(
         harvest detect samples/orchard/images --out runs/detect --overlays
 
         harvest detect samples/synth_ros1/recording.bag --out runs/bag --mcap-out runs/bag/detections.mcap
+
+        harvest detect photos/ --out runs/photos --tile 640
     """
+    omp_wait = prefer_passive_openmp()
     from harvestcli.core.errors import InputError, UsageError
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.predict import Detector, PredictConfig, PredictionsWriter, model_summary
@@ -70,7 +91,7 @@ def detect(
     if mcap_images not in MCAP_IMAGE_FORMATS:
         raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
-                           max_det=max_det)
+                           max_det=max_det, tile=tile, tile_overlap=tile_overlap)
     if weights is None:
         weights = default_weights()
         if not weights.is_file():
@@ -80,16 +101,18 @@ def detect(
                                              end=end, limit=limit))
     detector = Detector.load(weights, config=config)
     settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": detector.imgsz,
-                "half": half, "max_det": max_det}
+                "half": half, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap if tile else None}
     writer = PredictionsWriter(out, settings=settings, resume=resume)
 
     from harvestcli.core.atomic import write_yaml
 
     write_yaml(out / "args.yaml", {
         "command": "detect", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf, "iou": iou,
-        "imgsz": detector.imgsz, "batch": batch, "max_det": max_det, "overlays": overlays,
+        "imgsz": detector.imgsz, "batch": batch, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap,
+        "overlays": overlays,
         "mcap_out": str(mcap_out) if mcap_out else None, "mcap_images": mcap_images, "device": device, "half": half,
-        "resume": resume, "color_topic": color_topic, "recursive": recursive, "every": every, "start": start,
+        "resume": resume, "omp_wait_policy": omp_wait, "color_topic": color_topic, "recursive": recursive,
+        "every": every, "start": start,
         "end": end, "limit": limit,
     })
 

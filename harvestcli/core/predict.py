@@ -19,6 +19,7 @@ and removes the part file; `resume=True` skips the frames either file already ho
 from __future__ import annotations
 
 import json
+import math
 import queue
 import threading
 import time
@@ -49,6 +50,8 @@ class PredictConfig:
     device: str = "auto"
     max_det: int = 300
     prefetch: bool = True  # read + letterbox the next batch on a thread
+    tile: int | None = None  # frames larger than this (either side) are cut into overlapping tile x tile windows
+    tile_overlap: float = 0.25  # fraction of the tile shared by neighbours
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.conf_thr <= 1.0:
@@ -59,6 +62,10 @@ class PredictConfig:
             raise UsageError(f"--imgsz must be a positive multiple of 32, got {self.imgsz}")
         if self.batch < 1:
             raise UsageError(f"--batch must be at least 1, got {self.batch}")
+        if self.tile is not None and self.tile < 32:
+            raise UsageError(f"--tile must be at least 32 pixels, got {self.tile}")
+        if not 0.0 <= self.tile_overlap < 0.9:
+            raise UsageError(f"--tile-overlap must be within [0, 0.9), got {self.tile_overlap}")
         if self.max_det < 1:
             raise UsageError(f"--max-det must be at least 1, got {self.max_det}")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
@@ -229,6 +236,19 @@ class Detector:
             results += self.postprocess(self.forward(batch), params=params, sizes_hw=[im.shape[:2] for im in group])
         return results
 
+    def needs_tiles(self, height: int, width: int) -> bool:
+        t = self.config.tile
+        return t is not None and (height > t or width > t)
+
+    def detect_tiled(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Detections on a large image from overlapping tile x tile windows, merged (see `merge_tiles`)."""
+        h, w = image.shape[:2]
+        windows = tile_windows(h, w, tile=int(self.config.tile), overlap=self.config.tile_overlap)
+        crops = [image[y0:y1, x0:x1] for x0, y0, x1, y1 in windows]
+        dets = self.detect(crops)
+        return merge_tiles(dets, windows=windows, size_hw=(h, w), iou_thr=self.config.iou_thr,
+                           max_det=self.config.max_det)
+
     # -- streaming --------------------------------------------------------------------------------------------
 
     def _batches(self, frames: Iterable[Frame], skip: Callable[[Frame], FrameDetections | None] | None = None,
@@ -248,11 +268,11 @@ class Detector:
                     yield self._prepared(pending)
                 return
             done = skip(frame) if skip is not None else None
-            if done is not None:
+            if done is not None or self.needs_tiles(frame.height, frame.width):
                 if pending:
                     yield self._prepared(pending)
                     pending = []
-                yield done
+                yield done if done is not None else _Tiled(frame)
                 continue
             fshape = self.input_shape(frame.height, frame.width)
             if pending and (fshape != shape or len(pending) >= self.config.batch):
@@ -288,6 +308,13 @@ class Detector:
                 if isinstance(item, FrameDetections):
                     yield item
                     continue
+                if isinstance(item, _Tiled):
+                    t0 = time.perf_counter()
+                    b, s, c = self.detect_tiled(item.frame.color)
+                    t.forward += time.perf_counter() - t0  # tiles: pre and post are counted with the forward
+                    t.frames += 1
+                    yield FrameDetections(frame=item.frame, boxes_xyxy=b, scores=s, category_ids=c)
+                    continue
                 group, batch, params = item
                 t0 = time.perf_counter()
                 raw = self.forward(batch)
@@ -307,6 +334,58 @@ class Detector:
             close = getattr(batches, "close", None)
             if close is not None:
                 close()
+
+
+@dataclass(frozen=True, eq=False)
+class _Tiled:
+    frame: Frame
+
+
+def tile_windows(height: int, width: int, *, tile: int, overlap: float) -> list[tuple[int, int, int, int]]:
+    """(x0, y0, x1, y1) windows of at most tile x tile covering the image, neighbours sharing at least
+    `overlap` x tile pixels, evenly spread, row-major."""
+
+    def starts(length: int) -> list[int]:
+        if length <= tile:
+            return [0]
+        step = tile * (1.0 - overlap)
+        n = int(math.ceil((length - tile) / step)) + 1
+        return [int(round(v)) for v in np.linspace(0, length - tile, n)]
+
+    return [(x, y, min(x + tile, width), min(y + tile, height)) for y in starts(height) for x in starts(width)]
+
+
+def merge_tiles(dets: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], *,
+                windows: Sequence[tuple[int, int, int, int]], size_hw: tuple[int, int], iou_thr: float,
+                max_det: int, edge_px: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tile detections → image detections: shift each tile's boxes by its origin, drop boxes cut by a tile edge
+    that lies inside the image (a neighbouring tile sees that object whole), then class-aware NMS over all."""
+    import torch
+
+    from harvestcli.core.nn.postprocess import batched_nms
+
+    h, w = size_hw
+    boxes, scores, cats = [], [], []
+    for (b, s, c), (x0, y0, x1, y1) in zip(dets, windows):
+        b = b + np.array([x0, y0, x0, y0], np.float32)
+        cut = np.zeros(len(b), bool)
+        if x0 > 0:
+            cut |= b[:, 0] <= x0 + edge_px
+        if y0 > 0:
+            cut |= b[:, 1] <= y0 + edge_px
+        if x1 < w:
+            cut |= b[:, 2] >= x1 - edge_px
+        if y1 < h:
+            cut |= b[:, 3] >= y1 - edge_px
+        boxes.append(b[~cut])
+        scores.append(s[~cut])
+        cats.append(c[~cut])
+    b, s, c = np.concatenate(boxes), np.concatenate(scores), np.concatenate(cats)
+    if not len(b):
+        return b.reshape(0, 4).astype(np.float32), s.astype(np.float32), c.astype(np.int64)
+    keep = batched_nms(torch.from_numpy(b), torch.from_numpy(s), torch.from_numpy(c), iou_thr=iou_thr)[:max_det]
+    keep = keep.numpy()
+    return b[keep], s[keep], c[keep]
 
 
 def _shape_groups(items: list, *, key, size: int) -> Iterator[list]:
@@ -435,7 +514,7 @@ class PredictionsWriter:
     def _check_settings(self, previous: dict[str, Any] | None, where: Path) -> None:
         if not previous:
             return
-        differ = [k for k in ("weights", "conf", "iou", "imgsz", "half")
+        differ = [k for k in ("weights", "conf", "iou", "imgsz", "half", "tile")
                   if k in previous and k in self.settings and previous[k] != self.settings[k]]
         if differ:
             said = ", ".join(f"{k} {previous[k]!r} (now {self.settings[k]!r})" for k in differ)

@@ -260,3 +260,43 @@ def test_draw_detections_outlines_boxes_on_a_copy():
     assert (out[55, 20] > 0).any() and (out[55, 60] > 0).any() and out[55, 40].max() == 0  # edges drawn, inside not
     assert overlay_name("/camera/color/image_raw@123") == "camera_color_image_raw_123.jpg"
     assert overlay_name("color/000001.png") == "color_000001.jpg"
+
+
+# -- tiles --------------------------------------------------------------------------------------------------------
+
+def test_tile_windows_cover_the_image_with_overlap():
+    from harvestcli.core.predict import tile_windows
+
+    wins = tile_windows(2000, 3008, tile=640, overlap=0.25)
+    assert len(wins) == 24 and all(x1 - x0 == 640 and y1 - y0 == 640 for x0, y0, x1, y1 in wins)
+    xs = sorted({x0 for x0, *_ in wins})
+    assert xs[0] == 0 and xs[-1] == 3008 - 640 and all(b - a <= 640 * 0.75 for a, b in zip(xs, xs[1:]))
+    assert tile_windows(480, 640, tile=640, overlap=0.25) == [(0, 0, 640, 480)]
+
+
+def test_merge_tiles_drops_cut_boxes_and_duplicates():
+    from harvestcli.core.predict import merge_tiles
+
+    f32 = lambda *rows: np.array(rows, np.float32).reshape(-1, 4)  # noqa: E731
+    windows = [(0, 0, 100, 100), (60, 0, 160, 100)]
+    dets = [  # tile 0: an apple cut by its right edge (x 90..100) and one whole in the overlap (70..85)
+        (f32([90, 10, 100, 30], [70, 50, 85, 65]), np.array([0.9, 0.8], np.float32), np.array([1, 1])),
+        # tile 1 (origin x 60): the first apple whole (x 90..110), the overlap apple again
+        (f32([30, 10, 50, 30], [10, 50, 25, 65]), np.array([0.7, 0.75], np.float32), np.array([1, 1])),
+    ]
+    b, s, c = merge_tiles(dets, windows=windows, size_hw=(100, 160), iou_thr=0.45, max_det=10)
+    np.testing.assert_allclose(b, [[70, 50, 85, 65], [90, 10, 110, 30]])
+    np.testing.assert_allclose(s, [0.8, 0.7])
+
+
+def test_detect_tiles_large_frames(weights):
+    from harvestcli.core.predict import Detector, PredictConfig
+
+    det = Detector.load(weights, config=PredictConfig(imgsz=160, tile=160, device="cpu"))
+    frames = [Frame(key="big.png", stamp_ns=0, color=_image(300, 400, 5)),
+              Frame(key="small.png", stamp_ns=0, color=_image(96, 128, 6))]
+    out = list(det.stream(frames))
+    assert [d.frame.key for d in out] == ["big.png", "small.png"]
+    b = out[0].boxes_xyxy
+    assert len(b) and (b[:, 2] <= 400).all() and (b[:, 3] <= 300).all() and b.min() >= 0
+    assert out[0].scores.tolist() == sorted(out[0].scores.tolist(), reverse=True)

@@ -15,7 +15,7 @@ from harvestcli.core.records import Annotation, CameraIntrinsics
 
 from .orientation import CLAMP_MODES, MAX_ANGLE_RAD, approach_axis, fruit_pose
 from .points import denoise, instance_pixels, voxel_downsample
-from .sphere import METHODS, fit_sphere
+from .sphere import METHODS, POLISH_MODES, fit_sphere
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -26,12 +26,16 @@ class FruitConfig:
     - `inlier_radius_m`: denoising keeps points this close to the cloud's centre (default 1.5 x the largest radius);
     - `min_points`, `max_aspect`: rejection below that many points, or above that extent ratio (see `points.denoise`);
     - `voxel_m`, `max_fit_points`: the fit uses one point per voxel, at most that many (a seeded subsample);
+    - `max_work_points`: after denoising, a larger cloud is thinned to every k-th point (and every k-th mask ray
+      without depth) for the voxels and the orientation (the image-ordered rows make that an even pixel subset);
     - `depth_sigma_at_1m_m`: depth noise sigma at 1 m, scaled with z² (RealSense D4xx-like); sets the shell
-      tolerance `max(min_tol_m, tol_sigmas · sigma(z))`;
+      tolerance `max(min_tol_m, tol_sigmas · sigma(z))` and, with the depth step `depth_quant_m` (q²/12), each
+      point's weight in the ray polish;
     - `clamp`, `max_angle_rad`: the approach limit (see `orientation`): "cone" (default: the axis within π/3 of +z),
       "angles" (the literal |θ|, |φ| <= π/3) or "none";
     - `use_rays`: mask pixels without depth join the orientation through their rays (see `approach_axis`);
-    - `polish`: the Hough cell is polished by least squares on its shell's points (see `sphere.fit_hough`);
+    - `polish`: how the Hough cell is refined on the fit points: "ray" (robust along-ray depth residuals, the
+      default), "radial" (least squares on the shell's radial residuals) or "none" (see `sphere.fit_hough`);
     - `seed`: seeds the subsampling and RANSAC per fruit (same input, same output).
     """
 
@@ -42,12 +46,14 @@ class FruitConfig:
     max_aspect: float = 8.0
     voxel_m: float = 0.003
     max_fit_points: int = 300
+    max_work_points: int = 8192
     depth_sigma_at_1m_m: float = 0.008
     tol_sigmas: float = 2.0
     min_tol_m: float = 0.0015
     clamp: str = "cone"
     use_rays: bool = True
-    polish: bool = True
+    polish: str = "ray"
+    depth_quant_m: float = 0.001
     max_angle_rad: float = MAX_ANGLE_RAD
     seed: int = 0
 
@@ -56,6 +62,10 @@ class FruitConfig:
             object.__setattr__(self, "clamp", "cone" if self.clamp else "none")
         if self.clamp not in CLAMP_MODES:
             raise UsageError(f"--clamp must be one of {', '.join(CLAMP_MODES)}, got {self.clamp!r}")
+        if isinstance(self.polish, bool):
+            object.__setattr__(self, "polish", "ray" if self.polish else "none")
+        if self.polish not in POLISH_MODES:
+            raise UsageError(f"polish must be one of {', '.join(POLISH_MODES)}, got {self.polish!r}")
         if self.method not in METHODS:
             raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         lo, hi = self.radius_range_m
@@ -65,8 +75,8 @@ class FruitConfig:
             raise UsageError(f"min_points must be at least 4, got {self.min_points}")
         if self.max_aspect <= 1:
             raise UsageError(f"max_aspect must exceed 1, got {self.max_aspect}")
-        if self.voxel_m < 0 or self.max_fit_points < 8:
-            raise UsageError("voxel_m must be >= 0 and max_fit_points >= 8")
+        if self.voxel_m < 0 or self.max_fit_points < 8 or self.max_work_points < 8:
+            raise UsageError("voxel_m must be >= 0, max_fit_points and max_work_points >= 8")
         if not (0 < self.max_angle_rad <= math.pi / 2):
             raise UsageError(f"max_angle_rad must be in (0, π/2], got {self.max_angle_rad}")
 
@@ -82,7 +92,8 @@ class FruitConfig:
                 "inlier_radius_m": self.inlier_radius, "min_points": self.min_points, "max_aspect": self.max_aspect,
                 "voxel_m": self.voxel_m, "max_fit_points": self.max_fit_points,
                 "depth_sigma_at_1m_m": self.depth_sigma_at_1m_m, "tol_sigmas": self.tol_sigmas,
-                "min_tol_m": self.min_tol_m, "clamp": self.clamp, "max_angle_rad": self.max_angle_rad,
+                "min_tol_m": self.min_tol_m, "depth_quant_m": self.depth_quant_m, "polish": self.polish,
+                "max_work_points": self.max_work_points, "clamp": self.clamp, "max_angle_rad": self.max_angle_rad,
                 "seed": self.seed}
 
 
@@ -137,25 +148,29 @@ def model_points(points: np.ndarray, *, config: FruitConfig, fruit_id: int = 1, 
         return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected", reason=den.reason,
                            n_points=len(den.points), points=den.points)
     pts = den.points
-    fit_pts = voxel_downsample(pts, config.voxel_m)
+    step = -(-len(pts) // config.max_work_points)  # large clouds: every step-th point (and mask ray) from here on
+    work = pts[::step] if step > 1 else pts
+    if rays is not None and step > 1:
+        rays = rays[::step]
+    fit_pts = voxel_downsample(work, config.voxel_m)
     if len(fit_pts) > config.max_fit_points:
         fit_pts = fit_pts[np.sort(rng.choice(len(fit_pts), size=config.max_fit_points, replace=False))]
     if len(fit_pts) < 4:
         return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected",
                            reason=f"too few points: {len(fit_pts)} after voxel down-sampling", n_points=len(pts),
                            points=pts)
-    z = float(np.median(pts[:, 2]))
+    z = float(np.median(fit_pts[:, 2]))
     tol = config.tolerance_m(z)
     try:
         fit = fit_sphere(fit_pts, method=config.method, radius_range_m=config.radius_range_m, tol_m=tol, rng=rng,
-                         polish_points=pts if config.polish else fit_pts)
+                         polish=config.polish, sigma_at_1m_m=config.depth_sigma_at_1m_m, quant_m=config.depth_quant_m)
     except GeometryError as err:
         return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected", reason=f"fit failed: {err}",
                            n_points=len(pts), points=pts)
     if not (np.all(np.isfinite(fit.center)) and math.isfinite(fit.radius) and fit.radius > 0):
         return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected",
                            reason="fit failed: non-finite sphere", n_points=len(pts), points=pts)
-    axis = approach_axis(pts, fit.center, fit.radius, rays=rays if config.use_rays else None, max_miss_m=tol)
+    axis = approach_axis(work, fit.center, fit.radius, rays=rays if config.use_rays else None, max_miss_m=tol)
     theta, phi, T, clamped = fruit_pose(fit.center, axis, clamp=config.clamp, limit_rad=config.max_angle_rad)  # noqa: N806
     return FruitResult(id=fruit_id, annotation_id=annotation_id, status="ok", center=fit.center, radius=fit.radius,
                        theta=theta, phi=phi, T_camera_fruit=T, n_points=len(pts), votes=fit.votes, clamped=clamped,

@@ -63,16 +63,18 @@ def approach_axis(points: np.ndarray, center: np.ndarray, radius: float, *, rays
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     c = np.asarray(center, dtype=np.float64)
     d = p - c
-    n = np.linalg.norm(d, axis=1)
+    n = np.sqrt(np.einsum("ij,ij->i", d, d))
     keep = n > 1e-12
-    mapped = [c + radius * d[keep] / n[keep, None]]
+    total = radius * (d[keep] / n[keep, None]).sum(axis=0)  # Σ (q - c) over the mapped points q
+    count = int(np.count_nonzero(keep))
     if rays is not None and len(rays):
         on_sphere, miss = surface_from_rays(rays, c, radius)
-        mapped.append(on_sphere[miss <= max_miss_m])
-    q = np.concatenate(mapped)
-    if len(q) == 0:
+        near = miss <= max_miss_m
+        total = total + (on_sphere[near] - c).sum(axis=0)
+        count += int(np.count_nonzero(near))
+    if count == 0:
         raise GeometryError("no points off the sphere's centre to orient the fruit by")
-    axis = c - q.mean(axis=0)
+    axis = -total / count  # c - C_Q
     norm = float(np.linalg.norm(axis))
     if norm < 1e-9 * max(radius, 1e-9):  # the points surround the centre: no side to approach from
         return np.array([0.0, 0.0, 1.0])

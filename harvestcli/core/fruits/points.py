@@ -65,11 +65,21 @@ class Denoised:
         return not self.reason
 
 
+STATS_POINTS = 4096  # medians and percentiles of larger clouds are taken on an evenly strided subset of this size
+
+
+def _thinned(p: np.ndarray) -> np.ndarray:
+    """Every k-th point, k chosen so that at most about STATS_POINTS remain (the rows come in image order)."""
+    k = -(-len(p) // STATS_POINTS)
+    return p[::k] if k > 1 else p
+
+
 def denoise(points: np.ndarray, *, inlier_radius_m: float, min_points: int, max_aspect: float) -> Denoised:
     """SPEC §4: keep the points within `inlier_radius_m` (Euclidean) of the cloud's centre (the per-axis median,
     robust to the background a loose mask takes in), recentred once on the kept points; reject fruits with fewer
     than `min_points` or badly unbalanced extent.
 
+    The centre and the extent of clouds above STATS_POINTS points are taken on an evenly strided subset.
     The extent is the 2nd–98th percentile range along X, Y and Z. "Unbalanced": the larger lateral (X/Y) extent
     is more than `max_aspect` times the smaller (a thin strip: the sliver of a hidden fruit or a branch), or the
     Z extent is more than `max_aspect` times the larger lateral one (a streak of flying pixels along a ray);
@@ -79,15 +89,17 @@ def denoise(points: np.ndarray, *, inlier_radius_m: float, min_points: int, max_
     if len(p) < min_points:
         return Denoised(p, f"too few points: {len(p)} with valid depth < {min_points}")
     keep = np.ones(len(p), dtype=bool)
+    r2 = inlier_radius_m**2
     for _ in range(2):
-        centre = np.median(p[keep], axis=0)
-        keep = np.einsum("ij,ij->i", p - centre, p - centre) <= inlier_radius_m**2
-        if keep.sum() < min_points:
+        centre = np.median(_thinned(p[keep] if not keep.all() else p), axis=0)
+        d = p - centre
+        keep = np.einsum("ij,ij->i", d, d) <= r2
+        if np.count_nonzero(keep) < min_points:
             break
     p = p[keep]
     if len(p) < min_points:
         return Denoised(p, f"too few points: {len(p)} within {inlier_radius_m:.3f} m of the centre < {min_points}")
-    lo, hi = np.percentile(p, [2.0, 98.0], axis=0)
+    lo, hi = np.percentile(_thinned(p), [2.0, 98.0], axis=0)
     ex, ey, ez = (float(v) for v in hi - lo)
     extent = (ex, ey, ez)
     lateral_min, lateral_max = min(ex, ey), max(ex, ey)
@@ -111,7 +123,16 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     idx -= idx.min(axis=0)
     dims = idx.max(axis=0) + 1
     flat = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    _, first, inverse, counts = np.unique(flat, return_index=True, return_inverse=True, return_counts=True)
-    sums = np.stack([np.bincount(inverse, weights=p[:, k], minlength=len(counts)) for k in range(3)], axis=1)
-    out = sums / counts[:, None]
-    return out[np.argsort(first, kind="stable")]
+    order = np.argsort(flat)
+    fs = flat[order]
+    change = np.empty(len(fs), dtype=bool)
+    change[0] = True
+    np.not_equal(fs[1:], fs[:-1], out=change[1:])
+    starts = np.flatnonzero(change)
+    inverse = np.empty(len(p), dtype=np.intp)
+    inverse[order] = np.cumsum(change) - 1
+    n = len(starts)
+    counts = np.diff(np.append(starts, len(p)))
+    out = np.stack([np.bincount(inverse, weights=p[:, k], minlength=n) for k in range(3)], axis=1) / counts[:, None]
+    first = np.minimum.reduceat(order, starts)  # each voxel's first point
+    return out[np.argsort(first)]

@@ -7,9 +7,15 @@
   side of its fruit: the centre is farther along the point's ray than the point, within the shell tolerance).
   Votes are soft (linear in the distance between bin centres, summed over a window: a trapezoid kernel of
   half-width `tol`), so the accumulator has a unique peak instead of plateaus. Coarse to fine: the best
-  few coarse cells are refined on grids 3x finer, three times; the best cell gives the centre; the radius is
-  the median distance of the points in its shell, within the range. Vectorised: one matrix product and one
-  `bincount` per level, no loop over points.
+  few coarse cells (r_max / 5) are refined on a grid twice as fine until `final_step_m`; the best cell gives
+  centre and radius. Vectorised: one float32 matrix product and one `bincount` per block of centres, no loop
+  over points. Then the polish (`polish="ray"`, the default; `ray_polish`): the robust maximum-likelihood
+  sphere under the depth sensor's noise, started from the Hough cell — Levenberg-Marquardt on the Huber loss
+  of each point's depth residual along its viewing ray, scaled by the depth noise sigma(z) (a RealSense's error
+  acts along the ray and grows with z²; a radial, geometric fit to such points is biased towards smaller and
+  nearer spheres once sigma nears the cap's sag), the radius kept in the apple range. The Hough cell decides
+  the basin (which points are fruit, which sphere a small patch belongs to); the polish gives the precision.
+  `polish="radial"` is the earlier Gauss-Newton on the radial residuals of the Hough shell's points.
 - `fit_ransac`: RANSAC sphere: batches of 4-point exact spheres (radius in range), most inliers within
   `tol`, refined by least squares on the inliers.
 - `fit_lsq`: the plain algebraic least-squares sphere (|p|² = 2 c·p + r² - |c|²) on all points, unconstrained.
@@ -17,6 +23,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -25,6 +32,7 @@ import numpy as np
 from harvestcli.core.errors import GeometryError
 
 METHODS = ("hough", "ransac", "lsq")
+POLISH_MODES = ("ray", "radial", "none")
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,19 @@ def _grid(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
     return np.stack([a.ravel() for a in g], axis=1)
 
 
+@functools.lru_cache(maxsize=8)
+def _coarse_grid(r_max: float) -> np.ndarray:
+    """The coarse centre cells in the median ray's frame: a cylinder of radius 1.1 r_max about the ray, from
+    0.25 r_max in front of the median point to 1.25 r_max behind it, cells r_max / 5 (read-only)."""
+    step = r_max / 5.0
+    lo = np.array([-1.1 * r_max, -1.1 * r_max, -0.25 * r_max])
+    hi = np.array([1.1 * r_max, 1.1 * r_max, 1.25 * r_max])
+    centres = _grid(lo, hi, step)
+    centres = centres[np.hypot(centres[:, 0], centres[:, 1]) <= 1.1 * r_max + 1e-9]
+    centres.flags.writeable = False
+    return centres
+
+
 _OFFSETS = np.stack(np.meshgrid(*[np.arange(-2.0, 3.0)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)  # 5x5x5 cells
 
 
@@ -67,39 +88,46 @@ def _accumulate(q: np.ndarray, rays: np.ndarray, along: np.ndarray, centres: np.
     Centres are processed in blocks so the (block, N) temporaries stay in cache.
     """
     h = tol / 2.0
-    nb = int(math.ceil((r_max - r_min) / h)) + 1  # radius bin centres r_min + k·h, k = 0 .. nb-1
-    width = nb + 2  # one guard bin each side: index j holds radius r_min + (j - 1)·h
+    nb = int(math.ceil((r_max - r_min) / h)) + 1
+    width = nb + 2
     G, N = len(centres), len(q)  # noqa: N806
-    qq = (q * q).sum(axis=1)
-    block = max(1, 16384 // max(N, 1))
+    inv_h2 = 1.0 / (h * h)
+    qm2 = ((-2.0 * inv_h2) * q).T.astype(np.float32)
+    qq = ((q * q).sum(axis=1) * inv_h2).astype(np.float32)
+    r32 = np.ascontiguousarray(rays.T, dtype=np.float32)
+    lim = (along - tol).astype(np.float32)
+    c32 = np.ascontiguousarray(centres, dtype=np.float32)
+    cc = ((centres * centres).sum(axis=1) * inv_h2).astype(np.float32)
+    block = max(1, 32768 // max(N, 1))
     votes = np.empty(G)
     radii = np.empty(G)
+    off = np.float32(1.0 - r_min / h)
+    big = float(2 ** 20)  # weight = valid·(big + w1): one bincount gives the count and the sum of w1
     for s in range(0, G, block):
-        c = centres[s:s + block]
+        c = c32[s:s + block]
         g = len(c)
-        d2 = c @ (-2.0 * q.T)
-        d2 += qq[None, :]
-        d2 += (c * c).sum(axis=1)[:, None]
-        np.maximum(d2, 0.0, out=d2)
-        f = np.sqrt(d2, out=d2)
-        f -= r_min
-        f *= 1.0 / h
-        f += 1.0
-        k0 = np.floor(f)
-        w1 = f - k0
-        valid = (k0 >= 0) & (k0 <= nb)
-        valid &= (c @ rays.T) >= (along[None, :] - tol)  # (p - c)·ray <= tol: p lies on the camera's side of c
-        w1 *= valid
-        w0 = valid - w1
-        k0[~valid] = 0
-        idx = k0.astype(np.int64)
-        idx += (np.arange(g, dtype=np.int64) * width)[:, None]
-        idx = idx.ravel()
-        size = g * width + 1
-        acc = np.bincount(idx, weights=w0.ravel(), minlength=size)
-        acc += np.bincount(idx + 1, weights=w1.ravel(), minlength=size)
+        f = c @ qm2
+        f += qq
+        f += cc[s:s + g, None]
+        np.maximum(f, 0.0, out=f)
+        np.sqrt(f, out=f)
+        f += off  # (d - r_min) / h + 1: the bin coordinate, guard bin first
+        valid = (f >= 0.0) & (f < nb + 1.0)
+        valid &= (c @ r32) >= lim
+        np.clip(f, 0.0, nb + 1.0, out=f)
+        k0f = np.floor(f)
+        f -= k0f  # w1, the share of the upper bin
+        w = np.add(f, big, dtype=np.float64)
+        w *= valid
+        idx = k0f.astype(np.intp)
+        idx += (np.arange(g, dtype=np.intp) * width)[:, None]
+        acc = np.bincount(idx.ravel(), weights=w.ravel(), minlength=g * width)
         acc = acc[:g * width].reshape(g, width)
-        win = acc[:, :-2] + acc[:, 1:-1] + acc[:, 2:]  # win[:, k]: the window around radius bin k
+        count = np.floor(acc * (1.0 / big))
+        sw1 = acc - big * count
+        soft = count - sw1
+        soft[:, 1:] += sw1[:, :-1]
+        win = soft[:, :-2] + soft[:, 1:-1] + soft[:, 2:]
         best = np.argmax(win, axis=1)
         votes[s:s + g] = win[np.arange(g), best]
         radii[s:s + g] = r_min + best * h
@@ -107,20 +135,22 @@ def _accumulate(q: np.ndarray, rays: np.ndarray, along: np.ndarray, centres: np.
 
 
 def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m: float, top_k: int = 3,
-              final_step_m: float = 0.0015, coarse_points: int = 96, fine_points: int = 200,
+              final_step_m: float = 0.005, coarse_points: int = 64, fine_points: int = 128,
               polish_points: np.ndarray | None = None, lateral_prior: float = 0.05,
-              rng: np.random.Generator | None = None) -> SphereFit:
-    """3D sphere Hough transform, coarse to fine (see the module docstring), then a least-squares polish.
+              rng: np.random.Generator | None = None, polish: str = "ray", sigma_at_1m_m: float = 0.008,
+              quant_m: float = 0.001) -> SphereFit:
+    """3D sphere Hough transform, coarse to fine (see the module docstring), then the polish.
 
     `lateral_prior`: votes are scaled by `1 - lateral_prior·(s / r_max)²`, s the centre's distance from the
     median point's viewing ray, so that among spheres the points fit about equally well (a small patch seen
     through a gap in the leaves fits many) the one behind the patch wins.
 
-    `tol_m`: the shell half-thickness at the finest level (about 2 sigma of the depth noise). The coarse grid has
-    cells of r_max/5; each level halves the cell around the best `top_k` (then the best) cell until `final_step_m`.
-    The polish: a few Gauss-Newton steps of the geometric fit (Σ (|p - c| - r)², r kept in the range) on the
-    points within `tol_m` of the best cell's sphere, from `polish_points` (default: `points`) — it gives the
-    centre sub-cell precision; the Hough cell decides which points count.
+    `tol_m`: the shell half-thickness at the finest level (about 2 sigma of the depth noise); level cells of
+    `step` use `max(tol_m, 0.9 step)`. The coarse grid has cells of r_max/5 (`coarse_points` points vote); each
+    level halves the cell around the best `top_k` (then the best) cell until `final_step_m` (`fine_points`
+    vote). `polish`: "ray" (`ray_polish` with the depth noise `depth_sigma(z, sigma_at_1m_m, quant_m)`),
+    "radial" (`_polish`: Gauss-Newton on the radial residuals of the points within `tol_m` of the cell's
+    sphere) or "none", on `polish_points` (default: `points`).
     """
     p = np.asarray(points, dtype=np.float64)
     if len(p) < 4:
@@ -137,10 +167,7 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
         return np.sort(rng.choice(len(q), size=n, replace=False)) if len(q) > n else np.arange(len(q))
 
     step = r_max / 5.0
-    lo = np.array([-1.1 * r_max, -1.1 * r_max, -0.25 * r_max])
-    hi = np.array([1.1 * r_max, 1.1 * r_max, 1.25 * r_max])
-    centres = _grid(lo, hi, step)
-    centres = centres[np.hypot(centres[:, 0], centres[:, 1]) <= 1.1 * r_max + 1e-9]  # a cylinder about the ray
+    centres = _coarse_grid(r_max)
     sub = pick(coarse_points)
     votes, _ = _accumulate(q[sub], rays[sub], along[sub], centres, r_min=r_min, r_max=r_max,
                            tol=max(tol_m, 0.9 * step))
@@ -163,8 +190,17 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
     center = m + best_c @ B
     radius = best_r
     pp = p if polish_points is None else np.asarray(polish_points, dtype=np.float64)
-    center, radius = _polish(pp, center, radius, tol_m=tol_m, r_min=r_min, r_max=r_max)
+    if polish == "radial":
+        center, radius = _polish(pp, center, radius, tol_m=tol_m, r_min=r_min, r_max=r_max)
+    elif polish == "ray":
+        center, radius = ray_polish(pp, center, radius, sigma_m=depth_sigma(pp[:, 2], sigma_at_1m_m, quant_m),
+                                    r_min=r_min, r_max=r_max)
     return SphereFit(center=center, radius=radius, votes=shell_count(pp, center, radius, tol_m))
+
+
+def depth_sigma(z: np.ndarray, sigma_at_1m_m: float, quant_m: float = 0.001) -> np.ndarray:
+    """Depth noise SD per point: sigma_at_1m·z² (RealSense D4xx-like) with the quantisation step's q²/12."""
+    return np.sqrt((sigma_at_1m_m * z * z) ** 2 + quant_m * quant_m / 12.0 + 1e-12)
 
 
 def _prior(local_centres: np.ndarray, r_max: float, weight: float) -> np.ndarray:
@@ -196,6 +232,99 @@ def _polish(p: np.ndarray, center: np.ndarray, radius: float, *, tol_m: float, r
         if np.linalg.norm(c_new - c) > 2 * tol_m + 0.002:  # keep to the Hough cell's basin
             break
         c, r = c_new, float(r_new)
+    return c, r
+
+
+def _ray_residuals(t: np.ndarray, u: np.ndarray, sigma: np.ndarray, lateral: np.ndarray, c: np.ndarray,
+                   r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised residuals (N,) and their Jacobian (N, 4) w.r.t. (c, r) of points at range `t` along unit rays
+    `u` against the sphere (c, r): where the ray meets the sphere well inside its silhouette, the depth residual
+    along the ray, (t - t*) / sigma, t* the near intersection (the sensor's error acts along the ray); near the
+    silhouette and for rays that miss, the radial residual scaled as a Sampson distance,
+    (|p - c| - r) / sqrt(sigma² (n·u)² + lateral²), n the sphere's normal towards p.
+
+    Both Jacobians have the form d res / dc = α u + β c, so only scalars per point are formed."""
+    b = u @ c  # the ray's parameter nearest to the centre
+    cc = float(c @ c)
+    disc = r * r - (cc - b * b)  # r² - (distance of the centre from the ray)²
+    hit = disc > (0.25 * r) ** 2  # incidence below about 75°
+    s = np.sqrt(np.maximum(disc, (0.25 * r) ** 2))
+    dist = np.sqrt(np.maximum(t * t - 2.0 * t * b + cc, 1e-18))  # |p - c|
+    cos = (t - b) / dist  # n·u
+    sc = np.sqrt((sigma * cos) ** 2 + lateral * lateral)
+    res = np.where(hit, (t - b + s) / sigma, (dist - r) / sc)
+    inv_h = 1.0 / (s * sigma)
+    inv_m = 1.0 / (dist * sc)
+    alpha = np.where(hit, (b - s) * inv_h, -t * inv_m)
+    beta = np.where(hit, -inv_h, inv_m)
+    J = np.empty((len(t), 4))  # noqa: N806
+    J[:, :3] = alpha[:, None] * u
+    J[:, :3] += beta[:, None] * c
+    J[:, 3] = np.where(hit, r * inv_h, -1.0 / sc)
+    return res, J
+
+
+def _huber_weights(e: np.ndarray, k: float) -> np.ndarray:
+    a = np.abs(e)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
+def _huber_cost(e: np.ndarray, k: float) -> float:
+    a = np.abs(e)
+    return float(np.sum(np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))))
+
+
+def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m: np.ndarray, r_min: float,
+               r_max: float, lateral_m: np.ndarray | None = None, huber_k: float = 2.0, iterations: int = 8,
+               max_move_m: float | None = None, step_tol_m: float = 2e-5) -> tuple[np.ndarray, float]:
+    """Robust maximum-likelihood sphere under the depth sensor's noise: Levenberg-Marquardt on the Huber loss of
+    the along-ray depth residuals (`_ray_residuals`), the radius kept in [r_min, r_max] (a step that leaves the
+    range is redone with the radius at the bound). `sigma_m` (N,) the depth noise of each point;
+    `max_move_m` (default 2.5 r_max) keeps the result near the start: beyond it the start is returned."""
+    p = np.asarray(points, dtype=np.float64)
+    t = np.linalg.norm(p, axis=1)
+    u = p / np.maximum(t, 1e-12)[:, None]
+    sigma = np.asarray(sigma_m, dtype=np.float64)
+    lateral = 0.0016 * t if lateral_m is None else np.asarray(lateral_m, dtype=np.float64)
+    c0, r0 = np.asarray(center, dtype=np.float64).copy(), min(max(float(radius), r_min), r_max)
+    c, r = c0.copy(), r0
+    e, J = _ray_residuals(t, u, sigma, lateral, c, r)  # noqa: N806
+    cost = _huber_cost(e, huber_k)
+    lam = 1e-3
+    for _ in range(iterations):
+        w = _huber_weights(e, huber_k)
+        A = (J * w[:, None]).T @ J  # noqa: N806
+        g = (J * w[:, None]).T @ e
+        improved = False
+        for _ in range(6):
+            damp = A + lam * np.diag(np.diag(A) + 1e-9)
+            try:
+                delta = -np.linalg.solve(damp, g)
+            except np.linalg.LinAlgError:
+                break
+            r_new = r + delta[3]
+            if not (r_min <= r_new <= r_max):  # radius at its bound: the centre alone
+                r_new = min(max(r_new, r_min), r_max)
+                try:
+                    dc = -np.linalg.solve(damp[:3, :3], g[:3] + A[:3, 3] * (r_new - r))
+                except np.linalg.LinAlgError:
+                    break
+                delta = np.append(dc, r_new - r)
+            c_new = c + delta[:3]
+            e_new, J_new = _ray_residuals(t, u, sigma, lateral, c_new, r_new)  # noqa: N806
+            cost_new = _huber_cost(e_new, huber_k)
+            if cost_new < cost:
+                improved = True
+                small = np.linalg.norm(delta[:3]) < step_tol_m and abs(delta[3]) < step_tol_m
+                c, r, e, J, cost = c_new, float(r_new), e_new, J_new, cost_new  # noqa: N806
+                lam = max(lam / 4.0, 1e-7)
+                break
+            lam *= 8.0
+        if not improved or small:
+            break
+    limit = 2.5 * r_max if max_move_m is None else max_move_m
+    if not np.all(np.isfinite(c)) or np.linalg.norm(c - c0) > limit:
+        return c0, r0
     return c, r
 
 
@@ -268,10 +397,12 @@ def fit_ransac(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m
 
 
 def fit_sphere(points: np.ndarray, *, method: str, radius_range_m: tuple[float, float], tol_m: float,
-               rng: np.random.Generator | None = None, polish_points: np.ndarray | None = None) -> SphereFit:
-    """Fit with `method` (hough, ransac or lsq); `polish_points` (all the fruit's points) serve the Hough polish."""
+               rng: np.random.Generator | None = None, polish: str = "ray", sigma_at_1m_m: float = 0.008,
+               quant_m: float = 0.001) -> SphereFit:
+    """Fit with `method` (hough, ransac or lsq); `polish`, `sigma_at_1m_m`, `quant_m` serve the Hough polish."""
     if method == "hough":
-        return fit_hough(points, radius_range_m=radius_range_m, tol_m=tol_m, rng=rng, polish_points=polish_points)
+        return fit_hough(points, radius_range_m=radius_range_m, tol_m=tol_m, rng=rng, polish=polish,
+                         sigma_at_1m_m=sigma_at_1m_m, quant_m=quant_m)
     if method == "ransac":
         return fit_ransac(points, radius_range_m=radius_range_m, tol_m=tol_m, rng=rng)
     if method == "lsq":

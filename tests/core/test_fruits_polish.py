@@ -1,0 +1,125 @@
+"""core.fruits: the along-ray robust polish of the Hough cell, the thinned work cloud, the voxel grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from harvestcli.core.fruits import FruitConfig, fit_hough, model_points
+from harvestcli.core.fruits.points import denoise, voxel_downsample
+from harvestcli.core.fruits.sphere import _ray_residuals, depth_sigma, ray_polish
+from tests.core.test_fruits import visible_cap
+
+
+def _noisy_cap(rng, *, z_range, sigma_at_1m=0.008, keep_frac=None):
+    """A sphere seen by the test camera with RealSense-like noise along the rays (sigma ∝ z²), optionally only
+    the part of the cap on one side of a random line (an occluder's edge)."""
+    c = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(*z_range)])
+    r = rng.uniform(0.036, 0.049)
+    keep = None
+    if keep_frac is not None:
+        side = rng.normal(size=2)
+        side /= np.linalg.norm(side)
+        keep = lambda p: (p[:, :2] - c[:2]) @ side < keep_frac * r  # noqa: E731
+    pts = visible_cap(c, r, keep=keep, sigma_at_1m=sigma_at_1m, rng=rng)
+    return c, r, pts
+
+
+def test_ray_residual_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(3)
+    c, r = np.array([0.01, -0.02, 0.6]), 0.04
+    u = rng.normal(size=(400, 3)) * 0.03 + [0.0, 0.0, 1.0]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    t = 0.58 + rng.normal(size=400) * 0.01
+    sigma, lateral = np.full(400, 0.003), np.full(400, 0.001)
+    b = u @ c
+    hit = r * r - (c @ c - b * b) > (0.3 * r) ** 2  # clear of the switch to the silhouette residual
+    e, J = _ray_residuals(t, u, sigma, lateral, c, r)  # noqa: N806
+    x, eps = np.append(c, r), 1e-8
+    for k in range(4):
+        xk = x + eps * np.eye(4)[k]
+        num = (_ray_residuals(t, u, sigma, lateral, xk[:3], xk[3])[0] - e) / eps
+        np.testing.assert_allclose(J[hit, k], num[hit], rtol=1e-4, atol=1e-3)
+    # on the sphere itself the depth residual is zero
+    from harvestcli.core.fruits.orientation import surface_from_rays
+
+    on, miss = surface_from_rays(u, c, r)
+    e0, _ = _ray_residuals(np.linalg.norm(on, axis=1), u, sigma, lateral, c, r)
+    np.testing.assert_allclose(e0[hit & (miss == 0)], 0.0, atol=1e-6)
+
+
+def test_ray_polish_removes_the_bias_of_a_radial_fit_on_far_noisy_caps():
+    """At about 1 m the depth noise (8 mm) nears the cap's sag: radial residuals pull the sphere nearer and
+    smaller; along-ray residuals are the sensor's own error and stay unbiased."""
+    rng = np.random.default_rng(11)
+    err = {"ray": [], "radial": [], "lsq": []}
+    along = {"ray": [], "radial": []}
+    for i in range(8):
+        c, r, pts = _noisy_cap(rng, z_range=(0.9, 1.1), keep_frac=None if i % 2 else 0.3)
+        for polish in ("ray", "radial"):
+            res = model_points(pts, config=FruitConfig(polish=polish, clamp="none"), rng=np.random.default_rng(i))
+            e = res.center - c
+            err[polish].append(np.linalg.norm(e))
+            along[polish].append(e @ c / np.linalg.norm(c))
+        res = model_points(pts, config=FruitConfig(method="lsq", clamp="none"), rng=np.random.default_rng(i))
+        err["lsq"].append(np.linalg.norm(res.center - c))
+    mean = {k: float(np.mean(v)) for k, v in err.items()}
+    assert mean["ray"] < 0.006, mean
+    assert mean["ray"] < 0.7 * mean["radial"], mean
+    assert mean["ray"] < 0.4 * mean["lsq"], mean
+    assert abs(np.mean(along["ray"])) < 0.5 * abs(np.mean(along["radial"])), along
+
+
+def test_ray_polish_keeps_the_radius_in_range_and_near_the_start():
+    c = np.array([0.02, 0.0, 0.5])
+    pts = visible_cap(c, 0.06, step_px=3)  # bigger than any apple
+    p0 = c + [0.003, -0.002, 0.004]
+    center, radius = ray_polish(pts, p0, 0.045, sigma_m=depth_sigma(pts[:, 2], 0.008), r_min=0.035, r_max=0.05)
+    assert radius == pytest.approx(0.05)
+    assert np.all(np.isfinite(center))
+    # a start far from anything the points support: the start comes back rather than a runaway
+    far = np.array([0.5, 0.5, 3.0])
+    center, radius = ray_polish(pts, far, 0.04, sigma_m=depth_sigma(pts[:, 2], 0.008), r_min=0.035, r_max=0.05,
+                                max_move_m=0.01)
+    assert np.linalg.norm(center - far) <= 0.01 + 1e-12
+
+
+def test_hough_with_ray_polish_shrugs_off_an_occluding_leaf_edge():
+    rng = np.random.default_rng(5)
+    errs = []
+    for _ in range(5):
+        c, r, pts = _noisy_cap(rng, z_range=(0.45, 0.6), keep_frac=0.4)
+        n_out = len(pts) // 8  # a leaf edge: 12 % of the points 2-4 cm in front of the fruit
+        pick = rng.choice(len(pts), n_out, replace=False)
+        pts[pick] *= (1.0 - rng.uniform(0.02, 0.04, n_out) / pts[pick, 2])[:, None]
+        s = fit_hough(pts, radius_range_m=(0.035, 0.05), tol_m=0.004, rng=np.random.default_rng(0))
+        errs.append(np.linalg.norm(s.center - c))
+    assert np.mean(errs) < 0.003, errs
+
+
+def test_voxel_downsample_matches_a_unique_based_reference():
+    rng = np.random.default_rng(2)
+    p = np.vstack([rng.normal(size=(3000, 3)) * 0.02 + [0, 0, 0.5], rng.normal(size=(50, 3)) * 0.001])
+    out = voxel_downsample(p, 0.003)
+    idx = np.floor(p / 0.003).astype(np.int64)
+    _, first, inverse = np.unique(idx, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    ref = np.stack([np.bincount(inverse, weights=p[:, k]) for k in range(3)], 1) / np.bincount(inverse)[:, None]
+    ref = ref[np.argsort(first)]
+    np.testing.assert_allclose(out, ref, atol=1e-15)
+
+
+def test_large_clouds_are_thinned_without_changing_the_fruit():
+    rng = np.random.default_rng(8)
+    c = np.array([0.03, -0.02, 0.32])
+    pts = visible_cap(c, 0.045, sigma_at_1m=0.008, rng=rng)  # a near apple: tens of thousands of pixels
+    assert len(pts) > 2 * 8192
+    thin = model_points(pts, config=FruitConfig(clamp="none"), rng=np.random.default_rng(0))
+    full = model_points(pts, config=FruitConfig(clamp="none", max_work_points=10**7), rng=np.random.default_rng(0))
+    assert thin.n_points == full.n_points == len(pts)
+    assert np.linalg.norm(thin.center - c) < 5e-4 and np.linalg.norm(full.center - c) < 5e-4
+    assert np.degrees(np.arccos(min(1.0, thin.T_camera_fruit[:3, 2] @ full.T_camera_fruit[:3, 2]))) < 0.2
+    # the denoising's centre and extent come from a strided subset: the same inliers and verdict
+    background = rng.uniform([-0.05, -0.05, 0.9], [0.05, 0.05, 1.0], size=(len(pts) // 5, 3))
+    den = denoise(np.vstack([pts, background]), inlier_radius_m=0.075, min_points=20, max_aspect=8)
+    assert den.ok and len(den.points) == len(pts)

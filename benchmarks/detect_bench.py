@@ -75,7 +75,8 @@ def time_e2e(detector: Detector, folder: Path) -> tuple[float, int, int]:
 def time_forward(detector: Detector, *, n: int, batch: int) -> float:
     """Seconds per image through the bare model (channels_last float input prepared once, same dtype), over
     at least n images."""
-    x = (torch.rand(batch, 3, 480, 640) * 255).to(detector.device).contiguous(memory_format=torch.channels_last)
+    h, w = detector.input_shape(480, 640)
+    x = (torch.rand(batch, 3, h, w) * 255).to(detector.device).contiguous(memory_format=torch.channels_last)
     steps = -(-n // batch)
     t0 = time.perf_counter()
     with torch.inference_mode():
@@ -101,6 +102,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--weights", type=Path, default=None)
     ap.add_argument("--conf", type=float, default=0.5)
+    ap.add_argument("--imgsz", type=int, default=None,
+                    help="network input's longer side (default: as harvest detect, the checkpoint's validation size)")
     ap.add_argument("--backbones", default="", help="comma-separated other backbones to time (bare forward)")
     ap.add_argument("--omp-wait", choices=("passive", "active", "unset"), default="passive",
                     help="OpenMP wait policy (harvest detect uses passive unless OMP_WAIT_POLICY is set)")
@@ -120,11 +123,14 @@ def main() -> None:
         make_frames(folder, args.frames)
         weights = args.weights or (BUNDLED if BUNDLED.is_file() else random_checkpoint(Path(tmp) / "random.pt"))
         origin = "bundled" if weights == BUNDLED else ("given" if args.weights else "random init (no bundled weights)")
-        config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, half=args.half, device=args.device)
+        config = PredictConfig(conf_thr=args.conf, imgsz=args.imgsz, batch=args.batch, half=args.half,
+                               device=args.device)
         detector = Detector.load(weights, config=config)
         dtype = "bf16-autocast" if args.half else "fp32"
+        net_wh = "x".join(map(str, detector.input_shape(480, 640)[::-1]))
         settings = (f"threads={args.threads} omp_wait={args.omp_wait} batch={args.batch} dtype={dtype} "
-                    f"channels_last=1 imgsz=640 frames={args.frames} 640x480 jpeg, weights={origin}, device={detector.device}")
+                    f"channels_last=1 imgsz={detector.imgsz} (input {net_wh}) frames={args.frames} 640x480 jpeg, "
+                    f"weights={origin}, device={detector.device}")
         # warm-up: oneDNN builds its kernels for each shape on first use
         time_e2e(detector, folder)
         time_forward(detector, n=args.batch * 2, batch=args.batch)
@@ -143,8 +149,8 @@ def main() -> None:
 
         # where the time goes, one run without the prefetch thread (stages strictly sequential)
         seq = Detector(detector.model, model_config=detector.model_config,
-                       config=PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, half=args.half,
-                                            device=args.device, prefetch=False))
+                       config=PredictConfig(conf_thr=args.conf, imgsz=detector.imgsz, batch=args.batch,
+                                            half=args.half, device=args.device, prefetch=False))
         time_e2e(seq, folder)
         seq.timings = type(seq.timings)()
         dt, n, _ = time_e2e(seq, folder)

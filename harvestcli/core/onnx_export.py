@@ -43,6 +43,9 @@ def export_onnx(weights: str | Path, out: str | Path, *, imgsz: int | None = Non
     if imgsz is not None and (imgsz < 32 or imgsz % 32):
         raise UsageError(f"--imgsz must be a positive multiple of 32, got {imgsz}")
     ckpt = load_checkpoint(weights)
+    if ckpt["model_config"].model != "lednet":
+        raise UsageError(f"{weights}: ONNX export covers LedNet detectors; {ckpt['model_config'].model} "
+                         "(masks, semantic head) is not exportable yet")
     model = model_from_checkpoint(ckpt, path=weights).eval()
     size = int(imgsz or checkpoint_imgsz(ckpt) or DEFAULT_IMGSZ)
     gen = torch.Generator().manual_seed(seed)

@@ -163,3 +163,8 @@ def test_detect_takes_dasnet_weights_for_boxes(run_cli, weights, tmp_path):
                              "--limit", "1", "--device", "cpu", "--no-progress", "--json")
     assert code == 0, err
     assert json.loads(out.strip().splitlines()[-1])["annotations"] > 0
+
+
+def test_export_refuses_dasnet_clearly(run_cli, weights, tmp_path):
+    code, _, err = run_cli("export", "--weights", weights, "--format", "onnx", "--out", tmp_path / "m.onnx")
+    assert code == 2 and "dasnet-v2" in err and "not exportable" in err

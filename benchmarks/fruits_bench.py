@@ -12,8 +12,9 @@ The fits run with `clamp="none"`; the ±π/3 limit is then applied to the record
   fifth of the near fruits (those whose true axis lies outside the limit by > 10°) cannot be right,
 - with the SPEC's limit against the ground truth limited the same way ("angles/limited"),
 - with a 60° cone ("cone/raw").
-Times: the fitting (points, denoising, fit, orientation) per fruit, excluding image decoding; ratios to lsq in
-the same run.
+Times: the fitting (points, denoising, fit, orientation) per fruit, excluding image decoding, as wall time and
+as the process's CPU time (what the fit costs on an idle core; on a loaded machine the wall time also counts
+the waits), ratios to lsq in the same run, with the load average before and after.
 
     python benchmarks/fruits_bench.py --seed 2024 --out /tmp/fruits_bench
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -98,9 +100,11 @@ def main() -> None:
     methods = args.methods.split(",")
     preds: dict[str, dict[str, dict]] = {m: {} for m in methods}
     ms: dict[str, float] = {}
+    cpu_ms: dict[str, float] = {}
     n_fruits: dict[str, int] = {}
+    load0 = os.getloadavg()
     for m in methods:
-        fit_s, n = 0.0, 0
+        fit_s, cpu_s, n = 0.0, 0.0, 0
         for name, d in dirs.items():
             out = args.out / f"fruits_{m}_{name}.json"
             summary = run_model_fruits(d / "color", predictions_path=d / "annotations.json", out_path=out,
@@ -108,15 +112,20 @@ def main() -> None:
                                        source_options=SourceOptions(depth_dir=d / "depth",
                                                                     intrinsics_path=d / "camera.yaml"))
             fit_s += summary["fit_ms_per_fruit"] * summary["fruits"] / 1000.0
+            cpu_s += summary["fit_cpu_ms_per_fruit"] * summary["fruits"] / 1000.0
             n += summary["fruits"]
             preds[m][name] = json.loads(out.read_text())
-        ms[m], n_fruits[m] = 1000.0 * fit_s / n, n
+        ms[m], cpu_ms[m], n_fruits[m] = 1000.0 * fit_s / n, 1000.0 * cpu_s / n, n
         print(f"# {m}: {n} fruits fitted", flush=True)
     gts = {name: json.loads((d / "fruits_gt.json").read_text()) for name, d in dirs.items()}
     base = "lsq" if "lsq" in methods else methods[-1]
+    load1 = os.getloadavg()
     print("\n## time (fit per fruit: points, denoise, fit, orientation; image decoding excluded)")
+    print(f"# load average (1/5/15 min) before {load0[0]:.2f}/{load0[1]:.2f}/{load0[2]:.2f}, after "
+          f"{load1[0]:.2f}/{load1[1]:.2f}/{load1[2]:.2f} on {os.cpu_count()} CPUs")
     for m in methods:
-        print(f"time  method={m:6s} fruits={n_fruits[m]} ms_per_fruit={ms[m]:.2f} ratio_to_{base}={ms[m] / ms[base]:.2f}")
+        print(f"time  method={m:6s} fruits={n_fruits[m]} ms_per_fruit={ms[m]:.2f} ratio_to_{base}={ms[m] / ms[base]:.2f} "
+              f"cpu_ms_per_fruit={cpu_ms[m]:.2f} cpu_ratio_to_{base}={cpu_ms[m] / cpu_ms[base]:.2f}")
     print("\n## accuracy (centre <= 5 cm, orientation <= 10 deg; GT masks; medium occlusion; pooled sets)")
     variants = [("none", "raw")]
     results: dict[tuple[str, str, str], dict[str, dict]] = {}
@@ -153,7 +162,7 @@ def main() -> None:
                   f"= {np.mean(o) / np.mean(h):.2f}x  median {1000 * np.median(o):.2f}/{1000 * np.median(h):.2f} mm "
                   f"= {np.median(o) / np.median(h):.2f}x")
     (args.out / "bench.json").write_text(json.dumps(
-        {"ms_per_fruit": ms, "n_fruits": n_fruits,
+        {"ms_per_fruit": ms, "cpu_ms_per_fruit": cpu_ms, "load_avg": [load0, load1], "n_fruits": n_fruits,
          "accuracy": {"/".join(k): v for k, v in results.items()}}, indent=1, default=float))
 
 

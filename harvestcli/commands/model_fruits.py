@@ -35,6 +35,8 @@ def model_fruits(
     radius_range: Annotated[str, typer.Option("--radius-range", help="Apple radii searched, metres LOW-HIGH.")] = "0.035-0.05",
     conf: Annotated[float, typer.Option("--conf", help="Skip predictions scored below this (annotations without a score are kept).")] = 0.5,
     min_points: Annotated[int, typer.Option("--min-points", help="Reject fruits with fewer depth points.")] = 20,
+    silhouette: Annotated[bool, typer.Option("--silhouette/--no-silhouette", help="Fit the mask's outline too (mask pixels without depth meet the sphere, background just outside passes it).")] = True,
+    silhouette_px: Annotated[Optional[float], typer.Option("--silhouette-px", help="Outline uncertainty in pixels (default 0.5 for masks without a score, 2 for scored predictions).", show_default=False)] = None,
     clamp: Annotated[str, typer.Option("--clamp", help="Approach limit: 'cone' (the axis within π/3 of the camera's +z), 'angles' (the literal |θ|, |φ| <= π/3, nearest allowed axis) or 'none'.")] = "cone",
     ply: Annotated[Optional[Path], typer.Option("--ply", help="Write each frame's fruit points and fitted spheres as PLY into this folder.")] = None,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
@@ -66,8 +68,9 @@ def model_fruits(
 
     if clamp not in ("angles", "cone", "none"):
         raise UsageError(f"--clamp must be angles, cone or none, got {clamp!r}")
+    px = {} if silhouette_px is None else {"silhouette_px": silhouette_px, "silhouette_px_scored": silhouette_px}
     config = FruitConfig(method=method, radius_range_m=_parse_radius_range(radius_range), min_points=min_points,
-                         clamp=clamp)
+                         clamp=clamp, silhouette=silhouette, **px)
     options = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
                              depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
                              every=every, start=start, end=end, limit=limit, require_depth=True)

@@ -150,7 +150,7 @@ def test_known_orientations_come_back(theta, phi):
 
     shell = sphere_samples(c, r, n=20000)  # evenly spread
     cap = shell[(shell - c) @ -a > 0.5 * r]  # the cap around the direction -a: its centroid lies at c - k·a
-    axis = approach_axis(cap, c, r)
+    axis = approach_axis(cap, c, r, map_points="radial")  # not all of it faces the camera: map radially
     np.testing.assert_allclose(axis, a, atol=2e-3)
     t, p = angles_from_approach(axis)
     np.testing.assert_allclose(axis_from_angles(t, p), a, atol=2e-3)

@@ -123,3 +123,80 @@ def test_large_clouds_are_thinned_without_changing_the_fruit():
     background = rng.uniform([-0.05, -0.05, 0.9], [0.05, 0.05, 1.0], size=(len(pts) // 5, 3))
     den = denoise(np.vstack([pts, background]), inlier_radius_m=0.075, min_points=20, max_aspect=8)
     assert den.ok and len(den.points) == len(pts)
+
+
+def test_ray_mapping_orients_noisy_far_caps_closer_than_radial_mapping():
+    """The pixels' rays meet the fitted sphere where the true surface is; noisy points mapped radially land
+    beside it. With the true sphere, ray mapping gives the ground truth's axis exactly."""
+    from harvestcli.core.fruits import approach_axis
+    from harvestcli.core.fruits.orientation import surface_from_rays
+
+    rng = np.random.default_rng(4)
+    err = {"ray": [], "radial": []}
+    for _ in range(6):
+        c, r, clean = _noisy_cap(np.random.default_rng(int(rng.integers(1 << 30))), z_range=(0.9, 1.2),
+                                 sigma_at_1m=0.0, keep_frac=0.2)
+        truth = c - clean.mean(axis=0)
+        truth /= np.linalg.norm(truth)
+        z = clean[:, 2]
+        noisy = clean * (1.0 + 0.008 * z * z * rng.standard_normal(len(clean)) / np.linalg.norm(clean, axis=1))[:, None]
+        for mode in err:
+            a = approach_axis(noisy, c, r, map_points=mode)
+            err[mode].append(np.degrees(np.arccos(min(1.0, a @ truth))))
+        on, miss = surface_from_rays(noisy / np.linalg.norm(noisy, axis=1, keepdims=True), c, r)
+        np.testing.assert_allclose(approach_axis(noisy, c, r), truth, atol=1e-3)
+    assert np.mean(err["ray"]) < 0.3 and np.mean(err["ray"]) < 0.5 * np.mean(err["radial"]), err
+
+
+def test_background_rays_mark_the_silhouette_but_not_an_occluder_edge():
+    from harvestcli.core.fruits.orientation import surface_from_rays
+    from harvestcli.core.fruits.points import background_rays
+    from tests.core.test_fruits import K
+
+    c, r = np.array([0.0, 0.0, 0.8]), 0.045
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    pts, miss = surface_from_rays(rays, c, r)
+    depth = np.where(miss == 0, pts[:, 2], 1.6).reshape(K.height, K.width)  # the fruit before a far backdrop
+    leaf = (u > K.cx + 10) & (np.abs(v - K.cy) < 60)  # a leaf in front covers the fruit's right side
+    depth[leaf] = 0.7
+    mask = (miss == 0).reshape(K.height, K.width) & ~leaf
+    out = background_rays(depth.astype(np.float32), K, mask)
+    assert len(out) > 50
+    x = out[:, 0] / out[:, 2] * K.fx + K.cx
+    y = out[:, 1] / out[:, 2] * K.fy + K.cy
+    d = np.linalg.norm(np.cross(out, c), axis=1)  # the rays' distance from the centre
+    assert np.all(d > r) and np.all(d < r + 3 * 0.8 / K.fx)  # just outside the silhouette
+    assert not np.any((x > K.cx + 8) & (np.abs(y - K.cy) < 25))  # none along the leaf's edge across the fruit
+
+
+def test_the_outline_pins_a_far_half_hidden_fruit():
+    import cv2
+
+    from harvestcli.core.fruits import model_instances
+    from harvestcli.core.fruits.orientation import surface_from_rays
+    from harvestcli.core.records import Annotation
+    from tests.core.test_fruits import K
+
+    c, r = np.array([0.02, -0.01, 1.2]), 0.04
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    pts, miss = surface_from_rays(rays, c, r)
+    depth = np.where(miss == 0, pts[:, 2], 1.9).reshape(K.height, K.width)
+    leaf = u > K.cx + 5  # a leaf 10 cm in front hides the fruit's right part
+    depth[leaf] = c[2] - 0.1
+    mask = (miss == 0).reshape(K.height, K.width) & ~leaf
+    edge = mask & ~cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(mask)
+    ann = Annotation(id=1, image_id=1, category_id=1, bbox_xywh=(xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1))
+    errs = {True: [], False: []}
+    for s in range(4):
+        rng = np.random.default_rng(s)
+        noisy = depth + 0.008 * depth**2 * rng.standard_normal(depth.shape)  # 11.5 mm of depth noise
+        noisy[edge] = 0  # depth drops out along the outline, as at any discontinuity
+        for sil in errs:
+            (res,) = model_instances(noisy.astype(np.float32), K, [(ann, mask)], config=FruitConfig(silhouette=sil))
+            errs[sil].append(np.linalg.norm(res.center - c))
+    assert np.mean(errs[True]) < 0.003 and np.mean(errs[True]) < 0.5 * np.mean(errs[False]), errs

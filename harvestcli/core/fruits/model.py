@@ -13,8 +13,8 @@ from harvestcli.core.errors import GeometryError, UsageError
 from harvestcli.core.geometry.transforms import to_list
 from harvestcli.core.records import Annotation, CameraIntrinsics
 
-from .orientation import CLAMP_MODES, MAX_ANGLE_RAD, approach_axis, fruit_pose
-from .points import denoise, instance_pixels, voxel_downsample
+from .orientation import CLAMP_MODES, MAP_MODES, MAX_ANGLE_RAD, approach_axis, fruit_pose
+from .points import background_rays, denoise, instance_pixels, voxel_downsample
 from .sphere import METHODS, POLISH_MODES, fit_sphere
 
 
@@ -34,6 +34,12 @@ class FruitConfig:
     - `clamp`, `max_angle_rad`: the approach limit (see `orientation`): "cone" (default: the axis within π/3 of +z),
       "angles" (the literal |θ|, |φ| <= π/3) or "none";
     - `use_rays`: mask pixels without depth join the orientation through their rays (see `approach_axis`);
+    - `silhouette`: the Hough polish also fits the mask's outline: mask pixels without depth must meet the
+      sphere, background pixels bordering the mask must pass it (`points.background_rays`, `sphere.ray_polish`),
+      to within `silhouette_px` pixels (the outline's uncertainty) for masks without a score (ground truth,
+      synth) and `silhouette_px_scored` for scored predictions, whose outlines are off by a pixel or more;
+    - `orient_map`: how pixels map onto the fitted sphere for C_Q: "ray" (every pixel's viewing ray meets the
+      sphere; rays that miss are left out) or "radial" (points radially, within the shell tolerance for rays);
     - `polish`: how the Hough cell is refined on the fit points: "ray" (robust along-ray depth residuals, the
       default), "radial" (least squares on the shell's radial residuals) or "none" (see `sphere.fit_hough`);
     - `seed`: seeds the subsampling and RANSAC per fruit (same input, same output).
@@ -53,6 +59,10 @@ class FruitConfig:
     clamp: str = "cone"
     use_rays: bool = True
     polish: str = "ray"
+    orient_map: str = "ray"
+    silhouette: bool = True
+    silhouette_px: float = 0.5
+    silhouette_px_scored: float = 2.0
     depth_quant_m: float = 0.001
     max_angle_rad: float = MAX_ANGLE_RAD
     seed: int = 0
@@ -66,6 +76,8 @@ class FruitConfig:
             object.__setattr__(self, "polish", "ray" if self.polish else "none")
         if self.polish not in POLISH_MODES:
             raise UsageError(f"polish must be one of {', '.join(POLISH_MODES)}, got {self.polish!r}")
+        if self.orient_map not in MAP_MODES:
+            raise UsageError(f"orient_map must be one of {', '.join(MAP_MODES)}, got {self.orient_map!r}")
         if self.method not in METHODS:
             raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         lo, hi = self.radius_range_m
@@ -73,6 +85,8 @@ class FruitConfig:
             raise UsageError(f"--radius-range must be LOW-HIGH metres with 0 < LOW <= HIGH < 1, got {lo}-{hi}")
         if self.min_points < 4:
             raise UsageError(f"min_points must be at least 4, got {self.min_points}")
+        if not (self.silhouette_px > 0 and self.silhouette_px_scored > 0):
+            raise UsageError(f"--silhouette-px must be positive, got {self.silhouette_px}, {self.silhouette_px_scored}")
         if self.max_aspect <= 1:
             raise UsageError(f"max_aspect must exceed 1, got {self.max_aspect}")
         if self.voxel_m < 0 or self.max_fit_points < 8 or self.max_work_points < 8:
@@ -93,8 +107,10 @@ class FruitConfig:
                 "voxel_m": self.voxel_m, "max_fit_points": self.max_fit_points,
                 "depth_sigma_at_1m_m": self.depth_sigma_at_1m_m, "tol_sigmas": self.tol_sigmas,
                 "min_tol_m": self.min_tol_m, "depth_quant_m": self.depth_quant_m, "polish": self.polish,
-                "max_work_points": self.max_work_points, "clamp": self.clamp, "max_angle_rad": self.max_angle_rad,
-                "seed": self.seed}
+                "max_work_points": self.max_work_points, "orient_map": self.orient_map,
+                "silhouette": self.silhouette, "silhouette_px": self.silhouette_px,
+                "silhouette_px_scored": self.silhouette_px_scored, "clamp": self.clamp,
+                "max_angle_rad": self.max_angle_rad, "seed": self.seed}
 
 
 @dataclass
@@ -138,9 +154,12 @@ def _fruit_rng(config: FruitConfig, key: str, annotation_id: int | None, index: 
 
 
 def model_points(points: np.ndarray, *, config: FruitConfig, fruit_id: int = 1, annotation_id: int | None = None,
-                 rays: np.ndarray | None = None, rng: np.random.Generator | None = None) -> FruitResult:
-    """Model one fruit from its (N, 3) camera-frame points (and the (M, 3) viewing rays of its mask pixels
-    without depth, which only take part in the orientation)."""
+                 rays: np.ndarray | None = None, outside_rays: np.ndarray | None = None,
+                 pixel_rad: float = 0.5 / 615.0, rng: np.random.Generator | None = None) -> FruitResult:
+    """Model one fruit from its (N, 3) camera-frame points, the (M, 3) viewing rays of its mask pixels without
+    depth (`rays`: orientation, and the silhouette's inside) and of the background pixels bordering its mask
+    (`outside_rays`, `points.background_rays`: the silhouette's outside); `pixel_rad`: the outline's
+    uncertainty as an angle (`silhouette_px` / fx)."""
     rng = rng or np.random.default_rng(config.seed)
     den = denoise(points, inlier_radius_m=config.inlier_radius, min_points=config.min_points,
                   max_aspect=config.max_aspect)
@@ -162,15 +181,19 @@ def model_points(points: np.ndarray, *, config: FruitConfig, fruit_id: int = 1, 
     z = float(np.median(fit_pts[:, 2]))
     tol = config.tolerance_m(z)
     try:
+        sil = config.silhouette and config.method == "hough"
         fit = fit_sphere(fit_pts, method=config.method, radius_range_m=config.radius_range_m, tol_m=tol, rng=rng,
-                         polish=config.polish, sigma_at_1m_m=config.depth_sigma_at_1m_m, quant_m=config.depth_quant_m)
+                         polish=config.polish, sigma_at_1m_m=config.depth_sigma_at_1m_m, quant_m=config.depth_quant_m,
+                         inside_rays=rays if sil else None, outside_rays=outside_rays if sil else None,
+                         pixel_rad=pixel_rad)
     except GeometryError as err:
         return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected", reason=f"fit failed: {err}",
                            n_points=len(pts), points=pts)
     if not (np.all(np.isfinite(fit.center)) and math.isfinite(fit.radius) and fit.radius > 0):
         return FruitResult(id=fruit_id, annotation_id=annotation_id, status="rejected",
                            reason="fit failed: non-finite sphere", n_points=len(pts), points=pts)
-    axis = approach_axis(work, fit.center, fit.radius, rays=rays if config.use_rays else None, max_miss_m=tol)
+    axis = approach_axis(work, fit.center, fit.radius, rays=rays if config.use_rays else None,
+                         max_miss_m=0.0 if config.orient_map == "ray" else tol, map_points=config.orient_map)
     theta, phi, T, clamped = fruit_pose(fit.center, axis, clamp=config.clamp, limit_rad=config.max_angle_rad)  # noqa: N806
     return FruitResult(id=fruit_id, annotation_id=annotation_id, status="ok", center=fit.center, radius=fit.radius,
                        theta=theta, phi=phi, T_camera_fruit=T, n_points=len(pts), votes=fit.votes, clamped=clamped,
@@ -183,6 +206,10 @@ def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances
     out = []
     for i, (ann, mask) in enumerate(instances):
         pts, rays = instance_pixels(depth_m, intrinsics, mask, box_xywh=ann.bbox_xywh)
+        outside = background_rays(depth_m, intrinsics, mask, box_xywh=ann.bbox_xywh) \
+            if config.silhouette and config.method == "hough" else None
+        px = config.silhouette_px if ann.score is None else config.silhouette_px_scored
         out.append(model_points(pts, config=config, fruit_id=i + 1, annotation_id=ann.id, rays=rays,
+                                outside_rays=outside, pixel_rad=px / intrinsics.fx,
                                 rng=_fruit_rng(config, key, ann.id, i)))
     return out

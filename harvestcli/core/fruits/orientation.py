@@ -53,25 +53,51 @@ def surface_from_rays(rays: np.ndarray, center: np.ndarray, radius: float) -> tu
     return pts, np.where(hit, 0.0, dist - radius)
 
 
-def approach_axis(points: np.ndarray, center: np.ndarray, radius: float, *, rays: np.ndarray | None = None,
-                  max_miss_m: float = 0.0) -> np.ndarray:
-    """Unit vector from C_Q through `center`; C_Q is the centroid of the fruit's points mapped onto the sphere
-    (spherical angles about the centre, radius r): `points` (N, 3) radially, and `rays` (M, 3), the viewing rays
-    of mask pixels that have no depth, where they meet the sphere (rays missing it by more than `max_miss_m`
-    are left out). Counting the pixels without depth keeps depth drop-outs (edges, specular spots) from pulling
-    the axis; each pixel weighs the same, as in the ground truth of `core.synth`."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    c = np.asarray(center, dtype=np.float64)
-    d = p - c
-    n = np.sqrt(np.einsum("ij,ij->i", d, d))
-    keep = n > 1e-12
-    total = radius * (d[keep] / n[keep, None]).sum(axis=0)  # Σ (q - c) over the mapped points q
-    count = int(np.count_nonzero(keep))
+MAP_MODES = ("ray", "radial")
+
+
+def _mapped_sum(points: np.ndarray, rays: np.ndarray | None, c: np.ndarray, radius: float, *, mode: str,
+                max_miss_m: float) -> tuple[np.ndarray, int]:
+    """(Σ (q - c), count) over the mapped points q (see `approach_axis`)."""
+    total, count = np.zeros(3), 0
+    if mode == "radial" and len(points):
+        d = points - c
+        n = np.sqrt(np.einsum("ij,ij->i", d, d))
+        keep = n > 1e-12
+        total = total + radius * (d[keep] / n[keep, None]).sum(axis=0)
+        count += int(np.count_nonzero(keep))
+    elif len(points):
+        u = points / np.linalg.norm(points, axis=1, keepdims=True)
+        rays = u if rays is None or not len(rays) else np.concatenate([u, rays])
     if rays is not None and len(rays):
         on_sphere, miss = surface_from_rays(rays, c, radius)
         near = miss <= max_miss_m
         total = total + (on_sphere[near] - c).sum(axis=0)
         count += int(np.count_nonzero(near))
+    return total, count
+
+
+def approach_axis(points: np.ndarray, center: np.ndarray, radius: float, *, rays: np.ndarray | None = None,
+                  max_miss_m: float = 0.0, map_points: str = "ray") -> np.ndarray:
+    """Unit vector from C_Q through `center`; C_Q is the centroid of the fruit's pixels mapped onto the fitted
+    sphere. `points` (N, 3) are the pixels with depth, `rays` (M, 3) the unit viewing rays of mask pixels
+    without depth; each pixel weighs the same, as in the ground truth of `core.synth` (so depth drop-outs at
+    edges and specular spots do not pull the axis).
+
+    `map_points`: "ray" (default) maps every pixel, with or without depth, to where its viewing ray meets the
+    sphere, the noise-free counterpart of the surface point it saw (the depth noise acts along the ray; mapped
+    radially, a noisy point lands beside its true place, by up to the noise itself near the silhouette);
+    "radial" maps the points with depth radially (spherical angles about the centre, radius r) and only the
+    rays without depth by intersection. Rays that miss the sphere by more than `max_miss_m` are left out (a
+    miss within it maps to the nearest silhouette point); when every ray misses, the points map radially."""
+    if map_points not in MAP_MODES:
+        raise ValueError(f"map_points must be one of {', '.join(MAP_MODES)}, got {map_points!r}")
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(center, dtype=np.float64)
+    r_ = None if rays is None else np.asarray(rays, dtype=np.float64).reshape(-1, 3)
+    total, count = _mapped_sum(p, r_, c, radius, mode=map_points, max_miss_m=max_miss_m)
+    if count == 0 and map_points == "ray":
+        total, count = _mapped_sum(p, None, c, radius, mode="radial", max_miss_m=max_miss_m)
     if count == 0:
         raise GeometryError("no points off the sphere's centre to orient the fruit by")
     axis = -total / count  # c - C_Q

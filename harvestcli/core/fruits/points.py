@@ -48,6 +48,47 @@ def instance_points(depth_m: np.ndarray, intrinsics: CameraIntrinsics, mask: np.
     return pts
 
 
+def background_rays(depth_m: np.ndarray, intrinsics: CameraIntrinsics, mask: np.ndarray, *,
+                    box_xywh: tuple[float, float, float, float] | None = None, behind_m: float = 0.03,
+                    window_px: int = 7) -> np.ndarray:
+    """(K, 3) unit viewing rays of the pixels bordering the mask (8-neighbours outside it) that see background:
+    the valid depths outside the mask within `window_px` of the pixel lie, on average, more than `behind_m`
+    beyond the mask's median depth, and the pixel's own depth (when valid) is not nearer than that. There the
+    mask's outline is the fruit's silhouette; next to a nearer occluder (a leaf in front, another fruit) or
+    where nothing is known (no valid depth around, the image border) it is not, and no ray is returned.
+    `box_xywh` narrows the work to the box grown by the window, when the mask lies in it."""
+    import cv2
+
+    H, W = depth_m.shape  # noqa: N806
+    grow = window_px // 2 + 2
+    x0, y0, x1, y1 = 0, 0, W, H
+    if box_xywh is not None:
+        x, y, w, h = box_xywh
+        bx0, by0 = max(int(np.floor(x)) - grow, 0), max(int(np.floor(y)) - grow, 0)
+        bx1, by1 = min(int(np.ceil(x + w)) + grow, W), min(int(np.ceil(y + h)) + grow, H)
+        if bx1 > bx0 and by1 > by0 and mask[by0:by1, bx0:bx1].sum() == mask.sum():
+            x0, y0, x1, y1 = bx0, by0, bx1, by1
+    m = mask[y0:y1, x0:x1].astype(bool)
+    z = np.nan_to_num(np.asarray(depth_m[y0:y1, x0:x1], dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    valid = z > 1e-3
+    inside = m & valid
+    if not inside.any():
+        return np.zeros((0, 3))
+    z_ref = float(np.median(z[inside]))
+    out = (valid & ~m).astype(np.float32)
+    k = (window_px, window_px)
+    num = cv2.boxFilter(z * out, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(out, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    ring = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                      borderValue=0).astype(bool) & ~m
+    far = z_ref + behind_m
+    bg = ring & (den > 0) & (num > far * den) & ~(valid & (z < far))
+    v, u = np.nonzero(bg)
+    kk = intrinsics
+    rays = np.stack([(u + x0 - kk.cx) / kk.fx, (v + y0 - kk.cy) / kk.fy, np.ones(len(u))], axis=1)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
 def _shifted(k: CameraIntrinsics, x0: int, y0: int, w: int, h: int) -> CameraIntrinsics:
     return CameraIntrinsics(fx=k.fx, fy=k.fy, cx=k.cx - x0, cy=k.cy - y0, width=w, height=h)
 

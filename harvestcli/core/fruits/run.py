@@ -170,7 +170,7 @@ def run_model_fruits(
     records: list[dict[str, Any]] = []
     seen: set[str] = set()
     counts = {"frames": 0, "resumed": 0, "unmatched": 0, "fruits": 0, "ok": 0, "rejected": 0, "clamped": 0}
-    fit_s = 0.0
+    fit_s = fit_cpu_s = 0.0
     last_save = time.monotonic()
     wrap = progress or (lambda it, total: it)
 
@@ -204,9 +204,10 @@ def run_model_fruits(
                 raise InputError(frame.source or source_path, f"frame {frame.key!r} has no camera intrinsics: give "
                                  "--intrinsics (camera_info YAML or JSON) or --info-topic")
             inst = _instances(index, im, frame, predictions_path=predictions_path, min_score=min_score)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fruits = model_instances(frame.depth, frame.intrinsics, inst, config=config, key=frame.key)
             fit_s += time.perf_counter() - t0
+            fit_cpu_s += time.process_time() - c0
             records.append(frame_record(frame, fruits, key=key))
             counts["frames"] += 1
             counts["fruits"] += len(fruits)
@@ -239,5 +240,6 @@ def run_model_fruits(
         "resumed": counts["resumed"], "unmatched_frames": counts["unmatched"], "fruits": counts["fruits"],
         "ok": counts["ok"], "rejected": counts["rejected"], "clamped": counts["clamped"],
         "fit_ms_per_fruit": round(1000.0 * fit_s / counts["fruits"], 3) if counts["fruits"] else None,
+        "fit_cpu_ms_per_fruit": round(1000.0 * fit_cpu_s / counts["fruits"], 3) if counts["fruits"] else None,
         "ply_dir": str(ply_dir) if ply_dir else None, "mcap_out": str(mcap_out) if mcap_out else None,
     }

@@ -138,7 +138,8 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
               final_step_m: float = 0.005, coarse_points: int = 64, fine_points: int = 128,
               polish_points: np.ndarray | None = None, lateral_prior: float = 0.05,
               rng: np.random.Generator | None = None, polish: str = "ray", sigma_at_1m_m: float = 0.008,
-              quant_m: float = 0.001) -> SphereFit:
+              quant_m: float = 0.001, inside_rays: np.ndarray | None = None,
+              outside_rays: np.ndarray | None = None, pixel_rad: float = 1.0 / 615.0) -> SphereFit:
     """3D sphere Hough transform, coarse to fine (see the module docstring), then the polish.
 
     `lateral_prior`: votes are scaled by `1 - lateral_prior·(s / r_max)²`, s the centre's distance from the
@@ -148,7 +149,8 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
     `tol_m`: the shell half-thickness at the finest level (about 2 sigma of the depth noise); level cells of
     `step` use `max(tol_m, 0.9 step)`. The coarse grid has cells of r_max/5 (`coarse_points` points vote); each
     level halves the cell around the best `top_k` (then the best) cell until `final_step_m` (`fine_points`
-    vote). `polish`: "ray" (`ray_polish` with the depth noise `depth_sigma(z, sigma_at_1m_m, quant_m)`),
+    vote). `polish`: "ray" (`ray_polish` with the depth noise `depth_sigma(z, sigma_at_1m_m, quant_m)` and
+    the silhouette rays `inside_rays` / `outside_rays` when given),
     "radial" (`_polish`: Gauss-Newton on the radial residuals of the points within `tol_m` of the cell's
     sphere) or "none", on `polish_points` (default: `points`).
     """
@@ -194,7 +196,8 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
         center, radius = _polish(pp, center, radius, tol_m=tol_m, r_min=r_min, r_max=r_max)
     elif polish == "ray":
         center, radius = ray_polish(pp, center, radius, sigma_m=depth_sigma(pp[:, 2], sigma_at_1m_m, quant_m),
-                                    r_min=r_min, r_max=r_max)
+                                    r_min=r_min, r_max=r_max, inside_rays=inside_rays, outside_rays=outside_rays,
+                                    pixel_rad=pixel_rad)
     return SphereFit(center=center, radius=radius, votes=shell_count(pp, center, radius, tol_m))
 
 
@@ -274,28 +277,65 @@ def _huber_cost(e: np.ndarray, k: float) -> float:
     return float(np.sum(np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))))
 
 
+def _silhouette_residuals(rays: np.ndarray, c: np.ndarray, r: float, *, sign: float,
+                          scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided silhouette residuals of unit rays: `sign` +1 for rays that must meet the sphere (mask pixels),
+    residual (d - r) / scale where the ray passes at d > r from the centre; -1 for rays that must pass it
+    (background just outside the mask), (r - d) / scale where d < r; 0 otherwise."""
+    b = rays @ c
+    perp = c[None, :] - b[:, None] * rays
+    d = np.sqrt(np.einsum("ij,ij->i", perp, perp))
+    g = sign * (d - r)
+    active = g > 0
+    res = np.where(active, g / scale, 0.0)
+    J = np.zeros((len(rays), 4))  # noqa: N806
+    k = np.where(active, sign / (scale * np.maximum(d, 1e-12)), 0.0)
+    J[:, :3] = k[:, None] * perp
+    J[:, 3] = np.where(active, -sign / scale, 0.0)
+    return res, J
+
+
 def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m: np.ndarray, r_min: float,
                r_max: float, lateral_m: np.ndarray | None = None, huber_k: float = 2.0, iterations: int = 8,
-               max_move_m: float | None = None, step_tol_m: float = 2e-5) -> tuple[np.ndarray, float]:
+               max_move_m: float | None = None, step_tol_m: float = 2e-5, inside_rays: np.ndarray | None = None,
+               outside_rays: np.ndarray | None = None, pixel_rad: float = 1.0 / 615.0) -> tuple[np.ndarray, float]:
     """Robust maximum-likelihood sphere under the depth sensor's noise: Levenberg-Marquardt on the Huber loss of
     the along-ray depth residuals (`_ray_residuals`), the radius kept in [r_min, r_max] (a step that leaves the
     range is redone with the radius at the bound). `sigma_m` (N,) the depth noise of each point;
-    `max_move_m` (default 2.5 r_max) keeps the result near the start: beyond it the start is returned."""
+    `max_move_m` (default 2.5 r_max) keeps the result near the start: beyond it the start is returned.
+
+    The silhouette, when given: `inside_rays` (mask pixels without depth) must meet the sphere and
+    `outside_rays` (background pixels bordering the mask) must pass it, one-sided residuals in units of
+    `pixel_rad` (the outline's uncertainty as an angle: a fraction of a pixel for exact masks, a few pixels
+    for predicted ones) times the points' median depth, under the same Huber loss. The outline pins the lateral centre and the angular radius where the depth alone (a few noisy
+    millimetres of sag on a far cap) cannot."""
     p = np.asarray(points, dtype=np.float64)
     t = np.linalg.norm(p, axis=1)
     u = p / np.maximum(t, 1e-12)[:, None]
     sigma = np.asarray(sigma_m, dtype=np.float64)
     lateral = 0.0016 * t if lateral_m is None else np.asarray(lateral_m, dtype=np.float64)
+    sil = [(np.asarray(rr, dtype=np.float64).reshape(-1, 3), sign) for rr, sign in ((inside_rays, 1.0),
+                                                                                    (outside_rays, -1.0))
+           if rr is not None and len(rr)]
+    scale = pixel_rad * float(np.median(p[:, 2]))
+
+    def residuals(c: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+        e, J = _ray_residuals(t, u, sigma, lateral, c, r)  # noqa: N806
+        if not sil:
+            return e, J
+        parts = [(e, J)] + [_silhouette_residuals(rr, c, r, sign=sign, scale=scale) for rr, sign in sil]
+        return np.concatenate([a for a, _ in parts]), np.concatenate([b for _, b in parts])
+
     c0, r0 = np.asarray(center, dtype=np.float64).copy(), min(max(float(radius), r_min), r_max)
     c, r = c0.copy(), r0
-    e, J = _ray_residuals(t, u, sigma, lateral, c, r)  # noqa: N806
+    e, J = residuals(c, r)  # noqa: N806
     cost = _huber_cost(e, huber_k)
     lam = 1e-3
     for _ in range(iterations):
         w = _huber_weights(e, huber_k)
         A = (J * w[:, None]).T @ J  # noqa: N806
         g = (J * w[:, None]).T @ e
-        improved = False
+        improved = small = False
         for _ in range(6):
             damp = A + lam * np.diag(np.diag(A) + 1e-9)
             try:
@@ -311,7 +351,7 @@ def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m
                     break
                 delta = np.append(dc, r_new - r)
             c_new = c + delta[:3]
-            e_new, J_new = _ray_residuals(t, u, sigma, lateral, c_new, r_new)  # noqa: N806
+            e_new, J_new = residuals(c_new, r_new)  # noqa: N806
             cost_new = _huber_cost(e_new, huber_k)
             if cost_new < cost:
                 improved = True
@@ -398,11 +438,14 @@ def fit_ransac(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m
 
 def fit_sphere(points: np.ndarray, *, method: str, radius_range_m: tuple[float, float], tol_m: float,
                rng: np.random.Generator | None = None, polish: str = "ray", sigma_at_1m_m: float = 0.008,
-               quant_m: float = 0.001) -> SphereFit:
-    """Fit with `method` (hough, ransac or lsq); `polish`, `sigma_at_1m_m`, `quant_m` serve the Hough polish."""
+               quant_m: float = 0.001, inside_rays: np.ndarray | None = None,
+               outside_rays: np.ndarray | None = None, pixel_rad: float = 1.0 / 615.0) -> SphereFit:
+    """Fit with `method` (hough, ransac or lsq); `polish`, `sigma_at_1m_m`, `quant_m` and the silhouette rays
+    serve the Hough polish (the baselines stay plain)."""
     if method == "hough":
         return fit_hough(points, radius_range_m=radius_range_m, tol_m=tol_m, rng=rng, polish=polish,
-                         sigma_at_1m_m=sigma_at_1m_m, quant_m=quant_m)
+                         sigma_at_1m_m=sigma_at_1m_m, quant_m=quant_m, inside_rays=inside_rays,
+                         outside_rays=outside_rays, pixel_rad=pixel_rad)
     if method == "ransac":
         return fit_ransac(points, radius_range_m=radius_range_m, tol_m=tol_m, rng=rng)
     if method == "lsq":

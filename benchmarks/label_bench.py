@@ -1,15 +1,22 @@
 """Benchmark of `harvest label`: speed on one core against a plain cv2.HoughCircles pass, and F1 on held-out photos.
 
-    python3 benchmarks/label_bench.py split --data ../shared/data/orchard-rgb/applebbch81-dev --out /tmp/lb81
-        writes /tmp/lb81/seed.json (10 tiles, one from each of 10 photos) and /tmp/lb81/heldout.json (every tile
-        of the other photos), with an images/ link to the dataset's images.
+    python3 benchmarks/label_bench.py split --out /tmp/lb
+        splits each dev set (../shared/data/orchard-rgb/applebbch81-dev, applebbch76-dev) BY PHOTO into
+        /tmp/lb/SET/seed.json (10 tiles, one from each of 10 photos), /tmp/lb/SET/val.json (every tile of 10 other
+        photos: for choosing settings) and /tmp/lb/SET/heldout.json (every tile of the remaining photos: only for
+        reporting), each with an images/ link; /tmp/lb/{seed,val,heldout}.json pool both sets.
     python3 benchmarks/label_bench.py speed [--model M] [--images N]
         seconds per 640x640 image on ONE core (cv2 and torch at one thread), stage shares, ratio to the baseline.
-    python3 benchmarks/label_bench.py f1 --gt /tmp/lb81/heldout.json [--model M] [--limit N]
-        per-image F1 at IoU 0.5 of the labels (scores thresholded at the model's fitted threshold) and box IoU of
-        matched labels.
+    python3 benchmarks/label_bench.py f1 --gt /tmp/lb/applebbch81/heldout.json [--model M] [--out labels.json]
+        labels every image and scores them with core.metrics (the figures of `harvest evaluate`): per-image F1 at
+        IoU 0.5 with the labels' scores thresholded at the model's fitted threshold (chosen on its seed images),
+        pooled precision/recall, box IoU of matched labels; `--out` writes the labels as COCO, so
+        `harvest evaluate labels.json --gt /tmp/lb/applebbch81/heldout.json --out DIR` gives the same figures.
 
-The split is by photo (tiles of one photo overlap by 30 %), never by tile.
+The built-in model (harvestcli/data/labeller*) was fitted on /tmp/lb/applebbch81/seed.json (the 10 seed tiles
+of the first split, `--n-val 0` leaves them unchanged) by
+    harvest label /tmp/lb/applebbch81/seed.json --fit /tmp/lb/applebbch81/seed.json --out /tmp/lbfit
+and copying /tmp/lbfit/labeller{.npz,.json,_filter.pt} into harvestcli/data/.
 """
 
 from __future__ import annotations
@@ -28,11 +35,17 @@ sys.path.insert(0, str(REPO))
 DATA = REPO.parent / "shared" / "data" / "orchard-rgb"
 
 
-def split(data: Path, out: Path, *, n_seed: int, seed: int) -> None:
+SETS = ("applebbch81", "applebbch76")
+
+
+def _split_one(data: Path, out: Path, *, n_seed: int, n_val: int, seed: int) -> dict[str, dict]:
+    """seed (one tile from each of n_seed photos), val (every tile of n_val other photos), heldout (the rest)."""
     d = json.loads((data / "annotations.json").read_text())
     photos = sorted({im["photo"] for im in d["images"]})
     rng = np.random.default_rng(seed)
     seed_photos = set(rng.choice(photos, n_seed, replace=False).tolist())
+    rest = [p for p in photos if p not in seed_photos]
+    val_photos = set(rng.choice(rest, n_val, replace=False).tolist()) if n_val else set()
     count: dict[int, int] = {}
     for a in d["annotations"]:
         count[a["image_id"]] = count.get(a["image_id"], 0) + 1
@@ -44,17 +57,36 @@ def split(data: Path, out: Path, *, n_seed: int, seed: int) -> None:
     link = out / "images"
     if not link.exists():
         link.symlink_to((data / "images").resolve())
-
-    def subset(ids: set[int], name: str) -> None:
+    parts = {"seed": seed_ids,
+             "val": {im["id"] for im in d["images"] if im["photo"] in val_photos},
+             "heldout": {im["id"] for im in d["images"] if im["photo"] not in seed_photos | val_photos}}
+    result = {}
+    for name, ids in parts.items():
         ims = [dict(im, file_name=f"images/{im['file_name']}") for im in d["images"] if im["id"] in ids]
         anns = [a for a in d["annotations"] if a["image_id"] in ids]
-        (out / name).write_text(json.dumps({"info": d.get("info", {}), "images": ims, "annotations": anns,
-                                            "categories": d["categories"]}))
-        print(f"{name}: {len(ims)} images, {len(anns)} boxes")
+        result[name] = {"info": d.get("info", {}), "images": ims, "annotations": anns, "categories": d["categories"]}
+        (out / f"{name}.json").write_text(json.dumps(result[name]))
+        print(f"{out / name}.json: {len(ims)} images of {len({im['photo'] for im in ims})} photos, {len(anns)} boxes")
+    return result
 
-    held = {im["id"] for im in d["images"] if im["photo"] not in seed_photos}
-    subset(seed_ids, "seed.json")
-    subset(held, "heldout.json")
+
+def split(data: Path, out: Path, *, n_seed: int, n_val: int, seed: int) -> None:
+    """Each dev set split by photo into out/SET/{seed,val,heldout}.json; out/{seed,val,heldout}.json pool both."""
+    per_set = {name: _split_one(data / f"{name}-dev", out / name, n_seed=n_seed, n_val=n_val, seed=seed)
+               for name in SETS}
+    for part in ("seed", "val", "heldout"):
+        images, anns = [], []
+        for name in SETS:
+            d = per_set[name][part]
+            remap = {}
+            for im in d["images"]:
+                remap[im["id"]] = len(images) + 1
+                images.append(dict(im, id=len(images) + 1, file_name=f"{name}/{im['file_name']}"))
+            for a in d["annotations"]:
+                anns.append(dict(a, id=len(anns) + 1, image_id=remap[a["image_id"]]))
+        (out / f"{part}.json").write_text(json.dumps({"images": images, "annotations": anns,
+                                                      "categories": per_set[SETS[0]][part]["categories"]}))
+        print(f"{out / part}.json: {len(images)} images, {len(anns)} boxes (both sets)")
 
 
 def _images(gt: Path, limit: int | None) -> tuple[list[dict], dict[int, list], Path]:
@@ -81,45 +113,37 @@ def _labeller(model: str | None, no_filter: bool):
     return Labeller(m, use_filter=not no_filter, threads=1)
 
 
-def f1_local(pred: list[np.ndarray], gt: list[np.ndarray], iou_thr: float = 0.5) -> tuple[float, float, float, float]:
-    """(mean per-image F1, pooled precision, pooled recall, mean IoU of matched boxes); preds sorted by score."""
-    from harvestcli.core.label.fit import box_iou
-
-    f1s, tp_all, np_all, ng_all, ious = [], 0, 0, 0, []
-    for pb, gb in zip(pred, gt):
-        tp = 0
-        if len(pb) and len(gb):
-            m = box_iou(pb, gb)
-            used = np.zeros(len(gb), bool)
-            for row in m:
-                row = np.where(used, -1.0, row)
-                j = int(row.argmax())
-                if row[j] >= iou_thr:
-                    used[j] = True
-                    tp += 1
-                    ious.append(row[j])
-        f1s.append(1.0 if len(pb) + len(gb) == 0 else 2 * tp / (len(pb) + len(gb)))
-        tp_all, np_all, ng_all = tp_all + tp, np_all + len(pb), ng_all + len(gb)
-    return float(np.mean(f1s)), tp_all / max(np_all, 1), tp_all / max(ng_all, 1), float(np.mean(ious)) if ious else 0.0
-
-
 def run_f1(args: argparse.Namespace) -> None:
+    """Label every image of --gt and score the labels with core.metrics (the `harvest evaluate` figures)."""
     import cv2
+
+    from harvestcli.core.label.scoring import detection_metrics
 
     cv2.setNumThreads(1)
     lab = _labeller(args.model, args.no_filter)
     ims, by, root = _images(Path(args.gt), args.limit)
-    preds, gts = [], []
+    preds, scores, gts, sizes = [], [], [], []
     t0 = time.perf_counter()
     for im in ims:
-        labels = lab.label(_read(root / im["file_name"]))
+        labels = lab.label(_read(root / im["file_name"]), min_score=0.0)
         preds.append(np.array([l.box_xyxy for l in labels], np.float64).reshape(-1, 4))
+        scores.append(np.array([l.score for l in labels], np.float64))
         gts.append(np.array(by[im["id"]], np.float64).reshape(-1, 4))
+        sizes.append((im["width"], im["height"]))
     dt = time.perf_counter() - t0
-    f1, p, r, iou = f1_local(preds, gts)
+    thr = lab.model.score_threshold if args.conf is None else args.conf
+    m = detection_metrics(preds, scores, gts, sizes_wh=sizes, conf_thr=thr)
     print(f"label f1 gt={args.gt} images={len(ims)} model={args.model or 'default'} filter={not args.no_filter} "
-          f"score>={lab.model.score_threshold}: f1={f1:.3f} precision={p:.3f} recall={r:.3f} box_iou={iou:.3f} "
-          f"({dt / len(ims):.3f} s/image)")
+          f"score>={thr}: f1={m['f1']:.3f} precision={m['precision_pooled']:.3f} recall={m['recall_pooled']:.3f} "
+          f"box_iou={m['iou_box'] or 0:.3f} (per-image P={m['precision'] or 0:.3f} R={m['recall'] or 0:.3f}; "
+          f"AP50={m.get('ap50') or 0:.3f}; oracle best_conf={m['best_conf']} f1={m['best_f1'] or 0:.3f}; "
+          f"{dt / len(ims):.3f} s/image)")
+    if args.out:
+        from harvestcli.core.label.scoring import boxes_dataset
+        from harvestcli.core.io.formats.coco import save_coco
+
+        ds = boxes_dataset(preds, scores=scores, sizes_wh=sizes, file_names=[im["file_name"] for im in ims])
+        save_coco(Path(args.out), ds)
 
 
 def run_speed(args: argparse.Namespace) -> None:
@@ -169,9 +193,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("split")
-    s.add_argument("--data", type=Path, default=DATA / "applebbch81-dev")
+    s.add_argument("--data", type=Path, default=DATA, help="the folder holding applebbch81-dev and applebbch76-dev")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--n-seed", type=int, default=10)
+    s.add_argument("--n-val", type=int, default=10)
     s.add_argument("--seed", type=int, default=0)
     for name in ("speed", "f1"):
         p = sub.add_parser(name)
@@ -181,9 +206,11 @@ def main() -> None:
         p.add_argument("--limit", type=int, default=None)
         p.add_argument("--images", type=int, default=20)
         p.add_argument("--repeat", type=int, default=2)
+        p.add_argument("--conf", type=float, default=None, help="score threshold (default: the model's fitted one)")
+        p.add_argument("--out", default=None, help="f1: also write the labels as COCO (for `harvest evaluate`)")
     args = ap.parse_args()
     if args.cmd == "split":
-        split(args.data, args.out, n_seed=args.n_seed, seed=args.seed)
+        split(args.data, args.out, n_seed=args.n_seed, n_val=args.n_val, seed=args.seed)
     elif args.cmd == "speed":
         run_speed(args)
     else:

@@ -8,7 +8,8 @@
    `n_kernels` kernels in the PCA-reduced feature space.
 2. Template: the average foreground map of the seed boxes (see refine.py).
 3. ROI filter (optional, torch): trained on seed boxes vs. the labeller's own misses and random background.
-4. Score threshold: the NCC score that maximises the mean per-image F1 (IoU 0.5) on the seed images.
+4. Score threshold: the NCC score that maximises the mean per-image F1 (IoU 0.5, by core.metrics) on the seed
+   images.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from .features import FEATURE_DIM, pyramid_features
 from .model import LabellerModel, LabellerParams
 from .pixels import PixelModel, fit_mixture, fit_pca
 from .refine import build_template
+from .scoring import best_threshold, box_iou
 
 
 @dataclass(kw_only=True)
@@ -201,18 +203,6 @@ def fit_pixel_model(apples: np.ndarray, others: dict[str, np.ndarray], *, config
                       kernel_var=np.concatenate(kv).astype(np.float32))
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, M) IoU of xyxy boxes."""
-    a = np.asarray(a, np.float64).reshape(-1, 4)
-    b = np.asarray(b, np.float64).reshape(-1, 4)
-    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = ix * iy
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
-
-
 def _filter_samples(seeds: list[SeedImage], labeller: Any, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     from .roi_filter import crops
 
@@ -254,30 +244,6 @@ def _filter_samples(seeds: list[SeedImage], labeller: Any, *, rng: np.random.Gen
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def per_image_f1(pred_boxes: list[np.ndarray], pred_scores: list[np.ndarray], gt_boxes: list[np.ndarray], *,
-                 threshold: float, iou: float = 0.5) -> float:
-    """Mean over images of F1 with greedy score-ordered matching at `iou` (used to pick the score threshold)."""
-    f1s = []
-    for pb, ps, gb in zip(pred_boxes, pred_scores, gt_boxes):
-        keep = ps >= threshold
-        pb, ps = pb[keep], ps[keep]
-        if len(gb) == 0 and len(pb) == 0:
-            f1s.append(1.0)
-            continue
-        tp = 0
-        if len(pb) and len(gb):
-            m = box_iou(pb[np.argsort(-ps)], gb)
-            used = np.zeros(len(gb), bool)
-            for row in m:
-                row = np.where(used, -1.0, row)
-                j = int(row.argmax())
-                if row[j] >= iou:
-                    used[j] = True
-                    tp += 1
-        f1s.append(2 * tp / (len(pb) + len(gb)))
-    return float(np.mean(f1s)) if f1s else 0.0
-
-
 def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = None,
         config: FitConfig | None = None) -> LabellerModel:
     """Fit a labeller on a seed COCO file."""
@@ -306,14 +272,12 @@ def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = No
     pb = [np.array([p.box_xyxy for p in ps], np.float64).reshape(-1, 4) for ps in preds]
     sc = [np.array([p.score for p in ps], np.float64) for ps in preds]
     gts = [s.boxes_xyxy for s in seeds]
-    grid = np.round(np.arange(0.0, 0.96, 0.05), 2)
-    f1 = [per_image_f1(pb, sc, gts, threshold=t) for t in grid]
-    best = int(np.argmax(f1))
-    model.score_threshold = float(grid[best])
+    sizes = [(s.image.shape[1], s.image.shape[0]) for s in seeds]
+    model.score_threshold, fit_f1 = best_threshold(pb, sc, gts, sizes_wh=sizes)
     model.info = {
         "seed": str(seed_path), "seed_images": len(seeds), "seed_boxes": int(sum(len(g) for g in gts)),
         "samples_per_class": config.samples_per_class, "n_kernels": config.n_kernels, "pca_dim": pixels.dim,
         "classes": {n: int((pixels.kernel_class == i).sum()) for i, n in enumerate(pixels.class_names)},
-        "fit_f1_at_threshold": round(f1[best], 4), "roi_filter": bool(config.train_filter),
+        "fit_f1_at_threshold": round(fit_f1, 4), "roi_filter": bool(config.train_filter),
     }
     return model

@@ -11,7 +11,8 @@ from harvestcli.core.errors import InputError
 from harvestcli.core.label import Labeller, default_model_path, load_model, save_model
 from harvestcli.core.label.centres import find_candidates, level_candidates
 from harvestcli.core.label.features import FEATURE_DIM, pyramid_features
-from harvestcli.core.label.fit import box_iou, load_seed
+from harvestcli.core.label.fit import load_seed
+from harvestcli.core.label.scoring import box_iou
 from harvestcli.core.label.model import FILTER_NAME
 from harvestcli.core.label.refine import disc_template, refine_box
 
@@ -138,3 +139,16 @@ def test_default_model_ships_and_labels_a_real_tile(shared_data):
     tile = shared_data / "orchard-rgb" / "applebbch81-dev" / "images" / "DSC_1042_17kv1r16k_0.jpg"
     labels = Labeller(model, use_filter=False).label(read_color(tile))
     assert labels and all(0 <= lab.box_xyxy[0] < lab.box_xyxy[2] <= 640 for lab in labels)
+
+
+def test_fit_threshold_and_figures_come_from_core_metrics():
+    from harvestcli.core.label.scoring import best_threshold, detection_metrics
+
+    gt = [np.array([[10, 10, 50, 50], [100, 100, 140, 140]], float)]
+    pred = [np.array([[12, 10, 52, 50], [100, 100, 140, 140], [200, 200, 240, 240]], float)]
+    scores = [np.array([0.9, 0.6, 0.3])]
+    thr, f1 = best_threshold(pred, scores, gt, sizes_wh=[(320, 320)])
+    assert (thr, f1) == (pytest.approx(0.35), pytest.approx(1.0))  # drops only the unmatched 0.3 box
+    m = detection_metrics(pred, scores, gt, sizes_wh=[(320, 320)], conf_thr=0.0)
+    assert m["f1"] == pytest.approx(2 * 2 / (3 + 2)) and m["tp"] == 2
+    assert box_iou(pred[0][:1], gt[0][:1])[0, 0] == pytest.approx(1520 / 1680)

@@ -11,7 +11,7 @@ The fits run with `clamp="none"`; the ±π/3 limit is then applied to the record
 - with the SPEC's limit against the raw ground truth ("angles/raw"): synth's truth is not limited, so about a
   fifth of the near fruits (those whose true axis lies outside the limit by > 10°) cannot be right,
 - with the SPEC's limit against the ground truth limited the same way ("angles/limited"),
-- with a 60° cone ("cone/raw").
+- with a 60° cone, the default ("cone/raw"), and against the ground truth limited the same way ("cone/limited").
 Times: the fitting (points, denoising, fit, orientation) per fruit, excluding image decoding, as wall time and
 as the process's CPU time (what the fit costs on an idle core; on a loaded machine the wall time also counts
 the waits), ratios to lsq in the same run, with the load average before and after.
@@ -130,7 +130,8 @@ def main() -> None:
     variants = [("none", "raw")]
     results: dict[tuple[str, str, str], dict[str, dict]] = {}
     for m in methods:
-        for clamp, gt_kind in ([("none", "raw"), ("angles", "raw"), ("angles", "limited"), ("cone", "raw")]
+        for clamp, gt_kind in ([("none", "raw"), ("angles", "raw"), ("angles", "limited"), ("cone", "raw"),
+                                 ("cone", "limited")]
                                if m == "hough" else variants):
             pairs = []
             for name in dirs:

@@ -46,6 +46,8 @@ def test_folder_source_writes_fruits_json_matching_the_ground_truth(run_cli, syn
     errs = [np.linalg.norm(np.subtract(f["center_m"], truth[f["annotation_id"]]["center_m"]))
             for fr in data["frames"] for f in fr["fruits"] if f["status"] == "ok"]
     assert len(errs) >= 0.8 * n_gt and np.median(errs) < 0.005
+    assert data["config"]["silhouette"] is True and data["config"]["orient_map"] == "ray"
+    assert summary["fit_cpu_ms_per_fruit"] > 0
     # viewing outputs
     plys = sorted((tmp_path / "ply").glob("*.ply"))
     assert [p.name for p in plys] == ["color_000000.ply", "color_000001.ply"]
@@ -115,6 +117,12 @@ def test_bad_options_are_usage_errors(run_cli, synth_dir, tmp_path):
     code, _, stderr = run_cli("model-fruits", *_folder_args(synth_dir), "--out", tmp_path / "f.json",
                               "--radius-range", "big")
     assert code == 2 and "--radius-range" in stderr
+    code, _, stderr = run_cli("model-fruits", *_folder_args(synth_dir), "--out", tmp_path / "f.json",
+                              "--orient-map", "sideways")
+    assert code == 2 and "--orient-map" in stderr
+    code, _, stderr = run_cli("model-fruits", *_folder_args(synth_dir), "--out", tmp_path / "f.json",
+                              "--silhouette-px", "0")
+    assert code == 2 and "--silhouette-px" in stderr
 
 
 def test_help_has_an_example(run_cli):

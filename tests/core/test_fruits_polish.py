@@ -200,3 +200,31 @@ def test_the_outline_pins_a_far_half_hidden_fruit():
             (res,) = model_instances(noisy.astype(np.float32), K, [(ann, mask)], config=FruitConfig(silhouette=sil))
             errs[sil].append(np.linalg.norm(res.center - c))
     assert np.mean(errs[True]) < 0.003 and np.mean(errs[True]) < 0.5 * np.mean(errs[False]), errs
+
+
+def test_scored_predictions_get_the_looser_outline():
+    from harvestcli.core.fruits import model_instances
+    from harvestcli.core.fruits import model as model_mod
+    from harvestcli.core.records import Annotation
+    from tests.core.test_fruits import K
+
+    seen = []
+    real = model_mod.model_points
+
+    def spy(points, **kw):
+        seen.append(kw["pixel_rad"])
+        return real(points, **kw)
+
+    depth = np.zeros((K.height, K.width), np.float32)
+    mask = np.zeros((K.height, K.width), bool)
+    mask[200:240, 300:340] = True
+    depth[mask] = 0.5
+    cfg = FruitConfig(silhouette_px=0.5, silhouette_px_scored=2.0)
+    anns = [Annotation(id=1, image_id=1, category_id=1, bbox_xywh=(300, 200, 40, 40)),
+            Annotation(id=2, image_id=1, category_id=1, bbox_xywh=(300, 200, 40, 40), score=0.9)]
+    model_mod.model_points = spy
+    try:
+        model_instances(depth, K, [(a, mask) for a in anns], config=cfg)
+    finally:
+        model_mod.model_points = real
+    assert seen == [pytest.approx(0.5 / K.fx), pytest.approx(2.0 / K.fx)]

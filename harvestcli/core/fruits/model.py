@@ -75,9 +75,9 @@ class FruitConfig:
         if isinstance(self.polish, bool):
             object.__setattr__(self, "polish", "ray" if self.polish else "none")
         if self.polish not in POLISH_MODES:
-            raise UsageError(f"polish must be one of {', '.join(POLISH_MODES)}, got {self.polish!r}")
+            raise UsageError(f"--polish must be one of {', '.join(POLISH_MODES)}, got {self.polish!r}")
         if self.orient_map not in MAP_MODES:
-            raise UsageError(f"orient_map must be one of {', '.join(MAP_MODES)}, got {self.orient_map!r}")
+            raise UsageError(f"--orient-map must be one of {', '.join(MAP_MODES)}, got {self.orient_map!r}")
         if self.method not in METHODS:
             raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         lo, hi = self.radius_range_m

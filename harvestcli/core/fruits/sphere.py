@@ -139,7 +139,7 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
               polish_points: np.ndarray | None = None, lateral_prior: float = 0.05,
               rng: np.random.Generator | None = None, polish: str = "ray", sigma_at_1m_m: float = 0.008,
               quant_m: float = 0.001, inside_rays: np.ndarray | None = None,
-              outside_rays: np.ndarray | None = None, pixel_rad: float = 1.0 / 615.0) -> SphereFit:
+              outside_rays: np.ndarray | None = None, pixel_rad: float = 0.5 / 615.0) -> SphereFit:
     """3D sphere Hough transform, coarse to fine (see the module docstring), then the polish.
 
     `lateral_prior`: votes are scaled by `1 - lateral_prior·(s / r_max)²`, s the centre's distance from the
@@ -298,7 +298,7 @@ def _silhouette_residuals(rays: np.ndarray, c: np.ndarray, r: float, *, sign: fl
 def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m: np.ndarray, r_min: float,
                r_max: float, lateral_m: np.ndarray | None = None, huber_k: float = 2.0, iterations: int = 8,
                max_move_m: float | None = None, step_tol_m: float = 2e-5, inside_rays: np.ndarray | None = None,
-               outside_rays: np.ndarray | None = None, pixel_rad: float = 1.0 / 615.0) -> tuple[np.ndarray, float]:
+               outside_rays: np.ndarray | None = None, pixel_rad: float = 0.5 / 615.0) -> tuple[np.ndarray, float]:
     """Robust maximum-likelihood sphere under the depth sensor's noise: Levenberg-Marquardt on the Huber loss of
     the along-ray depth residuals (`_ray_residuals`), the radius kept in [r_min, r_max] (a step that leaves the
     range is redone with the radius at the bound). `sigma_m` (N,) the depth noise of each point;
@@ -307,8 +307,9 @@ def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m
     The silhouette, when given: `inside_rays` (mask pixels without depth) must meet the sphere and
     `outside_rays` (background pixels bordering the mask) must pass it, one-sided residuals in units of
     `pixel_rad` (the outline's uncertainty as an angle: a fraction of a pixel for exact masks, a few pixels
-    for predicted ones) times the points' median depth, under the same Huber loss. The outline pins the lateral centre and the angular radius where the depth alone (a few noisy
-    millimetres of sag on a far cap) cannot."""
+    for predicted ones) times the points' median depth, under the same Huber loss. The outline pins the
+    lateral centre and the angular radius where the depth alone (a few noisy millimetres of sag on a far cap)
+    cannot."""
     p = np.asarray(points, dtype=np.float64)
     t = np.linalg.norm(p, axis=1)
     u = p / np.maximum(t, 1e-12)[:, None]
@@ -439,7 +440,7 @@ def fit_ransac(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m
 def fit_sphere(points: np.ndarray, *, method: str, radius_range_m: tuple[float, float], tol_m: float,
                rng: np.random.Generator | None = None, polish: str = "ray", sigma_at_1m_m: float = 0.008,
                quant_m: float = 0.001, inside_rays: np.ndarray | None = None,
-               outside_rays: np.ndarray | None = None, pixel_rad: float = 1.0 / 615.0) -> SphereFit:
+               outside_rays: np.ndarray | None = None, pixel_rad: float = 0.5 / 615.0) -> SphereFit:
     """Fit with `method` (hough, ransac or lsq); `polish`, `sigma_at_1m_m`, `quant_m` and the silhouette rays
     serve the Hough polish (the baselines stay plain)."""
     if method == "hough":

@@ -32,6 +32,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "build_octree",
     "model_fruits",
     "plan",
+    "run",
+    "demo",
 )
 
 app = typer.Typer(

@@ -172,7 +172,12 @@ def load_fruits(path: str | os.PathLike[str]) -> dict[str, list[FruitSphere]]:
     from harvestcli.core.io.formats.coco import read_json
 
     p = Path(path)
-    data = read_json(p)
+    return spheres_from_doc(read_json(p), path=p)
+
+
+def spheres_from_doc(data: Any, *, path: Path | None = None) -> dict[str, list[FruitSphere]]:
+    """A fruits.json document (SPEC §2, already parsed) → {frame key: [FruitSphere]} of its ok fruits."""
+    p = path
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise InputError(p, "not a fruits.json: expected an object with a 'frames' list")
     out: dict[str, list[FruitSphere]] = {}
@@ -454,7 +459,8 @@ class Workspace:
 class WorkspaceBuilder:
     """Feed frames with `add(points, T_ref_camera)`, then `finish()`: streaming, memory = the model + the cloud."""
 
-    def __init__(self, config: WorkspaceConfig, *, frame_id: str, cloud_max_points: int = 3_000_000) -> None:
+    def __init__(self, config: WorkspaceConfig, *, frame_id: str, cloud_max_points: int = 3_000_000,
+                 cloud_max_per_frame: int | None = None) -> None:
         self.config = config
         self.frame_id = frame_id
         self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -464,6 +470,7 @@ class WorkspaceBuilder:
         self.frames: list[str] = []
         self.points_in = 0
         self.cloud_max_points = cloud_max_points
+        self.cloud_max_per_frame = cloud_max_per_frame  # long fusions: keep an even subsample of each frame's cloud
 
     def add(self, fp: FramePoints, *, T_ref_camera: np.ndarray | None = None) -> None:  # noqa: N803
         c = self.config
@@ -483,7 +490,9 @@ class WorkspaceBuilder:
         for f in fp.fruits:
             self.fruits.append(FruitSphere(id=f.id, key=f.key, center_m=apply(T, f.center_m), radius_m=f.radius_m,
                                            annotation_id=f.annotation_id, source=f.source))
-        self.cloud.append((pts, fp.classes, fp.fruit_ids))
+        cap = self.cloud_max_per_frame
+        step = int(math.ceil(len(pts) / cap)) if cap and len(pts) > cap else 1
+        self.cloud.append((pts[::step], fp.classes[::step], fp.fruit_ids[::step]))
         self.frames.append(fp.key)
 
     def finish(self) -> Workspace:

@@ -24,6 +24,25 @@ class PlanResult:
     frames: list[FruitFrame]
 
 
+def prepare_robot(cfg: RobotConfig, poses: PoseSource, *, stamp_ns: int, frame_id: str | None) -> RobotConfig:
+    """Fill what robot.yaml may leave to the data: T_ee_gripper / T_gripper_camera from the tf topic (they are
+    fixed; read at `stamp_ns`), camera_frame from the fruits' frame_id. Updates `poses.robot` too."""
+    if cfg.T_ee_gripper is None or cfg.T_gripper_camera is None:  # from the tf topic; they are fixed
+        T_eg, T_gc = poses.fixed_transforms(stamp_ns)  # noqa: N806
+        cfg = dataclasses.replace(cfg, T_ee_gripper=T_eg, T_gripper_camera=T_gc)
+        poses.robot = cfg
+    if cfg.camera_frame is None and frame_id:
+        cfg = dataclasses.replace(cfg, camera_frame=frame_id or None)
+        poses.robot = cfg
+    return cfg
+
+
+def frame_doc(cfg: RobotConfig, *, key: str, stamp_ns: int, T_base_ee: np.ndarray) -> dict[str, Any]:  # noqa: N803
+    """plan.json's entry for one frame: its flange and camera poses."""
+    return {"key": key, "stamp_ns": stamp_ns, "T_base_ee": [[round(float(v), 9) for v in row] for row in T_base_ee],
+            "T_base_camera": [[round(float(v), 9) for v in row] for row in camera_pose(cfg, T_base_ee)]}
+
+
 def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
                obstacles: str | os.PathLike[str] | None = None, recording: str | os.PathLike[str] | None = None,
                progress: Callable[[Iterable[FruitFrame], int], Iterator[FruitFrame]] | None = None) -> PlanResult:
@@ -31,14 +50,8 @@ def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
     cfg = load_robot(robot)
     frames = load_fruits(fruits)
     poses = PoseSource(cfg, recording=Path(recording) if recording is not None else None)
-    if cfg.T_ee_gripper is None or cfg.T_gripper_camera is None:  # from the tf topic; they are fixed
-        stamp = frames[0].stamp_ns if frames else 0
-        T_eg, T_gc = poses.fixed_transforms(stamp)  # noqa: N806
-        cfg = dataclasses.replace(cfg, T_ee_gripper=T_eg, T_gripper_camera=T_gc)
-        poses.robot = cfg
-    if cfg.camera_frame is None and frames:
-        cfg = dataclasses.replace(cfg, camera_frame=frames[0].frame_id or None)
-        poses.robot = cfg
+    cfg = prepare_robot(cfg, poses, stamp_ns=frames[0].stamp_ns if frames else 0,
+                        frame_id=frames[0].frame_id if frames else None)
     obs_base, obs_frame = Obstacles.empty(), "none"
     if obstacles is not None:
         obs_base, obs_frame = obstacles_in_base(load_obstacles(obstacles), robot=cfg, poses=poses, frames=frames)
@@ -51,13 +64,11 @@ def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
         if first_ee is None:
             first_ee = T_base_ee
         picks.extend(plan_frame(cfg, targets=fr.targets, T_base_ee=T_base_ee, obstacles=obs_base))
-        frame_docs.append({"key": fr.key, "stamp_ns": fr.stamp_ns,
-                           "T_base_ee": [[round(float(v), 9) for v in row] for row in T_base_ee],
-                           "T_base_camera": [[round(float(v), 9) for v in row] for row in camera_pose(cfg, T_base_ee)]})
+        frame_docs.append(frame_doc(cfg, key=fr.key, stamp_ns=fr.stamp_ns, T_base_ee=T_base_ee))
     doc = finish_plan(cfg, picks, obstacles=obs_base, frames=frame_docs, home_T_base_ee=first_ee)
     doc["summary"]["frames"] = len(frames)
     doc["summary"]["obstacles_frame"] = obs_frame
     return PlanResult(doc=doc, robot=cfg, obstacles=obs_base, frames=frames)
 
 
-__all__ = ["PlanResult", "plan_files"]
+__all__ = ["PlanResult", "frame_doc", "plan_files", "prepare_robot"]

@@ -204,6 +204,10 @@ class PoseSource:
             return self._lookup(r.base_frame, r.ee_frame, stamp_ns, f"T_base_ee of frame {key}")
         if key in r.frame_poses:
             return r.frame_poses[key]
+        # a folder source's key ('000001.png') against robot.yaml's ('color/000001.png'), or the other way round
+        hits = [k for k in r.frame_poses if k.endswith("/" + key) or key.endswith("/" + k)]
+        if len(hits) == 1:
+            return r.frame_poses[hits[0]]
         if r.T_base_ee is not None:
             return r.T_base_ee
         listed = ", ".join(list(r.frame_poses)[:5]) + (" ..." if len(r.frame_poses) > 5 else "")

@@ -362,9 +362,12 @@ def _dedupe(picks: list[Pick]) -> None:
 
 
 def finish_plan(robot: RobotConfig, picks: list[Pick], *, obstacles: Obstacles | None = None,
-                frames: list[dict[str, Any]] | None = None, home_T_base_ee: np.ndarray | None = None) -> dict[str, Any]:  # noqa: N803
-    """Drop duplicates, order the planned picks and build the plan.json document."""
-    _dedupe(picks)
+                frames: list[dict[str, Any]] | None = None, home_T_base_ee: np.ndarray | None = None,  # noqa: N803
+                dedupe: bool = True) -> dict[str, Any]:
+    """Drop duplicates, order the planned picks and build the plan.json document. `dedupe=False` when the frames
+    are independent scenes (a fruit cannot be seen twice; coinciding base-frame centres are different fruits)."""
+    if dedupe:
+        _dedupe(picks)
     planned = [p for p in picks if p.status == "planned"]
     n = len(planned)
     ur = robot.arm == "ur5"

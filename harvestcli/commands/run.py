@@ -1,0 +1,137 @@
+"""`harvest run SOURCE --robot robot.yaml --out DIR`: segment → model-fruits → build-octree → plan on every frame,
+with a self-contained HTML report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from ._console import print_json_line, progress, stdout_console
+from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile,
+                       JsonFlag, Limit, MaxDt, NoProgress, OutDir, Recursive, Resume, SourceArg, Start, source_options)
+
+app = typer.Typer()
+
+
+@app.command("run")
+def run(
+    source: SourceArg,
+    robot: Annotated[Path, typer.Option("--robot", help="robot.yaml: camera mounting, flange pose per frame (or "
+                                                        "tf_topic), arm, home joints, workspace.", show_default=False)],
+    out: OutDir,
+    weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")] = None,
+    conf: Annotated[float, typer.Option("--conf", help="Keep (and model) apples scoring at least this.")] = 0.5,
+    iou: Annotated[float, typer.Option("--iou", help="NMS IoU threshold.")] = 0.45,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
+    method: Annotated[str, typer.Option("--method", help="Fruit centres: hough (3D sphere Hough), ransac or lsq.")] = "hough",
+    voxel: Annotated[float, typer.Option("--voxel", help="Octree leaf voxel edge in metres.")] = 0.05,
+    clearance: Annotated[float, typer.Option("--clearance", help="Octree: remove voxels within this many metres of a fruit's surface.")] = 0.10,
+    fuse: Annotated[bool, typer.Option("--fuse", help="One scene seen by a moving camera: fuse all frames into one base-frame octree and plan every fruit against it (default: one octree per frame, each frame's fruits planned against its own obstacles).")] = False,
+    device: Device = "auto",
+    half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,
+    resume: Resume = False,
+    color_topic: ColorTopic = None,
+    depth_topic: DepthTopic = None,
+    info_topic: InfoTopic = None,
+    max_dt: MaxDt = 0.02,
+    depth_dir: DepthDir = None,
+    intrinsics: IntrinsicsFile = None,
+    depth_scale: DepthScale = 0.001,
+    recursive: Recursive = False,
+    every: Every = 1,
+    start: Start = None,
+    end: End = None,
+    limit: Limit = None,
+    no_progress: NoProgress = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Run the whole vision pipeline on an RGB-D SOURCE, one frame at a time: segment (DaSNet) → model-fruits
+    (sphere Hough) → build-octree → plan (UR5), writing DIR/predictions.json + semantic/, fruits.json, octree/,
+    plan.json, summary.json and report.html (one self-contained page: overlays, fruit tables, timings, plan).
+
+    Example:
+
+        harvest run samples/synth/color --depth-dir samples/synth/depth --intrinsics samples/synth/camera.yaml
+        --robot samples/robot.yaml --out runs/synth
+
+        harvest run samples/synth_ros2/recording --robot samples/synth_ros2/robot.yaml --out runs/ros2
+    """
+    summary = run_command(source=source, robot=robot, out=out, weights=weights, conf=conf, iou=iou, imgsz=imgsz,
+                          method=method, voxel=voxel, clearance=clearance, fuse=fuse, device=device, half=half,
+                          resume=resume, no_progress=no_progress,
+                          options=dict(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic,
+                                       max_dt=max_dt, depth_dir=depth_dir, intrinsics=intrinsics,
+                                       depth_scale=depth_scale, recursive=recursive, every=every, start=start,
+                                       end=end, limit=limit))
+    if json_out:
+        print_json_line(json_summary(summary))
+        return
+    print_summary(summary)
+
+
+def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, conf: float = 0.5, iou: float = 0.45,
+                imgsz: int | None = None, method: str = "hough", voxel: float = 0.05, clearance: float = 0.10,
+                fuse: bool = False, device: str = "auto", half: bool = False, resume: bool = False,
+                no_progress: bool = False, options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Parse the settings into the core's configs and run the pipeline (shared with `harvest demo`)."""
+    from .detect import prefer_passive_openmp
+
+    prefer_passive_openmp()  # before torch loads: a shared CPU's cores are not spun away
+    from harvestcli.core.errors import InputError
+    from harvestcli.core.fruits import FruitConfig
+    from harvestcli.core.pipeline import RunConfig, run_pipeline
+    from harvestcli.core.predict import PredictConfig
+    from harvestcli.core.workspace import WorkspaceConfig
+
+    from .segment import default_weights
+
+    if weights is None:
+        weights = default_weights()
+        if not weights.is_file():
+            raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
+                             "(a checkpoint from `harvest train --model dasnet-v2`)")
+    config = RunConfig(predict=PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, half=half, device=device),
+                       fruits=FruitConfig(method=method), workspace=WorkspaceConfig(voxel_m=voxel, clearance_m=clearance),
+                       fuse=fuse)
+    opts = source_options(**(options or {}), require_depth=True)
+    args = {"command": "run", "source": str(source), "robot": str(robot), "out": str(out), "weights": str(weights),
+            "conf": conf, "iou": iou, "imgsz": imgsz, "method": method, "voxel": voxel, "clearance": clearance,
+            "fuse": fuse, "device": device, "half": half, "resume": resume,
+            **{k: (str(v) if isinstance(v, Path) else v) for k, v in (options or {}).items()}}
+
+    def wrap(it, total):
+        return progress(it, total=total, description="run", enabled=not no_progress)
+
+    return run_pipeline(source, out_dir=out, weights=weights, robot_path=robot, config=config, source_options=opts,
+                        resume=resume, progress=wrap, args=args)
+
+
+def json_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """The one-line JSON: everything but the per-frame list (that is in DIR/summary.json)."""
+    out = {k: v for k, v in summary.items() if k not in ("frames", "settings")}
+    out["report"] = str(Path(summary["out"]) / summary["files"]["report"])
+    return out
+
+
+def print_summary(summary: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    con = stdout_console()
+    c, t, p = summary["counts"], summary["timings"], summary["plan"]
+    resumed = f" ({c['resumed']} resumed)" if c["resumed"] else ""
+    con.print(f"{c['frames']} frames{resumed}: {c['apples']} apples segmented, {c['fruits_ok']} fruits modelled "
+              f"({c['fruits_rejected']} rejected), {c['obstacles']} obstacle boxes, {p['planned']} of {p['fruits']} "
+              f"picks planned")
+    table = Table(show_edge=False, header_style="bold", title="time per stage")
+    for col in ("stage", "total s", "ms / frame"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    for name, v in t["stages"].items():
+        table.add_row(name, f"{v['total_s']:.3f}", f"{v['mean_ms']:.1f}")
+    con.print(table)
+    reasons = ", ".join(f"{k} {v}" for k, v in p["by_reason"].items()) or "none"
+    con.print(f"plan: skipped {reasons}; {p['approach_from_cone']} approaches from the cone")
+    out = Path(summary["out"])
+    con.print(f"outputs → {out} (predictions.json, fruits.json, octree/, plan.json, summary.json)")
+    con.print(f"report → {out / summary['files']['report']}")

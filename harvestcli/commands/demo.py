@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -37,6 +37,7 @@ def demo_inputs(root: Path | None = None) -> dict[str, Path]:
 @app.command("demo")
 def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/demo"),
+    weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint instead of the bundled one.")] = None,
     device: Device = "auto",
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
@@ -46,14 +47,22 @@ def demo(
 
     Example: harvest demo --out runs/demo
     """
+    from harvestcli.core.errors import InputError
+
     from .run import json_summary, print_summary, run_command
+    from .segment import default_weights
 
     p = demo_inputs()
+    if weights is None:
+        weights = default_weights()
+        if not weights.is_file():
+            raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
+                             "(a checkpoint from `harvest train --model dasnet-v2`)")
     con = stdout_console()
     if not json_out:
         con.print(f"harvest demo: harvest run {p['source']} --depth-dir {p['depth_dir']} --intrinsics "
-                  f"{p['intrinsics']} --robot {p['robot']} --out {out}")
-    summary = run_command(source=p["source"], robot=p["robot"], out=out, weights=None, device=device,
+                  f"{p['intrinsics']} --robot {p['robot']} --weights {weights} --out {out}")
+    summary = run_command(source=p["source"], robot=p["robot"], out=out, weights=weights, device=device,
                           no_progress=no_progress, options={"depth_dir": p["depth_dir"], "intrinsics": p["intrinsics"]})
     if json_out:
         print_json_line(json_summary(summary))

@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -528,7 +527,8 @@ def _summary(records: list[dict[str, Any]], *, doc: dict[str, Any], counts: dict
                     "segment_breakdown_s": segmenter.timings.as_dict()},
         "plan": ps, "octree": octree_info, "settings": settings,
         "files": {"predictions": "predictions.json", "semantic": "semantic/", "fruits": "fruits.json",
-                  "octree": f"{OCTREE_DIR}/", "plan": "plan.json", "report": REPORT_NAME, "overlays": f"{OVERLAY_DIR}/"},
+                  "octree": f"{OCTREE_DIR}/", "plan": "plan.json", "summary": SUMMARY_NAME, "report": REPORT_NAME,
+                  "overlays": f"{OVERLAY_DIR}/"},
         "frames": frames,
     }
 
@@ -547,7 +547,8 @@ def _report_frames(records: list[dict[str, Any]], doc: dict[str, Any]) -> list[d
                          "radius_m": f.get("radius_m"), "distance_m": float(np.linalg.norm(c)) if c else None,
                          "status": f["status"], "reason": f.get("reason") or "",
                          "plan_status": p.get("status"), "plan_reason": p.get("reason") or "",
-                         "order": p.get("order"), "approach_source": p.get("approach_source")})
+                         "order": p.get("order"), "approach_source": p.get("approach_source"),
+                         "blocked_by": p.get("blocked_by") or p.get("own_blocked_by") or []})
         planned = sum(1 for x in rows if x["plan_status"] == "planned")
         out.append({"key": r["key"], "stamp_ns": r["stamp_ns"], "overlay": r["overlay"], "apples": r["apples"],
                     "octree": r["octree"], "timings_s": r["timings_s"], "fruits": rows, "planned": planned})

@@ -217,7 +217,9 @@ def _fruit_table(fr: dict[str, Any]) -> str:
         ps = f.get("plan_status")
         plan = "–" if ps is None else f'<span class="{_e(ps)}">{_e(ps)}</span>'
         if ps == "skipped" and f.get("plan_reason") and f["plan_reason"] != "rejected":
-            plan += f' <span class="small">{_e(f["plan_reason"])}</span>'
+            by = f.get("blocked_by") or []
+            why = f["plan_reason"] + (f" by box {', '.join(str(b) for b in by)}" if by else "")
+            plan += f' <span class="small">{_e(why)}</span>'
         elif ps == "planned" and f.get("approach_source") == "cone":
             plan += ' <span class="small">cone approach</span>'
         rows.append(

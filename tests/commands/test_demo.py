@@ -64,3 +64,14 @@ def test_demo_without_bundled_weights_is_a_clear_error(run_cli, small_samples, t
     monkeypatch.setattr("harvestcli.commands.segment.default_weights", lambda: tmp_path / "data" / "dasnet_v2_lwnet.pt")
     code, _, stderr = run_cli("demo", "--out", tmp_path / "demo", "--no-progress")
     assert code == 3 and "dasnet_v2_lwnet.pt" in stderr and "not installed" in stderr
+
+
+def test_demo_takes_other_weights(run_cli, small_samples, tmp_path, monkeypatch):
+    weights = tiny_segmenter(tmp_path / "other.pt", seed=1)
+    monkeypatch.setattr("harvestcli.commands.segment.default_weights", lambda: tmp_path / "missing.pt")
+    code, stdout, stderr = run_cli("demo", "--out", tmp_path / "demo", "--weights", weights, "--no-progress", "--json")
+    assert code == 0, stderr
+    import json
+
+    s = json.loads(stdout.strip().splitlines()[-1])
+    assert s["weights"] == str(weights) and Path(s["report"]).is_file()

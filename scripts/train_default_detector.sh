@@ -8,13 +8,16 @@
 #
 #   scripts/train_default_detector.sh [RUN_DIR] [EPOCHS]
 #
-# The shipped run validated epochs 1-4 at --val-imgsz 640 and was then resumed (`--resume --val-imgsz 320`):
-# validation never changes the weights' trajectory (resume is bit-exact), only which epoch is picked; at
-# 640 the tiles' fruit are twice the size the network mostly trains on and F1 there was far lower.
+# Validation size 384: the 640 px tiles letterboxed to 384 (fruit at 0.6x) gave the best validation F1 of
+# 320/384/448/512 (epoch 13: 0.738/0.760/0.730/0.677); detection reads it from the checkpoint (val_imgsz).
+# The shipped run was launched as 22 epochs validating at 640 (epochs 1-4), then resumed with
+# `--resume --val-imgsz 320` (epochs 5-15) and `--resume --epochs 34 --val-imgsz 384` (16-34). Validation
+# never changes the weights' trajectory (resume is bit-exact in the tests and the schedule depends only on the
+# epoch), so the weights should equal this script's; only which epoch is picked as best can differ.
 # CPU: 1 torch thread + 1 data worker (on the shared 2-core machine 1 thread beat 2 by 2-5x); ~2.5 min per epoch there.
 set -euo pipefail
 RUN=${1:-runs/default-detector}
-EPOCHS=${2:-25}
+EPOCHS=${2:-34}
 DATA=${HARVEST_SHARED_DATA:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data}/orchard-rgb
 SEED=0
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
@@ -47,38 +50,47 @@ PY
 S="$RUN/splits"
 ${HARVEST:-harvest} train "$S/applebbch81-dev-train.json" "$S/applebbch76-dev-train.json" \
   --val "$S/applebbch81-dev-val.json" --val "$S/applebbch76-dev-val.json" \
-  --out "$RUN" --model lednet --backbone lwnet --epochs "$EPOCHS" --batch 8 --imgsz 320 --val-imgsz 320 \
+  --out "$RUN" --model lednet --backbone lwnet --epochs "$EPOCHS" --batch 8 --imgsz 320 --val-imgsz 384 \
   --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16
 
-# 3. figures on the held-out test photos (never trained on, never used for selection), on the validation
-#    photos, and on a synthetic set; ship weights/best.pt as float16 with a JSON sidecar
-${HARVEST:-harvest} synth --out "$RUN/synth-test" --frames 30 --seed 7 --no-progress
+# 3. score calibration on the validation photos (one objectness-logit offset moving the validation-best
+#    threshold to 0.5; a monotonic map: ranking and AP unchanged), figures on the held-out test photos (never
+#    trained on, never used for selection or calibration) and on a synthetic set; ship as float16 + sidecar
+[ -f "$RUN/synth-test/annotations.json" ] || ${HARVEST:-harvest} synth --out "$RUN/synth-test" --frames 30 --seed 7 --no-progress
 python3 - "$RUN" "$(cd "$(dirname "$0")/.." && pwd)/harvestcli/data/lednet_lwnet.pt" <<'PY'
-import csv, json, subprocess, sys, torch
+import csv, json, math, sys, torch
 from pathlib import Path
-from harvestcli.core.nn.release import evaluate_weights, package_weights
+from harvestcli.core.nn.release import evaluate_weights, package_weights, shift_objectness
 torch.set_num_threads(1)
 run, dst = Path(sys.argv[1]), Path(sys.argv[2])
-best, s = run / "weights" / "best.pt", run / "splits"
-ev = lambda *d: evaluate_weights(best, [str(x) for x in d], imgsz=320, amp="bf16")
-figures = {
-    "test_applebbch81": ev(s / "applebbch81-dev-test.json"),
-    "test_applebbch76": ev(s / "applebbch76-dev-test.json"),
-    "test_both": ev(s / "applebbch81-dev-test.json", s / "applebbch76-dev-test.json"),
-    "val_applebbch81": ev(s / "applebbch81-dev-val.json"),
-    "val_applebbch76": ev(s / "applebbch76-dev-val.json"),
-    "synthetic_seed7_30frames": ev(run / "synth-test"),
-}
+best, cal, s = run / "weights" / "best.pt", run / "weights" / "best_calibrated.pt", run / "splits"
+val = [s / "applebbch81-dev-val.json", s / "applebbch76-dev-val.json"]
+ev = lambda w, *d: evaluate_weights(w, [str(x) for x in d], imgsz=384, amp="bf16")
+raw_val = ev(best, *val)
+offset = -math.log(raw_val["best_conf"] / (1 - raw_val["best_conf"]))
+shift_objectness(best, cal, offset=offset)
+figures = {"val_both_uncalibrated": raw_val, "val_both": ev(cal, *val),
+           "val_applebbch81": ev(cal, val[0]), "val_applebbch76": ev(cal, val[1])}
+for name in ("applebbch81", "applebbch76"):
+    t = s / f"{name}-dev-test.json"
+    figures[f"test_{name}"] = ev(cal, t)
+    figures[f"test_{name}_uncalibrated"] = ev(best, t)
+figures["test_both"] = ev(cal, s / "applebbch81-dev-test.json", s / "applebbch76-dev-test.json")
+figures["synthetic_seed7_30frames"] = ev(cal, run / "synth-test")
 sidecar = {
     "recipe": "scripts/train_default_detector.sh (seed 0)",
-    "command": (run / "args.yaml").read_text(),
+    "args": (run / "args.yaml").read_text(),
     "split": json.loads((s / "split.json").read_text()),
     "training": list(csv.DictReader((run / "metrics.csv").open())),
     "best_epoch": json.loads((run / "metrics.json").read_text())["best_epoch"],
+    "score_calibration": {"objectness_logit_offset": offset, "fitted_on": "validation photos (both sets)",
+                          "val_best_conf_before": raw_val["best_conf"]},
     "figures": figures,
-    "notes": "F1 = thesis per-image F1 at IoU 0.5, score 0.5 (harvestcli.core.metrics); tiles letterboxed to 320 (the training and validation size)",
+    "notes": "F1 = thesis per-image F1 at IoU 0.5, score 0.5 (harvestcli.core.metrics); tiles letterboxed to "
+             "384 (the validation size, read by detect from the checkpoint); *_uncalibrated: before the offset",
 }
-info = package_weights(best, dst, sidecar=sidecar)
-print(json.dumps({k: {m: v.get(m) for m in ("f1", "ap50", "best_f1", "best_conf")} for k, v in figures.items()}))
+info = package_weights(cal, dst, sidecar=sidecar)
+print(json.dumps({k: {m: v.get(m) for m in ("f1", "precision", "recall", "ap50", "best_f1", "best_conf")}
+                  for k, v in figures.items()}, indent=1))
 print(info["file"]["name"], info["file"]["bytes"])
 PY

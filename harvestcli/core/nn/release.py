@@ -49,3 +49,29 @@ def package_weights(src: str | Path, dst: str | Path, *, sidecar: dict[str, Any]
                     "model_config": json.loads(ck["model_config"].to_json())}
     write_json(Path(dst).with_suffix(".json"), info, indent=1)
     return info
+
+
+def shift_objectness(src: str | Path, dst: str | Path, *, offset: float) -> None:
+    """A copy of checkpoint `src` whose objectness logits are all shifted by `offset` (the objectness bias of
+    every anchor of every level): a monotonic re-calibration of the scores (ranking, AP and NMS unchanged)
+    that moves the operating point at a given score threshold."""
+    import torch
+
+    from harvestcli.core.nn.checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(src)
+    cfg = ck["model_config"]
+    sd = dict(ck["model"])
+    no = 5 + cfg.num_classes
+    n = 0
+    for key in list(sd):
+        if key.startswith("head.preds.") and key.endswith(".bias"):
+            b = sd[key].clone()
+            idx = torch.arange(4, b.numel(), no)
+            b[idx] = (b[idx].float() + offset).to(b.dtype)
+            sd[key] = b
+            n += 1
+    if n != len(cfg.strides):
+        raise ValueError(f"{src}: expected {len(cfg.strides)} head prediction biases, found {n}")
+    extra = {k: v for k, v in ck.items() if k not in ("format", "version", "model_config", "model")}
+    save_checkpoint(dst, model_config=cfg, model_state=sd, extra=extra)

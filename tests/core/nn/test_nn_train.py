@@ -118,3 +118,19 @@ def test_torchrun_two_cpu_processes(tmp_path, tiny_dataset):
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["world_size"] == 2 and (out / "weights" / "last.pt").is_file()
     assert (out / "metrics.csv").read_text().count("\n") == 2
+
+
+def test_shift_objectness_moves_scores_only(tmp_path, tiny_dataset):
+    from harvestcli.core.nn.release import shift_objectness
+
+    run = tmp_path / "run"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(run), **{**TINY, "epochs": 1}))
+    shift_objectness(run / "weights" / "last.pt", tmp_path / "shifted.pt", offset=0.5)
+    a, _ = load_model(run / "weights" / "last.pt")
+    b, _ = load_model(tmp_path / "shifted.pt")
+    x = torch.rand(1, 3, 64, 64) * 255
+    with torch.no_grad():
+        for ra, rb in zip(a(x), b(x)):
+            d = (rb - ra).view(1, 2, 6, *ra.shape[-2:])
+            assert torch.allclose(d[:, :, 4], torch.full_like(d[:, :, 4], 0.5), atol=1e-5)
+            assert torch.equal(d[:, :, :4], torch.zeros_like(d[:, :, :4]))

@@ -53,16 +53,19 @@ class SegTask:
         self.detection_on = True
         self.segmentation_on = True
         self.mask_size = 28
+        if config.freeze_epochs is None:  # resolved once and saved with the run, so --resume with more epochs
+            config.freeze_epochs = self._default_freeze_epochs()  # keeps the schedule it started with
 
     # -- set-up -------------------------------------------------------------------------------------------------
 
     @property
     def freeze_epochs(self) -> int:
+        return int(self.config.freeze_epochs)
+
+    def _default_freeze_epochs(self) -> int:
         """v2: backbone-frozen epochs (default 2/3 of the epochs with --pretrained, else 0: a random backbone is
         not worth freezing); v1 M2: the detection-only epochs (default 2/3)."""
         c = self.config
-        if c.freeze_epochs is not None:
-            return int(c.freeze_epochs)
         if self.v2 and not c.pretrained:
             return 0
         return int(round(c.epochs * 2 / 3))

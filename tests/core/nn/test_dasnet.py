@@ -266,8 +266,13 @@ def test_v2_backbone_frozen_for_the_first_epochs():
     from harvestcli.core.nn.train import TrainConfig
 
     net = build_model(_cfg("dasnet-v2"))
-    task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6, pretrained="bb.pt"))
-    assert task.freeze_epochs == 4  # 2/3 of the epochs with a pretrained backbone
+    cfg = TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6, pretrained="bb.pt")
+    task = SegTask(cfg)
+    assert task.freeze_epochs == 4 and cfg.freeze_epochs == 4  # 2/3 of the epochs with a pretrained backbone
+    from dataclasses import asdict
+
+    resumed = TrainConfig.from_dict({**asdict(cfg), "epochs": 9})  # resume with more epochs: same schedule
+    assert SegTask(resumed).freeze_epochs == 4
     task.begin_epoch(net, 3)
     assert _frozen([net.backbone]) and _trainable([net.head, net.mask_decoder, net.branch_head])
     assert task.detection_on and task.segmentation_on

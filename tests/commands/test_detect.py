@@ -174,3 +174,30 @@ def test_bad_weights_and_missing_source_exit_3(run_cli, weights, folder, tmp_pat
 def test_help_has_an_example(run_cli):
     code, out, _ = run_cli("detect", "--help")
     assert code == 0 and "harvest detect" in out and "--mcap-out" in out
+
+
+BUNDLED = Path(__file__).resolve().parents[2] / "harvestcli" / "data" / "lednet_lwnet.pt"
+
+
+@pytest.mark.parametrize(
+    "source, extra, n_frames",
+    [
+        ("orchard/images", [], 8),
+        ("orchard/annotations.json", [], 8),
+        ("synth/color", [], 4),
+        ("synth_ros1/recording.bag", [], 4),
+        ("synth_ros2/recording", [], 4),
+    ],
+)
+def test_bundled_detector_on_every_sample_source_kind(run_cli, tmp_path, source, extra, n_frames):
+    """The default weights run on each kind of source in samples/ and find apples on the real tiles."""
+    if not BUNDLED.is_file():
+        pytest.skip("the bundled detector is not in this checkout")
+    code, out, err = run_cli("detect", SAMPLES / source, *extra, "--out", tmp_path / "d", "--device", "cpu",
+                             "--no-progress", "--json")
+    assert code == 0, err
+    pred = json.loads((tmp_path / "d" / "predictions.json").read_text())
+    assert len(pred["images"]) == n_frames
+    if source.startswith("orchard"):
+        # 74 labelled apples on these 8 tiles: the bundled detector must find a fair share of them
+        assert len(pred["annotations"]) >= 30

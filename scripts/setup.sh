@@ -16,11 +16,12 @@ if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
     || echo "setup: could not install ${need_apt[*]} (continuing)" >&2
 fi
 
-# torch is pinned to 2.13.0 in pyproject.toml: the CPU build on this machine's disk satisfies it.
-if ! "$PY" -c "import harvestcli, torch, cv2, rosbags, mcap, pycocotools" >/dev/null 2>&1 \
-   || ! "$PY" -m pip show harvestcli >/dev/null 2>&1; then
-  "$PY" -m pip install -q -e '.[dev]'
-else
-  # already installed: refresh the editable install's metadata only (fast, no network)
-  "$PY" -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || "$PY" -m pip install -q -e '.[dev]'
+# torch is pinned to 2.13.0 in pyproject.toml: the CPU build on this machine's disk satisfies it. When everything
+# is already installed this only checks the requirements and refreshes the editable install (seconds).
+log=$(mktemp)
+if ! "$PY" -m pip install -q --disable-pip-version-check -e '.[dev]' >"$log" 2>&1; then
+  cat "$log" >&2
+  echo "setup: pip install -e '.[dev]' failed" >&2
+  exit 1
 fi
+rm -f "$log"

@@ -9,11 +9,17 @@ from the CameraInfo. Both must produce the same arrays (checked on every frame o
     python3 benchmarks/read_bench.py [--frames 300] [--width 640] [--height 480] [--repeats 3]
 
 Prints one line per figure; the ratio is harvest / baseline frames per second (target >= 0.9).
+
+`--tuned-baseline` gives the baseline harvest's own two tricks as well (ROS2 payloads deserialised from a
+memoryview, so rosbags does not copy each image to strip the CDR header; depth mm -> metres in one OpenCV
+pass), so the ratio shows harvest's overhead over the same decoding. (Harvest also parses a CameraInfo only
+when its content changes; the baseline deserialises every one, as a hand-written loop does.)
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -51,18 +57,23 @@ def synthetic_frames(n: int, width: int, height: int) -> Iterator[Frame]:
         yield Frame(key=f"f{i}", stamp_ns=T0 + i * PERIOD_NS, color=color, depth=depth, intrinsics=k)
 
 
+TUNED = False  # --tuned-baseline
+
+
 def baseline_frames(path: Path, *, max_dt_ns: int = 20_000_000) -> Iterator[tuple[int, np.ndarray, np.ndarray, tuple]]:
     """What a user would write by hand: AnyReader + deserialize + numpy, pairing depth by stamp."""
+    import cv2
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
+    tuned = TUNED
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         conns = [c for c in reader.connections if c.topic in (COLOR_TOPIC, DEPTH_TOPIC, INFO_TOPIC)]
         intr = None
         colors: list[tuple[int, np.ndarray]] = []
         depths: list[tuple[int, np.ndarray]] = []
         for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg = reader.deserialize(memoryview(raw) if tuned else raw, conn.msgtype)
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             if conn.topic == INFO_TOPIC:
                 k = msg.K if hasattr(msg, "K") else msg.k
@@ -71,8 +82,12 @@ def baseline_frames(path: Path, *, max_dt_ns: int = 20_000_000) -> Iterator[tupl
             if conn.topic == COLOR_TOPIC:
                 colors.append((stamp, np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3).copy()))
             else:
-                depth = np.frombuffer(msg.data, "<u2").reshape(msg.height, msg.width).astype(np.float32)
-                depth *= np.float32(0.001)
+                mm = np.frombuffer(msg.data, "<u2").reshape(msg.height, msg.width)
+                if tuned:
+                    depth = cv2.multiply(mm, 1.0, scale=0.001, dtype=cv2.CV_32F)
+                else:
+                    depth = mm.astype(np.float32)
+                    depth *= np.float32(0.001)
                 depths.append((stamp, depth))
             while colors and depths:  # pair the oldest of each when close enough, else drop the older
                 (cs, color), (ds, depth) = colors[0], depths[0]
@@ -124,8 +139,13 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--tuned-baseline", action="store_true",
+                    help="give the baseline harvest's memoryview CDR decoding and one-pass OpenCV depth conversion")
     args = ap.parse_args()
+    global TUNED
+    TUNED = args.tuned_baseline
     settings = f"{args.frames} frames {args.width}x{args.height} rgb8+16UC1+CameraInfo, best of {args.repeats}"
+    baseline = "tuned rosbags+OpenCV baseline" if TUNED else "rosbags+numpy baseline"
     worst = None
     with tempfile.TemporaryDirectory(prefix="harvest-read-bench-") as tmp:
         for fmt, name in (("ros1", "bench.bag"), ("ros2", "bench_ros2")):
@@ -147,10 +167,11 @@ def main() -> int:
             ratio = fps_h / fps_b
             worst = ratio if worst is None else min(worst, ratio)
             print(f"read {fmt:<5} ({settings}; written in {write_s:.1f} s, arrays identical): "
-                  f"harvest {fps_h:.1f} frames/s, rosbags+numpy baseline {fps_b:.1f} frames/s, "
+                  f"harvest {fps_h:.1f} frames/s, {baseline} {fps_b:.1f} frames/s, "
                   f"ratio {ratio:.2f} (target >= 0.9); harvest's open_source() took {best_open * 1000:.0f} ms "
                   f"of its {best_h * 1000:.0f} ms, the baseline's whole pass {best_b * 1000:.0f} ms")
-    print(f"worst ratio {worst:.2f} -> {'PASS' if worst >= 0.9 else 'BELOW TARGET'}")
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"worst ratio {worst:.2f} -> {'PASS' if worst >= 0.9 else 'BELOW TARGET'} (load average {load})")
     return 0
 
 

@@ -270,9 +270,17 @@ def decode_depth(view: ImageView, *, source: object, topic: str) -> np.ndarray:
         out = arr.astype(np.float32, copy=True)
         out[~np.isfinite(out)] = 0.0
         return out
-    out = arr.astype(np.float32)
-    out *= np.float32(0.001)
-    return out
+    return mm_to_metres(arr)
+
+
+def mm_to_metres(mm: np.ndarray) -> np.ndarray:
+    """(H, W) uint16/int16 millimetres → float32 metres in one pass over the pixels (a new array).
+
+    OpenCV's scaled conversion, bit-identical to `mm.astype(np.float32) * np.float32(0.001)` for every
+    16-bit value (a test checks all of them) without numpy's intermediate float copy.
+    """
+    cv2 = _cv2()
+    return cv2.multiply(np.ascontiguousarray(mm), 1.0, scale=0.001, dtype=cv2.CV_32F)
 
 
 def _decode_compressed_depth(view: ImageView, *, source: object, topic: str) -> np.ndarray:
@@ -309,7 +317,7 @@ def _decode_compressed_depth(view: ImageView, *, source: object, topic: str) -> 
         return depth.astype(np.float32)
     if img.dtype != np.uint16:
         raise InputError(source, f"{where}: compressedDepth PNG is {img.dtype}, expected 16-bit millimetres")
-    return img.astype(np.float32) * np.float32(0.001)
+    return mm_to_metres(img)
 
 
 def image_size(view: ImageView, *, source: object, topic: str) -> tuple[int, int]:

@@ -16,7 +16,7 @@ from harvestcli.core.errors import BagError
 
 from .image_msgs import normalize_type
 from .recordings import TopicEntry
-from .rosbag import _LZ4_MAGIC, _ZSTD_MAGIC, decompress_payload
+from .rosbag import _LZ4_MAGIC, _ZSTD_MAGIC, decompress_payload, stamp_free_key
 
 
 def _mcap_errors() -> tuple[type[BaseException], ...]:
@@ -173,6 +173,14 @@ class McapLogReader:
                 yield channel.topic, message.log_time, (schema, channel, message.data)
         except self._errors as err:
             raise BagError(self.path, f"corrupt data while reading: {_clean(err)}") from None
+
+    def content_key(self, payload: Any) -> bytes | None:
+        """The bytes of a ros1/cdr message less its stamp (see `rosbag.stamp_free_key`); None for other encodings."""
+        schema, channel, data = payload
+        enc = channel.message_encoding
+        if schema is None or enc not in ("ros1", "cdr"):
+            return None
+        return stamp_free_key(data, msgtype=normalize_type(schema.name), ros1=enc == "ros1")
 
     def decoder(self, topic: str) -> Callable[[Any], Any]:
         path = self.path

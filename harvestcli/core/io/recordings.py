@@ -294,7 +294,9 @@ class RecordingSource(Source):
             color_decode, color_type = decode[plan.color], plan.color_type
             depth_decode = decode.get(plan.depth)
             info_decode = decode.get(info_topic)
+            content_key = getattr(reader, "content_key", None)
             latest_info = None  # (decode, payload) of the newest CameraInfo, parsed only when a frame uses it
+            latest_key = None  # its bytes less the stamp: a repeat of an unchanged CameraInfo is not parsed again
             self._stream_first_info = None  # the first CameraInfo of this pass: for frames that came before it
             pending: deque[_Pending] = deque()
             depths: deque[tuple[int, Any]] = deque()
@@ -321,7 +323,9 @@ class RecordingSource(Source):
                         continue
                     pending.append(item)
                 elif topic == info_topic:
-                    latest_info = (info_decode, payload)
+                    key = content_key(payload) if content_key is not None else None
+                    if key is None or key != latest_key:
+                        latest_info, latest_key = (info_decode, payload), key
                     if self._stream_first_info is None:
                         self._stream_first_info = latest_info
                     continue
@@ -341,7 +345,10 @@ class RecordingSource(Source):
                     or log_ns - pending[0].log_ns > lookahead_ns
                 ):
                     item = pending.popleft()
-                    yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns), info_order)
+                    frame = self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns), info_order)
+                    item = view = payload = None  # let the message bytes go before the next ones are read
+                    yield frame
+                    frame = None
                     emitted += 1
                     if limit is not None and emitted >= limit:
                         return

@@ -40,6 +40,25 @@ def decompress_payload(raw: Any) -> Any:
     return raw
 
 
+# Bytes before a message's content that only say when it was stamped: std_msgs/Header's `seq` + `stamp` in ROS1,
+# its `stamp` in CDR (after the 4-byte encapsulation header); Foxglove's CameraCalibration has no seq.
+_STAMP_BYTES = {"sensor_msgs/CameraInfo": (12, 8), "foxglove_msgs/CameraCalibration": (8, 8)}
+
+
+def stamp_free_key(raw: Any, *, msgtype: str, ros1: bool) -> bytes | None:
+    """`raw` without its leading seq/stamp (ROS1 or CDR wire format), or None for other types and for payloads
+    compressed per message (their bytes differ whenever the stamp does)."""
+    skip = _STAMP_BYTES.get(msgtype)
+    if skip is None:
+        return None
+    if ros1:
+        return bytes(raw[skip[0]:])
+    head = bytes(raw[:4])
+    if head in (_ZSTD_MAGIC, _LZ4_MAGIC) or len(raw) < 4 + skip[1]:
+        return None
+    return head + bytes(raw[4 + skip[1]:])
+
+
 def _read_errors() -> tuple[type[BaseException], ...]:
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag1 import ReaderError as ReaderError1
@@ -81,7 +100,9 @@ class RosbagReader:
             import yaml
 
             try:
-                info = (yaml.safe_load(meta.read_text(encoding="utf-8")) or {}).get("rosbag2_bagfile_information", {})
+                loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser when PyYAML has it
+                info = (yaml.load(meta.read_text(encoding="utf-8"), Loader=loader) or {}).get(  # noqa: S506
+                    "rosbag2_bagfile_information", {})
             except (yaml.YAMLError, OSError, UnicodeDecodeError, AttributeError) as err:
                 raise BagError(meta, f"unreadable ROS2 metadata.yaml: {' '.join(str(err).split())}") from None
             storage = str(info.get("storage_identifier", "") or "")
@@ -178,6 +199,12 @@ class RosbagReader:
         except self._errors as err:
             raise BagError(self.path, f"corrupt data while reading: {_clean(err)}") from None
 
+    def content_key(self, payload: Any) -> bytes | None:
+        """The message bytes less its leading stamp: equal keys mean equal content but for the stamp (see
+        `stamp_free_key`). Lets a stream of unchanged CameraInfo messages be deserialised once."""
+        msgtype, raw = payload
+        return stamp_free_key(raw, msgtype=normalize_type(msgtype), ros1=self.format == "ros1")
+
     def decoder(self, topic: str) -> Callable[[Any], Any]:
         """A function payload → message object for messages of `topic`."""
         deser = self._deser
@@ -188,8 +215,12 @@ class RosbagReader:
         def decode(payload: Any) -> Any:
             msgtype, raw = payload
             try:
-                if is2 and raw[:4] in (_ZSTD_MAGIC, _LZ4_MAGIC):
-                    raw = decompress_payload(raw)
+                if is2:
+                    if raw[:4] in (_ZSTD_MAGIC, _LZ4_MAGIC):
+                        raw = decompress_payload(raw)
+                    # CDR decoding slices off the 4-byte encapsulation header: on bytes that copies the whole
+                    # payload (an image), on a memoryview it does not; arrays then view the payload itself
+                    raw = memoryview(raw)
                 return deser(raw, msgtype)
             except errors as err:
                 raise BagError(path, f"topic {topic}: cannot decode a {msgtype} message: {_clean(err)}") from None

@@ -10,7 +10,8 @@ import pytest
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.image_msgs import (
-    ImageView, decode_color, decode_depth, image_view, intrinsics_from_info, is_depth_encoding, normalize_type,
+    ImageView, decode_color, decode_depth, image_view, intrinsics_from_info, is_depth_encoding, mm_to_metres,
+    normalize_type,
 )
 
 RNG = np.random.default_rng(7)
@@ -73,6 +74,15 @@ def test_uint16_depth_millimetres(encoding, bigendian):
     arr = mm.astype(">u2") if bigendian else mm
     out = decode_depth(raw(encoding, arr, step=8 * 2 + 2, bigendian=bigendian), source="x", topic="/d")
     assert out.dtype == np.float32 and np.array_equal(out, mm.astype(np.float32) * np.float32(0.001))
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.int16])
+def test_mm_to_metres_bit_identical_for_every_16_bit_value(dtype):
+    mm = np.arange(65536, dtype=np.int64).astype(np.uint16).view(dtype).reshape(256, 256)
+    out = mm_to_metres(mm)
+    assert out.dtype == np.float32 and out.shape == mm.shape and out.flags.writeable
+    assert np.array_equal(out, mm.astype(np.float32) * np.float32(0.001))
+    assert np.array_equal(mm_to_metres(mm[:, ::3]), mm[:, ::3].astype(np.float32) * np.float32(0.001))
 
 
 def test_32fc1_depth_as_is_nan_to_zero():

@@ -300,6 +300,25 @@ def test_camera_info_latest_before_frame_or_first(tmp_path):
     assert fx == [100.0, 100.0, 200.0]
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_repeated_camera_info_is_parsed_once_per_content(tmp_path, kind, monkeypatch):
+    ts = TS1 if kind in ("ros1", "mcap-ros1") else TS2
+    msgs = []
+    for i in range(6):  # the same calibration, new stamp (and ROS1 seq) each time; changed from frame 3 on
+        t = T0 + i * 100 * MS
+        msgs.append(("/cam/camera_info", INFO, t, info(ts, t, 100.0 if i < 3 else 200.0)))
+        msgs.append(("/cam/image_raw", IMAGE, t, image(ts, t, "mono8", np.zeros((H, W), np.uint8))))
+    path = write(tmp_path / f"r{suffix(kind)}", kind, msgs)
+    from harvestcli.core.io import image_msgs
+
+    parsed = []
+    original = image_msgs.intrinsics_from_info
+    monkeypatch.setattr(image_msgs, "intrinsics_from_info", lambda msg, **kw: parsed.append(1) or original(msg, **kw))
+    fx = [f.intrinsics.fx for f in open_source(path).frames()]
+    assert fx == [100.0] * 3 + [200.0] * 3
+    assert len(parsed) == 2
+
+
 def test_camera_info_matched_without_leading_slash_and_scaled(tmp_path):
     msgs = [
         ("/robot/cam/camera_info", INFO, T0, info(TS1, T0, 100.0, w=2 * W, h=2 * H)),

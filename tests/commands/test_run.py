@@ -90,10 +90,8 @@ def test_missing_weights_and_robot_are_exit_3(run_cli, synth, tmp_path, weights)
 
 
 def test_recordings_give_the_folders_plan(run_cli, weights, tmp_path):
-    """The synth sample as a folder, a ROS2 bag and a ROS1 bag: the same frame gives the same segmentation and
-    camera pose everywhere, and ROS1 and ROS2 (same frame keys) the same plan. The folder's plan is not compared
-    exactly: model-fruits seeds its point subsampling by the frame key, and the tiny random net's "apples" (whole
-    grid cells, not spheres) make the fits sensitive to it."""
+    """The synth sample as a folder, a ROS2 bag and a ROS1 bag: the same frame gives the same segmentation, camera
+    pose and plan everywhere (model-fruits seeds its subsampling by the mask's content, not the frame key)."""
     plans, preds = {}, {}
     for name, src in (("folder", [SAMPLES / "synth" / "color", "--depth-dir", SAMPLES / "synth" / "depth",
                                   "--intrinsics", SAMPLES / "synth" / "camera.yaml", "--robot", SAMPLES / "robot.yaml"]),
@@ -109,7 +107,6 @@ def test_recordings_give_the_folders_plan(run_cli, weights, tmp_path):
     def picks(p):
         return [{k: v for k, v in x.items() if k not in ("key", "stamp_ns")} for x in p["picks"]]
 
-    assert picks(plans["ros1"]) == picks(plans["ros2"]) and plans["ros2"]["picks"]
+    assert picks(plans["ros1"]) == picks(plans["ros2"]) == picks(plans["folder"]) and plans["ros2"]["picks"]
     assert preds["folder"] == preds["ros1"] == preds["ros2"]
-    assert len(plans["folder"]["picks"]) == len(plans["ros2"]["picks"])
     assert np.allclose(plans["folder"]["frames"][0]["T_base_camera"], plans["ros2"]["frames"][0]["T_base_camera"])

@@ -148,8 +148,10 @@ class FruitResult:
         return rec
 
 
-def _fruit_rng(config: FruitConfig, key: str, annotation_id: int | None, index: int) -> np.random.Generator:
-    tag = zlib.crc32(f"{key}#{annotation_id}#{index}".encode())
+def _fruit_rng(config: FruitConfig, mask: np.ndarray, index: int) -> np.random.Generator:
+    # Seeded by the mask's content, not the frame key, so the same frame read from a folder, a bag or an MCAP
+    # log (different keys, same pixels) gives the same fruit.
+    tag = zlib.crc32(np.packbits(mask.astype(bool)).tobytes(), index)
     return np.random.default_rng(np.random.SeedSequence([config.seed, tag]))
 
 
@@ -211,5 +213,5 @@ def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances
         px = config.silhouette_px if ann.score is None else config.silhouette_px_scored
         out.append(model_points(pts, config=config, fruit_id=i + 1, annotation_id=ann.id, rays=rays,
                                 outside_rays=outside, pixel_rad=px / intrinsics.fx,
-                                rng=_fruit_rng(config, key, ann.id, i)))
+                                rng=_fruit_rng(config, mask, i)))
     return out

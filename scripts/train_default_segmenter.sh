@@ -3,7 +3,7 @@
 # on synthetic frames (`harvest synth`: boxes, apple masks, branch PNGs) mixed with real orchard tiles (boxes
 # only; each loss term only where its labels exist).
 #
-#   scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|package|eval]
+#   [MORE_EPOCHS=N] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|package|eval]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
 # frames each), val seed 1002 (40 frames; best epoch by box F1), test seed 1003 (200 frames; final figures only, never seen in
@@ -78,6 +78,9 @@ train() {
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "$S/tiles-train.json" --val "$RUN/synth/val/annotations.json" \
     --out "$RUN" --model dasnet-v2 --backbone lwnet --pretrained "$S/backbone_lwnet.pt" --epochs "$EPOCHS" \
     --batch 8 --imgsz 320 --val-imgsz 640 --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16
+  if [ -n "${MORE_EPOCHS:-}" ]; then  # then continue to MORE_EPOCHS (same schedule: backbone frozen 2/3 of EPOCHS)
+    $HARVEST train "$RUN/synth/train/annotations.json" --out "$RUN" --resume --epochs "$MORE_EPOCHS" --workers 1 --threads 1 --device cpu
+  fi
 }
 
 package() {

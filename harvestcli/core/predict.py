@@ -528,6 +528,11 @@ class PredictionsWriter:
         self.records.append(_Done(image=image, dets=dets))
         self._by_key[key] = self.records[-1]
 
+    @staticmethod
+    def _det_row(ann: Any) -> list[Any]:
+        """One stored detection as the part file holds it: [x, y, w, h, score, category_id]."""
+        return [*ann.bbox_xywh, float(ann.score if ann.score is not None else 1.0), ann.category_id]
+
     def _load_previous(self) -> None:
         if self.path.is_file():
             from harvestcli.core.io.formats.coco import load_coco
@@ -538,9 +543,7 @@ class PredictionsWriter:
             by_image = ds.annotations_by_image()
             for im in ds.images:
                 image = {"file_name": im.file_name, "width": im.width, "height": im.height, **dict(im.extra)}
-                dets = [[*a.bbox_xywh, float(a.score if a.score is not None else 1.0), a.category_id]
-                        for a in by_image.get(im.id, [])]
-                self._add_loaded(image, dets)
+                self._add_loaded(image, [self._det_row(a) for a in by_image.get(im.id, [])])
         if self.part.is_file():
             with open(self.part, encoding="utf-8") as fh:
                 lines = fh.read().splitlines()

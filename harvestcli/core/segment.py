@@ -217,35 +217,10 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 class SegmentationWriter(PredictionsWriter):
     """DIR/predictions.json with RLE masks and `semantic_file`s, DIR/semantic/*.png; resumable."""
 
-    def _load_previous(self) -> None:
-        if self.path.is_file():
-            from harvestcli.core.io.formats.coco import load_coco
-
-            ds = load_coco(self.path)
-            info = ds.info.get("info")
-            self._check_settings(info.get("settings") if isinstance(info, dict) else None, self.path)
-            by_image = ds.annotations_by_image()
-            for im in ds.images:
-                image = {"file_name": im.file_name, "width": im.width, "height": im.height, **dict(im.extra)}
-                dets = [[*a.bbox_xywh, float(a.score if a.score is not None else 1.0), a.category_id,
-                         dict(a.rle) if a.rle is not None else None] for a in by_image.get(im.id, [])]
-                self._add_loaded(image, dets)
-        if self.part.is_file():
-            with open(self.part, encoding="utf-8") as fh:
-                lines = fh.read().splitlines()
-            for n, line in enumerate(lines):
-                try:
-                    obj = json.loads(line)
-                except ValueError:
-                    if n == len(lines) - 1:
-                        break  # the line being written when the run stopped
-                    raise InputError(self.part, f"line {n + 1}: not JSON; delete the file to start afresh") from None
-                if "settings" in obj:
-                    self._check_settings(obj["settings"], self.part)
-                elif isinstance(obj.get("image"), dict) and isinstance(obj.get("dets"), list):
-                    self._add_loaded(obj["image"], obj["dets"])
-                else:
-                    raise InputError(self.part, f"line {n + 1}: expected {{image, dets}}; delete the file to start afresh")
+    @staticmethod
+    def _det_row(ann: Any) -> list[Any]:
+        """[x, y, w, h, score, category_id, rle or None]: the detection row plus its mask."""
+        return [*PredictionsWriter._det_row(ann), dict(ann.rle) if ann.rle is not None else None]
 
     def _semantic_ok(self, rec: _Done) -> bool:
         rel = rec.image.get("semantic_file")

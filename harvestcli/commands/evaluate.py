@@ -52,6 +52,9 @@ _FRUIT_ROWS = (
     ("centre_err_sd_m", "centre error SD (m)"), ("radius_err_mean_m", "radius error mean (m)"),
     ("radius_err_sd_m", "radius error SD (m)"), ("orient_err_mean_deg", "orientation error mean (°)"),
     ("orient_err_sd_deg", "orientation error SD (°)"),
+    ("n_fruits_in_cone", "GT axis within 60° of +z"), ("orient_acc_10deg_in_cone", "  orientation acc (10°)"),
+    ("orient_err_mean_deg_in_cone", "  orientation error mean (°)"),
+    ("orient_err_sd_deg_in_cone", "  orientation error SD (°)"),
 )
 
 

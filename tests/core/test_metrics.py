@@ -471,3 +471,58 @@ def test_fruit_angles_and_bad_input(tmp_path):
     extra = _write(tmp_path, "extra.json", {"frames": [{"key": "x", "fruits": []}]})
     m = evaluate(extra, gt_path=gt, task="fruits", ignore_extra=True).metrics
     assert m["centre_acc_5cm"] == 0.0 and m["n_frames_extra_ignored"] == 1
+
+
+# -- frame keys written from another folder level ------------------------------------------------------------------
+
+def test_align_keys_by_unique_path_suffix():
+    from harvestcli.core.metrics.keys import align_keys
+
+    gt = ["color/000000.png", "color/000001.png", "x.png"]
+    m = align_keys(["000000.png", "color/000001.png", "a/b/x.png", "zzz.png"], gt, pred_path="p.json", gt_path="g.json")
+    assert m == {"000000.png": "color/000000.png", "color/000001.png": "color/000001.png", "a/b/x.png": "x.png"}
+    assert align_keys(["S/color/000000.png"], gt, pred_path="p", gt_path="g") == {"S/color/000000.png": "color/000000.png"}
+    assert align_keys(["lor/000000.png"], gt, pred_path="p", gt_path="g") == {}  # path components, not characters
+    with pytest.raises(InputError, match=r"'000000\.png' matches several keys of g\.json") as info:
+        align_keys(["000000.png"], ["a/000000.png", "b/000000.png"], pred_path="p.json", gt_path="g.json")
+    assert "p.json" in str(info.value)
+    with pytest.raises(InputError, match=r"'a/x\.png' and 'b/x\.png' both match 'x\.png' of g\.json"):
+        align_keys(["a/x.png", "b/x.png"], ["x.png"], pred_path="p.json", gt_path="g.json")
+    with pytest.raises(InputError, match="both match"):
+        align_keys(["color/000000.png", "000000.png"], gt, pred_path="p.json", gt_path="g.json")
+
+
+def test_evaluate_matches_folder_keys_to_prefixed_gt_keys(tmp_path):
+    gt, res = make_fixture(seed=3, n_images=6)
+    gt = copy.deepcopy(gt)
+    for im in gt["images"]:
+        im["file_name"] = "color/" + im["file_name"]
+    gt_path = _write(tmp_path, "gt.json", gt)
+    images = [{**im, "file_name": im["file_name"].split("/", 1)[1]} for im in gt["images"]]
+    pred = {"images": images, "annotations": [{**r, "id": k + 1} for k, r in enumerate(res)], "categories": CATS}
+    b = evaluate(_write(tmp_path, "pred.json", pred), gt_path=gt_path).metrics
+    a = evaluate(_write(tmp_path, "res.json", res), gt_path=gt_path).metrics
+    for k in (*AP_KEYS, "f1", "f1_pooled", "precision", "recall", "iou_box", "tp", "fp", "fn"):
+        assert a[k] == b[k], k
+    fgt = _write(tmp_path, "fruits_gt.json", {"frames": [{"key": "color/000000.png", "fruits": [
+        _fruit(1, [0, 0, 0.4], 0.04, [0, 0, 1])]}]})
+    fpred = _write(tmp_path, "fruits.json", {"frames": [{"key": "000000.png", "fruits": [
+        _fruit(1, [0.01, 0, 0.4], 0.04, [0, 0, 1])]}]})
+    assert evaluate(fpred, gt_path=fgt, task="fruits").metrics["centre_acc_5cm"] == 1.0
+
+
+def test_fruit_orientation_within_the_cone_beside_all_fruits(tmp_path):
+    # GT axes tilted 0°, 30°, 70° (outside the 60° cone), 80° (outside); predictions clamped at 60°
+    gt = {"frames": [{"key": "k", "fruits": [
+        _fruit(1, [0, 0, 0.4], 0.04, _tilt(0)), _fruit(2, [0.2, 0, 0.4], 0.04, _tilt(30)),
+        _fruit(3, [0, 0.2, 0.6], 0.04, _tilt(70)), _fruit(4, [0.2, 0.2, 0.6], 0.04, _tilt(80))]}]}
+    pred = {"frames": [{"key": "k", "fruits": [
+        _fruit(1, [0, 0, 0.4], 0.04, _tilt(4)), _fruit(2, [0.2, 0, 0.4], 0.04, _tilt(50)),
+        _fruit(3, [0, 0.2, 0.6], 0.04, _tilt(62)), _fruit(4, [0.2, 0.2, 0.6], 0.04, _tilt(60))]}]}
+    m = evaluate(_write(tmp_path, "p.json", pred), gt_path=_write(tmp_path, "g.json", gt), task="fruits").metrics
+    assert m["orient_acc_10deg"] == 0.5 and m["n_fruits"] == 4  # 4° and 8° right; 20°, 20° wrong
+    assert m["n_fruits_in_cone"] == 2 and m["orient_acc_10deg_in_cone"] == 0.5
+    assert m["orient_err_mean_deg_in_cone"] == pytest.approx(12.0)
+    assert m["n_fruits_in_cone_0.3-0.5m"] == 2 and m["orient_acc_10deg_in_cone_0.3-0.5m"] == 0.5
+    assert m["n_fruits_in_cone_0.5-0.7m"] == 0 and m["orient_acc_10deg_in_cone_0.5-0.7m"] is None
+    assert m["orient_acc_10deg_0.5-0.7m"] == 0.5

@@ -1,6 +1,7 @@
 """`harvest evaluate`'s core: load and align predictions with the ground truth, then compute one task's metrics.
 
-Images are matched by `file_name` for dataset-form predictions and by `image_id` for a COCO results list. A GT
+Images are matched by `file_name` for dataset-form predictions (exactly, else by unique path suffix:
+`000000.png` ↔ `color/000000.png`, see `keys.align_keys`) and by `image_id` for a COCO results list. A GT
 image missing from the predictions counts as all missed; a prediction image missing from the GT is an
 InputError unless `ignore_extra`.
 """
@@ -74,11 +75,14 @@ def load_predictions(path: Path, *, gt: Dataset, gt_path: Path, ignore_extra: bo
     pred = dataset_from_dict(data, path=path)
     _check_unique_file_names(pred, path)
     gt_by_name = gt.image_by_file_name()
+    from harvestcli.core.metrics.keys import align_keys
+
+    name_map = align_keys([im.file_name for im in pred.images], gt_by_name, pred_path=path, gt_path=gt_path)
     id_map: dict[int, int] = {}
     images = []
     n_extra = 0
     for i, im in enumerate(pred.images):
-        g = gt_by_name.get(im.file_name)
+        g = gt_by_name.get(name_map.get(im.file_name, ""))
         if g is None:
             if ignore_extra:
                 n_extra += 1
@@ -103,7 +107,7 @@ def load_predictions(path: Path, *, gt: Dataset, gt_path: Path, ignore_extra: bo
             raise InputError(path, f"annotations[{j}]: prediction has no 'segmentation' mask (needed by --task segment)")
         anns.append(dataclasses.replace(a, image_id=id_map[a.image_id]))
     ds = Dataset(images=images, annotations=anns, categories=list(gt.categories), info=pred.info, root=pred.root)
-    return AlignedPredictions(dataset=ds, index={im.file_name: k for k, im in enumerate(images)}, form="dataset",
+    return AlignedPredictions(dataset=ds, index={name_map[im.file_name]: k for k, im in enumerate(images)}, form="dataset",
                               n_extra_ignored=n_extra)
 
 

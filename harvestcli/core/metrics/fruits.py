@@ -1,13 +1,16 @@
 """Fruit-model metrics: predicted fruits.json against a fruits ground truth (fruits.json schema, e.g. synth's
 `fruits_gt.json`), as the thesis scores them (ch. 6 §IV-B).
 
-- Frames are matched by `key`. Within a frame a GT fruit is matched to the predicted fruit with the same
+- Frames are matched by `key` (exactly, else by unique path suffix: `000000.png` ↔ `color/000000.png`). Within a frame a GT fruit is matched to the predicted fruit with the same
   `annotation_id` (both set), otherwise, one to one and nearest first, to the nearest unmatched predicted
   centre within `match_dist_m` (0.10 m). Only predictions with status "ok" take part.
 - A GT fruit is "centre correct" when matched and its centre error (Euclidean, metres) is <= 0.05 m, and
   "orientation correct" when matched and the angle between the approach axes (third column of
   `T_camera_fruit`, or Rz(θ)·Ry(φ)·ẑ when only θ, φ are given) is <= 10°. A GT fruit that is missing from the
   prediction, or only rejected there, is wrong on both counts. Accuracies are fractions of the GT fruits.
+- `..._in_cone` figures repeat the orientation scores over the GT fruits whose true approach axis lies within
+  `CONE_LIMIT_RAD` (π/3) of the camera's +z: the axes model-fruits' default clamp can represent (SPEC §4). They
+  are reported beside the all-fruits figures, never instead of them.
 - Error means and SDs (sample SD, ddof=1; None below 2 values) are over the matched fruits; the radius error
   is |r_pred - r_gt|. Distance = norm of the GT centre; bins 0.3-0.5, 0.5-0.7, > 0.7 m (and < 0.3 m when
   present). GT fruits whose status is "rejected" are not scored.
@@ -27,6 +30,7 @@ from harvestcli.core.metrics.bins import DISTANCE_BINS, OCCLUSION_BINS, THESIS_D
 
 CENTRE_TOL_M = 0.05
 ORIENT_TOL_DEG = 10.0
+CONE_LIMIT_RAD = math.pi / 3  # model-fruits' clamp (core.fruits.orientation.MAX_ANGLE_RAD)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -178,6 +182,7 @@ class FruitOutcome:
     distance_m: float
     occlusion: float | None
     matched: bool
+    in_cone: bool = True  # the true approach axis within CONE_LIMIT_RAD of +z
     centre_err_m: float | None = None
     radius_err_m: float | None = None
     orient_err_deg: float | None = None
@@ -205,6 +210,8 @@ def summarise_outcomes(outcomes: Sequence[FruitOutcome], suffix: str = "") -> di
     ce = [o.centre_err_m for o in matched]
     re = [o.radius_err_m for o in matched]
     oe = [o.orient_err_deg for o in matched]
+    cone = [o for o in outcomes if o.in_cone]
+    oe_cone = [o.orient_err_deg for o in cone if o.matched]
     return {
         f"n_fruits{suffix}": n,
         f"n_matched{suffix}": len(matched),
@@ -216,6 +223,10 @@ def summarise_outcomes(outcomes: Sequence[FruitOutcome], suffix: str = "") -> di
         f"radius_err_sd_m{suffix}": _sd(re),
         f"orient_err_mean_deg{suffix}": _mean(oe),
         f"orient_err_sd_deg{suffix}": _sd(oe),
+        f"n_fruits_in_cone{suffix}": len(cone),
+        f"orient_acc_10deg_in_cone{suffix}": (sum(o.orient_ok for o in cone) / len(cone)) if cone else None,
+        f"orient_err_mean_deg_in_cone{suffix}": _mean(oe_cone),
+        f"orient_err_sd_deg_in_cone{suffix}": _sd(oe_cone),
     }
 
 
@@ -231,17 +242,19 @@ def evaluate_fruits(gt: Sequence[FruitFrame], pred: Sequence[FruitFrame], *, pre
                     ignore_extra: bool = False, by: str | None = None, gt_path: Path | None = None,
                     match_dist_m: float = 0.10) -> FruitResult:
     """Score predicted fruits against the ground truth (see the module's conventions)."""
-    gt_keys = {f.key for f in gt}
+    from harvestcli.core.metrics.keys import align_keys
+
+    key_map = align_keys([fr.key for fr in pred], [f.key for f in gt], pred_path=pred_path, gt_path=gt_path)
     pred_by_key: dict[str, FruitFrame] = {}
     n_extra = 0
     for fr in pred:
-        if fr.key not in gt_keys:
+        if fr.key not in key_map:
             if ignore_extra:
                 n_extra += 1
                 continue
             raise InputError(pred_path, f"frames[{fr.index}]: key {fr.key!r} is not in the ground truth "
                              "(use --ignore-extra to skip it)")
-        pred_by_key[fr.key] = fr
+        pred_by_key[key_map[fr.key]] = fr
     outcomes: list[FruitOutcome] = []
     rows = []
     n_pred_ok = n_rejected = 0
@@ -258,7 +271,9 @@ def evaluate_fruits(gt: Sequence[FruitFrame], pred: Sequence[FruitFrame], *, pre
             dist = float(np.linalg.norm(g.center_m))
             if by == "occlusion" and g.occlusion is None:
                 raise InputError(gt_path, f"frames[{fr.index}].fruits[{g.index}]: no 'occlusion' (needed by --by occlusion)")
-            o = FruitOutcome(key=fr.key, index=g.index, distance_m=dist, occlusion=g.occlusion, matched=i in m)
+            tilt = math.acos(max(-1.0, min(1.0, float(g.axis[2]))))
+            o = FruitOutcome(key=fr.key, index=g.index, distance_m=dist, occlusion=g.occlusion, matched=i in m,
+                             in_cone=tilt <= CONE_LIMIT_RAD + 1e-9)
             if i in m:
                 p = p_ok[m[i]]
                 o.centre_err_m = float(np.linalg.norm(p.center_m - g.center_m))

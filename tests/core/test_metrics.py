@@ -526,3 +526,13 @@ def test_fruit_orientation_within_the_cone_beside_all_fruits(tmp_path):
     assert m["n_fruits_in_cone_0.3-0.5m"] == 2 and m["orient_acc_10deg_in_cone_0.3-0.5m"] == 0.5
     assert m["n_fruits_in_cone_0.5-0.7m"] == 0 and m["orient_acc_10deg_in_cone_0.5-0.7m"] is None
     assert m["orient_acc_10deg_0.5-0.7m"] == 0.5
+
+
+def test_fruit_annotation_ids_of_another_numbering_do_not_match(tmp_path):
+    # a segmenter's instance ids are its own: GT id 1 lies where the prediction id 2 is, and the reverse
+    gt = {"frames": [{"key": "k", "fruits": [_fruit(1, [0, 0, 0.4], 0.04, [0, 0, 1], ann=1),
+                                             _fruit(2, [0.3, 0, 0.5], 0.04, [0, 0, 1], ann=2)]}]}
+    pred = {"frames": [{"key": "k", "fruits": [_fruit(1, [0.3, 0.01, 0.5], 0.04, [0, 0, 1], ann=1),
+                                               _fruit(2, [0.01, 0, 0.4], 0.04, [0, 0, 1], ann=2)]}]}
+    m = evaluate(_write(tmp_path, "p.json", pred), gt_path=_write(tmp_path, "g.json", gt), task="fruits").metrics
+    assert m["n_matched"] == 2 and m["centre_acc_5cm"] == 1.0 and m["centre_err_mean_m"] == pytest.approx(0.01)

@@ -1,9 +1,12 @@
 """Fruit-model metrics: predicted fruits.json against a fruits ground truth (fruits.json schema, e.g. synth's
 `fruits_gt.json`), as the thesis scores them (ch. 6 §IV-B).
 
-- Frames are matched by `key` (exactly, else by unique path suffix: `000000.png` ↔ `color/000000.png`). Within a frame a GT fruit is matched to the predicted fruit with the same
-  `annotation_id` (both set), otherwise, one to one and nearest first, to the nearest unmatched predicted
-  centre within `match_dist_m` (0.10 m). Only predictions with status "ok" take part.
+- Frames are matched by `key` (exactly, else by unique path suffix: `000000.png` ↔ `color/000000.png`). Within
+  a frame a GT fruit is matched to the predicted fruit with the same `annotation_id` (both set) when their
+  centres lie within `match_dist_m` (0.10 m) — fruits modelled from the GT's own masks carry its ids, but a
+  segmenter numbers its instances independently, so an id pair farther apart is no evidence — otherwise, one to
+  one and nearest first, to the nearest unmatched predicted centre within `match_dist_m`. Only predictions with
+  status "ok" take part.
 - A GT fruit is "centre correct" when matched and its centre error (Euclidean, metres) is <= 0.05 m, and
   "orientation correct" when matched and the angle between the approach axes (third column of
   `T_camera_fruit`, or Rz(θ)·Ry(φ)·ẑ when only θ, φ are given) is <= 10°. A GT fruit that is missing from the
@@ -141,7 +144,8 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def match_fruits(gt: Sequence[FruitRecord], pred: Sequence[FruitRecord], *, match_dist_m: float) -> dict[int, int]:
-    """GT position → prediction position: by annotation_id, then nearest centre within match_dist_m."""
+    """GT position → prediction position: by annotation_id (centres within match_dist_m), then nearest centre
+    within match_dist_m."""
     out: dict[int, int] = {}
     used: set[int] = set()
     by_id: dict[int, int] = {}
@@ -150,7 +154,8 @@ def match_fruits(gt: Sequence[FruitRecord], pred: Sequence[FruitRecord], *, matc
             by_id[p.annotation_id] = k
     for i, g in enumerate(gt):
         k = by_id.get(g.annotation_id) if g.annotation_id is not None else None
-        if k is not None and k not in used:
+        if k is not None and k not in used and \
+                float(np.linalg.norm(pred[k].center_m - g.center_m)) <= match_dist_m:
             out[i] = k
             used.add(k)
     rest_g = [i for i in range(len(gt)) if i not in out]

@@ -28,7 +28,6 @@ into axis-aligned boxes.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections import defaultdict
@@ -665,21 +664,14 @@ def scene_update(ws: Workspace, *, stamp_ns: int) -> dict[str, Any]:
 
 
 def write_scene_mcap(path: Path, items: list[tuple[int, Workspace]], *, topic: str = "/harvest/octree") -> None:
-    """Foxglove SceneUpdate messages (JSON encoding) in a plain MCAP file, written atomically."""
-    from mcap.writer import Writer
+    """Foxglove SceneUpdate messages (JSON encoding) in a plain MCAP file, written atomically (through
+    `core.io.foxglove.FoxgloveMcapWriter`, with SCENE_UPDATE_SCHEMA)."""
+    from harvestcli.core.io.foxglove import FoxgloveMcapWriter
 
-    from harvestcli.core.atomic import atomic_path
-
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        writer = Writer(fh)
-        writer.start(profile="", library="harvestcli")
-        schema = writer.register_schema(name="foxglove.SceneUpdate", encoding="jsonschema",
-                                        data=json.dumps(SCENE_UPDATE_SCHEMA).encode())
-        channel = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema)
-        for seq, (stamp_ns, ws) in enumerate(items):
-            data = json.dumps(scene_update(ws, stamp_ns=stamp_ns), separators=(",", ":")).encode()
-            writer.add_message(channel_id=channel, log_time=stamp_ns, publish_time=stamp_ns, data=data, sequence=seq)
-        writer.finish()
+    with FoxgloveMcapWriter(path) as log:
+        log.channel(topic, "foxglove.SceneUpdate", schema=SCENE_UPDATE_SCHEMA)
+        for stamp_ns, ws in items:
+            log.write(topic, scene_update(ws, stamp_ns=stamp_ns), schema_name="foxglove.SceneUpdate", stamp_ns=stamp_ns)
 
 
 # -- the command's body --------------------------------------------------------------------------------------------

@@ -11,14 +11,12 @@ ends at the centre (the gripper's path), in the camera's optical frame.
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from harvestcli.core.atomic import atomic_path, write_bytes
+from harvestcli.core.atomic import write_bytes
 from harvestcli.core.geometry.transforms import quat_xyzw_from_matrix, rot_y
 
 from .model import FruitResult
@@ -138,35 +136,21 @@ def _schema() -> dict[str, Any]:
 
 
 class SceneWriter:
-    """Writes one `foxglove.SceneUpdate` per frame to a plain MCAP file, atomically (renamed on `close()`)."""
+    """Writes one `foxglove.SceneUpdate` per frame to a plain MCAP file, atomically (renamed on `close()`), through
+    `core.io.foxglove.FoxgloveMcapWriter` with this module's schema."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        from mcap.writer import CompressionType, Writer
+        from harvestcli.core.io.foxglove import FoxgloveMcapWriter
 
-        self._ctx = atomic_path(Path(path))
-        self._tmp = self._ctx.__enter__()
-        self._stream = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()/abort()
-        self._writer = Writer(self._stream, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="harvestcli model-fruits")
-        schema = self._writer.register_schema(name="foxglove.SceneUpdate", encoding="jsonschema",
-                                              data=json.dumps(_schema()).encode())
-        self._channel = self._writer.register_channel(topic=SCENE_TOPIC, message_encoding="json", schema_id=schema)
-        self._seq = 0
+        self._log = FoxgloveMcapWriter(path, library="harvestcli model-fruits")
+        self._log.channel(SCENE_TOPIC, "foxglove.SceneUpdate", schema=_schema())  # the channel even with no frames
 
     def write(self, fruits: Sequence[FruitResult], *, stamp_ns: int, frame_id: str, key: str) -> None:
-        msg = scene_update(fruits, stamp_ns=stamp_ns, frame_id=frame_id, key=key)
-        self._writer.add_message(channel_id=self._channel, log_time=int(stamp_ns), publish_time=int(stamp_ns),
-                                 data=json.dumps(msg, separators=(",", ":")).encode(), sequence=self._seq)
-        self._seq += 1
+        self._log.write(SCENE_TOPIC, scene_update(fruits, stamp_ns=stamp_ns, frame_id=frame_id, key=key),
+                        schema_name="foxglove.SceneUpdate", stamp_ns=stamp_ns)
 
     def close(self) -> None:
-        self._writer.finish()
-        self._stream.close()
-        self._ctx.__exit__(None, None, None)
+        self._log.close()
 
     def abort(self) -> None:
-        self._stream.close()
-        try:
-            self._ctx.__exit__(RuntimeError, RuntimeError("aborted"), None)
-        except RuntimeError:
-            pass
+        self._log.abort()

@@ -4,7 +4,9 @@ A schema registry (`JSON_SCHEMAS`, `register_schema`) holds Foxglove JSON Schema
 and transform schemas of `record_writers` plus `foxglove.ImageAnnotations` (circles, points, texts; field names
 as Foxglove's published jsonschema/ImageAnnotations.json). Message builders return plain dicts;
 `FoxgloveMcapWriter` serialises them (timestamps as {sec, nsec}, bytes as base64) on channels it creates on
-first use.
+first use. It is the one MCAP writer of Foxglove messages: detect/segment (images + annotations), model-fruits,
+build-octree and plan (their `foxglove.SceneUpdate` scenes, each with the JSON Schema of the fields it uses,
+passed as `schema=`) all write through it.
 
     with FoxgloveMcapWriter("out.mcap") as log:
         log.write("/camera/image", compressed_image(rgb, stamp_ns=t, frame_id="camera"),
@@ -169,8 +171,9 @@ def detection_annotations(boxes_xyxy: np.ndarray, scores: np.ndarray, *, stamp_n
 
 # -- serialisation and the log writer -----------------------------------------------------------------------------
 
-def to_json_bytes(msg: dict[str, Any]) -> bytes:
-    """Foxglove JSON encoding: any 'timestamp' int nanoseconds → {sec, nsec}; bytes → base64."""
+def to_json_bytes(msg: dict[str, Any], *, allow_nan: bool = True) -> bytes:
+    """Foxglove JSON encoding: any 'timestamp' int nanoseconds → {sec, nsec}; bytes → base64. `allow_nan=False`:
+    ValueError on NaN/inf instead of writing them (they are not JSON)."""
 
     def convert(value: Any, key: str = "") -> Any:
         if key == "timestamp" and isinstance(value, (int, np.integer)):
@@ -185,17 +188,18 @@ def to_json_bytes(msg: dict[str, Any]) -> bytes:
             return value.item()
         return value
 
-    return json.dumps(convert(msg), separators=(",", ":")).encode()
+    return json.dumps(convert(msg), separators=(",", ":"), allow_nan=allow_nan).encode()
 
 
 class FoxgloveMcapWriter:
     """A plain MCAP log of Foxglove JSON messages; channels (topic → schema) are made on first write.
 
     Written to a temporary file beside the target and renamed on `close()` (atomic, like every output);
-    `abort()` removes it.
+    `abort()` removes it. `library` goes into the MCAP header; `allow_nan=False` refuses NaN/inf in messages.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd") -> None:
+    def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd", library: str = "harvestcli",
+                 allow_nan: bool = True) -> None:
         import tempfile
 
         from mcap.writer import CompressionType, Writer
@@ -210,13 +214,16 @@ class FoxgloveMcapWriter:
         self._tmp = Path(tmp)
         self._stream = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()/abort()
         self._writer = Writer(self._stream, compression=CompressionType[compression.upper()])
-        self._writer.start(profile="", library="harvestcli")
+        self._writer.start(profile="", library=library)
+        self._allow_nan = allow_nan
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._seq: dict[str, int] = {}
         self.messages = 0
 
-    def channel(self, topic: str, schema_name: str) -> int:
+    def channel(self, topic: str, schema_name: str, *, schema: dict[str, Any] | None = None) -> int:
+        """The channel id of `topic` (made on first use). `schema`: this log's JSON Schema for `schema_name`
+        instead of the registry's (the first one given for a name is the one written)."""
         if topic in self._channels:
             cid, name = self._channels[topic]
             if name != schema_name:
@@ -224,16 +231,18 @@ class FoxgloveMcapWriter:
             return cid
         if schema_name not in self._schemas:
             self._schemas[schema_name] = self._writer.register_schema(
-                name=schema_name, encoding="jsonschema", data=json.dumps(json_schema(schema_name)).encode())
+                name=schema_name, encoding="jsonschema",
+                data=json.dumps(schema if schema is not None else json_schema(schema_name)).encode())
         cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=self._schemas[schema_name])
         self._channels[topic] = (cid, schema_name)
         self._seq[topic] = 0
         return cid
 
-    def write(self, topic: str, msg: dict[str, Any], *, schema_name: str, stamp_ns: int) -> None:
-        cid = self.channel(topic, schema_name)
+    def write(self, topic: str, msg: dict[str, Any], *, schema_name: str, stamp_ns: int,
+              schema: dict[str, Any] | None = None) -> None:
+        cid = self.channel(topic, schema_name, schema=schema)
         self._writer.add_message(channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns),
-                                 data=to_json_bytes(msg), sequence=self._seq[topic])
+                                 data=to_json_bytes(msg, allow_nan=self._allow_nan), sequence=self._seq[topic])
         self._seq[topic] += 1
         self.messages += 1
 

@@ -11,7 +11,6 @@ used here); Foxglove picks its renderer by the schema name.
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any
 
@@ -160,22 +159,13 @@ def scene_update(doc: dict[str, Any], obstacles: Obstacles, *, stamp_ns: int = 0
 
 def write_scene_mcap(path: str | os.PathLike[str], doc: dict[str, Any], obstacles: Obstacles, *,
                      stamp_ns: int = 0) -> None:
-    """Write the scene as one foxglove.SceneUpdate message (JSON) on /plan/scene, atomically."""
-    from mcap.writer import CompressionType, Writer
-
-    from harvestcli.core.atomic import atomic_path
+    """Write the scene as one foxglove.SceneUpdate message (JSON) on /plan/scene, atomically (through
+    `core.io.foxglove.FoxgloveMcapWriter`, with `scene_update_schema()`; NaN/inf refused)."""
+    from harvestcli.core.io.foxglove import FoxgloveMcapWriter
 
     msg = scene_update(doc, obstacles, stamp_ns=stamp_ns)
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        writer = Writer(fh, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="harvestcli")
-        schema_id = writer.register_schema(name="foxglove.SceneUpdate", encoding="jsonschema",
-                                           data=json.dumps(scene_update_schema()).encode())
-        channel_id = writer.register_channel(topic=TOPIC, message_encoding="json", schema_id=schema_id)
-        data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-        writer.add_message(channel_id=channel_id, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data,
-                           sequence=0)
-        writer.finish()
+    with FoxgloveMcapWriter(path, allow_nan=False) as log:
+        log.write(TOPIC, msg, schema_name="foxglove.SceneUpdate", stamp_ns=int(stamp_ns), schema=scene_update_schema())
 
 
 __all__ = ["TOPIC", "scene_update", "scene_update_schema", "write_scene_mcap"]

@@ -228,3 +228,50 @@ def test_scored_predictions_get_the_looser_outline():
     finally:
         model_mod.model_points = real
     assert seen == [pytest.approx(0.5 / K.fx), pytest.approx(2.0 / K.fx)]
+
+
+def test_scored_masks_take_the_axis_from_the_visible_surface_the_depth_shows():
+    from harvestcli.core.fruits import model_instances
+    from harvestcli.core.fruits.model import visible_surface
+    from harvestcli.core.fruits.orientation import approach_axis, surface_from_rays
+    from harvestcli.core.metrics.fruits import angle_deg
+    from harvestcli.core.records import Annotation
+    from tests.core.test_fruits import K
+
+    c, r = np.array([0.03, 0.02, 0.5]), 0.04
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    pts, miss = surface_from_rays(rays, c, r)
+    disc = (miss == 0).reshape(K.height, K.width)
+    depth = np.where(miss == 0, pts[:, 2], 0.9).reshape(K.height, K.width)
+    v_c = K.fy * c[1] / c[2] + K.cy
+    leaf = v < v_c - 10  # a leaf 6 cm in front hides the fruit's top
+    depth[leaf] = c[2] - 0.1
+    visible = disc & ~leaf
+    truth = approach_axis(pts[visible.reshape(-1)], c, r)  # what synth's ground truth takes
+    np.testing.assert_allclose(visible_surface(depth, K, c, r, tol_m=0.002),
+                               pts[visible.reshape(-1)], atol=1e-9)  # exactly the visible pixels
+    u_c = K.fx * c[0] / c[2] + K.cx
+    # a segmenter's mask: the left part of the visible fruit only
+    mask = visible & (u < u_c + 5)
+    ys, xs = np.nonzero(mask)
+    box = (xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1)
+    errs = {}
+    for surface in ("mask", "depth", "auto"):
+        for score in (None, 0.9):
+            ann = Annotation(id=1, image_id=1, category_id=1, bbox_xywh=box, score=score)
+            (res,) = model_instances(depth.astype(np.float32), K, [(ann, mask)],
+                                     config=FruitConfig(orient_surface=surface, clamp="none"))
+            assert res.status == "ok"
+            errs[(surface, score)] = angle_deg(res.T_camera_fruit[:3, 2], truth)
+    assert errs[("depth", 0.9)] < 0.5 and errs[("depth", None)] < 0.5, errs
+    assert errs[("mask", 0.9)] > 10.0, errs  # the mask alone tilts the axis towards its own side
+    assert errs[("auto", 0.9)] == errs[("depth", 0.9)] and errs[("auto", None)] == errs[("mask", None)]
+
+
+def test_orient_surface_is_checked():
+    from harvestcli.core.errors import UsageError
+
+    with pytest.raises(UsageError, match="--orient-surface"):
+        FruitConfig(orient_surface="both")

@@ -18,6 +18,9 @@ from .points import background_rays, denoise, instance_pixels, voxel_downsample
 from .sphere import METHODS, POLISH_MODES, fit_sphere
 
 
+ORIENT_SURFACES = ("auto", "mask", "depth")
+
+
 @dataclass(frozen=True, kw_only=True)
 class FruitConfig:
     """Settings of the fruit modelling. Lengths in metres.
@@ -40,6 +43,12 @@ class FruitConfig:
       synth) and `silhouette_px_scored` for scored predictions, whose outlines are off by a pixel or more;
     - `orient_map`: how pixels map onto the fitted sphere for C_Q: "ray" (every pixel's viewing ray meets the
       sphere; rays that miss are left out) or "radial" (points radially, within the shell tolerance for rays);
+    - `orient_surface`: which pixels the approach axis is taken from: "mask" (the instance mask's pixels), "depth"
+      (the pixels of the fitted sphere's projected disc whose depth lies on the sphere's near surface within
+      the shell tolerance, plus the mask's pixels without depth: the fruit's visible surface found from the
+      geometry, so a mask that misses part of the fruit or spills onto a leaf in front of it does not tilt the
+      axis; the mask's pixels are kept when fewer than `min_points` pixels pass) or "auto" (the default: "depth"
+      for scored predictions, "mask" for masks without a score: ground truth, synth);
     - `polish`: how the Hough cell is refined on the fit points: "ray" (robust along-ray depth residuals, the
       default), "radial" (least squares on the shell's radial residuals) or "none" (see `sphere.fit_hough`);
     - `seed`: seeds the subsampling and RANSAC per fruit (same input, same output).
@@ -60,6 +69,7 @@ class FruitConfig:
     use_rays: bool = True
     polish: str = "ray"
     orient_map: str = "ray"
+    orient_surface: str = "auto"
     silhouette: bool = True
     silhouette_px: float = 0.5
     silhouette_px_scored: float = 2.0
@@ -78,6 +88,8 @@ class FruitConfig:
             raise UsageError(f"--polish must be one of {', '.join(POLISH_MODES)}, got {self.polish!r}")
         if self.orient_map not in MAP_MODES:
             raise UsageError(f"--orient-map must be one of {', '.join(MAP_MODES)}, got {self.orient_map!r}")
+        if self.orient_surface not in ORIENT_SURFACES:
+            raise UsageError(f"--orient-surface must be one of {', '.join(ORIENT_SURFACES)}, got {self.orient_surface!r}")
         if self.method not in METHODS:
             raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         lo, hi = self.radius_range_m
@@ -108,6 +120,7 @@ class FruitConfig:
                 "depth_sigma_at_1m_m": self.depth_sigma_at_1m_m, "tol_sigmas": self.tol_sigmas,
                 "min_tol_m": self.min_tol_m, "depth_quant_m": self.depth_quant_m, "polish": self.polish,
                 "max_work_points": self.max_work_points, "orient_map": self.orient_map,
+                "orient_surface": self.orient_surface,
                 "silhouette": self.silhouette, "silhouette_px": self.silhouette_px,
                 "silhouette_px_scored": self.silhouette_px_scored, "clamp": self.clamp,
                 "max_angle_rad": self.max_angle_rad, "seed": self.seed}
@@ -202,6 +215,34 @@ def model_points(points: np.ndarray, *, config: FruitConfig, fruit_id: int = 1, 
                        points=pts)
 
 
+def visible_surface(depth_m: np.ndarray, intrinsics: CameraIntrinsics, center: np.ndarray, radius: float, *,
+                    tol_m: float) -> np.ndarray:
+    """(N, 3) camera-frame points of the pixels inside the sphere's projected disc whose depth lies within
+    `tol_m` of where their viewing ray meets the sphere's near surface: the fruit's visible surface."""
+    H, W = depth_m.shape  # noqa: N806
+    k = intrinsics
+    c = np.asarray(center, dtype=np.float64)
+    if c[2] <= radius:
+        return np.zeros((0, 3))
+    # the disc lies inside the projection of the sphere's bounding cube (all of it in front of the camera)
+    corners = c + radius * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    us, vs = k.fx * corners[:, 0] / corners[:, 2] + k.cx, k.fy * corners[:, 1] / corners[:, 2] + k.cy
+    x0, x1 = max(int(np.floor(us.min())) - 1, 0), min(int(np.ceil(us.max())) + 2, W)
+    y0, y1 = max(int(np.floor(vs.min())) - 1, 0), min(int(np.ceil(vs.max())) + 2, H)
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((0, 3))
+    z = depth_m[y0:y1, x0:x1].astype(np.float64)
+    vv, uu = np.mgrid[y0:y1, x0:x1]
+    rays = np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(z)], axis=-1)  # z-component 1
+    a = np.einsum("...i,...i->...", rays, rays)
+    b = rays @ c
+    disc = b * b - a * (float(c @ c) - radius * radius)
+    hit = disc >= 0
+    z_near = np.where(hit, (b - np.sqrt(np.maximum(disc, 0.0))) / a, np.nan)  # depth where the ray meets it
+    ok = hit & np.isfinite(z) & (z > 1e-3) & (np.abs(z - z_near) <= tol_m)
+    return rays[ok] * z[ok][:, None]
+
+
 def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances: Sequence[tuple[Annotation, np.ndarray]],
                     *, config: FruitConfig, key: str = "") -> list[FruitResult]:
     """Model every (annotation, (H, W) bool mask) of one frame; ids 1.. in the given order."""
@@ -211,7 +252,28 @@ def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances
         outside = background_rays(depth_m, intrinsics, mask, box_xywh=ann.bbox_xywh) \
             if config.silhouette and config.method == "hough" else None
         px = config.silhouette_px if ann.score is None else config.silhouette_px_scored
-        out.append(model_points(pts, config=config, fruit_id=i + 1, annotation_id=ann.id, rays=rays,
-                                outside_rays=outside, pixel_rad=px / intrinsics.fx,
-                                rng=_fruit_rng(config, mask, i)))
+        res = model_points(pts, config=config, fruit_id=i + 1, annotation_id=ann.id, rays=rays,
+                           outside_rays=outside, pixel_rad=px / intrinsics.fx, rng=_fruit_rng(config, mask, i))
+        surface = config.orient_surface
+        if surface == "auto":
+            surface = "mask" if ann.score is None else "depth"
+        if surface == "depth" and res.status == "ok":
+            _orient_by_surface(res, depth_m, intrinsics, rays=rays, config=config)
+        out.append(res)
     return out
+
+
+def _orient_by_surface(res: FruitResult, depth_m: np.ndarray, intrinsics: CameraIntrinsics, *, rays: np.ndarray,
+                       config: FruitConfig) -> None:
+    """Re-take `res`'s approach axis from the visible surface (`visible_surface`) plus the mask's rays."""
+    tol = config.tolerance_m(float(res.center[2]) - float(res.radius))
+    vis = visible_surface(depth_m, intrinsics, res.center, float(res.radius), tol_m=tol)
+    if len(vis) < config.min_points:
+        return
+    step = -(-len(vis) // config.max_work_points)
+    if step > 1:
+        vis, rays = vis[::step], rays[::step]
+    axis = approach_axis(vis, res.center, float(res.radius), rays=rays if config.use_rays else None,
+                         max_miss_m=0.0 if config.orient_map == "ray" else tol, map_points=config.orient_map)
+    res.theta, res.phi, res.T_camera_fruit, res.clamped = fruit_pose(res.center, axis, clamp=config.clamp,
+                                                                     limit_rad=config.max_angle_rad)

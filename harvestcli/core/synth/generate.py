@@ -220,6 +220,12 @@ def _one_blas_thread():
 _WORKER_LIMITS: list[Any] = []
 
 
+# imported once by the fork server, before it forks the workers: each worker starts with them loaded instead of
+# importing them itself (about 0.3 s of CPU per worker) and its first frame pays no lazy imports
+_WORKER_PRELOAD = ["numpy", "cv2", "pycocotools.mask", "yaml", "harvestcli.core.synth.generate",
+                   "harvestcli.core.io.images", "harvestcli.core.io.formats.coco"]
+
+
 def _worker_init() -> None:
     import cv2
 
@@ -251,6 +257,7 @@ def _made_in_order(config: SynthConfig, out: Path, indices: list[int], workers: 
 
     # forkserver: workers do not inherit this process's threads (progress display, torch/OpenMP pools)
     ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(_WORKER_PRELOAD)  # takes effect when this process starts its fork server
     pool = ProcessPoolExecutor(max_workers=min(workers, len(indices)), mp_context=ctx, initializer=_worker_init)
     pending: deque = deque()
     todo = iter(indices)

@@ -340,7 +340,7 @@ def rasterize(scene: Scene, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndar
     ids = ids.reshape(H, W)
 
     # ground (y = ground_y) and the background row (a plane z = row_z below its ragged top), behind everything
-    dy = ((np.arange(H) - intr.cy) / intr.fy)[:, None] * np.ones((1, W))
+    dy = ((np.arange(H) - intr.cy) / intr.fy)[:, None]  # (H, 1): the ground depends on the row only
     with np.errstate(divide="ignore"):
         zg = np.where(dy > 1e-6, scene.ground_y / dy, np.inf)
     top_rng = np.random.Generator(np.random.PCG64(scene.extra["noise_seed"] + 1))
@@ -350,7 +350,7 @@ def rasterize(scene: Scene, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndar
     row_hit = (dy * scene.row_z >= top[None, :]) & (scene.row_z < zg)
     zr = np.where(row_hit, scene.row_z, np.inf)
     zbg = np.minimum(zg, zr)
-    bg_id = np.where(zr < zg, ROW, np.where(np.isfinite(zg), GROUND, SKY)).astype(np.int32)
+    bg_id = np.where(zr < zg, np.int32(ROW), np.where(np.isfinite(zg), np.int32(GROUND), np.int32(SKY)))
     behind = zbg < zbuf
     zbuf = np.where(behind, zbg, zbuf)
     ids = np.where(behind, bg_id, ids)
@@ -505,9 +505,15 @@ def _row_texture(rng: np.random.Generator, scene: Scene, H: int, W: int, need: n
     draw = np.ones(n, dtype=bool)
     if need is not None:
         # half-resolution pixels the needed ones interpolate from (within 1), widened by the blur's radius (3) + 1
-        hv, hu = np.nonzero(need)
+        # near[y, x] = 1 where some needed pixel (v, u) has min(v * h // H, h - 1) == y, min(u * w // W, w - 1) == x:
+        # OR-reduced over the runs of rows, then of columns, that map to one half-resolution pixel
         near = np.zeros((h, w), dtype=np.uint8)
-        near[np.minimum(hv * h // H, h - 1), np.minimum(hu * w // W, w - 1)] = 1
+        ys = np.minimum(np.arange(H) * h // H, h - 1)
+        xs_ = np.minimum(np.arange(W) * w // W, w - 1)
+        r0 = np.flatnonzero(np.concatenate([[True], ys[1:] != ys[:-1]]))
+        c0 = np.flatnonzero(np.concatenate([[True], xs_[1:] != xs_[:-1]]))
+        red = np.maximum.reduceat(np.maximum.reduceat(need.view(np.uint8), r0, axis=0), c0, axis=1)
+        near[ys[r0][:, None], xs_[c0][None, :]] = red
         near = cv2.dilate(near, np.ones((11, 11), np.uint8))
         ii = np.zeros((h + 1, w + 1), dtype=np.int64)
         ii[1:, 1:] = near.cumsum(0).cumsum(1)
@@ -667,8 +673,8 @@ def shade(scene: Scene, intr: CameraIntrinsics, zbuf: np.ndarray, ids: np.ndarra
     sky_light = 0.8 + 0.2 * np.clip(-normal[:, 1], 0.0, 1.0)
     light = f32(scene.ambient) * ao * sky_light + f32(scene.sun_strength) * diffuse * sh * (0.6 + 0.4 * ao)
     color = albedo * light[:, None]
-    if len(obj):
-        color[obj] += spec[obj][:, None] * np.array([1.0, 0.98, 0.92], dtype=f32)
+    if len(obj):  # spec is exactly 0 off objects: adding it to the whole frame changes only the objects
+        color += spec[:, None] * np.array([1.0, 0.98, 0.92], dtype=f32)
     spec_full = spec
     if sky.any():
         tvert = np.clip(np.broadcast_to(np.arange(H, dtype=f32)[:, None] / H, (H, W)).ravel()[sky], 0.0, 1.0)[:, None]

@@ -10,6 +10,9 @@ Frames: `base` (UR5 base: x forward towards the tree row, y left, z up), `tool0`
                       frame lies about 0.65 m ahead of the base, within the UR5's 0.85 m reach. The flange stays
                       within 0.45 m of the base, so when the canopy is more than ~0.75 m from the camera the fruit
                       are beyond reach from that pose (the platform would drive closer): `plan` then skips them.
+    T_base_arm        the arm's kinematic (DH) base turned by pi about z: the UR5's home pose, whose flange lies
+                      at -x of the DH base, then lies at +x of `base`, over the side of the tree row (the home,
+                      the arm's starting and returning pose, faces the trees).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ def _translation(x: float, y: float, z: float) -> np.ndarray:
 
 T_EE_GRIPPER = _translation(0.0, 0.0, 0.15)
 T_GRIPPER_CAMERA = _translation(0.0, -0.07, -0.06)
+T_BASE_ARM = np.array([[-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 # flange axes in the base frame: x = -y_base, y = -z_base, z = +x_base
 R_BASE_EE_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -68,6 +72,7 @@ def robot_yaml(frames: dict[str, np.ndarray]) -> dict:
         "T_ee_gripper": matrix_list(T_EE_GRIPPER),
         "T_gripper_camera": matrix_list(T_GRIPPER_CAMERA),
         "T_base_ee": matrix_list(first),
+        "T_base_arm": matrix_list(T_BASE_ARM),
         "observe_distance_m": 0.4,
         "approach_distance_m": 0.1,
         "home_joints": UR5_HOME_JOINTS_RAD,

@@ -8,8 +8,9 @@
 prefetching and streaming. Decoding per image (`decode_outputs`):
 - boxes: the YOLO levels through `nn.postprocess` (score threshold, top-k, class-wise NMS), mapped back to the
   image's pixels;
-- DaSNet-v2 masks: each kept box's embedding (its cell and anchor) through the shared decoder -> an m x m mask
-  -> pasted into the box (in image pixels, bilinear, threshold 0.5);
+- DaSNet-v2 masks: each kept box's embedding (its cell and anchor) through the shared decoder (a box-reading
+  decoder also samples the box's input pixels and stride-8 map) -> an m x m mask -> pasted into the box (in image
+  pixels, bilinear, threshold 0.5);
 - DaSNet-v1 masks: the semantic map's apple pixels inside each box, boxes taken by descending score (a pixel
   belongs to the first box that claims it);
 - semantic map: the logits of the image's region of the letterboxed input, resized to the image (bilinear),
@@ -124,7 +125,7 @@ def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
     (the others get empty masks; validation keeps low-score boxes for AP without pasting their masks)."""
     import torch
 
-    from harvestcli.core.nn.mask_head import paste_masks
+    from harvestcli.core.nn.mask_head import box_region, decode_masks, empty_masks, paste_masks
     from harvestcli.core.nn.postprocess import decode
 
     v2 = model_config.model == "dasnet-v2"
@@ -133,6 +134,7 @@ def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
         det = [r.float() for r in out.det]
         boxes, scores, labels = decode(det, anchors=model_config.anchors, strides=model_config.strides)
         emb = _flat_embeddings([e.float() for e in out.mask_embed], num_anchors=n_a) if v2 else None
+        maps = tuple(getattr(out, "mask_maps", ()))
     results = []
     for i, ((k, px, py), (h, w)) in enumerate(zip(params, sizes_hw)):
         keep = _select(boxes[i], scores[i], labels[i], conf_thr=conf_thr, iou_thr=iou_thr, max_det=max_det)
@@ -143,15 +145,23 @@ def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
         sem = semantic_from_logits(out.semantic[i], params=(k, px, py), size_hw=(h, w))
         with_mask = np.ones(len(sc), bool) if masks_from is None else sc >= masks_from
         if v2:
-            masks = np.zeros((len(sc), h, w), bool)
+            masks = empty_masks(len(sc), height=h, width=w)
             if with_mask.any():
                 sel = keep[torch.as_tensor(with_mask)]
-                with torch.inference_mode():
-                    probs = model.mask_decoder(emb[i][sel]).sigmoid().cpu().numpy()
-                masks[with_mask] = paste_masks(probs, b[with_mask], height=h, width=w)
+                with torch.inference_mode():  # the box in input pixels, as in training
+                    logits = decode_masks(model.mask_decoder, emb[i][sel], mask_maps=maps,
+                                          image_index=torch.full((len(sel),), i, dtype=torch.long), boxes=boxes[i][sel])
+                    probs = logits.sigmoid().cpu().numpy()
+                if with_mask.all():
+                    paste_masks(probs, b, height=h, width=w, out=masks)
+                else:
+                    masks[with_mask] = paste_masks(probs, b[with_mask], height=h, width=w)
             sem = np.where(sem == 1, np.uint8(2), np.uint8(0))
-            if len(masks):
-                sem[masks.any(0)] = 1
+            for j in np.flatnonzero(with_mask):  # apple on the union of the masks, box region by box region
+                r = box_region(b[j], height=h, width=w)
+                if r is not None:
+                    x0, y0, x1, y1 = r
+                    sem[y0:y1, x0:x1][masks[j, y0:y1, x0:x1]] = 1
         else:
             masks = v1_instance_masks(sem, b)
             masks[~with_mask] = False
@@ -188,7 +198,7 @@ class Segmenter(Detector):
             else:
                 out = self.model(x)
         return DaSNetOutput(det=[r.float() for r in out.det], mask_embed=[e.float() for e in out.mask_embed],
-                            semantic=out.semantic.float())
+                            semantic=out.semantic.float(), mask_maps=tuple(m.float() for m in out.mask_maps))
 
     def postprocess(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]):
         cfg = self.config

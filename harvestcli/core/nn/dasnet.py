@@ -7,7 +7,10 @@ Both take (B, 3, H, W) float RGB in 0..255 (H, W multiples of 32) and return the
 - `mask_embed`: DaSNet-v2: per level (B, A * D, H/s, W/s) embeddings for the shared mask decoder
   (`model.mask_decoder`); DaSNet-v1: empty (its instance masks come from the semantic map inside each box);
 - `semantic`: logits at the input size, (B, 3, H, W) background/apple/branch (v1) or (B, 2, H, W)
-  background/branch (v2's branch head).
+  background/branch (v2's branch head);
+- `mask_maps`: DaSNet-v2 whose decoder reads the box (`mask_box_channels` > 0): the normalised input (B, 3, H, W)
+  and a 1x1 projection of the stride-8 instance features (B, mask_box_channels, H/8, W/8), which the decoder
+  samples inside each box (`mask_head.sample_in_boxes`); else empty.
 Losses live in `seg_losses`, decoding (boxes, masks pasted into the image, semantic argmax) in `core.segment`.
 
 DaSNet-v1: backbone C3/C4/C5 -> gated FPN (each level's inputs multiplied channel-wise by sigmoid gates, summed,
@@ -48,6 +51,7 @@ class DaSNetOutput(NamedTuple):
     det: list[torch.Tensor]
     mask_embed: list[torch.Tensor]
     semantic: torch.Tensor
+    mask_maps: tuple[torch.Tensor, ...] = ()  # v2 with a box-reading decoder: (normalised input, stride-8 map)
 
 
 def _scaled(c: int, width: float, *, step: int = 8) -> int:
@@ -187,7 +191,7 @@ class BranchHead(nn.Module):
 class DaSNetV2(nn.Module):
     def __init__(self, *, backbone: nn.Module, neck: nn.Module, aspp: nn.ModuleList, head: nn.Module,
                  mask_embed: nn.Module, mask_decoder: nn.Module, branch_head: nn.Module, pixel_mean: list[float],
-                 pixel_std: list[float]) -> None:
+                 pixel_std: list[float], mask_proj: nn.Module | None = None) -> None:
         super().__init__()
         self.backbone = backbone
         self.neck = neck
@@ -195,6 +199,7 @@ class DaSNetV2(nn.Module):
         self.head = head
         self.mask_embed = mask_embed
         self.mask_decoder = mask_decoder
+        self.mask_proj = mask_proj
         self.branch_head = branch_head
         self.register_buffer("pixel_mean", torch.tensor(pixel_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(pixel_std).view(1, 3, 1, 1), persistent=False)
@@ -203,21 +208,22 @@ class DaSNetV2(nn.Module):
         return [self.neck, self.aspp, self.head]
 
     def segmentation_modules(self) -> list[nn.Module]:
-        return [self.mask_embed, self.mask_decoder, self.branch_head]
+        return [m for m in (self.mask_embed, self.mask_proj, self.mask_decoder, self.branch_head) if m is not None]
 
     def forward(self, images: torch.Tensor) -> DaSNetOutput:
         x = (images - self.pixel_mean) / self.pixel_std
         c = self.backbone(x)
         feats = tuple(m(f) for m, f in zip(self.aspp, self.neck(c)))
+        maps = (x, self.mask_proj(feats[0])) if self.mask_proj is not None else ()
         return DaSNetOutput(det=self.head(feats), mask_embed=self.mask_embed(feats),
-                            semantic=self.branch_head(c, out_hw=tuple(images.shape[-2:])))
+                            semantic=self.branch_head(c, out_hw=tuple(images.shape[-2:])), mask_maps=maps)
 
 
 # -- building -----------------------------------------------------------------------------------------------------
 
 def build_dasnet(config) -> nn.Module:
     """A fresh DaSNet for a `ModelConfig` whose `model` is dasnet-v1 or dasnet-v2 (`variant` picks v1's sharing;
-    `mask_size`, `mask_dim` size v2's masks)."""
+    `mask_size`, `mask_dim`, `mask_box_channels` size v2's masks)."""
     backbone = build_backbone(config.backbone, width=config.width)
     w = config.width
     if config.model == "dasnet-v1":
@@ -246,11 +252,13 @@ def build_dasnet(config) -> nn.Module:
         aspp = nn.ModuleList(ASPP(nc, nc, branch_channels=bc, dilations=tuple(config.aspp_dilations)) for _ in range(3))
         head = YoloHead((nc,) * 3, num_classes=config.num_classes, num_anchors=2)
         embed = MaskEmbedHead((nc,) * 3, dim=config.mask_dim, num_anchors=2)
-        decoder = MaskDecoder(config.mask_dim, size=config.mask_size, channels=max(_scaled(32, w), 8))
+        bx = config.mask_box_channels
+        decoder = MaskDecoder(config.mask_dim, size=config.mask_size, channels=max(_scaled(32, w), 8), box_channels=bx)
+        proj = ConvBNAct(nc, bx, 1) if bx else None
         branch = BranchHead(backbone.out_channels, channels=nc, num_classes=len(V2_CLASSES),
                             dilations=tuple(config.aspp_dilations))
         return DaSNetV2(backbone=backbone, neck=neck, aspp=aspp, head=head, mask_embed=embed, mask_decoder=decoder,
-                        branch_head=branch, pixel_mean=config.pixel_mean, pixel_std=config.pixel_std)
+                        branch_head=branch, pixel_mean=config.pixel_mean, pixel_std=config.pixel_std, mask_proj=proj)
     raise ValueError(f"not a DaSNet model: {config.model!r}")
 
 

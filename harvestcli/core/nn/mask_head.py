@@ -2,6 +2,13 @@
 fixed-size mask (e.g. 28x28) from the single positive cell's embedding (SPRNet-style), and the geometry that
 maps such a box-relative mask into the image (`paste_masks`) and back (`box_mask_targets`).
 
+The decoder's box input (`box_channels` > 0): besides the embedding, the decoder reads, on the same m x m grid of
+the box, the normalised RGB input and a `box_channels`-channel stride-8 map (`sample_in_boxes`), fused with the
+embedding's reconstruction before the last convs. Measured on the synthetic test set, the embedding-only
+decoder learns no more than the box's shape (mean mask IoU 0.575, a filled ellipse in the same box 0.577); the
+visible part of an occluded fruit is a per-pixel question the box's pixels answer. `box_channels=0` is the
+embedding-only decoder (and the checkpoints made with it).
+
 Box-relative mask convention: an m x m mask covers the box (x0, y0, x1, y1) exactly; mask pixel (u, v) (centre
 at u + 0.5) sits at image x = x0 + (u + 0.5) * (x1 - x0) / m, i.e. image pixel centres x + 0.5. Both directions
 use this one affine map, so a mask resampled from the image and pasted back lands on the same pixels.
@@ -42,32 +49,85 @@ def gather_embeddings(embeds: list[torch.Tensor], *, level: int, b: torch.Tensor
 
 
 class MaskDecoder(nn.Module):
-    """Shared decoder: embedding (n, dim) -> mask logits (n, size, size).
+    """Shared decoder: embedding (n, dim) [+ box maps (n, 3 + box_channels, size, size)] -> mask logits (n, size,
+    size).
 
-    Linear to a (c, size/4, size/4) seed, then two x2 (bilinear) upsampling stages of 3x3 convs and a 1x1 conv to
-    one logit per pixel. No batch norm: the number of positives varies from batch to batch."""
+    Linear to a (c, size/4, size/4) seed, then two x2 (bilinear) upsampling stages of 3x3 convs; with
+    `box_channels`, the box maps (`sample_in_boxes`) go through a 3x3 conv and are concatenated with that, then
+    two 3x3 convs; a 1x1 conv gives one logit per pixel. No batch norm: the number of positives varies from batch
+    to batch."""
 
-    def __init__(self, dim: int, *, size: int = 28, channels: int = 32) -> None:
+    def __init__(self, dim: int, *, size: int = 28, channels: int = 32, box_channels: int = 0) -> None:
         super().__init__()
         if size % 4:
             raise ValueError(f"mask size must be a multiple of 4, got {size}")
         self.size = size
         self.seed_hw = size // 4
         self.channels = channels
+        self.box_channels = box_channels
         self.fc = nn.Linear(dim, channels * self.seed_hw * self.seed_hw)
         act = nn.LeakyReLU(0.1, inplace=True)
         self.stage1 = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), act)
         self.stage2 = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
         self.stage3 = nn.Sequential(nn.Conv2d(channels, channels // 2, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
+        if box_channels:
+            half = channels // 2
+            self.box_in = nn.Sequential(nn.Conv2d(3 + box_channels, half, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
+            self.fuse = nn.Sequential(nn.Conv2d(2 * half, half, 3, padding=1), nn.LeakyReLU(0.1, inplace=True),
+                                      nn.Conv2d(half, half, 3, padding=1), nn.LeakyReLU(0.1, inplace=True))
         self.out = nn.Conv2d(channels // 2, 1, 1)
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, box_maps: torch.Tensor | None = None) -> torch.Tensor:
         n = z.shape[0]
         x = F.leaky_relu(self.fc(z), 0.1).view(n, self.channels, self.seed_hw, self.seed_hw)
         x = self.stage1(x)
         x = self.stage2(F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False))
         x = self.stage3(F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False))
+        if self.box_channels:
+            if box_maps is None:
+                raise ValueError("this mask decoder reads the box's maps (box_maps=None given)")
+            x = self.fuse(torch.cat([x, self.box_in(box_maps.to(x.dtype))], 1))
         return self.out(x)[:, 0]
+
+
+def sample_in_boxes(maps: tuple[torch.Tensor, ...], *, image_index: torch.Tensor, boxes: torch.Tensor, size: int,
+                    input_hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinear samples (n, sum of channels, size, size) float32 of maps (each (B, C, h, w) covering the whole
+    (H, W) = `input_hw` input, any stride) on the box-relative grid of `boxes` (n, 4) xyxy input pixels of images
+    `image_index` (n,): mask pixel (u, v) at input x = x0 + (u + 0.5) (x1 - x0) / size (the module's
+    convention); zero outside the input."""
+    n = len(boxes)
+    dev = maps[0].device
+    out = torch.zeros((n, sum(m.shape[1] for m in maps), size, size), device=dev, dtype=torch.float32)
+    if not n:
+        return out
+    boxes = boxes.float().to(dev)
+    image_index = image_index.to(dev)
+    t = (torch.arange(size, device=dev, dtype=torch.float32) + 0.5) / size
+    # align_corners=False: -1..1 spans the input's outer edges whatever the map's stride
+    gx = (boxes[:, 0:1] + t[None] * (boxes[:, 2:3] - boxes[:, 0:1])) / float(input_hw[1]) * 2 - 1  # (n, size)
+    gy = (boxes[:, 1:2] + t[None] * (boxes[:, 3:4] - boxes[:, 1:2])) / float(input_hw[0]) * 2 - 1
+    grid = torch.stack([gx[:, None, :].expand(n, size, size), gy[:, :, None].expand(n, size, size)], -1)
+    for b in torch.unique(image_index).tolist():
+        sel = torch.nonzero(image_index == b).flatten()
+        g = grid[sel].reshape(1, len(sel) * size, size, 2)
+        parts = [F.grid_sample(m[b:b + 1].float(), g, mode="bilinear", padding_mode="zeros", align_corners=False)
+                 for m in maps]  # (1, C, k * size, size)
+        out[sel] = torch.cat(parts, 1).view(-1, len(sel), size, size).transpose(0, 1)
+    return out
+
+
+def decode_masks(decoder: MaskDecoder, z: torch.Tensor, *, mask_maps: tuple[torch.Tensor, ...],
+                 image_index: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """Mask logits (n, m, m) of the embeddings `z` (n, D) for `boxes` (n, 4) xyxy input pixels of the batch's
+    images `image_index` (n,); `mask_maps` is `DaSNetOutput.mask_maps` (the normalised input first)."""
+    if not decoder.box_channels:
+        return decoder(z)
+    if not mask_maps:
+        raise ValueError("the mask decoder reads box maps but the model gave none")
+    hw = tuple(mask_maps[0].shape[-2:])
+    maps = sample_in_boxes(mask_maps, image_index=image_index, boxes=boxes, size=decoder.size, input_hw=hw)
+    return decoder(z, maps)
 
 
 # -- geometry (numpy + OpenCV) ------------------------------------------------------------------------------------
@@ -80,25 +140,41 @@ def _mask_to_image_affine(box_xyxy: np.ndarray, m: int, *, ox: int = 0, oy: int 
     return np.array([[sx, 0.0, x0 + 0.5 * sx - 0.5 - ox], [0.0, sy, y0 + 0.5 * sy - 0.5 - oy]], np.float64)
 
 
+def box_region(box_xyxy, *, height: int, width: int) -> tuple[int, int, int, int] | None:
+    """The integer pixel region (x0, y0, x1, y1) of the image that a box's mask can touch, or None (empty)."""
+    x0 = int(np.clip(np.floor(box_xyxy[0]), 0, width))
+    y0 = int(np.clip(np.floor(box_xyxy[1]), 0, height))
+    x1 = int(np.clip(np.ceil(box_xyxy[2]), 0, width))
+    y1 = int(np.clip(np.ceil(box_xyxy[3]), 0, height))
+    if x1 <= x0 or y1 <= y0 or box_xyxy[2] <= box_xyxy[0] or box_xyxy[3] <= box_xyxy[1]:
+        return None
+    return x0, y0, x1, y1
+
+
+def empty_masks(n: int, *, height: int, width: int) -> np.ndarray:
+    """(n, height, width) bool zeros, each mask column-major in memory (what COCO RLE encodes without a copy)."""
+    return np.zeros((n, width, height), bool).transpose(0, 2, 1)
+
+
 def paste_masks(masks: np.ndarray, boxes_xyxy: np.ndarray, *, height: int, width: int,
-                threshold: float = 0.5) -> np.ndarray:
+                threshold: float = 0.5, out: np.ndarray | None = None) -> np.ndarray:
     """Box-relative mask probabilities (N, m, m) -> full-image boolean masks (N, height, width): each mask is
-    resampled (bilinear) into its box and thresholded; nothing lands outside the box or the image."""
+    resampled (bilinear) into its box and thresholded; nothing lands outside the box or the image. `out`: an
+    (N, height, width) bool array of zeros to paste into (default `empty_masks`: column-major masks)."""
     import cv2
 
     masks = np.asarray(masks, np.float32)
     boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
-    out = np.zeros((len(boxes), height, width), bool)
+    if out is None:
+        out = empty_masks(len(boxes), height=height, width=width)
     if not len(boxes):
         return out
     m = masks.shape[-1]
     for i, (mk, box) in enumerate(zip(masks, boxes)):
-        x0 = int(np.clip(np.floor(box[0]), 0, width))
-        y0 = int(np.clip(np.floor(box[1]), 0, height))
-        x1 = int(np.clip(np.ceil(box[2]), 0, width))
-        y1 = int(np.clip(np.ceil(box[3]), 0, height))
-        if x1 <= x0 or y1 <= y0 or box[2] <= box[0] or box[3] <= box[1]:
+        r = box_region(box, height=height, width=width)
+        if r is None:
             continue
+        x0, y0, x1, y1 = r
         a = _mask_to_image_affine(box, m, ox=x0, oy=y0)
         region = cv2.warpAffine(mk, a, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         # pixels whose centre lies outside the box stay off

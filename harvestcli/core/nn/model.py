@@ -44,6 +44,9 @@ class ModelConfig:
     variant: str = ""  # dasnet-v1: A, B or C (what detection and segmentation share)
     mask_size: int = 28  # dasnet-v2: side of the box-relative instance masks
     mask_dim: int = 32  # dasnet-v2: per-anchor embedding size fed to the shared mask decoder
+    # dasnet-v2: channels of the stride-8 map (plus the RGB input) the mask decoder samples inside each box;
+    # 0: the decoder reads the positive pixel's embedding only (checkpoints made before this field)
+    mask_box_channels: int = 0
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:

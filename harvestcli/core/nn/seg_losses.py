@@ -3,7 +3,8 @@
 - detection (box, objectness, class): `nn.losses.yolo_loss` on every image (every sample has box labels;
   DaSNet-v2 uses the focal objectness with α=8, β=0.5, γ=2 and `-β p^γ log(1-p)` negatives);
 - instance masks (DaSNet-v2): binary cross-entropy between the shared decoder's mask, reconstructed from each
-  positive cell's embedding (the one anchor/cell YOLOv3 assigns the object to), and the box-relative target,
+  positive cell's embedding (the one anchor/cell YOLOv3 assigns the object to; a box-reading decoder also samples
+  the ground-truth box's pixels), and the box-relative target,
   over the objects whose mask is known (`mask_valid`); summed over objects and divided by the batch size;
 - semantics: pixel cross-entropy (mean over labelled pixels, 255 ignored) over the images with a semantic map
   (`has_semantic`); v1 learns background/apple/branch, v2's branch head background/branch (apple pixels count
@@ -19,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from harvestcli.core.nn.losses import LossConfig, assign_targets, yolo_loss
-from harvestcli.core.nn.mask_head import gather_embeddings
+from harvestcli.core.nn.mask_head import decode_masks, gather_embeddings
 
 IGNORE = 255
 
@@ -63,7 +64,8 @@ def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module,
         return zero, 0
     z = torch.cat(zs).float()
     t = torch.cat(ts)
-    logits = decoder(z)
+    logits = decode_masks(decoder, z, mask_maps=tuple(getattr(out, "mask_maps", ())), image_index=targets[t, 0].long(),
+                          boxes=targets[t, 2:6])  # the ground-truth box: the targets are relative to it
     target = labels["masks"].to(dev)[t].float()
     per_obj = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((1, 2))
     return per_obj.sum(), int(len(t))

@@ -26,6 +26,7 @@ from harvestcli.core.records import Annotation, Dataset
 Callback = Callable[[dict[str, Any]], None]
 EXTRA_COLUMNS = ("loss_mask", "loss_sem", "iou_mask", "iou_apple", "iou_branch", "miou")
 METRIC_KEYS = ("iou_mask", "iou_apple", "iou_branch", "miou")
+MASK_BOX_CHANNELS = 16  # DaSNet-v2 trained here: its mask decoder also reads the box's pixels (nn.mask_head)
 
 
 def check_options(config) -> None:
@@ -72,7 +73,7 @@ class SegTask:
 
     def model_fields(self) -> dict[str, Any]:
         if self.v2:
-            return {"aspp_dilations": [1, 2, 4], "mask_size": self.mask_size}
+            return {"aspp_dilations": [1, 2, 4], "mask_size": self.mask_size, "mask_box_channels": MASK_BOX_CHANNELS}
         return {"variant": self.config.variant, "aspp_branch_channels": 64, "aspp_dilations": [1, 3, 6]}
 
     def loss_config(self) -> SegLossConfig:

@@ -110,6 +110,45 @@ def test_mask_decoder_shape():
     assert tuple(dec(torch.randn(0, 16)).shape) == (0, 28, 28)
 
 
+def test_box_reading_decoder_shape_and_needs_maps():
+    from harvestcli.core.nn.mask_head import MaskDecoder
+
+    dec = MaskDecoder(16, size=28, box_channels=4)
+    assert tuple(dec(torch.randn(3, 16), torch.randn(3, 7, 28, 28)).shape) == (3, 28, 28)
+    with pytest.raises(ValueError):
+        dec(torch.randn(3, 16))
+
+
+def test_sample_in_boxes_uses_the_box_convention():
+    """A map holding each input pixel's centre x (y) is sampled at exactly x0 + (u + 0.5) (x1 - x0) / m, whatever
+    the map's stride; and a disc's mask sampled in its box agrees with `box_mask_targets`."""
+    import cv2
+    import torch.nn.functional as F
+
+    from harvestcli.core.nn.mask_head import box_mask_targets, sample_in_boxes
+
+    h, w = 64, 96
+    ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    full = torch.stack([xs, ys])[None].repeat(2, 1, 1, 1)  # (2, 2, H, W), two images
+    coarse = F.avg_pool2d(full, 8)  # stride 8: still the centre coordinates (linear in x, y)
+    boxes = torch.tensor([[10.0, 8.0, 50.0, 40.0], [20.5, 12.0, 60.0, 52.5]])
+    s = sample_in_boxes((full, coarse), image_index=torch.tensor([1, 0]), boxes=boxes, size=8, input_hw=(h, w))
+    assert s.shape == (2, 4, 8, 8)
+    u = (torch.arange(8) + 0.5) / 8
+    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+        ex, ey = x0 + u * (x1 - x0), y0 + u * (y1 - y0)
+        for c in (0, 2):
+            assert torch.allclose(s[i, c], ex[None].expand(8, 8), atol=1e-3)
+            assert torch.allclose(s[i, c + 1], ey[:, None].expand(8, 8), atol=1e-3)
+    disc = np.zeros((h, w), np.uint8)
+    cv2.circle(disc, (40, 30), 18, 1, -1)
+    box = np.array([[22.0, 12.0, 59.0, 49.0]])
+    t = box_mask_targets(disc[None].astype(bool), box, size=28)[0] > 0.5
+    smp = sample_in_boxes((torch.from_numpy(disc).float()[None, None],), image_index=torch.tensor([0]),
+                          boxes=torch.from_numpy(box), size=28, input_hw=(h, w))[0, 0].numpy() > 0.5
+    assert (t & smp).sum() / (t | smp).sum() > 0.95
+
+
 def test_box_targets_and_paste_round_trip():
     import cv2
 
@@ -340,8 +379,10 @@ def test_v2_semantic_composes_branches_and_apple_masks():
 
 # -- learning -------------------------------------------------------------------------------------------------------
 
-def test_tiny_v2_overfits_masks(tmp_path):
-    """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames to mask IoU >= 0.8."""
+@pytest.mark.parametrize("box_channels", [0, 8])
+def test_tiny_v2_overfits_masks(tmp_path, box_channels):
+    """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames to mask IoU >= 0.8 (embedding-only
+    decoder and the box-reading one)."""
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
     from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
@@ -351,9 +392,10 @@ def test_tiny_v2_overfits_masks(tmp_path):
     ds = load_dataset(make_seg_dataset(tmp_path / "d", n=3, size=64, seed=1))
     samples = seg_samples_from_dataset(ds, category_ids=[1])
     images, labels = seg_collate([SegTrainDataset(samples, imgsz=64, seed=0, augment_images=False)[i] for i in range(3)])
-    cfg = _cfg("dasnet-v2", width=0.5)
+    cfg = _cfg("dasnet-v2", width=0.5, mask_box_channels=box_channels)
     torch.manual_seed(0)
     net = build_model(cfg)
+    assert (net.mask_proj is not None) == bool(box_channels)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     lc = SegLossConfig(det=LossConfig(alpha=8.0, neg_form="focal"), branch_only=True)
     x = images.float()

@@ -39,6 +39,7 @@ def model_fruits(
     silhouette_px: Annotated[Optional[float], typer.Option("--silhouette-px", help="Outline uncertainty in pixels (default 0.5 for masks without a score, 2 for scored predictions).", show_default=False)] = None,
     orient_map: Annotated[str, typer.Option("--orient-map", help="How pixels map onto the fitted sphere for the approach axis: 'ray' (along each pixel's viewing ray) or 'radial' (points radially about the centre).")] = "ray",
     orient_surface: Annotated[str, typer.Option("--orient-surface", help="Pixels the approach axis is taken from: 'mask', 'depth' (the fitted sphere's disc where the depth lies on its surface: the visible fruit, whatever the mask missed or spilled) or 'auto' (depth for scored predictions, mask for ground-truth masks).")] = "auto",
+    dedupe: Annotated[bool, typer.Option("--dedupe/--no-dedupe", help="Reject a fruit whose centre lies within half the radii's sum of one with more points (one apple found by two overlapping masks).")] = True,
     clamp: Annotated[str, typer.Option("--clamp", help="Approach limit: 'cone' (the axis within π/3 of the camera's +z), 'angles' (the literal |θ|, |φ| <= π/3, nearest allowed axis) or 'none'.")] = "cone",
     ply: Annotated[Optional[Path], typer.Option("--ply", help="Write each frame's fruit points and fitted spheres as PLY into this folder.")] = None,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
@@ -73,7 +74,7 @@ def model_fruits(
     px = {} if silhouette_px is None else {"silhouette_px": silhouette_px, "silhouette_px_scored": silhouette_px}
     config = FruitConfig(method=method, radius_range_m=_parse_radius_range(radius_range), min_points=min_points,
                          clamp=clamp, silhouette=silhouette, orient_map=orient_map, orient_surface=orient_surface,
-                         **px)
+                         dedupe=dedupe, **px)
     options = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
                              depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
                              every=every, start=start, end=end, limit=limit, require_depth=True)

@@ -275,3 +275,39 @@ def test_orient_surface_is_checked():
 
     with pytest.raises(UsageError, match="--orient-surface"):
         FruitConfig(orient_surface="both")
+
+
+def test_overlapping_masks_of_one_apple_give_one_fruit():
+    from harvestcli.core.fruits import model_instances
+    from harvestcli.core.fruits.orientation import surface_from_rays
+    from harvestcli.core.records import Annotation
+    from tests.core.test_fruits import K
+
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    depth = np.full(K.height * K.width, 0.9)
+    discs = []
+    for c in (np.array([-0.05, 0.0, 0.5]), np.array([0.035, 0.0, 0.5])):  # two touching apples (8.5 cm apart)
+        pts, miss = surface_from_rays(rays, c, 0.042)
+        depth = np.where(miss == 0, np.minimum(depth, pts[:, 2]), depth)
+        discs.append((miss == 0).reshape(K.height, K.width))
+    depth = depth.reshape(K.height, K.width).astype(np.float32)
+    a, b = discs[0] & ~discs[1], discs[1] & ~discs[0]
+    u_b = K.fx * 0.035 / 0.5 + K.cx
+    masks = [a, b & (u < u_b + 8), b & (u > u_b - 8)]  # the second apple found twice, by overlapping halves
+
+    def ann(i, mask):
+        ys, xs = np.nonzero(mask)
+        return Annotation(id=i, image_id=1, category_id=1, bbox_xywh=(xs.min(), ys.min(), np.ptp(xs) + 1,
+                                                                     np.ptp(ys) + 1), score=0.8)
+
+    inst = [(ann(i + 1, m), m) for i, m in enumerate(masks)]
+    res = model_instances(depth, K, inst, config=FruitConfig())
+    assert [r.status for r in res].count("ok") == 2
+    dup = [r for r in res if r.status == "rejected"]
+    assert len(dup) == 1 and dup[0].id in (2, 3) and dup[0].reason.startswith(f"duplicate of fruit {5 - dup[0].id}")
+    kept = {r.id for r in res if r.status == "ok"}
+    assert 1 in kept  # the touching neighbour is its own apple
+    res = model_instances(depth, K, inst, config=FruitConfig(dedupe=False))
+    assert [r.status for r in res] == ["ok", "ok", "ok"]

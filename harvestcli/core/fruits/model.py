@@ -49,6 +49,10 @@ class FruitConfig:
       geometry, so a mask that misses part of the fruit or spills onto a leaf in front of it does not tilt the
       axis; the mask's pixels are kept when fewer than `min_points` pixels pass) or "auto" (the default: "depth"
       for scored predictions, "mask" for masks without a score: ground truth, synth);
+    - `dedupe`: two fitted fruits of one frame whose centres lie closer than half the sum of their radii are one
+      apple (real apples do not interpenetrate; a segmenter's overlapping partial masks of one large apple are
+      not): the one with fewer depth points is rejected with reason "duplicate of fruit N", so the plan does not
+      pick an apple twice;
     - `polish`: how the Hough cell is refined on the fit points: "ray" (robust along-ray depth residuals, the
       default), "radial" (least squares on the shell's radial residuals) or "none" (see `sphere.fit_hough`);
     - `seed`: seeds the subsampling and RANSAC per fruit (same input, same output).
@@ -70,6 +74,7 @@ class FruitConfig:
     polish: str = "ray"
     orient_map: str = "ray"
     orient_surface: str = "auto"
+    dedupe: bool = True
     silhouette: bool = True
     silhouette_px: float = 0.5
     silhouette_px_scored: float = 2.0
@@ -120,7 +125,7 @@ class FruitConfig:
                 "depth_sigma_at_1m_m": self.depth_sigma_at_1m_m, "tol_sigmas": self.tol_sigmas,
                 "min_tol_m": self.min_tol_m, "depth_quant_m": self.depth_quant_m, "polish": self.polish,
                 "max_work_points": self.max_work_points, "orient_map": self.orient_map,
-                "orient_surface": self.orient_surface,
+                "orient_surface": self.orient_surface, "dedupe": self.dedupe,
                 "silhouette": self.silhouette, "silhouette_px": self.silhouette_px,
                 "silhouette_px_scored": self.silhouette_px_scored, "clamp": self.clamp,
                 "max_angle_rad": self.max_angle_rad, "seed": self.seed}
@@ -260,7 +265,27 @@ def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances
         if surface == "depth" and res.status == "ok":
             _orient_by_surface(res, depth_m, intrinsics, rays=rays, config=config)
         out.append(res)
+    if config.dedupe:
+        reject_duplicates(out)
     return out
+
+
+def reject_duplicates(fruits: Sequence[FruitResult]) -> None:
+    """Reject (in place) every ok fruit whose centre lies within half the radii's sum of an ok fruit with more
+    depth points (ties: the lower id wins): one apple found by two overlapping masks."""
+    ok = [f for f in fruits if f.status == "ok"]
+    if len(ok) < 2:
+        return
+    order = sorted(ok, key=lambda f: (-f.n_points, f.id))
+    kept: list[FruitResult] = []
+    for f in order:
+        for k in kept:
+            d = float(np.linalg.norm(f.center - k.center))
+            if d < 0.5 * (float(f.radius) + float(k.radius)):
+                f.status, f.reason = "rejected", f"duplicate of fruit {k.id} (centres {100 * d:.1f} cm apart)"
+                break
+        else:
+            kept.append(f)
 
 
 def _orient_by_surface(res: FruitResult, depth_m: np.ndarray, intrinsics: CameraIntrinsics, *, rays: np.ndarray,

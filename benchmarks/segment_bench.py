@@ -3,8 +3,8 @@
 Frames: the synthetic sample frames (samples/synth/color, 320x240) resized to 640x480 and written as PNG to a
 temporary folder, read back through `open_source` (decoding is part of end to end). End to end = read →
 letterbox → forward → boxes + NMS + mask decoder + paste into boxes + semantic argmax (`Segmenter.stream`), plus
-the RLE encoding of every mask as `harvest segment` writes them; the bare forward pass is the same model on a
-ready channels_last float tensor of the same batch. Alternating rounds; the median round of each is reported.
+the RLE encoding of every mask as `harvest segment` writes them (`rles_from_masks`); the bare forward pass is the
+same model on a ready channels_last float tensor of the same batch. Alternating rounds; the median round of each is reported.
 
 `--table`: model sizes (parameters, fp16 MB) and bare-forward ms per 640x480 image of DaSNet-v1 A/B/C and
 DaSNet-v2 (LW-net, random weights), timed in the same run.
@@ -42,8 +42,10 @@ def make_frames(folder: Path, n: int) -> None:
 
 def model_config(model: str, variant: str = ""):
     from harvestcli.core.nn.model import ModelConfig
+    from harvestcli.core.nn.seg_train import MASK_BOX_CHANNELS
 
-    extra = {"aspp_dilations": [1, 2, 4]} if model == "dasnet-v2" else {"variant": variant, "aspp_branch_channels": 64}
+    extra = ({"aspp_dilations": [1, 2, 4], "mask_box_channels": MASK_BOX_CHANNELS} if model == "dasnet-v2"
+             else {"variant": variant, "aspp_branch_channels": 64})
     return ModelConfig(model=model, **extra)
 
 
@@ -60,12 +62,11 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import torch
 
-    from harvestcli.core.io.formats.coco import rle_from_mask
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.checkpoint import save_checkpoint
     from harvestcli.core.nn.model import build_model, count_parameters
     from harvestcli.core.predict import PredictConfig
-    from harvestcli.core.segment import Segmenter
+    from harvestcli.core.segment import Segmenter, rles_from_masks
 
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="segbench-"))
@@ -87,8 +88,7 @@ def main() -> None:
         t0 = time.perf_counter()
         n = 0
         for r in seg.stream(open_source(frames_dir).frames()):
-            for m in r.masks:
-                rle_from_mask(m)
+            rles_from_masks(r.masks)  # as SegmentationWriter encodes them
             n += len(r)
         return time.perf_counter() - t0, n
 

@@ -3,7 +3,7 @@
 # on synthetic frames (`harvest synth`: boxes, apple masks, branch PNGs) mixed with real orchard tiles (boxes
 # only; each loss term only where its labels exist).
 #
-#   [MORE_EPOCHS=N] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|package|eval]
+#   [MORE_EPOCHS=N] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|eval|package]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
 # frames each), val seed 1002 (40 frames; best epoch by box F1), test seed 1003 (200 frames; final figures only, never seen in
@@ -13,9 +13,14 @@
 # Backbone: LW-net taken from the default detector (DETECTOR, default the bundled lednet_lwnet.pt), frozen for the
 # first 2/3 of the epochs (--freeze-epochs default with --pretrained), as the thesis freezes its pretrained one.
 # CPU: 1 torch thread + 1 data worker, bf16 autocast (the shared 2-core machine).
+# Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
+# (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
+# Stages: data -> train -> eval (synth test at --conf 0.5 and at the validation-best conf, real-tile validation
+# photos at 0.5) -> package (fp16 weights + sidecar with the eval figures). No warm start: the backbone comes from
+# the detector, everything else is trained from scratch.
 set -euo pipefail
 RUN=${1:-runs/default-segmenter}
-EPOCHS=${2:-12}
+EPOCHS=${2:-15}
 STAGE=${3:-all}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 DATA=${HARVEST_SHARED_DATA:-$(cd "$HERE/.." && pwd)/shared/data}/orchard-rgb
@@ -84,14 +89,27 @@ train() {
 }
 
 package() {
-  python3 - "$RUN" "$HERE/harvestcli/data/dasnet_v2_lwnet.pt" <<'PY'
+  python3 - "$RUN" "$HERE/harvestcli/data/dasnet_v2_lwnet.pt" "$EPOCHS" "${MORE_EPOCHS:-}" <<'PY'
 import json, sys
 from pathlib import Path
 from harvestcli.core.nn.release import package_weights
-run, dst = Path(sys.argv[1]), sys.argv[2]
-info = package_weights(run / "weights" / "best.pt", dst, sidecar={
-    "model": "DaSNet-v2 (LW-net)", "recipe": "scripts/train_default_segmenter.sh",
-    "training_metrics": json.loads((run / "metrics.json").read_text())})
+run, dst, epochs, more = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+metrics = json.loads((run / "metrics.json").read_text())
+recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
+sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; best epoch {metrics.get('best_epoch')} by validation F1",
+           "training_metrics": metrics}
+def read(p):
+    return json.loads(p.read_text()) if p.is_file() else None
+test = {}
+for d in sorted(run.glob("eval-test-conf*")):
+    conf = d.name.removeprefix("eval-test-conf")
+    test[f"conf_{conf}"] = {"segment": read(d / "segment" / "metrics.json"), "semantic": read(d / "semantic" / "metrics.json")}
+if test:
+    sidecar["test_synth_seed1003_200_frames"] = test
+real = {name: read(run / f"eval-real-{name}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
+if any(real.values()):
+    sidecar["real_val_photos_conf_0.5"] = real
+info = package_weights(run / "weights" / "best.pt", dst, sidecar=sidecar)
 print(json.dumps(info["file"]["bytes"]), "bytes")
 PY
 }
@@ -99,9 +117,13 @@ PY
 evaluate() {
   W=${WEIGHTS:-$RUN/weights/best.pt}
   T="$RUN/synth/test"
-  $HARVEST segment "$T/annotations.json" --weights "$W" --out "$RUN/test-seg" --imgsz 640 --no-progress --json | tail -1
-  $HARVEST evaluate "$RUN/test-seg/predictions.json" --gt "$T/annotations.json" --task segment --out "$RUN/eval-segment" --json | tail -1
-  $HARVEST evaluate "$RUN/test-seg/predictions.json" --gt "$T/annotations.json" --task semantic --out "$RUN/eval-semantic" --json | tail -1
+  BEST=$(python3 -c "import json,sys; print(round(json.load(open(sys.argv[1]))['best_conf'], 2))" "$RUN/metrics.json")
+  for conf in 0.5 "$BEST"; do
+    E="$RUN/eval-test-conf$conf"
+    $HARVEST segment "$T/annotations.json" --weights "$W" --out "$E/seg" --conf "$conf" --imgsz 640 --no-progress --json | tail -1
+    $HARVEST evaluate "$E/seg/predictions.json" --gt "$T/annotations.json" --task segment --conf "$conf" --out "$E/segment" --json | tail -1
+    $HARVEST evaluate "$E/seg/predictions.json" --gt "$T/annotations.json" --task semantic --out "$E/semantic" --json | tail -1
+  done
   for name in applebbch81-dev applebbch76-dev; do
     $HARVEST segment "$S/$name-val.json" --weights "$W" --out "$RUN/real-$name" --imgsz 640 --no-progress --json | tail -1
     $HARVEST evaluate "$RUN/real-$name/predictions.json" --gt "$S/$name-val.json" --task detect --out "$RUN/eval-real-$name" --json | tail -1
@@ -109,10 +131,10 @@ evaluate() {
 }
 
 case "$STAGE" in
-  all) data; train; package; evaluate ;;
+  all) data; train; evaluate; package ;;
   data) data ;;
   train) train ;;
   package) package ;;
   eval) evaluate ;;
-  *) echo "unknown stage $STAGE (all|data|train|package|eval)" >&2; exit 2 ;;
+  *) echo "unknown stage $STAGE (all|data|train|eval|package)" >&2; exit 2 ;;
 esac

@@ -54,6 +54,37 @@ def semantic_name(key: str) -> str:
     return f"{SEMANTIC_DIR}/{file_safe(key)}.png"
 
 
+# -- masks -> COCO RLE ------------------------------------------------------------------------------------------
+
+def rles_from_masks(masks: np.ndarray) -> list[dict[str, Any]]:
+    """Full-image masks (N, H, W) -> COCO compressed RLEs, identical to `coco.rle_from_mask` of each mask, faster
+    for masks that cover a few columns: the runs are found in the stripe of columns the mask touches, the empty
+    columns either side are added as counts, and pycocotools compresses the counts."""
+    from pycocotools import mask as mask_utils
+
+    out = []
+    n, h, w = masks.shape
+    for m in masks:
+        cols = np.flatnonzero(m.any(0))
+        x0, x1 = (int(cols[0]), int(cols[-1]) + 1) if len(cols) else (0, 0)
+        v = np.ascontiguousarray(m[:, x0:x1].T).ravel()  # the stripe's pixels, column-major
+        if len(v):
+            change = np.flatnonzero(v[1:] != v[:-1]) + 1
+            counts = ([0] if v[0] else []) + np.diff(np.concatenate([[0], change, [len(v)]])).tolist()
+        else:
+            counts = [0]
+        counts[0] += x0 * h
+        tail = (w - x1) * h
+        if tail:
+            if len(counts) % 2:  # the last run is zeros
+                counts[-1] += tail
+            else:
+                counts.append(tail)
+        rle = mask_utils.frPyObjects({"size": [h, w], "counts": counts}, h, w)
+        out.append({"size": [h, w], "counts": rle["counts"].decode("ascii")})
+    return out
+
+
 # -- decoding -----------------------------------------------------------------------------------------------------
 
 def _flat_embeddings(mask_embed, *, num_anchors: int):
@@ -94,12 +125,16 @@ def semantic_from_logits(logits, *, params: Sequence[float], size_hw: tuple[int,
     with torch.inference_mode():
         full = region[0] if (y1 - y0, x1 - x0) == (h, w) else F.interpolate(
             region, size=(h, w), mode="bilinear", align_corners=False)[0]
-        # argmax over classes by running comparisons (torch's argmax over the leading dim is ~20x slower here)
-        best, label = full[0], torch.zeros((h, w), dtype=torch.uint8, device=full.device)
-        for c in range(1, full.shape[0]):
-            better = full[c] > best
-            label[better] = c
-            best = torch.maximum(best, full[c])
+        # argmax over classes by running comparisons (torch's argmax over the leading dim is ~20x slower here;
+        # ties keep the lower class, as argmax); torch.where, not boolean-mask assignment (index_put is slow)
+        if full.shape[0] == 2:
+            label = (full[1] > full[0]).to(torch.uint8)
+        else:
+            best, label = full[0], torch.zeros((h, w), dtype=torch.uint8, device=full.device)
+            for c in range(1, full.shape[0]):
+                better = full[c] > best
+                label = torch.where(better, torch.tensor(c, dtype=torch.uint8, device=full.device), label)
+                best = torch.maximum(best, full[c])
     return label.cpu().numpy()
 
 
@@ -267,7 +302,7 @@ class SegmentationWriter(PredictionsWriter):
         rel = semantic_name(det.frame.key)
         _write_png(self.out_dir / rel, det.semantic)
         image["semantic_file"] = rel
-        rows = [row + [rle_from_mask(m)] for row, m in zip(detections_rows(det), det.masks)]
+        rows = [row + [rle] for row, rle in zip(detections_rows(det), rles_from_masks(det.masks))]
         key = image["file_name"]
         if key in self._by_key:  # re-done on resume
             self.records.remove(self._by_key[key])
@@ -295,4 +330,4 @@ class SegmentationWriter(PredictionsWriter):
                 "categories": [dict(c) for c in CATEGORIES]}
 
 
-__all__ = ["FrameSegmentation", "Segmenter", "SegmentationWriter", "decode_outputs", "semantic_name"]
+__all__ = ["FrameSegmentation", "Segmenter", "SegmentationWriter", "decode_outputs", "rles_from_masks", "semantic_name"]

@@ -167,6 +167,32 @@ def test_box_targets_and_paste_round_trip():
     assert iou > 0.95
 
 
+def test_rles_from_masks_equal_pycocotools_per_mask():
+    import cv2
+
+    from harvestcli.core.io.formats.coco import mask_from_rle, rle_from_mask
+    from harvestcli.core.nn.mask_head import empty_masks
+    from harvestcli.core.segment import rles_from_masks
+
+    h, w = 48, 64
+    rng = np.random.default_rng(0)
+    masks = empty_masks(9, height=h, width=w)
+    for i in range(4):
+        disc = np.zeros((h, w), np.uint8)
+        cv2.circle(disc, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(2, 20)), 1, -1)
+        masks[i] = disc > 0
+    masks[4] = True
+    masks[5, :, 0] = True
+    masks[6, :, -1] = True
+    masks[7, 0, :] = True
+    masks[7, -1, -1] = True  # masks[8] stays empty
+    for m in (masks, np.ascontiguousarray(masks)):
+        got = rles_from_masks(m)
+        assert got == [rle_from_mask(x) for x in m]
+        assert all((mask_from_rle(r) == x).all() for r, x in zip(got, m))
+    assert masks[0].flags.f_contiguous  # pasted masks are column-major: what RLE reads
+
+
 def test_paste_stays_in_box_and_image():
     from harvestcli.core.nn.mask_head import paste_masks
 

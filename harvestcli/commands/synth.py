@@ -22,6 +22,8 @@ def synth(
     size: Annotated[str, typer.Option("--size", help="Image size WIDTHxHEIGHT (D435-like intrinsics scaled to it).")] = "640x480",
     distance: Annotated[str, typer.Option("--distance", help="Canopy distance range in metres, LOW-HIGH.")] = "0.3-1.5",
     occlusion: Annotated[str, typer.Option("--occlusion", help="Leaf density in front of the fruit: low, medium or high.")] = "medium",
+    look: Annotated[str, typer.Option("--look", help="default, or bright (experimental: sparser, brighter, pinker, "
+                                                     "more sky; closer to the real orchard tiles).")] = "default",
     workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, show_default=False,
                                                    help="Processes rendering frames [default: min(2, CPUs)]; "
                                                         "the files do not depend on it.")] = None,
@@ -39,7 +41,7 @@ def synth(
 
     width, height = parse_size(size)
     config = SynthConfig(frames=frames, seed=seed, format=fmt, width=width, height=height,
-                         distance_m=parse_range(distance), occlusion=occlusion)
+                         distance_m=parse_range(distance), occlusion=occlusion, look=look)
 
     def wrap(it, total):
         return progress(it, total=total, description="synth", enabled=not no_progress)

@@ -140,10 +140,20 @@ def test_recordings_read_back(run_cli, tmp_path, fmt, name):
 
 
 @pytest.mark.parametrize("opt,value", [("--size", "abc"), ("--distance", "2-1"), ("--occlusion", "total"),
-                                       ("--format", "avi")])
+                                       ("--format", "avi"), ("--look", "neon")])
 def test_bad_options_are_usage_errors(run_cli, tmp_path, opt, value):
     code, _, err = run_cli("synth", "--out", tmp_path / "x", "--frames", "1", opt, value)
     assert code == 2 and "harvest: error" in err
+
+
+def test_bright_look_is_recorded_and_kept_on_resume(run_cli, tmp_path):
+    import yaml
+
+    out = tmp_path / "b"
+    assert run_cli("synth", "--out", out, *ARGS, "--look", "bright")[0] == 0
+    assert yaml.safe_load((out / "args.yaml").read_text())["look"] == "bright"
+    code, _, err = run_cli("synth", "--out", out, *ARGS, "--resume")
+    assert code == 2 and "look" in err
 
 
 def test_committed_sample_is_reproducible(run_cli, tmp_path):

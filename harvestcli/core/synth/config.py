@@ -10,6 +10,7 @@ from harvestcli.core.records import CameraIntrinsics
 
 FORMATS = ("folder", "ros1", "ros2", "mcap")
 OCCLUSION_LEVELS = ("low", "medium", "high")
+LOOKS = ("default", "bright")  # "bright": an experiment towards the real tiles' look (see scene.brighten)
 
 # Intel RealSense D435 colour stream at 640x480: fx = fy ~ 615 px. Scaled with the width (square pixels).
 D435_FX_640 = 615.0
@@ -59,6 +60,7 @@ class SynthConfig:
     height: int = 480
     distance_m: tuple[float, float] = (0.3, 1.5)
     occlusion: str = "medium"
+    look: str = "default"
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -69,6 +71,8 @@ class SynthConfig:
             raise UsageError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
         if self.occlusion not in OCCLUSION_LEVELS:
             raise UsageError(f"--occlusion must be one of {', '.join(OCCLUSION_LEVELS)}, got {self.occlusion!r}")
+        if self.look not in LOOKS:
+            raise UsageError(f"look must be one of {', '.join(LOOKS)}, got {self.look!r}")
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -81,7 +85,10 @@ class SynthConfig:
 
     def to_args(self) -> dict[str, Any]:
         """The settings as written to args.yaml (and compared on --resume)."""
-        return {
+        args: dict[str, Any] = {
             "frames": self.frames, "seed": self.seed, "format": self.format, "size": f"{self.width}x{self.height}",
             "distance": f"{self.distance_m[0]}-{self.distance_m[1]}", "occlusion": self.occlusion,
         }
+        if self.look != "default":  # the default's args.yaml (and so its bytes) stay as they were
+            args["look"] = self.look
+        return args

@@ -286,11 +286,12 @@ def _check_resume(out: Path, config: SynthConfig) -> None:
         old = yaml.safe_load(args_path.read_text(encoding="utf-8")) or {}
     except (OSError, yaml.YAMLError) as err:
         raise InputError(args_path, f"cannot read the previous run's settings: {err}") from None
-    new = config.to_args()
+    new = {"look": "default", **config.to_args()}  # args.yaml names the look only when it is not the default
+    old = {"look": "default", **old} if isinstance(old, dict) else {}
     diff = [k for k in new if k != "frames" and str(old.get(k)) != str(new[k])]
     if diff:
         raise UsageError(f"{out} was made with other settings ({', '.join(f'{k}={old.get(k)}' for k in diff)}): "
-                         "--resume needs the same --seed, --size, --distance, --occlusion and --format")
+                         "--resume needs the same --seed, --size, --distance, --occlusion, --look and --format")
 
 
 def _finish(out: Path, config: SynthConfig, parts: list[dict[str, Any]]) -> dict[str, Any]:

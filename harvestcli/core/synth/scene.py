@@ -338,7 +338,7 @@ def sample_scene(config: SynthConfig, index: int) -> Scene:
         r1=np.array(cn["r1"], dtype=float), cls=np.array(cn["cls"], dtype=np.int32),
         color=np.array(cn["color"], dtype=float).reshape(-1, 3),
     )
-    return Scene(
+    scene = Scene(
         spheres=spheres, discs=discs, cones=cones, n_apples=n_apples, canopy_z=d, ground_y=ground_y,
         row_z=d + float(rng.uniform(2.6, 3.8)), row_top_y=ground_y - float(rng.uniform(2.2, 3.2)),
         canopy_top_y=canopy_top_y, sun=sun, sun_strength=float(rng.uniform(0.8, 1.15)),
@@ -350,3 +350,48 @@ def sample_scene(config: SynthConfig, index: int) -> Scene:
         row_color=np.array([0.30, 0.44, 0.18]) * rng.uniform(0.8, 1.2),
         extra={"noise_seed": int(rng.integers(2**31)), "fx": intr.fx, "main_variety": main_variety},
     )
+    if config.look == "bright":
+        brighten(scene, np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(config.seed), int(index), 7]))))
+    return scene
+
+
+LIGHT_LEAF = np.array([0.56, 0.66, 0.36])
+PINK_RED = np.array([0.80, 0.26, 0.36])
+PALE_GREEN = np.array([0.74, 0.84, 0.46])
+
+
+def brighten(scene: Scene, rng: np.random.Generator) -> None:
+    """The "bright" look, applied to a sampled scene from its own random stream (the default scene's draws are
+    unchanged): towards the real orchard tiles, which are high-key photos looking into sparse, sunlit canopies
+    against the sky, with pink-red or pale green fruit, light yellow-green leaves and light bark.
+
+    - sparser canopy: a random 65-95 % of the leaves kept; in 60 % of the frames the background row is low (its
+      top 0.8-1.6 m above the ground) and hazy, so the sky shows behind the canopy;
+    - light: exposure x1.05-1.3, ambient +0.08-0.2;
+    - colours: leaves blended 20-60 % towards a light yellow-green, red fruit 30-80 % towards pink-red, green fruit
+      30-70 % towards pale green, bark x1.2-1.5.
+    """
+    D, S, C = scene.discs, scene.spheres, scene.cones
+    keep = rng.random(len(D.a)) < rng.uniform(0.65, 0.95)
+    scene.discs = Discs(center=D.center[keep], normal=D.normal[keep], axis=D.axis[keep], a=D.a[keep], b=D.b[keep],
+                        color=D.color[keep])
+    w = rng.uniform(0.2, 0.6, size=(int(keep.sum()), 1))
+    scene.discs.color = np.clip(scene.discs.color * (1 - w) + LIGHT_LEAF * w, 0.02, 1.0)
+    if rng.random() < 0.6:  # a low, hazy background row: the sky above it, behind the canopy
+        scene.row_top_y = scene.ground_y - float(rng.uniform(0.8, 1.6))
+        scene.row_color = scene.row_color * 0.6 + np.array([0.62, 0.72, 0.58]) * 0.4
+    scene.exposure *= float(rng.uniform(1.05, 1.3))
+    scene.ambient += float(rng.uniform(0.08, 0.2))
+    na = scene.n_apples
+    var = S.variety[:na]
+    t = rng.uniform(0.3, 0.8, size=(na, 1))
+    red = var == 0
+    S.color[:na][red] = S.color[:na][red] * (1 - t[red]) + PINK_RED * t[red]
+    S.color2[:na][var == 1] = S.color2[:na][var == 1] * (1 - t[var == 1]) + PINK_RED * t[var == 1]
+    g = var == 2
+    tg = np.clip(t[g] - 0.1, 0.0, 1.0)
+    S.color[:na][g] = S.color[:na][g] * (1 - tg) + PALE_GREEN * tg
+    f = float(rng.uniform(1.2, 1.5))  # the same for cones and their joints: no seams
+    bark = C.cls == CLASS_BRANCH
+    C.color[bark] = np.clip(C.color[bark] * f, 0.0, 1.0)
+    S.color[na:] = np.clip(S.color[na:] * f, 0.0, 1.0)

@@ -426,8 +426,9 @@ def _shadow(scene: Scene, points: np.ndarray, own: np.ndarray) -> np.ndarray:
         occ_r.append(C.r0[ci] + (C.r1[ci] - C.r0[ci]) * frac)
         occ_id.append(n_s + n_d + ci)
     oc, orad, oid = np.concatenate(occ_c), np.concatenate(occ_r), np.concatenate(occ_id)
-    q1, q2, h = oc @ e1, oc @ e2, oc @ L
-    p1, p2, ph = points @ e1, points @ e2, points @ L
+    q1, q2, h = (oc @ np.column_stack([e1, e2, L])).T
+    proj = points @ np.column_stack([e1, e2, L])  # one pass over the points
+    p1, p2, ph = proj[:, 0], proj[:, 1], proj[:, 2]
     lo1, hi1, lo2, hi2 = p1.min() - 0.05, p1.max() + 0.05, p2.min() - 0.05, p2.max() + 0.05
     cell = max(0.004, (hi1 - lo1) / 480.0, (hi2 - lo2) / 480.0)
     gw, gh = int((hi1 - lo1) / cell) + 1, int((hi2 - lo2) / cell) + 1

@@ -40,8 +40,8 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from harvestcli.core.atomic import write_json, write_text, write_yaml
-from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.atomic import atomic_path, write_json, write_text, write_yaml
+from harvestcli.core.errors import HarvestError, InputError, UsageError
 from harvestcli.core.records import CATEGORIES, Annotation, Dataset, Frame, ImageEntry
 
 from .config import CAMERA_FRAME_ID, MAX_RANGE_M, SynthConfig
@@ -123,15 +123,34 @@ def _part(config: SynthConfig, sf: SynthFrame) -> dict[str, Any]:
     }
 
 
-def _write_frame_files(out: Path, config: SynthConfig, sf: SynthFrame) -> dict[str, Any]:
-    from harvestcli.core.io.images import write_image
+def _write_unsynced(path: Path, data: bytes) -> None:
+    """Atomic (a temporary file renamed into place: a killed run never leaves half a file) but not fsync'ed: the
+    four files of every frame each cost ~17 ms of waiting in fsync, a fifth of a frame's time. The data-set files
+    written at the end are fsync'ed (core.atomic); after a power cut, re-run without --resume."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
+
+def _png(image: np.ndarray) -> bytes:
+    """PNG bytes exactly as core.io.images.write_image encodes them (RGB stored as BGR, compression 3)."""
+    import cv2
+
+    arr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image
+    ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:  # pragma: no cover - uint8/uint16 images always encode
+        raise HarvestError(f"cannot encode a {arr.dtype} image of shape {arr.shape} as PNG")
+    return buf.tobytes()
+
+
+def _write_frame_files(out: Path, config: SynthConfig, sf: SynthFrame) -> dict[str, Any]:
     part = _part(config, sf)
     if config.format == "folder":
-        write_image(out / sf.key, sf.view.color)
-        write_image(out / "depth" / f"{sf.index:06d}.png", sf.depth_mm)
-    write_image(out / part["semantic_file"], sf.view.semantic)
-    write_json(out / ".parts" / f"{sf.index:06d}.json", part)
+        _write_unsynced(out / sf.key, _png(sf.view.color))
+        _write_unsynced(out / "depth" / f"{sf.index:06d}.png", _png(sf.depth_mm))
+    _write_unsynced(out / part["semantic_file"], _png(sf.view.semantic))
+    # last: on --resume a frame counts as done only when its part (and its image files) exist
+    _write_unsynced(out / ".parts" / f"{sf.index:06d}.json",
+                    (json.dumps(part, allow_nan=False, separators=(",", ":")) + "\n").encode("utf-8"))
     return part
 
 

@@ -28,7 +28,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# one core: BLAS reads these when numpy is imported, so they are set before the import (a multi-threaded
+# OpenBLAS on the labeller's small matrix products is 4x slower on a busy 2-core machine, not faster)
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -218,5 +223,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     main()

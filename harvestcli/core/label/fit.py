@@ -8,14 +8,19 @@
    `n_kernels` kernels in the PCA-reduced feature space.
 2. Template: the average foreground map of the seed boxes (see refine.py).
 3. ROI filter (optional, torch): trained on seed boxes vs. the labeller's own misses and random background.
-4. Score threshold: the NCC score that maximises the mean per-image F1 (IoU 0.5, by core.metrics) on the seed
+4. Patch band: the thesis keeps patches of 250-2000 px; the finest level's upper bound grows to the seed's
+   95th-percentile apple box area when the seed's fruit are larger (photos taken closer, or a larger camera
+   resolution), so the finest, sharpest foreground map handles every fruit size the seed shows and the coarser
+   levels (bands x4 per level) add the larger ones, merged by NMS. Measured on orchard tiles whose apples are
+   30-90 px across: candidates at IoU >= 0.5 with a fruit rise from 27 % to 40 % (benchmarks/label_bench.py).
+5. Score threshold: the NCC score that maximises the mean per-image F1 (IoU 0.5, by core.metrics) on the seed
    images.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +54,7 @@ class FitConfig:
     filter_epochs: int = 12
     threads: int = 2
     seed: int = 0
+    learn_patch_band: bool = True  # grow the band's upper bound to the seed's fruit sizes (see the docstring)
 
 
 def _resolve_image(root: Path, file_name: str) -> Path | None:
@@ -244,6 +250,15 @@ def _filter_samples(seeds: list[SeedImage], labeller: Any, *, rng: np.random.Gen
     return np.concatenate(xs), np.concatenate(ys)
 
 
+def learned_patch_band(seeds: list[SeedImage], band: tuple[float, float]) -> tuple[float, float]:
+    """The patch-area band with its upper bound raised to the seed's 95th-percentile apple box area."""
+    boxes = np.concatenate([s.boxes_xyxy for s in seeds]) if seeds else np.zeros((0, 4))
+    if not len(boxes):
+        return band
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    return band[0], float(max(band[1], round(float(np.percentile(areas, 95)), -1)))
+
+
 def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = None,
         config: FitConfig | None = None) -> LabellerModel:
     """Fit a labeller on a seed COCO file."""
@@ -252,6 +267,8 @@ def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = No
     params = params or LabellerParams()
     config = config or FitConfig()
     seeds = load_seed(seed_path)
+    if config.learn_patch_band:
+        params = replace(params, patch_area_px=learned_patch_band(seeds, params.patch_area_px))
     try:
         apples, others = collect_samples(seeds, params=params, config=config)
     except InputError as err:

@@ -18,7 +18,7 @@ from .features import LEVEL_SCALES
 from .pixels import PixelModel
 
 FORMAT = "harvest-labeller"
-VERSION = 1
+VERSION = 2  # 2: class-normalised pixel likelihoods (the template and threshold of a version-1 model no longer fit)
 FILTER_NAME = "labeller_filter.pt"
 _ARRAYS = ("feat_mean", "feat_std", "projection", "kernel_class", "kernel_mean", "kernel_var")
 
@@ -30,7 +30,7 @@ class LabellerParams:
     window_px: int = 6
     scales: tuple[int, ...] = LEVEL_SCALES
     patch_area_px: tuple[float, float] = (250.0, 2000.0)
-    merge_iou: float = 0.5
+    merge_iou: float = 0.7  # across levels; the refined boxes' final NMS (final_iou) removes the rest
     final_iou: float = 0.4
     filter_min_prob: float = 0.5
 

@@ -1,12 +1,16 @@
 """Pixel classes: one Gaussian mixture per class over the (standardised, PCA-reduced) neighbourhood features.
 
-Likelihood, normalised to [0, 1]: for a kernel with mean m and diagonal covariance S, a pixel x at squared
-Mahalanobis distance d2 = (x - m)^T S^-1 (x - m) gets P(chi2_D > d2), the probability that a sample drawn from
-that kernel lies farther from its mean than x (D = the reduced feature dimension). It is 1 at the mean, falls
-monotonically, and is comparable between kernels and classes whatever their volume; a class's likelihood is
-the max over its kernels (the thesis), and a pixel is background when its class's likelihood does not exceed
-0.3, i.e. when it lies outside the 70 % ellipsoid of the kernels of its class. Which class a pixel takes is
-decided by the kernels' densities (which do account for volume).
+A class's likelihood is the max over its kernels' densities (the thesis), and the classes' likelihoods are
+normalised to sum to 1 over the classes (equal class priors): L_c(x) = max_k N_k(x) / sum_c' max_k N_k(x), a
+value in [0, 1] comparable between pixels, levels and images. A pixel takes its most likely class and is
+background when no class exceeds 0.3 (the thesis's rule: the pixel is close to none of the classes more than
+to the others).
+
+Why not an absolute normalisation (e.g. the chi2 probability of lying inside a kernel's ellipsoid): measured
+on the orchard tiles it drops ~30 % of the apple pixels by construction (a Gaussian puts 30 % of its own samples
+outside its 70 % ellipsoid), and the brightest, most uniform fruit interiors, more extreme than any training
+window, fall outside every kernel; the class-normalised value keeps them (see benchmarks/label_bench.py).
+`chi2_likelihoods` keeps that absolute measure for diagnostics.
 """
 
 from __future__ import annotations
@@ -55,34 +59,37 @@ class PixelModel:
                 out[:, c] = per_kernel[:, sel].max(axis=1)
         return out
 
-    def scores(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, C) normalised likelihoods in [0, 1] and (N, C) log densities, each the max over a class's kernels."""
+    def log_densities(self, features: np.ndarray) -> np.ndarray:
+        """(N, C) log density of each class: the max over its kernels (constants common to all kernels dropped)."""
+        d2 = self._d2(features)
+        log_norm = -0.5 * np.log(self.kernel_var).sum(axis=1)  # kernel volume
+        return self._per_class((log_norm[None] - 0.5 * d2).astype(np.float32))
+
+    def posteriors(self, features: np.ndarray) -> np.ndarray:
+        """(N, C) class likelihoods normalised over the classes (rows sum to 1)."""
+        dens = self.log_densities(features)
+        dens = dens - dens.max(axis=1, keepdims=True)
+        p = np.exp(dens)
+        return (p / p.sum(axis=1, keepdims=True)).astype(np.float32)
+
+    def chi2_likelihoods(self, features: np.ndarray) -> np.ndarray:
+        """(N, C) absolute likelihoods: P(chi2_D > d2) of each class's nearest kernel (1 at a mean)."""
         from scipy.special import gammaincc
 
         d2 = self._d2(features)
-        # the chi2 survival is decreasing in d2, so the max over a class's kernels is the survival of their min d2
-        lik = gammaincc(0.5 * self.dim, 0.5 * -self._per_class(-d2)).astype(np.float32)
-        log_norm = -0.5 * np.log(self.kernel_var).sum(axis=1)  # kernel volume (constants cancel)
-        dens = self._per_class((log_norm[None] - 0.5 * d2).astype(np.float32))
-        return lik, dens
+        return gammaincc(0.5 * self.dim, 0.5 * -self._per_class(-d2)).astype(np.float32)
 
     def likelihoods(self, features: np.ndarray) -> np.ndarray:
-        """(H, W, F) features → (H, W, C) class likelihoods in [0, 1] (max over each class's kernels)."""
-        lik, _ = self.scores(features)
-        return lik.reshape(*features.shape[:-1], len(self.class_names))
+        """(H, W, F) features → (H, W, C) class likelihoods in [0, 1], summing to 1 over the classes."""
+        return self.posteriors(features).reshape(*features.shape[:-1], len(self.class_names))
 
     def classify(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(labels (H, W) int with -1 = background, apple likelihood (H, W)) for one level's features.
-
-        A pixel takes the class of its densest kernel (volume-aware, so a broad kernel does not swallow its
-        neighbours' pixels) and is background when that class's normalised likelihood is not above 0.3.
-        """
+        """(labels (H, W) int with -1 = background, apple likelihood (H, W)) for one level's features."""
         shape = features.shape[:-1]
-        lik, dens = self.scores(features)
-        best = dens.argmax(axis=1)
-        best_lik = lik[np.arange(len(best)), best]
-        labels = np.where(best_lik > self.background_below, best, -1)
-        return labels.reshape(shape), lik[:, 0].reshape(shape)
+        post = self.posteriors(features)
+        best = post.argmax(axis=1)
+        labels = np.where(post[np.arange(len(best)), best] > self.background_below, best, -1)
+        return labels.reshape(shape), post[:, 0].reshape(shape)
 
     def apple_map(self, features: np.ndarray) -> np.ndarray:
         """(H, W) float32 foreground map: the apple likelihood where apple is the pixel's class, else 0."""

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Does a detector trained on `harvest synth` frames ONLY find apples in real orchard photos better than chance?
 #
-#   benchmarks/synth_to_real.sh [RUN_DIR] [EPOCHS]        (defaults: /tmp/s2r, 10)
+#   benchmarks/synth_to_real.sh [RUN_DIR] [EPOCHS]        (defaults: /tmp/s2r, 8)
 #   LOOK=bright benchmarks/synth_to_real.sh /tmp/s2rb 8   (the experimental `harvest synth --look bright`)
 #
 # 1. synthetic data: 2 x 320 frames 640x480 (seeds 1001, 1004) to train, 40 (seed 1002) to validate (best epoch)
@@ -18,11 +18,22 @@
 #    and, as the ceiling, the bundled detector trained on the real training photos (harvestcli/data/lednet_lwnet.pt).
 # Prints one table: F1 at 0.5 (per-image mean, the thesis's F1), best F1 over thresholds, AP50, for every model.
 #
+# Measured (shared 2-core machine, load ~9; training stopped at the 25-minute budget: default look 8 epochs,
+# bright look 7 epochs; best epoch by synthetic-validation F1 = 7 in both), test photos 123 tiles / 1094 apples
+# (applebbch81) and 54 / 539 (applebbch76):
+#
+#   model                      applebbch81: F1@0.5 best-F1  AP50    applebbch76: F1@0.5 best-F1  AP50
+#   synth, --look default                   0.042   0.089  0.022                 0.038   0.069  0.042
+#   synth, --look bright                    0.290   0.303  0.230                 0.176   0.194  0.167
+#   untrained (top 300 boxes)               0.000   0.024  0.006                 0.000   0.017  0.004
+#   random boxes                            0.002   0.009  0.000                 0.006   0.010  0.000
+#   bundled, trained on real tiles          0.867   0.868  0.890                 0.724   0.728  0.768
+#
 # Steps whose output exists are skipped (delete RUN/eval/MODEL-SET to redo one).
 # Splits: SPLITS=/tmp/seg/run/splits (made by scripts/train_default_detector.sh step 1, or below if missing).
 set -euo pipefail
 RUN=${1:-/tmp/s2r}
-EPOCHS=${2:-10}
+EPOCHS=${2:-8}
 H=${HARVEST:-harvest}
 SPLITS=${SPLITS:-/tmp/seg/run/splits}
 SYN=${SYN:-$RUN/synth}

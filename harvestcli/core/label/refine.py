@@ -4,11 +4,12 @@ The template is the mean foreground map of the seed images' apple boxes, each re
 with a margin of TEMPLATE_MARGIN box sizes on every side (so it holds the fall-off to background). A ROI's
 search region of the foreground map is resized so the nominal template is WORK_PX wide, then
 cv2.matchTemplate(TM_CCOEFF_NORMED) runs at every scale of SCALES; the best (scale, offset) gives the refined
-box. The search runs PASSES times, each from the previous pass's box (coarse to fine: a box that starts far
-off moves most of the way in the first pass and settles in the second); the last pass's NCC value is the
-label's score. Measured on held-out orchard tiles (benchmarks/label_bench.py) two passes with a 0.15 offset
-reach IoU >= 0.5 for ~10 % more candidates than one pass with 0.3, and a wider scale range moves good boxes
-off their fruit more often than it rescues bad ones.
+box. The search runs up to PASSES times, each from the previous pass's box (coarse to fine: a box that starts
+far off moves most of the way in the first pass and settles in the second); a pass is kept only when it raises
+the NCC value, and the best NCC value is the label's score. Measured on held-out orchard tiles
+(benchmarks/label_bench.py): two passes with a 0.15 offset reach IoU >= 0.5 for ~10 % more candidates than one
+pass with 0.3; a wider scale range moves good boxes off their fruit more often than it rescues bad ones; 7
+scales over 0.8-1.25 (steps of ~7 %) beat 5 over 0.75-1.3 (mean per-image F1 on the fit images 0.548 -> 0.577).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 TEMPLATE_PX = 32
 TEMPLATE_MARGIN = 0.25
 WORK_PX = 24
-SCALES: tuple[float, ...] = (0.75, 0.87, 1.0, 1.15, 1.3)
+SCALES: tuple[float, ...] = (0.8, 0.87, 0.93, 1.0, 1.07, 1.15, 1.25)
 SEARCH_OFFSET = 0.15  # the search region reaches this many box sizes beyond the largest template
 PASSES = 2
 
@@ -66,10 +67,13 @@ def build_template(fg_maps: list[np.ndarray], boxes_per_image: list[np.ndarray],
 def refine_box(fg: np.ndarray, box_xyxy: tuple[float, float, float, float], template: np.ndarray, *,
                map_scale: int, passes: int = PASSES) -> tuple[tuple[float, float, float, float], float]:
     """(refined box in full-resolution pixels, NCC score in [-1, 1]) for one ROI, after `passes` searches."""
-    box, score = box_xyxy, 0.0
-    for _ in range(max(1, passes)):
-        box, score = _search(fg, box, template, map_scale=map_scale)
-    return box, score
+    best_box, best_score = _search(fg, box_xyxy, template, map_scale=map_scale)
+    for _ in range(max(1, passes) - 1):
+        box, score = _search(fg, best_box, template, map_scale=map_scale)
+        if score <= best_score:  # the search grid moved with the box; keep the better match
+            break
+        best_box, best_score = box, score
+    return best_box, best_score
 
 
 def _search(fg: np.ndarray, box_xyxy: tuple[float, float, float, float], template: np.ndarray, *,

@@ -39,6 +39,7 @@ def test_likelihoods_normalised_and_disc_is_apple(fitted_model):
     feats = pyramid_features(img, window_px=fitted_model.params.window_px)
     lik = fitted_model.pixels.likelihoods(feats[0])
     assert lik.min() >= 0.0 and lik.max() <= 1.0
+    assert np.allclose(lik.sum(axis=2), 1.0, atol=1e-5)  # normalised over the classes
     fg = fitted_model.pixels.apple_map(feats[0])
     assert fg[40, 40] > 0.3  # the disc's centre (1/4 level)
     assert (fg[:8, :8] == 0).all()  # green noise far from it
@@ -66,6 +67,18 @@ def test_patches_outside_the_size_band_are_dropped():
     fg = _disc_map(64, [(10, 10, 1.5), (40, 40, 5), (14, 46, 9)])
     cands = find_candidates([fg], scales=(4,), patch_area_px=(250, 2000), image_size_wh=(256, 256))
     assert cands and all(abs(c.cx - 162) < 8 and abs(c.cy - 162) < 8 for c in cands)
+
+
+def test_patch_band_grows_to_the_seed_fruit_sizes():
+    from harvestcli.core.label.fit import SeedImage, learned_patch_band
+
+    def seed(side: float) -> SeedImage:
+        boxes = np.array([[0, 0, side, side]] * 20, float)
+        return SeedImage(key="x", image=np.zeros((8, 8, 3), np.uint8), boxes_xyxy=boxes, other_boxes={})
+
+    assert learned_patch_band([seed(30)], (250.0, 2000.0)) == (250.0, 2000.0)  # 900 px fruit: the thesis's band
+    assert learned_patch_band([seed(80)], (250.0, 2000.0)) == (250.0, 6400.0)  # closer photos: up to their size
+    assert learned_patch_band([], (250.0, 2000.0)) == (250.0, 2000.0)
 
 
 def test_ncc_refinement_recovers_shift_and_scale():

@@ -13,6 +13,9 @@
 # Backbone: LW-net taken from the default detector (DETECTOR, default the bundled lednet_lwnet.pt), frozen for the
 # first 2/3 of the epochs (--freeze-epochs default with --pretrained), as the thesis freezes its pretrained one.
 # CPU: 1 torch thread + 1 data worker, bf16 autocast (the shared 2-core machine).
+# The bundled file itself is still the embedding-only decoder of commit f1b2c28's recipe (15 + MORE_EPOCHS=23); this
+# recipe, 15 epochs, gave the box-reading candidate (synth test iou_mask 0.797 vs 0.564, branch 0.671 vs 0.757,
+# real-tile F1 lower), not bundled: DST=PATH packages elsewhere.
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
 # Stages: data -> train -> eval (synth test at --conf 0.5 and at the validation-best conf, real-tile validation
@@ -89,7 +92,7 @@ train() {
 }
 
 package() {
-  python3 - "$RUN" "$HERE/harvestcli/data/dasnet_v2_lwnet.pt" "$EPOCHS" "${MORE_EPOCHS:-}" <<'PY'
+  python3 - "$RUN" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" <<'PY'
 import json, sys
 from pathlib import Path
 from harvestcli.core.nn.release import package_weights

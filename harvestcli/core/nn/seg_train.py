@@ -117,6 +117,12 @@ class SegTask:
                            strides=model_config.strides, config=loss_config, detection=self.detection_on,
                            segmentation=self.segmentation_on)
 
+    def best_eligible(self, epoch: int) -> bool:
+        """Whether epoch (1-based) may become best.pt: in DaSNet-v1's M2 the segmentation heads train only after
+        the detection-only epochs, and detection is frozen after them, so box F1 alone would keep an epoch whose
+        semantic head is untrained."""
+        return self.v2 or self.config.schedule != "M2" or epoch > self.freeze_epochs
+
     # -- validation ---------------------------------------------------------------------------------------------
 
     def validate(self, model: torch.nn.Module, *, gt: Dataset, model_config, callback: Callback | None = None

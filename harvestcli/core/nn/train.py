@@ -7,7 +7,7 @@ the epoch and step counters besides the optimiser's moments.
 
 Every epoch: the training losses and, on the validation images, the metrics of `harvestcli.core.metrics`
 (thesis per-image F1, pooled F1, precision, recall at `conf_thr`; AP50/AP; best F1 over thresholds). The
-best epoch by validation `f1` is `weights/best.pt`.
+best epoch by validation `f1` is `weights/best.pt` (for DaSNet-v1's M2, among the epochs after detection-only training).
 """
 
 from __future__ import annotations
@@ -431,7 +431,10 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             row["val_s"] = round(time.monotonic() - t1, 2)
             rows.append(row)
             f1 = row.get("f1")
-            improved = (f1 is not None and f1 > best_f1) or best_epoch is None
+            eligible = task.best_eligible(epoch + 1) if task else True
+            # a best picked before any epoch could be (M2's detection phase) gives way to the first that can
+            stale = best_epoch is not None and task is not None and not task.best_eligible(best_epoch)
+            improved = best_epoch is None or (eligible and (stale or (f1 is not None and f1 > best_f1)))
             if improved:
                 best_f1, best_epoch = (f1 if f1 is not None else -1.0), epoch + 1
             state = {k: v.detach().clone() for k, v in model.state_dict().items()}

@@ -453,3 +453,20 @@ def test_train_loop_on_mixed_labels(tmp_path):
     assert metrics["iou_branch"] is not None
     model, cfg = load_model(out / "weights" / "best.pt")
     assert cfg.model == "dasnet-v2" and hasattr(model, "mask_decoder")
+
+
+def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
+    """M2 freezes detection after freeze_epochs, so box F1 cannot improve then; best.pt must still be an epoch
+    whose segmentation heads have trained, not the last detection-only epoch."""
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig, train
+
+    task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
+    assert [task.best_eligible(e) for e in (1, 2, 3)] == [False, False, True]
+    synth = make_seg_dataset(tmp_path / "s", n=2)
+    out = tmp_path / "run"
+    s = train(TrainConfig(data=[str(synth)], val=[str(synth)], out=str(out), model="dasnet-v1", variant="A",
+                          schedule="M2", epochs=3, freeze_epochs=2, batch=2, imgsz=64, width=0.25, warmup_iters=1,
+                          threads=1, seed=0))
+    assert s["best_epoch"] == 3
+    assert json.loads((out / "metrics.json").read_text())["best_epoch"] == 3

@@ -9,7 +9,7 @@ from __future__ import annotations
 import abc
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -118,13 +118,33 @@ def open_source(path: str | os.PathLike[str], options: SourceOptions | None = No
     options = options or SourceOptions()
     p = Path(path)
     kind = detect_kind(p)
+    if kind == "folder" and _is_dataset_folder(p, options):
+        # a data-set folder (synth's output, a COCO export: annotations.json beside color/, depth/ or images/)
+        # reads as its annotations.json, so the keys are the data set's file names
+        p, kind = p / "annotations.json", "coco"
     if kind in ("image", "folder"):
         return ImageFolderSource(p, options)
     if kind == "coco":
-        return CocoImagesSource(p, options)
+        return CocoImagesSource(p, _with_dataset_depth(p.parent, options))
     from .recordings import open_recording  # noqa: PLC0415 - rosbags/mcap only when a recording is read
 
     return open_recording(p, options, kind=kind)
+
+
+def _with_dataset_depth(folder: Path, options: SourceOptions) -> SourceOptions:
+    """synth's layout: depth/ and camera.yaml beside the data set's JSON are its depth and intrinsics, unless
+    --depth-dir / --intrinsics say otherwise."""
+    if options.depth_dir is None and options.intrinsics_path is None and (folder / "depth").is_dir() \
+            and (folder / "camera.yaml").is_file():
+        return replace(options, depth_dir=folder / "depth", intrinsics_path=folder / "camera.yaml")
+    return options
+
+
+def _is_dataset_folder(path: Path, options: SourceOptions) -> bool:
+    """A folder with annotations.json and no images of its own (they are in sub-folders)."""
+    if options.recursive or not (path / "annotations.json").is_file():
+        return False
+    return not any(f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES for f in path.iterdir())
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -105,3 +105,23 @@ def test_coco_dataset_images_subfolder_and_missing(tmp_path):
     (tmp_path / "ds.json").write_text(json.dumps(ds))
     with pytest.raises(InputError, match="1 of 2 images not found.*gone.png"):
         open_source(tmp_path / "ds.json")
+
+
+def test_dataset_folder_reads_as_its_annotations(tmp_path):
+    """A folder with annotations.json and its images in sub-folders (synth's output) reads as the data set; a
+    folder that holds images itself stays a folder of images."""
+    _folder(tmp_path, n=2)
+    ds = {"images": [{"id": 1, "file_name": "color/f01.png", "width": 64, "height": 48}], "annotations": []}
+    (tmp_path / "annotations.json").write_text(json.dumps(ds))
+    src = open_source(tmp_path)
+    assert [f.key for f in src.frames()] == ["color/f01.png"]
+    write_image(tmp_path / "top.png", np.zeros((8, 8, 3), np.uint8))
+    assert [f.key for f in open_source(tmp_path).frames()] == ["top.png"]
+
+
+def test_synth_sample_folder_is_rgbd():
+    from tests.conftest import SAMPLES
+
+    frames = list(open_source(SAMPLES / "synth").frames())
+    assert len(frames) == 4 and all(f.depth is not None and f.intrinsics is not None for f in frames)
+    assert frames[0].key == "color/000000.png"

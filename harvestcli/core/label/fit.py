@@ -13,8 +13,10 @@
    resolution), so the finest, sharpest foreground map handles every fruit size the seed shows and the coarser
    levels (bands x4 per level) add the larger ones, merged by NMS. Measured on orchard tiles whose apples are
    30-90 px across: candidates at IoU >= 0.5 with a fruit rise from 27 % to 40 % (benchmarks/label_bench.py).
-5. Score threshold: the NCC score that maximises the mean per-image F1 (IoU 0.5, by core.metrics) on the seed
-   images.
+5. Thresholds: the ROI filter's probability threshold (of `filter_grid`) and the NCC score threshold that
+   together maximise the mean per-image F1 (IoU 0.5, by core.metrics) on the seed images. The filter is
+   trained on those images, so its threshold is chosen in-sample; measured on held-out orchard tiles the seed
+   F1 ranked the filter thresholds 0.3 .. 0.85 in the same order as the held-out F1 (best 0.7 on both).
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ class FitConfig:
     threads: int = 2
     seed: int = 0
     learn_patch_band: bool = True  # grow the band's upper bound to the seed's fruit sizes (see the docstring)
+    filter_grid: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9)  # ROI-filter thresholds tried on the seed images
 
 
 def _resolve_image(root: Path, file_name: str) -> Path | None:
@@ -285,12 +288,22 @@ def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = No
         x, y = _filter_samples(seeds, labeller, rng=rng)
         model.filter_state = train_filter(x, y, epochs=config.filter_epochs, seed=config.seed, threads=config.threads)
     labeller = Labeller(model, use_filter=config.train_filter, threads=config.threads)
-    preds = [labeller.label(s.image, min_score=-1.0) for s in seeds]
-    pb = [np.array([p.box_xyxy for p in ps], np.float64).reshape(-1, 4) for ps in preds]
-    sc = [np.array([p.score for p in ps], np.float64) for ps in preds]
     gts = [s.boxes_xyxy for s in seeds]
     sizes = [(s.image.shape[1], s.image.shape[0]) for s in seeds]
-    model.score_threshold, fit_f1 = best_threshold(pb, sc, gts, sizes_wh=sizes)
+    maps = [labeller.foreground_maps(s.image) for s in seeds]
+    cands = [labeller.candidates(s.image, fg) for s, fg in zip(seeds, maps)]
+    best: tuple[float, float, float] | None = None  # (F1, filter threshold, score threshold)
+    for filter_min_prob in (config.filter_grid if config.train_filter else (params.filter_min_prob,)):
+        model.params = replace(params, filter_min_prob=filter_min_prob)
+        preds = [labeller.refine(s.image, fg, c) for s, fg, c in zip(seeds, maps, cands)]
+        pb = [np.array([p.box_xyxy for p in ps], np.float64).reshape(-1, 4) for ps in preds]
+        sc = [np.array([p.score for p in ps], np.float64) for ps in preds]
+        thr, f1 = best_threshold(pb, sc, gts, sizes_wh=sizes)
+        if best is None or f1 > best[0] + 1e-9:  # ties keep the lower filter threshold
+            best = (f1, filter_min_prob, thr)
+    assert best is not None
+    fit_f1, filter_min_prob, model.score_threshold = best
+    model.params = replace(params, filter_min_prob=filter_min_prob)
     model.info = {
         "seed": str(seed_path), "seed_images": len(seeds), "seed_boxes": int(sum(len(g) for g in gts)),
         "samples_per_class": config.samples_per_class, "n_kernels": config.n_kernels, "pca_dim": pixels.dim,

@@ -7,7 +7,7 @@ ran, and the ratio to a baseline timed in the same run: encoding the frame's col
 on one core (the unavoidable I/O cost of writing a frame). The files are checked to be the same for 1 and 2
 workers.
 
-    python3 benchmarks/synth_bench.py [--frames 16] [--size 640x480] [--occlusion medium] [--distance 0.3-1.5]
+    python3 benchmarks/synth_bench.py [--frames 48] [--size 640x480] [--occlusion medium] [--distance 0.3-1.5]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def _files(root: Path) -> dict[str, bytes]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--frames", type=int, default=48)  # enough to amortise the pool start, as a recording does
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--occlusion", default="medium")
     ap.add_argument("--distance", default="0.3-1.5")

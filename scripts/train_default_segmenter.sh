@@ -13,9 +13,10 @@
 # Backbone: LW-net taken from the default detector (DETECTOR, default the bundled lednet_lwnet.pt), frozen for the
 # first 2/3 of the epochs (--freeze-epochs default with --pretrained), as the thesis freezes its pretrained one.
 # CPU: 1 torch thread + 1 data worker, bf16 autocast (the shared 2-core machine).
-# The bundled file itself is still the embedding-only decoder of commit f1b2c28's recipe (15 + MORE_EPOCHS=23); this
-# recipe, 15 epochs, gave the box-reading candidate (synth test iou_mask 0.797 vs 0.564, branch 0.671 vs 0.757,
-# real-tile F1 lower), not bundled: DST=PATH packages elsewhere.
+# The bundled file: `MORE_EPOCHS=23 PICK=last scripts/train_default_segmenter.sh RUN 15` — 15 epochs (backbone
+# frozen for 10), resumed to 23, the LAST epoch packaged (PICK=last): validation F1 at 0.5 alone picked epoch 15,
+# whose branch IoU and best-threshold F1 trail the final epoch (val metrics.csv; figures in the sidecar).
+# DST=PATH packages elsewhere.
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
 # Stages: data -> train -> eval (synth test at --conf 0.5 and at the validation-best conf, real-tile validation
@@ -92,15 +93,21 @@ train() {
 }
 
 package() {
-  python3 - "$RUN" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" <<'PY'
+  python3 - "$RUN" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "${PICK:-best}" <<'PY'
 import json, sys
 from pathlib import Path
 from harvestcli.core.nn.release import package_weights
-run, dst, epochs, more = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+run, dst, epochs, more, pick = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5]
+import csv
 metrics = json.loads((run / "metrics.json").read_text())
 recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
-sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; best epoch {metrics.get('best_epoch')} by validation F1",
-           "training_metrics": metrics}
+if pick == "last":
+    last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
+    metrics = {k: (float(v) if k != "epoch" else int(v)) for k, v in last.items() if v not in ("", None)}
+    chosen = f"last epoch {metrics['epoch']} (PICK=last)"
+else:
+    chosen = f"best epoch {metrics.get('best_epoch')} by validation F1"
+sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; {chosen}", "training_metrics": metrics}
 def read(p):
     return json.loads(p.read_text()) if p.is_file() else None
 test = {}
@@ -112,15 +119,23 @@ if test:
 real = {name: read(run / f"eval-real-{name}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
 if any(real.values()):
     sidecar["real_val_photos_conf_0.5"] = real
-info = package_weights(run / "weights" / "best.pt", dst, sidecar=sidecar)
+info = package_weights(run / "weights" / f"{pick}.pt", dst, sidecar=sidecar)
 print(json.dumps(info["file"]["bytes"]), "bytes")
 PY
 }
 
 evaluate() {
-  W=${WEIGHTS:-$RUN/weights/best.pt}
+  W=${WEIGHTS:-$RUN/weights/${PICK:-best}.pt}
   T="$RUN/synth/test"
-  BEST=$(python3 -c "import json,sys; print(round(json.load(open(sys.argv[1]))['best_conf'], 2))" "$RUN/metrics.json")
+  # the packaged epoch's validation-best threshold (metrics.json holds the best epoch's, metrics.csv every epoch's)
+  BEST=$(python3 - "$RUN" "${PICK:-best}" <<'PY'
+import csv, json, sys
+from pathlib import Path
+run, pick = Path(sys.argv[1]), sys.argv[2]
+row = list(csv.DictReader(open(run / "metrics.csv")))[-1] if pick == "last" else json.loads((run / "metrics.json").read_text())
+print(round(float(row["best_conf"]), 2))
+PY
+)
   for conf in 0.5 "$BEST"; do
     E="$RUN/eval-test-conf$conf"
     $HARVEST segment "$T/annotations.json" --weights "$W" --out "$E/seg" --conf "$conf" --imgsz 640 --no-progress --json | tail -1

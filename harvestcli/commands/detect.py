@@ -7,13 +7,13 @@ opens in Foxglove's Image panel.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
+from ._console import print_json_line, stdout_console
+from ._predict_loop import predict_frames
 from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
     source_options,
@@ -117,43 +117,21 @@ def detect(
     })
 
     overlay_dir = out / "overlays" if overlays else None
-    log = None
-    if mcap_out is not None:
-        from harvestcli.core.io.foxglove import FoxgloveMcapWriter
-
-        log = FoxgloveMcapWriter(mcap_out)
     names = {int(c): n for c, n in zip(detector.category_ids, detector.model_config.category_names)}
-    n_new = n_skipped = n_boxes = 0
-    t0 = time.perf_counter()
-    try:
-        stream = detector.stream(src.frames(), skip=writer.previous if resume else None)
-        for index, det in enumerate(progress(stream, total=src.count_hint(), description="detect",
-                                             enabled=not no_progress, unit="images")):
-            is_new = det.frame.key not in writer.done
-            if is_new:
-                writer.add(det)
-                n_new += 1
-                n_boxes += len(det)
-            else:
-                n_skipped += 1
-            if overlay_dir is not None:
-                from harvestcli.core.render import draw_detections, overlay_name, write_overlay
 
-                path = overlay_dir / overlay_name(det.frame.key)
-                if is_new or not path.is_file():
-                    labels = [names.get(int(c), str(c)) for c in det.category_ids] if len(names) > 1 else None
-                    write_overlay(path, draw_detections(det.frame.color, det.boxes_xyxy, det.scores, labels=labels))
-            if log is not None:
-                _log_frame(log, det, index=index, image_format=mcap_images)
-        elapsed = time.perf_counter() - t0
-        counts = writer.finish(info={"description": "harvest detect", "model": model_summary(detector)})
-        if log is not None:
-            log.close()
-    except BaseException:
-        writer.close()
-        if log is not None:
-            log.abort()
-        raise
+    def draw(det):
+        from harvestcli.core.render import draw_detections
+
+        labels = [names.get(int(c), str(c)) for c in det.category_ids] if len(names) > 1 else None
+        return draw_detections(det.frame.color, det.boxes_xyxy, det.scores, labels=labels)
+
+    done = predict_frames(
+        detector.stream(src.frames(), skip=writer.previous if resume else None), writer=writer,
+        total=src.count_hint(), description="detect", no_progress=no_progress,
+        info={"description": "harvest detect", "model": model_summary(detector)}, overlay_dir=overlay_dir,
+        draw=draw, mcap_out=mcap_out,
+        log_frame=lambda log, det, index: _log_frame(log, det, index=index, image_format=mcap_images))
+    n_new, n_skipped, n_boxes, elapsed, counts = done.images, done.skipped, done.found, done.seconds, done.counts
     t = detector.timings
     summary: dict[str, Any] = {
         "command": "detect", "predictions": str(writer.path), "images": n_new, "skipped": n_skipped,

@@ -8,13 +8,13 @@ the source images and the masks as foxglove.ImageAnnotations.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
+from ._console import print_json_line, stdout_console
+from ._predict_loop import predict_frames
 from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
     source_options,
@@ -90,43 +90,19 @@ def segment(
         "limit": limit,
     })
     overlay_dir = out / "overlays" if overlays else None
-    log = None
-    if mcap_out is not None:
-        from harvestcli.core.io.foxglove import FoxgloveMcapWriter
 
-        log = FoxgloveMcapWriter(mcap_out)
-    n_new = n_skipped = n_apples = 0
-    t0 = time.perf_counter()
-    try:
-        stream = segmenter.stream(src.frames(), skip=writer.previous if resume else None)
-        for index, seg in enumerate(progress(stream, total=src.count_hint(), description="segment",
-                                             enabled=not no_progress, unit="images")):
-            is_new = seg.frame.key not in writer.done
-            if is_new:
-                writer.add(seg)
-                n_new += 1
-                n_apples += len(seg)
-            else:
-                n_skipped += 1
-            if overlay_dir is not None:
-                from harvestcli.core.render import overlay_name, write_overlay
-                from harvestcli.core.render.segmentation import draw_segmentation
+    def draw(seg):
+        from harvestcli.core.render.segmentation import draw_segmentation
 
-                path = overlay_dir / overlay_name(seg.frame.key)
-                if is_new or not path.is_file():
-                    write_overlay(path, draw_segmentation(seg.frame.color, masks=seg.masks, boxes_xyxy=seg.boxes_xyxy,
-                                                          scores=seg.scores, semantic=seg.semantic))
-            if log is not None:
-                _log_frame(log, seg, index=index)
-        elapsed = time.perf_counter() - t0
-        counts = writer.finish(info={"description": "harvest segment", "model": model_summary(segmenter)})
-        if log is not None:
-            log.close()
-    except BaseException:
-        writer.close()
-        if log is not None:
-            log.abort()
-        raise
+        return draw_segmentation(seg.frame.color, masks=seg.masks, boxes_xyxy=seg.boxes_xyxy, scores=seg.scores,
+                                 semantic=seg.semantic)
+
+    done = predict_frames(
+        segmenter.stream(src.frames(), skip=writer.previous if resume else None), writer=writer,
+        total=src.count_hint(), description="segment", no_progress=no_progress,
+        info={"description": "harvest segment", "model": model_summary(segmenter)}, overlay_dir=overlay_dir,
+        draw=draw, mcap_out=mcap_out, log_frame=_log_frame)
+    n_new, n_skipped, n_apples, elapsed, counts = done.images, done.skipped, done.found, done.seconds, done.counts
     summary: dict[str, Any] = {
         "command": "segment", "predictions": str(writer.path), "semantic_dir": str(out / "semantic"),
         "images": n_new, "skipped": n_skipped, "annotations": n_apples, "total_images": counts["images"],

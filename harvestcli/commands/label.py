@@ -29,6 +29,8 @@ def label(
                                                  "(default: the threshold chosen when the model was fitted).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Also write this format into DIR/FORMAT/ (with the images "
                                      "linked beside it): " + ", ".join(FORMATS) + ".")] = "coco",
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Label frames on this many processes "
+                                         "(one thread each); the labels are the same as with 1.")] = 1,
     json_out: opt.JsonFlag = False,
     no_progress: opt.NoProgress = False,
     resume: opt.Resume = False,
@@ -45,6 +47,8 @@ def label(
     Example: harvest label samples/images --out runs/labels
 
     Example: harvest label photos/ --fit seed.json --out runs/labels   (then reuse: --model runs/labels)
+
+    Example: harvest label recording.bag --out runs/labels --workers 2 --every 10
     """
     from harvestcli.commands._console import print_json_line, progress, stdout_console
     from harvestcli.core.errors import InputError, UsageError
@@ -61,6 +65,7 @@ def label(
     from harvestcli.core.io.formats.coco import load_coco, save_coco
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.label import Labeller, default_model_path, fit, load_model, save_model
+    from harvestcli.core.label.parallel import label_frames
     from harvestcli.core.records import CATEGORIES, Annotation, Dataset, ImageEntry
 
     src = open_source(source, opt.source_options(color_topic=color_topic, recursive=recursive, every=every,
@@ -101,6 +106,7 @@ def label(
         "command": "label", "source": str(source), "out": str(out), "fit": str(fit_seed) if fit_seed else None,
         "model": str(model_path), "filter": labeller.use_filter, "conf": threshold, "format": fmt,
         "resume": resume, "every": every, "start": start, "end": end, "limit": limit, "color_topic": color_topic,
+        "workers": workers,
     })
 
     def dataset() -> Dataset:
@@ -110,17 +116,26 @@ def label(
 
     n_new = n_labels = skipped = 0
     t0 = time.perf_counter()
-    for frame in progress(src.frames(), total=src.count_hint(), description="label", enabled=not no_progress):
-        if frame.key in done:
-            skipped += 1
-            continue
+    def todo():
+        nonlocal skipped
+        for frame in src.frames():
+            if frame.key in done:
+                skipped += 1
+            else:
+                yield frame
+
+    stream = label_frames(todo(), labeller=labeller, model_path=Path(model_path), min_score=threshold, workers=workers)
+    total = src.count_hint()
+    if total is not None:
+        total = max(0, total - len(done))
+    for frame, labels in progress(stream, total=total, description="label", enabled=not no_progress):
         extra = {}
         if frame.topic:
             extra = {"source": frame.source, "topic": frame.topic, "stamp_ns": frame.stamp_ns}
         entry = ImageEntry(id=next_image, file_name=frame.key, width=frame.width, height=frame.height, extra=extra)
         next_image += 1
         images.append(entry)
-        for lab in labeller.label(frame.color, min_score=threshold):
+        for lab in labels:
             x0, y0, x1, y1 = lab.box_xyxy
             ann_extra = {"source": "auto"}
             if lab.fruit_prob is not None:
@@ -150,6 +165,7 @@ def label(
         "skipped": skipped, "annotations": n_labels, "total_images": len(images), "total_annotations": len(annotations),
         "filter": labeller.use_filter, "conf": threshold, "format": fmt, "fit_s": round(t_fit, 2),
         "seconds": round(elapsed, 2), "s_per_image": round(elapsed / n_new, 4) if n_new else None,
+        "workers": workers,
     }
     if json_out:
         print_json_line(summary)

@@ -82,6 +82,28 @@ def test_default_model_on_sample_tiles(run_cli, tmp_path):
     assert json.loads(stdout.strip().splitlines()[-1])["images"] == 2
 
 
+def test_workers_give_the_same_labels(run_cli, tmp_path):
+    """--workers 2 (processes, the ROI filter on, the model read from its file) writes the same labels.json as
+    labelling in-process, and resumes the same way."""
+    tiles = SAMPLES / "orchard" / "images"
+    if not tiles.is_dir():
+        pytest.skip("samples/orchard is absent")
+    outs = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"w{workers}"
+        code, stdout, err = run_cli("label", tiles, "--out", out, "--limit", "4", "--workers", workers, "--json",
+                                    "--no-progress")
+        assert code == 0, err
+        assert json.loads(stdout.strip().splitlines()[-1])["workers"] == int(workers)
+        outs.append((out / "labels.json").read_bytes())
+    assert outs[0] == outs[1]
+    code, stdout, err = run_cli("label", tiles, "--out", tmp_path / "w2", "--limit", "6", "--workers", "2",
+                                "--resume", "--json", "--no-progress")
+    assert code == 0, err
+    again = json.loads(stdout.strip().splitlines()[-1])
+    assert again["skipped"] == 4 and again["images"] == 2
+
+
 @pytest.mark.parametrize("case", ["missing", "no_boxes", "outside"])
 def test_bad_seed_is_exit_3(run_cli, tmp_path, case):
     seed = _write_disc_folder(tmp_path / "imgs", DISCS[:1], boxes=case != "no_boxes")

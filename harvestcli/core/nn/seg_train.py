@@ -123,6 +123,12 @@ class SegTask:
         semantic head is untrained."""
         return self.v2 or self.config.schedule != "M2" or epoch > self.freeze_epochs
 
+    @staticmethod
+    def tie_break(row: dict[str, Any]) -> float:
+        """Between epochs of equal box F1 (M2's segmentation phase): the better validation segmentation."""
+        miou = row.get("miou")
+        return float(miou) if miou is not None else -1.0
+
     # -- validation ---------------------------------------------------------------------------------------------
 
     def validate(self, model: torch.nn.Module, *, gt: Dataset, model_config, callback: Callback | None = None

@@ -431,10 +431,8 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             row["val_s"] = round(time.monotonic() - t1, 2)
             rows.append(row)
             f1 = row.get("f1")
-            eligible = task.best_eligible(epoch + 1) if task else True
-            # a best picked before any epoch could be (M2's detection phase) gives way to the first that can
-            stale = best_epoch is not None and task is not None and not task.best_eligible(best_epoch)
-            improved = best_epoch is None or (eligible and (stale or (f1 is not None and f1 > best_f1)))
+            best_row = next((r for r in rows if r["epoch"] == best_epoch), None)
+            improved = _improves(row, best_row, task=task)
             if improved:
                 best_f1, best_epoch = (f1 if f1 is not None else -1.0), epoch + 1
             state = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -466,6 +464,25 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
 
         tdist.destroy_process_group()
     return summary
+
+
+def _improves(row: dict[str, Any], best_row: dict[str, Any] | None, *, task: Any) -> bool:
+    """Whether this epoch's row replaces the best one: higher validation F1. With a task that limits which epochs
+    may be best (DaSNet-v1 M2: only the segmentation phase, where detection is frozen so F1 ties), the first
+    eligible epoch replaces an ineligible best, and a tie in F1 goes to the task's tie-break (segmentation mIoU)."""
+    if best_row is None:
+        return True
+    eligible = task.best_eligible(row["epoch"]) if task else True
+    best_eligible = task.best_eligible(best_row["epoch"]) if task else True
+    if eligible != best_eligible:
+        return eligible
+    f1, best = row.get("f1"), best_row.get("f1")
+    if f1 is None:
+        return False
+    if best is None or f1 > best:
+        return True
+    tie_break = getattr(task, "tie_break", None)
+    return f1 == best and tie_break is not None and tie_break(row) > tie_break(best_row)
 
 
 def _metrics_json(best_row: dict[str, Any], rows: list[dict[str, Any]], *, config: TrainConfig,

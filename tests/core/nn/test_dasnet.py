@@ -470,3 +470,23 @@ def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
                           threads=1, seed=0))
     assert s["best_epoch"] == 3
     assert json.loads((out / "metrics.json").read_text())["best_epoch"] == 3
+
+
+def test_best_epoch_rule_for_m2_and_plain_runs():
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig, _improves
+
+    m2 = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=4, freeze_epochs=2))
+    rows = [{"epoch": 1, "f1": 0.5, "miou": 0.1}, {"epoch": 2, "f1": 0.6, "miou": 0.1},
+            {"epoch": 3, "f1": 0.6, "miou": 0.4}, {"epoch": 4, "f1": 0.6, "miou": 0.5}]
+    assert _improves(rows[1], rows[0], task=m2)  # detection phase: by F1
+    assert _improves(rows[2], rows[1], task=m2)  # first segmentation epoch replaces a detection-phase best
+    assert _improves(rows[3], rows[2], task=m2)  # equal F1 (detection frozen): the better segmentation wins
+    assert not _improves(rows[2], rows[3], task=m2)
+    # every epoch ineligible (--freeze-epochs = --epochs): still the best F1
+    only_det = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=2,
+                                   freeze_epochs=2))
+    assert _improves(rows[1], rows[0], task=only_det)
+    # a plain run: strictly higher F1 only
+    assert _improves(rows[1], rows[0], task=None) and not _improves(rows[2], rows[1], task=None)
+    assert _improves(rows[0], None, task=None)

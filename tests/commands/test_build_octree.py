@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -139,7 +140,11 @@ def test_bad_input_and_usage(run_cli, synth_sets, tmp_path):
     code, _, err = run_cli("build-octree", *folder_args(d)[:1], "--predictions", tmp_path / "missing.json",
                            "--depth-dir", d / "depth", "--intrinsics", d / "camera.yaml", "--out", tmp_path / "x")
     assert code == 3 and "missing.json" in err
-    code, _, err = run_cli("build-octree", d / "annotations.json", "--predictions", d / "annotations.json",
+    # a data set without depth (a COCO JSON beside depth/ would use it: copy the colour frames alone)
+    no_depth = tmp_path / "no_depth"
+    shutil.copytree(d / "color", no_depth / "color")
+    shutil.copy(d / "annotations.json", no_depth / "annotations.json")
+    code, _, err = run_cli("build-octree", no_depth / "annotations.json", "--predictions", d / "annotations.json",
                            "--intrinsics", d / "camera.yaml", "--limit", "1", "--out", tmp_path / "x")
     assert code == 3 and "depth" in err
     code, _, err = run_cli("build-octree", *folder_args(d), "--limit", "1", "--mode", "bayes", "--out", tmp_path / "x")

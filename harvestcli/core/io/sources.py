@@ -120,8 +120,11 @@ def open_source(path: str | os.PathLike[str], options: SourceOptions | None = No
     kind = detect_kind(p)
     if kind == "folder" and _is_dataset_folder(p, options):
         # a data-set folder (synth's output, a COCO export: annotations.json beside color/, depth/ or images/)
-        # reads as its annotations.json, so the keys are the data set's file names
-        p, kind = p / "annotations.json", "coco"
+        # reads as its annotations.json, so the keys are the data set's file names; synth's ros1/ros2/mcap output
+        # (annotations.json beside the one recording it describes) reads as that recording
+        recording = _only_recording_in(p)
+        p = recording if recording is not None else p / "annotations.json"
+        kind = detect_kind(p)
     if kind in ("image", "folder"):
         return ImageFolderSource(p, options)
     if kind == "coco":
@@ -131,12 +134,21 @@ def open_source(path: str | os.PathLike[str], options: SourceOptions | None = No
     return open_recording(p, options, kind=kind)
 
 
+def _only_recording_in(folder: Path) -> Path | None:
+    """The single recording (a .bag or .mcap file, or a ROS2 bag folder) directly inside folder, if exactly one."""
+    found = [f for f in folder.iterdir()
+             if (f.is_file() and f.suffix.lower() in (".bag", ".mcap"))
+             or (f.is_dir() and ((f / "metadata.yaml").is_file() or any(f.glob("*.db3")) or any(f.glob("*.mcap"))))]
+    return found[0] if len(found) == 1 else None
+
+
 def _with_dataset_depth(folder: Path, options: SourceOptions) -> SourceOptions:
-    """synth's layout: depth/ and camera.yaml beside the data set's JSON are its depth and intrinsics, unless
-    --depth-dir / --intrinsics say otherwise."""
-    if options.depth_dir is None and options.intrinsics_path is None and (folder / "depth").is_dir() \
-            and (folder / "camera.yaml").is_file():
-        return replace(options, depth_dir=folder / "depth", intrinsics_path=folder / "camera.yaml")
+    """synth's layout: depth/ and camera.yaml beside the data set's JSON are its depth and intrinsics, each unless
+    --depth-dir / --intrinsics says otherwise."""
+    if options.depth_dir is None and (folder / "depth").is_dir():
+        options = replace(options, depth_dir=folder / "depth")
+    if options.intrinsics_path is None and (folder / "camera.yaml").is_file():
+        options = replace(options, intrinsics_path=folder / "camera.yaml")
     return options
 
 

@@ -125,3 +125,20 @@ def test_synth_sample_folder_is_rgbd():
     frames = list(open_source(SAMPLES / "synth").frames())
     assert len(frames) == 4 and all(f.depth is not None and f.intrinsics is not None for f in frames)
     assert frames[0].key == "color/000000.png"
+
+
+def test_synth_recording_folders_read_as_their_recording():
+    from tests.conftest import SAMPLES
+
+    for name in ("synth_ros1", "synth_ros2"):
+        src = open_source(SAMPLES / name)
+        assert src.kind in ("ros1", "ros2"), (name, src.kind)
+        assert len(list(src.frames())) == 4
+
+
+def test_dataset_depth_and_intrinsics_fill_in_separately(tmp_path):
+    from tests.conftest import SAMPLES
+
+    depth_only = SourceOptions(depth_dir=SAMPLES / "synth" / "depth")
+    frame = next(iter(open_source(SAMPLES / "synth", depth_only).frames()))
+    assert frame.depth is not None and frame.intrinsics is not None  # camera.yaml beside the data set

@@ -311,3 +311,21 @@ def test_overlapping_masks_of_one_apple_give_one_fruit():
     assert 1 in kept  # the touching neighbour is its own apple
     res = model_instances(depth, K, inst, config=FruitConfig(dedupe=False))
     assert [r.status for r in res] == ["ok", "ok", "ok"]
+
+
+def test_duplicate_survivor_prefers_a_radius_inside_the_range():
+    """Of two fits of one apple, the one whose radius sits on the search bound (a spilling mask) is rejected even
+    though it has more points."""
+    from harvestcli.core.fruits.model import FruitResult, reject_duplicates
+
+    spill = FruitResult(id=1, annotation_id=1, status="ok", center=np.array([0.0, 0.0, 0.5]), radius=0.05,
+                        n_points=900)
+    tight = FruitResult(id=2, annotation_id=2, status="ok", center=np.array([0.01, 0.0, 0.5]), radius=0.04,
+                        n_points=400)
+    reject_duplicates([spill, tight], radius_range_m=(0.035, 0.05))
+    assert tight.status == "ok" and spill.status == "rejected" and "duplicate of fruit 2" in spill.reason
+    # without the range (or both inside it) more points win
+    a = FruitResult(id=1, annotation_id=1, status="ok", center=np.array([0.0, 0.0, 0.5]), radius=0.045, n_points=900)
+    b = FruitResult(id=2, annotation_id=2, status="ok", center=np.array([0.01, 0.0, 0.5]), radius=0.04, n_points=400)
+    reject_duplicates([a, b], radius_range_m=(0.035, 0.05))
+    assert a.status == "ok" and b.status == "rejected"

@@ -266,17 +266,26 @@ def model_instances(depth_m: np.ndarray, intrinsics: CameraIntrinsics, instances
             _orient_by_surface(res, depth_m, intrinsics, rays=rays, config=config)
         out.append(res)
     if config.dedupe:
-        reject_duplicates(out)
+        reject_duplicates(out, radius_range_m=config.radius_range_m)
     return out
 
 
-def reject_duplicates(fruits: Sequence[FruitResult]) -> None:
-    """Reject (in place) every ok fruit whose centre lies within half the radii's sum of an ok fruit with more
-    depth points (ties: the lower id wins): one apple found by two overlapping masks."""
+def reject_duplicates(fruits: Sequence[FruitResult], *, radius_range_m: tuple[float, float] | None = None) -> None:
+    """Reject (in place) every ok fruit whose centre lies within half the radii's sum of a better ok fruit: one
+    apple found by two overlapping masks. Better = a radius inside `radius_range_m` rather than on its bounds (a
+    mask spilling onto a neighbour has more points but drives the fit to the largest radius), then more depth
+    points, then the lower id."""
     ok = [f for f in fruits if f.status == "ok"]
     if len(ok) < 2:
         return
-    order = sorted(ok, key=lambda f: (-f.n_points, f.id))
+
+    def at_bound(f: FruitResult) -> bool:
+        if radius_range_m is None:
+            return False
+        lo, hi = radius_range_m
+        return not (lo + 1e-4 < float(f.radius) < hi - 1e-4)
+
+    order = sorted(ok, key=lambda f: (at_bound(f), -f.n_points, f.id))
     kept: list[FruitResult] = []
     for f in order:
         for k in kept:

@@ -490,6 +490,9 @@ def test_align_keys_by_unique_path_suffix():
         align_keys(["a/x.png", "b/x.png"], ["x.png"], pred_path="p.json", gt_path="g.json")
     with pytest.raises(InputError, match="both match"):
         align_keys(["color/000000.png", "000000.png"], gt, pred_path="p.json", gt_path="g.json")
+    # no pairing by elimination: 'x.png' fits both GT keys even though one is taken by an exact match
+    with pytest.raises(InputError, match="matches several keys"):
+        align_keys(["a/x.png", "x.png"], ["a/x.png", "b/x.png"], pred_path="p.json", gt_path="g.json")
 
 
 def test_evaluate_matches_folder_keys_to_prefixed_gt_keys(tmp_path):

@@ -53,12 +53,13 @@ def align_keys(pred_keys: Iterable[str], gt_keys: Iterable[str], *, pred_path: P
         cands = [g for g in by_last.get(_last(nk), []) if _suffix_match(_norm(g), nk)]
         if not cands:
             continue
-        free = [g for g in cands if g not in owner or owner[g] != g]  # a GT key matched exactly stays with its twin
-        if len(free) > 1:
-            shown = ", ".join(repr(h) for h in free[:4]) + (" ..." if len(free) > 4 else "")
+        # several candidates are ambiguous even when one is taken by an exact match: pairing by elimination
+        # would score this frame against whichever image happens to be left
+        if len(cands) > 1:
+            shown = ", ".join(repr(h) for h in cands[:4]) + (" ..." if len(cands) > 4 else "")
             raise InputError(pred_path, f"frame key {k!r} matches several keys of {gt_name} by path suffix "
                              f"({shown}): write the predictions with the ground truth's keys")
-        g = free[0] if free else cands[0]
+        g = cands[0]
         if g in owner:
             raise InputError(pred_path, f"frame keys {owner[g]!r} and {k!r} both match {g!r} of {gt_name}")
         out[k] = g

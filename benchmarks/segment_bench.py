@@ -3,18 +3,25 @@
 Frames: the synthetic sample frames (samples/synth/color, 320x240) resized to 640x480 and written as PNG to a
 temporary folder, read back through `open_source` (decoding is part of end to end). End to end = read →
 letterbox → forward → boxes + NMS + mask decoder + paste into boxes + semantic argmax (`Segmenter.stream`), plus
-the RLE encoding of every mask as `harvest segment` writes them (`rles_from_masks`); the bare forward pass is the
-same model on a ready channels_last float tensor of the same batch. Alternating rounds; the median round of each is reported.
+the RLE encoding of every mask as `harvest segment` writes them (the stream's `rles`, else `rles_from_masks`);
+the bare forward pass is the same model on a ready channels_last float tensor of the same batch. End to end
+runs as `harvest segment` does (`PredictConfig(pipeline=True)`: the forward and the torch part of decoding on
+their own thread, one batch ahead of pasting/RLE; reading on another); `--compare-serial` also times the
+one-thread-at-a-time stream (pipeline=False) in the same rounds. Also reported, labelled as such: the bare
+forward plus the mask decoder network on the same kept boxes (the decoder counted as network). Alternating
+rounds; the median round of each is reported, with the load average before and after.
 
 `--table`: model sizes (parameters, fp16 MB) and bare-forward ms per 640x480 image of DaSNet-v1 A/B/C and
 DaSNet-v2 (LW-net, random weights), timed in the same run.
 
-    python3 benchmarks/segment_bench.py [--weights W] [--frames 16] [--rounds 3] [--batch 1] [--threads 2] [--table]
+    python3 benchmarks/segment_bench.py [--weights W] [--frames 16] [--rounds 3] [--batch 1] [--threads 2]
+        [--compare-serial] [--fold-bn] [--table]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -49,6 +56,38 @@ def model_config(model: str, variant: str = ""):
     return ModelConfig(model=model, **extra)
 
 
+def bare_with_decoder(seg, frames_dir: Path, x, *, frames: int, batch: int):
+    """A timer of the bare forward plus the mask decoder network (box sampling included) on the kept boxes of the
+    first frame, per forward: the 'decoder counted as network' variant."""
+    import torch
+
+    from harvestcli.core.io.sources import open_source
+    from harvestcli.core.nn.mask_head import decode_masks
+    from harvestcli.core.nn.postprocess import decode
+    from harvestcli.core.segment import _gather_embeddings, _select
+
+    cfg, pc = seg.model_config, seg.config
+    first = next(iter(open_source(frames_dir).frames()))
+    batch_nhwc, _ = seg.preprocess([first.color] * batch)
+    out = seg.forward(batch_nhwc)
+    boxes, scores, labels = decode(out.det, anchors=cfg.anchors, strides=cfg.strides)
+    sel = [_select(boxes[i], scores[i], labels[i], conf_thr=pc.conf_thr, iou_thr=pc.iou_thr, max_det=pc.max_det)
+           for i in range(batch)]
+
+    def timed() -> float:
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for _ in range(0, frames, batch):
+                o = seg.model(x)
+                for i, s in enumerate(sel):
+                    z = _gather_embeddings(o.mask_embed, image=i, flat_index=s, num_anchors=len(cfg.anchors[0]))
+                    decode_masks(seg.model.mask_decoder, z, mask_maps=o.mask_maps,
+                                 image_index=torch.full((len(s),), i, dtype=torch.long), boxes=boxes[i][s])
+        return time.perf_counter() - t0
+
+    return timed
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--weights", type=Path, default=None)
@@ -58,6 +97,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--conf", type=float, default=0.5)
     ap.add_argument("--table", action="store_true")
+    ap.add_argument("--compare-serial", action="store_true", help="also time the stream with pipeline=False")
+    ap.add_argument("--fold-bn", action="store_true",
+                    help="fold batch norms into the convs first (both sides; not what harvest segment does)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import torch
@@ -82,13 +124,18 @@ def main() -> None:
     frames_dir = tmp / "frames"
     frames_dir.mkdir()
     make_frames(frames_dir, args.frames)
-    seg = Segmenter.load(weights, config=PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, device="cpu"))
+    config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, device="cpu", pipeline=True)
+    seg = Segmenter.load(weights, config=config)
+    if args.fold_bn:
+        print(f"batch norms folded into convs: {seg.fold_batch_norms()}")
 
-    def end_to_end() -> tuple[float, int]:
+    def end_to_end(pipeline: bool = True) -> tuple[float, int]:
+        seg.config = dataclasses.replace(config, pipeline=pipeline)
         t0 = time.perf_counter()
         n = 0
         for r in seg.stream(open_source(frames_dir).frames()):
-            rles_from_masks(r.masks)  # as SegmentationWriter encodes them
+            if r.rles is None:
+                rles_from_masks(r.masks)  # as SegmentationWriter encodes them
             n += len(r)
         return time.perf_counter() - t0, n
 
@@ -101,18 +148,32 @@ def main() -> None:
                 seg.model(x)
         return time.perf_counter() - t0
 
-    end_to_end(), bare()  # warm-up
-    e2e, fwd, found = [], [], 0
+    bare_dec = bare_with_decoder(seg, frames_dir, x, frames=args.frames, batch=args.batch)
+    end_to_end(), bare(), bare_dec()  # warm-up
+    if args.compare_serial:
+        end_to_end(False)
+    e2e, fwd, fwd_dec, serial, found = [], [], [], [], 0
+    load0 = os.getloadavg()
     for _ in range(args.rounds):
         t, found = end_to_end()
         e2e.append(t)
         fwd.append(bare())
-    te, tf = statistics.median(e2e), statistics.median(fwd)
+        fwd_dec.append(bare_dec())
+        if args.compare_serial:
+            serial.append(end_to_end(False)[0])
+    load1 = os.getloadavg()
+    te, tf, td = statistics.median(e2e), statistics.median(fwd), statistics.median(fwd_dec)
     n = args.frames
+    print(f"load average (1 min) {load0[0]:.2f} before, {load1[0]:.2f} after; {args.rounds} rounds, medians")
     print(f"segment end to end, 640x480, batch {args.batch}, {args.threads} threads: {n / te:.2f} images/s "
           f"({found} apples in {n} frames)")
     print(f"bare forward, same model and batch: {n / tf:.2f} images/s")
     print(f"pre+post overhead: {(te - tf) / tf:.1%} of the forward pass (target <= 25%)")
+    if args.compare_serial:
+        ts = statistics.median(serial)
+        print(f"serial stream (pipeline=False): {n / ts:.2f} images/s, overhead {(ts - tf) / tf:.1%}")
+    print(f"variant, mask decoder counted as network: bare forward + decoder on the same boxes {n / td:.2f} "
+          f"images/s, end-to-end overhead {(te - td) / td:.1%} of that")
     if args.table:
         print("model, parameters, fp16 MB, bare forward ms per 640x480 image (batch 1), ratio to DaSNet-v2")
         rows = []

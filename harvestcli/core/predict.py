@@ -50,6 +50,7 @@ class PredictConfig:
     device: str = "auto"
     max_det: int = 300
     prefetch: bool = True  # read + letterbox the next batch on a thread
+    pipeline: bool = False  # forward (+ the torch part of decoding) on its own thread, one batch ahead
     tile: int | None = None  # frames larger than this (either side) are cut into overlapping tile x tile windows
     tile_overlap: float = 0.25  # fraction of the tile shared by neighbours
 
@@ -227,6 +228,15 @@ class Detector:
                         self.category_ids[lab.cpu().numpy().astype(np.int64, copy=False)]))
         return out
 
+    def postprocess_network(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]) -> list:
+        """The part of post-processing that runs torch (on the forward's thread when streaming pipelined);
+        `postprocess_host` finishes it. A detector does it all here."""
+        return self.postprocess(raw, params=params, sizes_hw=sizes_hw)
+
+    def postprocess_host(self, net: list, *, sizes_hw: Sequence[tuple[int, int]]) -> list:
+        """The numpy/OpenCV rest of post-processing, per image (a detector has none)."""
+        return net
+
     def detect(self, images: Sequence[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Detections for (H, W, 3) uint8 RGB images in memory (any sizes; batched by input shape)."""
         results: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -292,48 +302,72 @@ class Detector:
         b, s, c = det
         return FrameDetections(frame=frame, boxes_xyxy=b, scores=s, category_ids=c)
 
+    def _networked(self, batches: Iterable) -> Iterator[tuple]:
+        """The torch stage of streaming: per batch ("batch", frames, the network's part of post-processing,
+        forward seconds, post seconds); skipped frames pass as ("done", FrameDetections, 0.0), tiled frames (done
+        whole here) as ("tiled", FrameDetections, seconds)."""
+        for item in batches:
+            if isinstance(item, FrameDetections):
+                yield "done", item, 0.0
+                continue
+            if isinstance(item, _Tiled):
+                t0 = time.perf_counter()
+                b, s, c = self.detect_tiled(item.frame.color)
+                yield "tiled", FrameDetections(frame=item.frame, boxes_xyxy=b, scores=s, category_ids=c), \
+                    time.perf_counter() - t0  # tiles: pre and post are counted with the forward
+                continue
+            group, batch, params = item
+            t0 = time.perf_counter()
+            raw = self.forward(batch)
+            if self.device.type == "cuda":
+                import torch
+
+                torch.cuda.synchronize(self.device)
+            t1 = time.perf_counter()
+            net = self.postprocess_network(raw, params=params, sizes_hw=[(f.height, f.width) for f in group])
+            yield "batch", group, net, t1 - t0, time.perf_counter() - t1
+
     def stream(self, frames: Iterable[Frame], *,
                skip: Callable[[Frame], FrameDetections | None] | None = None) -> Iterator[FrameDetections]:
         """Detections frame by frame, in source order; memory stays flat (one or two batches in flight).
 
         `skip(frame)` may return the frame's detections from an earlier run (resume): those frames are not run
         through the network but still come out in their place.
+
+        Threads: with `prefetch`, reading and letterboxing run on one; with `pipeline`, the forward pass and the
+        torch part of post-processing (`postprocess_network`) run on another, one batch ahead of the rest
+        (`postprocess_host`) and of the consumer, which stay on the caller's thread.
         """
         batches = self._batches(frames, skip)
         if self.config.prefetch:
             batches = _prefetched(batches, depth=2)
+        items = self._networked(batches)
+        if self.config.pipeline:
+            items = _prefetched(items, depth=1)
         t = self.timings
         try:
-            for item in batches:
-                if isinstance(item, FrameDetections):
-                    yield item
+            for item in items:
+                if item[0] != "batch":
+                    kind, det, seconds = item
+                    if kind == "tiled":
+                        t.forward += seconds
+                        t.frames += 1
+                    yield det
                     continue
-                if isinstance(item, _Tiled):
-                    t0 = time.perf_counter()
-                    b, s, c = self.detect_tiled(item.frame.color)
-                    t.forward += time.perf_counter() - t0  # tiles: pre and post are counted with the forward
-                    t.frames += 1
-                    yield FrameDetections(frame=item.frame, boxes_xyxy=b, scores=s, category_ids=c)
-                    continue
-                group, batch, params = item
-                t0 = time.perf_counter()
-                raw = self.forward(batch)
-                if self.device.type == "cuda":
-                    import torch
-
-                    torch.cuda.synchronize(self.device)
+                _, group, net, t_forward, t_post = item
                 t1 = time.perf_counter()
-                dets = self.postprocess(raw, params=params, sizes_hw=[(f.height, f.width) for f in group])
-                t.forward += t1 - t0
-                t.post += time.perf_counter() - t1
+                dets = self.postprocess_host(net, sizes_hw=[(f.height, f.width) for f in group])
+                t.forward += t_forward
+                t.post += t_post + time.perf_counter() - t1
                 t.frames += len(group)
                 t.batches += 1
                 for frame, det in zip(group, dets):
                     yield self._result(frame, det)
         finally:
-            close = getattr(batches, "close", None)
-            if close is not None:
-                close()
+            for it in (items, batches):
+                close = getattr(it, "close", None)
+                if close is not None:
+                    close()
 
 
 @dataclass(frozen=True, eq=False)
@@ -608,7 +642,7 @@ class PredictionsWriter:
 
 def model_summary(detector: Detector) -> dict[str, Any]:
     cfg = detector.model_config
-    n = sum(p.numel() for p in detector.model.parameters())
+    n = getattr(detector, "parameter_count", None) or sum(p.numel() for p in detector.model.parameters())
     return {"model": cfg.model, "backbone": cfg.backbone, "parameters": int(n), "imgsz": detector.imgsz,
             "device": str(detector.device), "dtype": "fp32" if detector.amp_dtype is None else str(detector.amp_dtype).split(".")[-1]}
 

@@ -45,6 +45,7 @@ class FrameSegmentation(FrameDetections):
 
     masks: np.ndarray = None  # type: ignore[assignment]
     semantic: np.ndarray = None  # type: ignore[assignment]
+    rles: list[dict[str, Any]] | None = None  # the masks' COCO RLEs when already encoded (else the writer does it)
 
 
 def semantic_name(key: str) -> str:
@@ -56,16 +57,25 @@ def semantic_name(key: str) -> str:
 
 # -- masks -> COCO RLE ------------------------------------------------------------------------------------------
 
-def rles_from_masks(masks: np.ndarray) -> list[dict[str, Any]]:
+def rles_from_masks(masks: np.ndarray, *, regions: Sequence[tuple[int, int, int, int] | None] | None = None,
+                    ) -> list[dict[str, Any]]:
     """Full-image masks (N, H, W) -> COCO compressed RLEs, identical to `coco.rle_from_mask` of each mask, faster
     for masks that cover a few columns: the runs are found in the stripe of columns the mask touches, the empty
-    columns either side are added as counts, and pycocotools compresses the counts."""
+    columns either side are added as counts, and pycocotools compresses the counts. `regions`: per mask an
+    (x0, y0, x1, y1) outside of which it is all False, or None for an empty mask (what `paste_masks_into` returns),
+    so the stripe is found without reading the whole image."""
     from pycocotools import mask as mask_utils
 
     out = []
     n, h, w = masks.shape
-    for m in masks:
-        cols = np.flatnonzero(m.any(0))
+    for i, m in enumerate(masks):
+        if regions is None:
+            cols = np.flatnonzero(m.any(0))
+        elif regions[i] is None:
+            cols = np.zeros(0, np.int64)
+        else:
+            rx0, ry0, rx1, ry1 = regions[i]
+            cols = rx0 + np.flatnonzero(m[ry0:ry1, rx0:rx1].any(0))
         x0, x1 = (int(cols[0]), int(cols[-1]) + 1) if len(cols) else (0, 0)
         v = np.ascontiguousarray(m[:, x0:x1].T).ravel()  # the stripe's pixels, column-major
         if len(v):
@@ -87,15 +97,26 @@ def rles_from_masks(masks: np.ndarray) -> list[dict[str, Any]]:
 
 # -- decoding -----------------------------------------------------------------------------------------------------
 
-def _flat_embeddings(mask_embed, *, num_anchors: int):
-    """Per-level (B, A*D, H, W) -> (B, N, D) in `nn.postprocess.decode`'s prediction order (level, anchor, y, x)."""
+def _gather_embeddings(mask_embed, *, image: int, flat_index, num_anchors: int):
+    """The (n, D) embeddings of predictions `flat_index` (n,) of image `image`, indices into `nn.postprocess.decode`'s
+    flat order (level, anchor, y, x), read from the per-level (B, A*D, H, W) maps (only those n cells are copied)."""
     import torch
 
-    out = []
+    out = None
+    start = 0
     for e in mask_embed:
         b, ch, h, w = e.shape
-        out.append(e.view(b, num_anchors, ch // num_anchors, h, w).permute(0, 1, 3, 4, 2).reshape(b, -1, ch // num_anchors))
-    return torch.cat(out, 1)
+        d = ch // num_anchors
+        size = num_anchors * h * w
+        here = (flat_index >= start) & (flat_index < start + size)
+        if out is None:
+            out = torch.empty((len(flat_index), d), dtype=torch.float32, device=e.device)
+        if bool(here.any()):
+            r = flat_index[here] - start
+            a, yx = r // (h * w), r % (h * w)
+            out[here] = e.view(b, num_anchors, d, h, w)[image, a, :, yx // w, yx % w].float()
+        start += size
+    return out
 
 
 def _select(boxes, scores, labels, *, conf_thr: float, iou_thr: float, max_det: int, pre_nms_topk: int = 1000):
@@ -152,15 +173,26 @@ def v1_instance_masks(semantic: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarra
     return out
 
 
-def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
-                   conf_thr: float, iou_thr: float, max_det: int, masks_from: float | None = None,
-                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """Raw `DaSNetOutput` of a letterboxed batch -> per image (boxes (N, 4) xyxy image px, scores (N,), 0-based
-    labels (N,), masks (N, H, W) bool, semantic (H, W) uint8). `masks_from`: masks only for scores at least this
-    (the others get empty masks; validation keeps low-score boxes for AP without pasting their masks)."""
+@dataclass(eq=False)
+class _NetDecoded:
+    """One image's decoding as far as torch goes (`decode_network`); `decode_host` makes the masks from it."""
+
+    boxes: np.ndarray  # (N, 4) float64 xyxy image px, unclipped (the masks are relative to these boxes)
+    scores: np.ndarray  # (N,) float32
+    labels: np.ndarray  # (N,) int64, 0-based
+    semantic: np.ndarray  # (H, W) uint8: v1 its classes, v2 the branch head's 0/1
+    with_mask: np.ndarray  # (N,) bool: the boxes that get a mask
+    probs: np.ndarray | None  # v2: (with_mask.sum(), m, m) float32 mask probabilities
+    v2: bool
+
+
+def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
+                   conf_thr: float, iou_thr: float, max_det: int, masks_from: float | None = None) -> list[_NetDecoded]:
+    """The torch part of `decode_outputs`: boxes, NMS, the mask decoder network on the kept boxes, semantic
+    argmax; per image."""
     import torch
 
-    from harvestcli.core.nn.mask_head import box_region, decode_masks, empty_masks, paste_masks
+    from harvestcli.core.nn.mask_head import decode_masks
     from harvestcli.core.nn.postprocess import decode
 
     v2 = model_config.model == "dasnet-v2"
@@ -168,7 +200,6 @@ def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
     with torch.inference_mode():
         det = [r.float() for r in out.det]
         boxes, scores, labels = decode(det, anchors=model_config.anchors, strides=model_config.strides)
-        emb = _flat_embeddings([e.float() for e in out.mask_embed], num_anchors=n_a) if v2 else None
         maps = tuple(getattr(out, "mask_maps", ()))
     results = []
     for i, ((k, px, py), (h, w)) in enumerate(zip(params, sizes_hw)):
@@ -179,31 +210,60 @@ def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
         lab = labels[i][keep].cpu().numpy().astype(np.int64)
         sem = semantic_from_logits(out.semantic[i], params=(k, px, py), size_hw=(h, w))
         with_mask = np.ones(len(sc), bool) if masks_from is None else sc >= masks_from
-        if v2:
-            masks = empty_masks(len(sc), height=h, width=w)
-            if with_mask.any():
-                sel = keep[torch.as_tensor(with_mask)]
-                with torch.inference_mode():  # the box in input pixels, as in training
-                    logits = decode_masks(model.mask_decoder, emb[i][sel], mask_maps=maps,
-                                          image_index=torch.full((len(sel),), i, dtype=torch.long), boxes=boxes[i][sel])
-                    probs = logits.sigmoid().cpu().numpy()
-                if with_mask.all():
-                    paste_masks(probs, b, height=h, width=w, out=masks)
-                else:
-                    masks[with_mask] = paste_masks(probs, b[with_mask], height=h, width=w)
-            sem = np.where(sem == 1, np.uint8(2), np.uint8(0))
-            for j in np.flatnonzero(with_mask):  # apple on the union of the masks, box region by box region
-                r = box_region(b[j], height=h, width=w)
-                if r is not None:
-                    x0, y0, x1, y1 = r
-                    sem[y0:y1, x0:x1][masks[j, y0:y1, x0:x1]] = 1
-        else:
-            masks = v1_instance_masks(sem, b)
-            masks[~with_mask] = False
-        bc = b.astype(np.float32)
-        np.clip(bc, 0.0, np.array([w, h, w, h], np.float32), out=bc)
-        results.append((bc, sc, lab, masks, sem.astype(np.uint8)))
+        probs = None
+        if v2 and with_mask.any():
+            sel = keep[torch.as_tensor(with_mask)]
+            with torch.inference_mode():  # the box in input pixels, as in training
+                z = _gather_embeddings(out.mask_embed, image=i, flat_index=sel, num_anchors=n_a)
+                logits = decode_masks(model.mask_decoder, z, mask_maps=maps,
+                                      image_index=torch.full((len(sel),), i, dtype=torch.long), boxes=boxes[i][sel])
+                probs = logits.sigmoid().cpu().numpy()
+        results.append(_NetDecoded(boxes=b, scores=sc, labels=lab, semantic=sem, with_mask=with_mask, probs=probs,
+                                   v2=v2))
     return results
+
+
+def decode_host(d: _NetDecoded, *, size_hw: tuple[int, int],
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list]:
+    """The numpy part of `decode_outputs` for one image: masks pasted into their boxes, the semantic map composed;
+    (boxes clipped float32, scores, labels, masks (N, H, W) bool, semantic (H, W) uint8, per mask the region
+    outside of which it is False, or None)."""
+    from harvestcli.core.nn.mask_head import empty_masks, paste_masks_into
+
+    h, w = size_hw
+    b, sc, with_mask = d.boxes, d.scores, d.with_mask
+    regions: list = [None] * len(sc)
+    if d.v2:
+        masks = empty_masks(len(sc), height=h, width=w)
+        rows = np.flatnonzero(with_mask)
+        if len(rows):
+            for j, r in zip(rows.tolist(), paste_masks_into(masks, d.probs, b[rows], rows=rows.tolist())):
+                regions[j] = r
+        sem = np.where(d.semantic == 1, np.uint8(2), np.uint8(0))
+        for j, r in enumerate(regions):  # apple on the union of the masks, box region by box region
+            if r is not None:
+                x0, y0, x1, y1 = r
+                np.copyto(sem[y0:y1, x0:x1], np.uint8(1), where=masks[j, y0:y1, x0:x1])
+    else:
+        sem = d.semantic
+        masks = v1_instance_masks(sem, b)
+        masks[~with_mask] = False
+        regions = None
+    bc = b.astype(np.float32)
+    np.clip(bc, 0.0, np.array([w, h, w, h], np.float32), out=bc)
+    return bc, sc, d.labels, masks, sem.astype(np.uint8), regions
+
+
+def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
+                   conf_thr: float, iou_thr: float, max_det: int, masks_from: float | None = None,
+                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Raw `DaSNetOutput` of a letterboxed batch -> per image (boxes (N, 4) xyxy image px, scores (N,), 0-based
+    labels (N,), masks (N, H, W) bool, semantic (H, W) uint8). `masks_from`: masks only for scores at least this
+    (the others get empty masks; validation keeps low-score boxes for AP without pasting their masks).
+    `decode_network` (torch) then `decode_host` (numpy) per image."""
+    net = decode_network(out, model=model, model_config=model_config, params=params, sizes_hw=sizes_hw,
+                         conf_thr=conf_thr, iou_thr=iou_thr, max_det=max_det, masks_from=masks_from)
+    return [decode_host(d, size_hw=hw)[:5] for d, hw in zip(net, sizes_hw)]
 
 
 class Segmenter(Detector):
@@ -220,6 +280,21 @@ class Segmenter(Detector):
                              "(harvest train --model dasnet-v2), or use harvest detect")
         return super().load(weights, config=config)
 
+    def fold_batch_norms(self) -> int:
+        """Fold the batch norms that follow convs into them (`nn.fuse`): a forward ~9% faster on this machine,
+        the same outputs up to float rounding, so not bit-identical (on samples/orchard one semantic pixel of
+        409,600 changed class): not done by default. In place on `self.model`, which is then for inference only
+        (never on a model handed in from training). `parameter_count` keeps the checkpoint's parameter count for
+        the summaries."""
+        import torch
+
+        from harvestcli.core.nn.fuse import fold_batch_norms
+
+        self.parameter_count = sum(p.numel() for p in self.model.parameters())
+        n = fold_batch_norms(self.model.eval())
+        self.model = self.model.to(memory_format=torch.channels_last)
+        return n
+
     def forward(self, batch_nhwc: np.ndarray):
         import torch
 
@@ -235,15 +310,27 @@ class Segmenter(Detector):
         return DaSNetOutput(det=[r.float() for r in out.det], mask_embed=[e.float() for e in out.mask_embed],
                             semantic=out.semantic.float(), mask_maps=tuple(m.float() for m in out.mask_maps))
 
-    def postprocess(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]):
+    def postprocess_network(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]) -> list:
         cfg = self.config
-        dets = decode_outputs(raw, model=self.model, model_config=self.model_config, params=params,
+        return decode_network(raw, model=self.model, model_config=self.model_config, params=params,
                               sizes_hw=sizes_hw, conf_thr=cfg.conf_thr, iou_thr=cfg.iou_thr, max_det=cfg.max_det)
-        return [(b, s, self.category_ids[lab], m, sem) for b, s, lab, m, sem in dets]
+
+    def postprocess_host(self, net: list, *, sizes_hw: Sequence[tuple[int, int]]) -> list:
+        out = []
+        for d, hw in zip(net, sizes_hw):
+            b, s, lab, m, sem, regions = decode_host(d, size_hw=hw)
+            out.append((b, s, self.category_ids[lab], m, sem, regions))
+        return out
+
+    def postprocess(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]):
+        net = self.postprocess_network(raw, params=params, sizes_hw=sizes_hw)
+        return [det[:5] for det in self.postprocess_host(net, sizes_hw=sizes_hw)]
 
     def _result(self, frame: Frame, det: tuple) -> FrameSegmentation:
-        b, s, c, m, sem = det
-        return FrameSegmentation(frame=frame, boxes_xyxy=b, scores=s, category_ids=c, masks=m, semantic=sem)
+        b, s, c, m, sem = det[:5]
+        rles = rles_from_masks(m, regions=det[5]) if len(det) > 5 else None  # as the writer stores them
+        return FrameSegmentation(frame=frame, boxes_xyxy=b, scores=s, category_ids=c, masks=m, semantic=sem,
+                                 rles=rles)
 
 
 # -- the predictions file -----------------------------------------------------------------------------------------
@@ -302,7 +389,8 @@ class SegmentationWriter(PredictionsWriter):
         rel = semantic_name(det.frame.key)
         _write_png(self.out_dir / rel, det.semantic)
         image["semantic_file"] = rel
-        rows = [row + [rle] for row, rle in zip(detections_rows(det), rles_from_masks(det.masks))]
+        rles = det.rles if det.rles is not None else rles_from_masks(det.masks)
+        rows = [row + [rle] for row, rle in zip(detections_rows(det), rles)]
         key = image["file_name"]
         if key in self._by_key:  # re-done on resume
             self.records.remove(self._by_key[key])

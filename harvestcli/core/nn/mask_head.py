@@ -16,6 +16,9 @@ use this one affine map, so a mask resampled from the image and pasted back land
 
 from __future__ import annotations
 
+import math
+from typing import Sequence
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -151,9 +154,62 @@ def box_region(box_xyxy, *, height: int, width: int) -> tuple[int, int, int, int
     return x0, y0, x1, y1
 
 
+def _region(box: tuple[float, float, float, float], *, height: int, width: int) -> tuple[int, int, int, int] | None:
+    """`box_region` for a box of Python floats, without numpy's per-scalar cost (the same integers)."""
+    bx0, by0, bx1, by1 = box
+    if not (math.isfinite(bx0) and math.isfinite(by0) and math.isfinite(bx1) and math.isfinite(by1)):
+        return box_region(np.asarray(box, np.float64), height=height, width=width)
+    x0 = min(max(math.floor(bx0), 0), width)
+    y0 = min(max(math.floor(by0), 0), height)
+    x1 = min(max(math.ceil(bx1), 0), width)
+    y1 = min(max(math.ceil(by1), 0), height)
+    if x1 <= x0 or y1 <= y0 or bx1 <= bx0 or by1 <= by0:
+        return None
+    return x0, y0, x1, y1
+
+
+def _centres_inside(lo: int, hi: int, b0: float, b1: float) -> tuple[int, int]:
+    """The pixels [a, b) of lo..hi-1 whose centres (x + 0.5) lie within [b0, b1] (a contiguous run)."""
+    c = np.arange(lo, hi) + 0.5
+    idx = np.flatnonzero((c >= b0) & (c <= b1))
+    return (lo + int(idx[0]), lo + int(idx[-1]) + 1) if len(idx) else (lo, lo)
+
+
 def empty_masks(n: int, *, height: int, width: int) -> np.ndarray:
     """(n, height, width) bool zeros, each mask column-major in memory (what COCO RLE encodes without a copy)."""
     return np.zeros((n, width, height), bool).transpose(0, 2, 1)
+
+
+def paste_masks_into(out: np.ndarray, masks: np.ndarray, boxes_xyxy: np.ndarray, *, rows: Sequence[int] | None = None,
+                     threshold: float = 0.5) -> list[tuple[int, int, int, int] | None]:
+    """Paste box-relative mask probabilities (n, m, m) into rows `rows` (default 0..n-1) of `out` (N, H, W) bool
+    zeros, as `paste_masks` does; returns per mask the region (x0, y0, x1, y1) outside of which it stays False
+    (None: nothing pasted). Only the box's region of `out` is touched."""
+    import cv2
+
+    masks = np.asarray(masks, np.float32)
+    boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
+    height, width = out.shape[1:]
+    m = masks.shape[-1]
+    regions: list[tuple[int, int, int, int] | None] = []
+    for i, (mk, box) in enumerate(zip(masks, boxes.tolist())):
+        r = _region(box, height=height, width=width)
+        if r is None:
+            regions.append(None)
+            continue
+        x0, y0, x1, y1 = r
+        a = _mask_to_image_affine(box, m, ox=x0, oy=y0)
+        region = cv2.warpAffine(mk, a, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # pixels whose centre lies outside the box stay off: a sub-rectangle of the region
+        xa, xb = _centres_inside(x0, x1, box[0], box[2])
+        ya, yb = _centres_inside(y0, y1, box[1], box[3])
+        if xb > xa and yb > ya:
+            row = i if rows is None else rows[i]
+            np.greater_equal(region[ya - y0:yb - y0, xa - x0:xb - x0], threshold, out=out[row, ya:yb, xa:xb])
+            regions.append((xa, ya, xb, yb))
+        else:
+            regions.append(None)
+    return regions
 
 
 def paste_masks(masks: np.ndarray, boxes_xyxy: np.ndarray, *, height: int, width: int,
@@ -161,27 +217,11 @@ def paste_masks(masks: np.ndarray, boxes_xyxy: np.ndarray, *, height: int, width
     """Box-relative mask probabilities (N, m, m) -> full-image boolean masks (N, height, width): each mask is
     resampled (bilinear) into its box and thresholded; nothing lands outside the box or the image. `out`: an
     (N, height, width) bool array of zeros to paste into (default `empty_masks`: column-major masks)."""
-    import cv2
-
-    masks = np.asarray(masks, np.float32)
     boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
     if out is None:
         out = empty_masks(len(boxes), height=height, width=width)
-    if not len(boxes):
-        return out
-    m = masks.shape[-1]
-    for i, (mk, box) in enumerate(zip(masks, boxes)):
-        r = box_region(box, height=height, width=width)
-        if r is None:
-            continue
-        x0, y0, x1, y1 = r
-        a = _mask_to_image_affine(box, m, ox=x0, oy=y0)
-        region = cv2.warpAffine(mk, a, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        # pixels whose centre lies outside the box stay off
-        xs = np.arange(x0, x1) + 0.5
-        ys = np.arange(y0, y1) + 0.5
-        inside = ((ys >= box[1]) & (ys <= box[3]))[:, None] & ((xs >= box[0]) & (xs <= box[2]))[None, :]
-        out[i, y0:y1, x0:x1] = (region >= threshold) & inside
+    if len(boxes):
+        paste_masks_into(out, masks, boxes, threshold=threshold)
     return out
 
 

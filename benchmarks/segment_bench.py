@@ -5,9 +5,10 @@ temporary folder, read back through `open_source` (decoding is part of end to en
 letterbox → forward → boxes + NMS + mask decoder + paste into boxes + semantic argmax (`Segmenter.stream`), plus
 the RLE encoding of every mask as `harvest segment` writes them (the stream's `rles`, else `rles_from_masks`);
 the bare forward pass is the same model on a ready channels_last float tensor of the same batch. End to end
-runs as `harvest segment` does (`PredictConfig(pipeline=True)`: the forward and the torch part of decoding on
-their own thread, one batch ahead of pasting/RLE; reading on another); `--compare-serial` also times the
-one-thread-at-a-time stream (pipeline=False) in the same rounds. Also reported, labelled as such: the bare
+runs as `harvest segment` does (reading and letterboxing on a prefetch thread, the rest in turn);
+`--compare-pipeline` also times `PredictConfig(pipeline=True)` (the forward and the torch part of decoding on
+their own thread, one batch ahead of pasting/RLE) in the same rounds: on this 2-core machine with 2 torch
+threads it is slower (the OpenMP team loses its cores to the other threads), so it is not the default. Also reported, labelled as such: the bare
 forward plus the mask decoder network on the same kept boxes (the decoder counted as network). Alternating
 rounds; the median round of each is reported, with the load average before and after.
 
@@ -15,7 +16,7 @@ rounds; the median round of each is reported, with the load average before and a
 DaSNet-v2 (LW-net, random weights), timed in the same run.
 
     python3 benchmarks/segment_bench.py [--weights W] [--frames 16] [--rounds 3] [--batch 1] [--threads 2]
-        [--compare-serial] [--fold-bn] [--table]
+        [--compare-pipeline] [--fold-bn] [--table]
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--conf", type=float, default=0.5)
     ap.add_argument("--table", action="store_true")
-    ap.add_argument("--compare-serial", action="store_true", help="also time the stream with pipeline=False")
+    ap.add_argument("--compare-pipeline", action="store_true", help="also time the stream with pipeline=True")
     ap.add_argument("--fold-bn", action="store_true",
                     help="fold batch norms into the convs first (both sides; not what harvest segment does)")
     args = ap.parse_args()
@@ -124,12 +125,12 @@ def main() -> None:
     frames_dir = tmp / "frames"
     frames_dir.mkdir()
     make_frames(frames_dir, args.frames)
-    config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, device="cpu", pipeline=True)
+    config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, device="cpu")  # as harvest segment
     seg = Segmenter.load(weights, config=config)
     if args.fold_bn:
         print(f"batch norms folded into convs: {seg.fold_batch_norms()}")
 
-    def end_to_end(pipeline: bool = True) -> tuple[float, int]:
+    def end_to_end(pipeline: bool = False) -> tuple[float, int]:
         seg.config = dataclasses.replace(config, pipeline=pipeline)
         t0 = time.perf_counter()
         n = 0
@@ -150,17 +151,20 @@ def main() -> None:
 
     bare_dec = bare_with_decoder(seg, frames_dir, x, frames=args.frames, batch=args.batch)
     end_to_end(), bare(), bare_dec()  # warm-up
-    if args.compare_serial:
-        end_to_end(False)
-    e2e, fwd, fwd_dec, serial, found = [], [], [], [], 0
+    if args.compare_pipeline:
+        end_to_end(True)
+    e2e, fwd, fwd_dec, piped, found = [], [], [], [], 0
+    stages = []
     load0 = os.getloadavg()
     for _ in range(args.rounds):
+        seg.timings = type(seg.timings)()
         t, found = end_to_end()
         e2e.append(t)
+        stages.append(dataclasses.replace(seg.timings))
         fwd.append(bare())
         fwd_dec.append(bare_dec())
-        if args.compare_serial:
-            serial.append(end_to_end(False)[0])
+        if args.compare_pipeline:
+            piped.append(end_to_end(True)[0])
     load1 = os.getloadavg()
     te, tf, td = statistics.median(e2e), statistics.median(fwd), statistics.median(fwd_dec)
     n = args.frames
@@ -169,9 +173,13 @@ def main() -> None:
           f"({found} apples in {n} frames)")
     print(f"bare forward, same model and batch: {n / tf:.2f} images/s")
     print(f"pre+post overhead: {(te - tf) / tf:.1%} of the forward pass (target <= 25%)")
-    if args.compare_serial:
-        ts = statistics.median(serial)
-        print(f"serial stream (pipeline=False): {n / ts:.2f} images/s, overhead {(ts - tf) / tf:.1%}")
+    st = stages[e2e.index(sorted(e2e)[len(e2e) // 2])]
+    print(f"  its stages, ms per image: read {st.read / n * 1e3:.1f} (prefetch thread), forward {st.forward / n * 1e3:.1f}, "
+          f"post {st.post / n * 1e3:.1f} (decode, NMS, mask decoder, paste, semantic, RLE); bare forward "
+          f"{tf / n * 1e3:.1f}")
+    if args.compare_pipeline:
+        tp = statistics.median(piped)
+        print(f"pipelined stream (pipeline=True): {n / tp:.2f} images/s, overhead {(tp - tf) / tf:.1%}")
     print(f"variant, mask decoder counted as network: bare forward + decoder on the same boxes {n / td:.2f} "
           f"images/s, end-to-end overhead {(te - td) / td:.1%} of that")
     if args.table:

@@ -70,7 +70,7 @@ def segment(
     from harvestcli.core.segment import Segmenter, SegmentationWriter
 
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
-                           max_det=max_det, pipeline=True)
+                           max_det=max_det)
     if weights is None:
         weights = default_weights()
         if not weights.is_file():

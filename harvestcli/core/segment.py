@@ -17,6 +17,12 @@ prefetching and streaming. Decoding per image (`decode_outputs`):
   argmax. v1: its classes directly (0 background, 1 apple, 2 branch). v2: 2 where the branch head says
   branch, then 1 on the union of the instance masks.
 
+Decoding is split in `decode_network` (the torch part: boxes, NMS, the mask decoder on the kept boxes' gathered
+embeddings, semantic argmax) and `decode_host` (numpy/OpenCV: each mask pasted into its in-box rectangle of a
+column-major (N, H, W) array, the semantic map composed), so `PredictConfig(pipeline=True)` can run the first on
+the forward's thread; the stream also RLE-encodes the masks from their pasted regions (`FrameSegmentation.rles`,
+what the writer stores).
+
 `SegmentationWriter` extends `PredictionsWriter`: annotations carry COCO RLE `segmentation`, image entries a
 `semantic_file` (relative to the predictions file's folder) written to DIR/semantic/NAME.png; resumable the
 same way (part file; a frame whose PNG is missing is done again).

@@ -24,7 +24,7 @@ def label(
                                                     "images with their apples boxed; saves DIR/labeller.npz.")] = None,
     model: Annotated[Optional[Path], typer.Option("--model", help="A labeller.npz (or its folder) from an earlier "
                                                  "--fit. Default: the built-in model.")] = None,
-    no_filter: Annotated[bool, typer.Option("--no-filter", help="Skip the CNN ROI filter (no torch).")] = False,
+    no_filter: Annotated[bool, typer.Option("--no-filter", help="Skip the CNN ROI head: no fruit check, no box regression (no torch).")] = False,
     conf: Annotated[Optional[float], typer.Option("--conf", help="Keep labels with NCC score >= this "
                                                  "(default: the threshold chosen when the model was fitted).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Also write this format into DIR/FORMAT/ (with the images "
@@ -42,7 +42,8 @@ def label(
     limit: opt.Limit = None,
 ) -> None:
     """Label apples automatically: pixel classes (CCV + HOG, Gaussian mixtures) → patches + circle Hough →
-    CNN ROI filter → NCC box refinement. Writes DIR/labels.json (COCO, `score` = NCC per label).
+    NCC box refinement → CNN ROI head (drops non-fruit ROIs, regresses the box onto the fruit). Writes
+    DIR/labels.json (COCO, `score` = NCC per label).
 
     Example: harvest label samples/images --out runs/labels
 

@@ -1,8 +1,8 @@
 """The automatic labeller (the thesis's C-RCNN, SPEC §4 "label").
 
 Stages: features.py (pyramid, colour coherence vector + HOG per pixel) → pixels.py (one Gaussian mixture per
-class) → centres.py (patches, circle Hough, anchors, NMS) → roi_filter.py (small CNN, torch) → refine.py (NCC
-template matching). fit.py learns a model from seed boxes; model.py saves and loads it without pickle.
+class) → centres.py (patches, circle Hough, anchors, NMS) → refine.py (NCC template matching; its value is the
+score) → roi_filter.py (small CNN, torch: drops non-fruit ROIs, regresses boxes). fit.py learns a model from seed boxes; model.py saves and loads it without pickle.
 """
 
 from .fit import FitConfig, fit, load_seed

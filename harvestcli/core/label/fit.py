@@ -7,7 +7,8 @@
    `samples_per_class` samples (default 100; the thesis used 50-100) and gets a diagonal Gaussian mixture of
    `n_kernels` kernels in the PCA-reduced feature space.
 2. Template: the average foreground map of the seed boxes (see refine.py).
-3. ROI filter (optional, torch): trained on seed boxes vs. the labeller's own misses and random background.
+3. ROI head (optional, torch): a small CNN trained on the seed boxes, jittered, vs. the labeller's own misses and
+   random background: it drops non-fruit ROIs and regresses each ROI's box onto its fruit (roi_filter.py).
 4. Patch band: the thesis keeps patches of 250-2000 px; the finest level's upper bound grows to the seed's
    95th-percentile apple box area when the seed's fruit are larger (photos taken closer, or a larger camera
    resolution), so the finest, sharpest foreground map handles every fruit size the seed shows and the coarser
@@ -53,11 +54,11 @@ class FitConfig:
     n_kernels: int = 3
     pca_dim: int = 16
     train_filter: bool = True
-    filter_epochs: int = 12
+    filter_epochs: int = 30
     threads: int = 2
     seed: int = 0
     learn_patch_band: bool = True  # grow the band's upper bound to the seed's fruit sizes (see the docstring)
-    filter_grid: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9)  # ROI-filter thresholds tried on the seed images
+    filter_grid: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95)  # ROI-filter thresholds tried on the seed images
 
 
 def _resolve_image(root: Path, file_name: str) -> Path | None:
@@ -212,45 +213,66 @@ def fit_pixel_model(apples: np.ndarray, others: dict[str, np.ndarray], *, config
                       kernel_var=np.concatenate(kv).astype(np.float32))
 
 
-def _filter_samples(seeds: list[SeedImage], labeller: Any, *, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _label_boxes(boxes: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(kept boxes, 0/1 labels, deltas to their seed box): a box is fruit when its centre lies in a seed box it
+    overlaps by IoU >= 0.25, not fruit below IoU 0.2 with every seed box; the boxes between are left out."""
+    from .roi_filter import box_deltas
+
+    if not len(gt):
+        return boxes, np.zeros(len(boxes), np.int64), np.zeros((len(boxes), 4), np.float32)
+    iou = box_iou(boxes, gt)
+    match, best = iou.argmax(axis=1), iou.max(axis=1)
+    g = gt[match]
+    cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+    on_fruit = (cx >= g[:, 0]) & (cx <= g[:, 2]) & (cy >= g[:, 1]) & (cy <= g[:, 3])
+    pos = on_fruit & (best >= 0.25)
+    keep = pos | (best < 0.2)
+    return boxes[keep], pos[keep].astype(np.int64), box_deltas(boxes[keep], g[keep])
+
+
+def _filter_sampler(seeds: list[SeedImage], labeller: Any, *, seed: int, jitter_per_box: int = 8):
+    """`sample(epoch)` for roi_filter.train_filter: per seed box `jitter_per_box` copies shifted up to 0.45 and
+    scaled up to e^0.5 times its size, the labeller's own candidates, and half as many random fruit-sized boxes
+    as jittered ones; each labelled by _label_boxes and cropped."""
     from .roi_filter import crops
 
-    xs, ys = [], []
-    for seed in seeds:
-        H, W = seed.image.shape[:2]
-        gt = seed.boxes_xyxy
-        pos = []
-        for x0, y0, x1, y1 in gt:
-            w, h = x1 - x0, y1 - y0
-            pos.append((x0, y0, x1, y1))
-            for _ in range(3):  # jittered copies, as the labeller's candidates never sit exactly on the box
-                dx, dy = rng.normal(0, 0.08, 2) * (w, h)
-                s = np.exp(rng.normal(0, 0.1))
-                cx, cy = (x0 + x1) / 2 + dx, (y0 + y1) / 2 + dy
-                pos.append((cx - s * w / 2, cy - s * h / 2, cx + s * w / 2, cy + s * h / 2))
-        fg = labeller.foreground_maps(seed.image)
-        cands = np.array([c.box_xyxy for c in labeller.candidates(seed.image, fg)], np.float64).reshape(-1, 4)
-        neg = []
-        if len(cands):
-            iou = box_iou(cands, gt).max(axis=1) if len(gt) else np.zeros(len(cands))
-            neg += [tuple(b) for b in cands[iou < 0.3]]
-        sizes = np.sqrt((gt[:, 2] - gt[:, 0]) * (gt[:, 3] - gt[:, 1])) if len(gt) else np.array([48.0])
-        tries = 0
-        want = max(len(pos), 2 * len(neg)) - len(neg)
-        while want > 0 and tries < 50 * max(want, 1):
-            tries += 1
-            s = float(rng.choice(sizes)) * np.exp(rng.normal(0, 0.2))
-            x0, y0 = rng.uniform(-0.2 * s, W - 0.8 * s), rng.uniform(-0.2 * s, H - 0.8 * s)
-            b = np.array([[x0, y0, x0 + s, y0 + s]])
-            if len(gt) and box_iou(b, gt).max() >= 0.2:
-                continue
-            neg.append(tuple(b[0]))
-            want -= 1
-        for boxes, y in ((pos, 1), (neg, 0)):
-            if boxes:
-                xs.append(crops(seed.image, np.array(boxes, np.float64)))
-                ys.append(np.full(len(boxes), y, np.int64))
-    return np.concatenate(xs), np.concatenate(ys)
+    rng = np.random.default_rng(seed)
+    prepared = []
+    for s in seeds:
+        fg = labeller.foreground_maps(s.image)
+        cands = np.array([c.box_xyxy for c in labeller.candidates(s.image, fg)], np.float64).reshape(-1, 4)
+        prepared.append((s.image, s.boxes_xyxy, cands))
+
+    def sample(epoch: int):
+        xs, ys, ds = [], [], []
+        for image, gt, cands in prepared:
+            H, W = image.shape[:2]
+            boxes = [cands]
+            if len(gt):
+                side = np.maximum(gt[:, 2] - gt[:, 0], gt[:, 3] - gt[:, 1])
+                k = np.repeat(np.arange(len(gt)), jitter_per_box)
+                shift = rng.uniform(-0.45, 0.45, (len(k), 2)) * side[k, None]
+                scale = np.exp(rng.uniform(-0.5, 0.5, len(k))) * side[k]
+                aspect = np.exp(rng.normal(0, 0.1, len(k)))
+                cx = (gt[k, 0] + gt[k, 2]) / 2 + shift[:, 0]
+                cy = (gt[k, 1] + gt[k, 3]) / 2 + shift[:, 1]
+                w, h = scale * aspect, scale / aspect
+                boxes.append(np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1))
+                sizes = np.sqrt((gt[:, 2] - gt[:, 0]) * (gt[:, 3] - gt[:, 1]))
+            else:
+                sizes = np.array([48.0])
+            n_random = max(8, len(gt) * jitter_per_box // 2)
+            size = rng.choice(sizes, n_random) * np.exp(rng.normal(0, 0.3, n_random))
+            x0 = -0.2 * size + rng.uniform(0, 1, n_random) * np.maximum(W - 0.6 * size, 1.0)
+            y0 = -0.2 * size + rng.uniform(0, 1, n_random) * np.maximum(H - 0.6 * size, 1.0)
+            boxes.append(np.stack([x0, y0, x0 + size, y0 + size], axis=1))
+            kept, labels, deltas = _label_boxes(np.concatenate(boxes), gt)
+            xs.append(crops(image, kept))
+            ys.append(labels)
+            ds.append(deltas)
+        return np.concatenate(xs), np.concatenate(ys), np.concatenate(ds)
+
+    return sample
 
 
 def learned_patch_band(seeds: list[SeedImage], band: tuple[float, float]) -> tuple[float, float]:
@@ -284,9 +306,8 @@ def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = No
     if config.train_filter:
         from .roi_filter import train_filter
 
-        rng = np.random.default_rng(config.seed)
-        x, y = _filter_samples(seeds, labeller, rng=rng)
-        model.filter_state = train_filter(x, y, epochs=config.filter_epochs, seed=config.seed, threads=config.threads)
+        sample = _filter_sampler(seeds, labeller, seed=config.seed)
+        model.filter_state = train_filter(sample, epochs=config.filter_epochs, seed=config.seed, threads=config.threads)
     labeller = Labeller(model, use_filter=config.train_filter, threads=config.threads)
     gts = [s.boxes_xyxy for s in seeds]
     sizes = [(s.image.shape[1], s.image.shape[0]) for s in seeds]

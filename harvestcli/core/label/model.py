@@ -18,7 +18,9 @@ from .features import LEVEL_SCALES
 from .pixels import PixelModel
 
 FORMAT = "harvest-labeller"
-VERSION = 2  # 2: class-normalised pixel likelihoods (the template and threshold of a version-1 model no longer fit)
+# 2: class-normalised pixel likelihoods (the template and threshold of a version-1 model no longer fit)
+# 3: the ROI filter regresses boxes and runs after the NCC refinement (a version-2 filter and thresholds no longer fit)
+VERSION = 3
 FILTER_NAME = "labeller_filter.pt"
 _ARRAYS = ("feat_mean", "feat_std", "projection", "kernel_class", "kernel_mean", "kernel_var")
 

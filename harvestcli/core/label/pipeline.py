@@ -1,4 +1,4 @@
-"""One image → apple labels: pixel classes per level → patches + circle Hough → ROI filter → NCC refinement."""
+"""One image → apple labels: pixel classes per level → patches + circle Hough → NCC refinement → ROI head."""
 
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ from .features import pyramid_features
 from .model import FILTER_NAME, LabellerModel
 from .refine import refine_box
 
-STAGES = ("features", "pixels", "centres", "filter", "refine")
+STAGES = ("features", "pixels", "centres", "refine", "filter")
 
 
 @dataclass(frozen=True, kw_only=True)
 class Label:
     box_xyxy: tuple[float, float, float, float]
     score: float  # the NCC value of the refinement
-    fruit_prob: float | None  # the ROI filter's output (None with the filter off)
+    fruit_prob: float | None  # the ROI head's fruit probability (None with the filter off)
     level: int  # pyramid level the centre came from (0 = 1/4)
 
 
@@ -86,34 +86,37 @@ class Labeller:
         return [lab for lab in labels if lab.score >= threshold]
 
     def refine(self, image_rgb: np.ndarray, fg_maps: list[np.ndarray], cands: list[Candidate]) -> list[Label]:
+        """NCC refinement of every candidate (its value is the score), then the ROI head (when used) drops the
+        non-fruit ROIs and regresses the others' boxes; a final NMS by score."""
         p = self.model.params
         H, W = image_rgb.shape[:2]
-        boxes = np.array([c.box_xyxy for c in cands], np.float64).reshape(-1, 4)
-        probs: np.ndarray | None = None
         t0 = time.perf_counter()
-        if self.use_filter and len(boxes):
-            probs = self.roi_filter.probabilities(image_rgb, boxes)
-            keep = probs >= p.filter_min_prob
-            boxes, probs = boxes[keep], probs[keep]
-            cands = [c for c, k in zip(cands, keep) if k]
-        t1 = time.perf_counter()
         fine = fg_maps[0]
         refined, scores = [], []
-        for box in boxes:
-            rb, score = refine_box(fine, tuple(box), self.model.template, map_scale=p.scales[0])
-            x0, y0, x1, y1 = rb
-            rb = (max(0.0, x0), max(0.0, y0), min(float(W), x1), min(float(H), y1))
+        for c in cands:
+            rb, score = refine_box(fine, c.box_xyxy, self.model.template, map_scale=p.scales[0])
             refined.append(rb)
             scores.append(score)
+        boxes = np.array(refined, np.float64).reshape(-1, 4)
+        score_arr = np.array(scores, np.float64)
+        levels = np.array([c.level for c in cands], np.int64)
+        t1 = time.perf_counter()
+        probs: np.ndarray | None = None
+        if self.use_filter and len(boxes):
+            probs, boxes = self.roi_filter.predict(image_rgb, boxes)
+            keep = probs >= p.filter_min_prob
+            boxes, probs, score_arr, levels = boxes[keep], probs[keep], score_arr[keep], levels[keep]
+        t2 = time.perf_counter()
         out: list[Label] = []
-        if refined:
-            rboxes = np.array(refined)
-            valid = (rboxes[:, 2] - rboxes[:, 0] > 1) & (rboxes[:, 3] - rboxes[:, 1] > 1)
+        if len(boxes):
+            boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0.0, float(W))
+            boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0.0, float(H))
+            valid = (boxes[:, 2] - boxes[:, 0] > 1) & (boxes[:, 3] - boxes[:, 1] > 1)
             idx = np.flatnonzero(valid)
-            keep = idx[nms(rboxes[idx], np.array(scores)[idx], iou=p.final_iou)] if len(idx) else idx
+            keep = idx[nms(boxes[idx], score_arr[idx], iou=p.final_iou)] if len(idx) else idx
             for i in keep:
-                out.append(Label(box_xyxy=tuple(float(v) for v in rboxes[i]), score=float(scores[i]),
-                                 fruit_prob=None if probs is None else float(probs[i]), level=cands[i].level))
-        self.times.add("filter", t1 - t0)
-        self.times.add("refine", time.perf_counter() - t1)
+                out.append(Label(box_xyxy=tuple(float(v) for v in boxes[i]), score=float(score_arr[i]),
+                                 fruit_prob=None if probs is None else float(probs[i]), level=int(levels[i])))
+        self.times.add("refine", t1 - t0)
+        self.times.add("filter", t2 - t1)
         return out

@@ -165,3 +165,31 @@ def test_fit_threshold_and_figures_come_from_core_metrics():
     m = detection_metrics(pred, scores, gt, sizes_wh=[(320, 320)], conf_thr=0.0)
     assert m["f1"] == pytest.approx(2 * 2 / (3 + 2)) and m["tp"] == 2
     assert box_iou(pred[0][:1], gt[0][:1])[0, 0] == pytest.approx(1520 / 1680)
+
+
+def test_box_deltas_round_trip():
+    pytest.importorskip("torch")
+    from harvestcli.core.label.roi_filter import apply_deltas, box_deltas
+
+    boxes = np.array([[10, 20, 50, 40], [100, 100, 130, 160]], float)
+    targets = np.array([[14, 18, 58, 44], [95, 110, 125, 150]], float)
+    d = box_deltas(boxes, targets)
+    assert d[0, 0] == pytest.approx(6 / 40) and d[0, 2] == pytest.approx(np.log(44 / 40))
+    assert np.allclose(apply_deltas(boxes, d), targets)
+
+
+def test_roi_head_moves_a_shifted_box_onto_its_disc(tmp_path):
+    """The ROI head, trained on the constructed seed, regresses a box a third of a disc off towards the disc and
+    tells a disc from the background."""
+    pytest.importorskip("torch")
+    from harvestcli.core.label import FitConfig, fit
+    from harvestcli.core.label.roi_filter import RoiFilter
+
+    model = fit(write_seed(tmp_path / "s"), config=FitConfig(n_other=3, filter_epochs=15))
+    head = RoiFilter(model.filter_state)
+    image = disc_image([(150, 160, 28), (60, 250, 24)], seed=7)
+    truth = np.array([[122, 132, 178, 188]], float)
+    shifted = truth + np.array([18, -14, 18, -14])
+    probs, moved = head.predict(image, np.concatenate([shifted, [[230, 40, 280, 90]]]))
+    assert box_iou(shifted, truth)[0, 0] < 0.4 and box_iou(moved[:1], truth)[0, 0] > 0.6
+    assert probs[0] > 0.5 > probs[1]

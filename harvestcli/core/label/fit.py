@@ -215,7 +215,8 @@ def fit_pixel_model(apples: np.ndarray, others: dict[str, np.ndarray], *, config
 
 def _label_boxes(boxes: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(kept boxes, 0/1 labels, deltas to their seed box): a box is fruit when its centre lies in a seed box it
-    overlaps by IoU >= 0.25, not fruit below IoU 0.2 with every seed box; the boxes between are left out."""
+    overlaps by IoU >= 0.25, not fruit when it overlaps every seed box by IoU < 0.2; the boxes between are left
+    out."""
     from .roi_filter import box_deltas
 
     if not len(gt):
@@ -226,6 +227,8 @@ def _label_boxes(boxes: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndar
     cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
     on_fruit = (cx >= g[:, 0]) & (cx <= g[:, 2]) & (cy >= g[:, 1]) & (cy <= g[:, 3])
     pos = on_fruit & (best >= 0.25)
+    # not fruit below IoU 0.2, even when centred on a fruit: a box that small or large is not that fruit's label
+    # (leaving such boxes out of the sample measured worse on held-out tiles: val F1 0.537 vs 0.557)
     keep = pos | (best < 0.2)
     return boxes[keep], pos[keep].astype(np.int64), box_deltas(boxes[keep], g[keep])
 
@@ -312,11 +315,10 @@ def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = No
     gts = [s.boxes_xyxy for s in seeds]
     sizes = [(s.image.shape[1], s.image.shape[0]) for s in seeds]
     maps = [labeller.foreground_maps(s.image) for s in seeds]
-    cands = [labeller.candidates(s.image, fg) for s, fg in zip(seeds, maps)]
+    rois = [labeller.rois(s.image, fg, labeller.candidates(s.image, fg)) for s, fg in zip(seeds, maps)]
     best: tuple[float, float, float] | None = None  # (F1, filter threshold, score threshold)
     for filter_min_prob in (config.filter_grid if config.train_filter else (params.filter_min_prob,)):
-        model.params = replace(params, filter_min_prob=filter_min_prob)
-        preds = [labeller.refine(s.image, fg, c) for s, fg, c in zip(seeds, maps, cands)]
+        preds = [labeller.finish(r, image_size_wh=wh, filter_min_prob=filter_min_prob) for r, wh in zip(rois, sizes)]
         pb = [np.array([p.box_xyxy for p in ps], np.float64).reshape(-1, 4) for ps in preds]
         sc = [np.array([p.score for p in ps], np.float64) for ps in preds]
         thr, f1 = best_threshold(pb, sc, gts, sizes_wh=sizes)

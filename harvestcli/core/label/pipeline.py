@@ -12,7 +12,7 @@ from harvestcli.core.errors import InputError
 from .centres import Candidate, find_candidates, nms
 from .features import pyramid_features
 from .model import FILTER_NAME, LabellerModel
-from .refine import refine_box
+from .refine import ncc_at, refine_box
 
 STAGES = ("features", "pixels", "centres", "refine", "filter")
 
@@ -20,7 +20,7 @@ STAGES = ("features", "pixels", "centres", "refine", "filter")
 @dataclass(frozen=True, kw_only=True)
 class Label:
     box_xyxy: tuple[float, float, float, float]
-    score: float  # the NCC value of the refinement
+    score: float  # the NCC value at the label's box
     fruit_prob: float | None  # the ROI head's fruit probability (None with the filter off)
     level: int  # pyramid level the centre came from (0 = 1/4)
 
@@ -86,37 +86,64 @@ class Labeller:
         return [lab for lab in labels if lab.score >= threshold]
 
     def refine(self, image_rgb: np.ndarray, fg_maps: list[np.ndarray], cands: list[Candidate]) -> list[Label]:
-        """NCC refinement of every candidate (its value is the score), then the ROI head (when used) drops the
-        non-fruit ROIs and regresses the others' boxes; a final NMS by score."""
-        p = self.model.params
-        H, W = image_rgb.shape[:2]
+        """NCC refinement of every candidate, then the ROI head (when used) regresses the boxes and drops the
+        non-fruit ROIs; a final NMS by score. The score is the NCC value of the label's box (after the head's
+        regression, the template laid over the moved box)."""
+        rois = self.rois(image_rgb, fg_maps, cands)
         t0 = time.perf_counter()
-        fine = fg_maps[0]
+        out = self.finish(rois, image_size_wh=(image_rgb.shape[1], image_rgb.shape[0]))
+        self.times.add("refine", time.perf_counter() - t0)
+        return out
+
+    def rois(self, image_rgb: np.ndarray, fg_maps: list[np.ndarray], cands: list[Candidate]) -> "Rois":
+        """Every candidate NCC-refined and, with the head, regressed and scored (nothing dropped yet)."""
+        p = self.model.params
+        t0 = time.perf_counter()
         refined, scores = [], []
         for c in cands:
-            rb, score = refine_box(fine, c.box_xyxy, self.model.template, map_scale=p.scales[0])
+            rb, score = refine_box(fg_maps[0], c.box_xyxy, self.model.template, map_scale=p.scales[0])
             refined.append(rb)
             scores.append(score)
         boxes = np.array(refined, np.float64).reshape(-1, 4)
-        score_arr = np.array(scores, np.float64)
-        levels = np.array([c.level for c in cands], np.int64)
+        rois = Rois(boxes=boxes, scores=np.array(scores, np.float64),
+                    levels=np.array([c.level for c in cands], np.int64), probs=None)
         t1 = time.perf_counter()
-        probs: np.ndarray | None = None
+        self.times.add("refine", t1 - t0)
         if self.use_filter and len(boxes):
-            probs, boxes = self.roi_filter.predict(image_rgb, boxes)
-            keep = probs >= p.filter_min_prob
-            boxes, probs, score_arr, levels = boxes[keep], probs[keep], score_arr[keep], levels[keep]
-        t2 = time.perf_counter()
+            rois.probs, rois.boxes = self.roi_filter.predict(image_rgb, boxes)
+            # the score describes the label's box: the NCC value of the template laid over the regressed box
+            rois.scores = np.array([ncc_at(fg_maps[0], tuple(b), self.model.template, map_scale=p.scales[0])
+                                    for b in rois.boxes], np.float64)
+            self.times.add("filter", time.perf_counter() - t1)
+        return rois
+
+    def finish(self, rois: "Rois", *, image_size_wh: tuple[int, int],
+               filter_min_prob: float | None = None) -> list[Label]:
+        """The labels of `rois`: head probability >= the threshold, boxes clipped to the image, NMS by score."""
+        p = self.model.params
+        W, H = image_size_wh
+        boxes, scores, levels, probs = rois.boxes.copy(), rois.scores, rois.levels, rois.probs
+        if probs is not None:
+            keep = probs >= (p.filter_min_prob if filter_min_prob is None else filter_min_prob)
+            boxes, scores, levels, probs = boxes[keep], scores[keep], levels[keep], probs[keep]
         out: list[Label] = []
         if len(boxes):
             boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0.0, float(W))
             boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0.0, float(H))
             valid = (boxes[:, 2] - boxes[:, 0] > 1) & (boxes[:, 3] - boxes[:, 1] > 1)
             idx = np.flatnonzero(valid)
-            keep = idx[nms(boxes[idx], score_arr[idx], iou=p.final_iou)] if len(idx) else idx
-            for i in keep:
-                out.append(Label(box_xyxy=tuple(float(v) for v in boxes[i]), score=float(score_arr[i]),
+            keep_idx = idx[nms(boxes[idx], scores[idx], iou=p.final_iou)] if len(idx) else idx
+            for i in keep_idx:
+                out.append(Label(box_xyxy=tuple(float(v) for v in boxes[i]), score=float(scores[i]),
                                  fruit_prob=None if probs is None else float(probs[i]), level=int(levels[i])))
-        self.times.add("refine", t1 - t0)
-        self.times.add("filter", t2 - t1)
         return out
+
+
+@dataclass
+class Rois:
+    """A frame's ROIs before the final threshold and NMS (probs None without the head)."""
+
+    boxes: np.ndarray  # (N, 4) xyxy
+    scores: np.ndarray  # (N,) NCC values
+    levels: np.ndarray  # (N,) pyramid level of each ROI's candidate
+    probs: np.ndarray | None  # (N,) the head's fruit probability

@@ -117,3 +117,20 @@ def _search(fg: np.ndarray, box_xyxy: tuple[float, float, float, float], templat
     bx, by = ox + m * bw, oy + m * bh
     s = map_scale
     return (bx * s, by * s, (bx + bw) * s, (by + bh) * s), best[0]
+
+
+def ncc_at(fg: np.ndarray, box_xyxy: tuple[float, float, float, float], template: np.ndarray, *,
+           map_scale: int) -> float:
+    """The NCC value of the template laid exactly over the box (no search): the score of a box that moved after
+    its refinement (the ROI head's regression)."""
+    import cv2
+
+    x0, y0, x1, y1 = box_xyxy
+    w, h = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
+    m = TEMPLATE_MARGIN
+    outer = ((x0 - m * w) / map_scale, (y0 - m * h) / map_scale, (x1 + m * w) / map_scale, (y1 + m * h) / map_scale)
+    region = _crop_resized(fg, outer, template.shape[0])
+    if float(region.max()) <= 0:
+        return 0.0
+    value = float(cv2.matchTemplate(region, template.astype(np.float32), cv2.TM_CCOEFF_NORMED)[0, 0])
+    return value if np.isfinite(value) else 0.0

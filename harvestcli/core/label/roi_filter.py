@@ -11,8 +11,9 @@ Why a regression head: measured on held-out orchard tiles (benchmarks/label_benc
 labeller's candidates sit on a fruit but off its box (IoU 0.1-0.5), and the NCC search over the foreground map
 cannot move them (the map shows only parts of most fruits); the colour crop shows the whole fruit. The crop
 holds the box grown CONTEXT times, so a box half a fruit off still sees all of it. Inference averages the
-network over the crop, its mirror image and its transpose (the fruit looks alike in each; it evens out the
-regression's noise) and applies the regression ITERATIONS times, each on the crop of the previous box.
+network's fruit probability over the crop, its mirror image and its transpose (the fruit looks alike in each;
+it evens out the probability's noise) after ITERATIONS single-view regression passes, each on the crop of the
+previous box.
 """
 
 from __future__ import annotations
@@ -69,16 +70,22 @@ def torch_threads(n: int) -> Iterator[None]:
 
 
 def crops(image_rgb: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarray:
-    """(N, CROP_PX, CROP_PX, 3) uint8 crops: each box's longer side grown CONTEXT times, zero padded at borders."""
+    """(N, CROP_PX, CROP_PX, 3) uint8 crops: each box's longer side grown CONTEXT times, zero padded at borders.
+
+    The warp maps pixel centres onto pixel centres, so a mirrored crop equals the crop of the mirrored image
+    (mirror augmentation and test-time averaging agree). It samples bilinearly without low-passing large boxes
+    first: crops cut from a cv2.pyrDown level (anti-aliased) measured worse on held-out orchard tiles (val F1
+    0.557 vs 0.571; benchmarks/label_bench.py), the fruit's texture seems to count.
+    """
     import cv2
 
     out = np.zeros((len(boxes_xyxy), CROP_PX, CROP_PX, 3), np.uint8)
     for i, (x0, y0, x1, y1) in enumerate(boxes_xyxy):
-        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         side = max(x1 - x0, y1 - y0, 2.0) * CONTEXT
         k = CROP_PX / side
-        m = np.array([[k, 0, -(cx - side / 2) * k], [0, k, -(cy - side / 2) * k]], np.float32)
-        out[i] = cv2.warpAffine(image_rgb, m, (CROP_PX, CROP_PX), flags=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR,
+        left, top = (x0 + x1) / 2 - side / 2, (y0 + y1) / 2 - side / 2
+        m = np.array([[k, 0, 0.5 * k - 0.5 - left * k], [0, k, 0.5 * k - 0.5 - top * k]], np.float32)
+        out[i] = cv2.warpAffine(image_rgb, m, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     return out
 
@@ -200,21 +207,19 @@ class RoiFilter:
 
     def predict(self, image_rgb: np.ndarray, boxes_xyxy: np.ndarray, *,
                 iterations: int = ITERATIONS) -> tuple[np.ndarray, np.ndarray]:
-        """((N,) fruit probability, (N, 4) regressed boxes) of each box: `iterations` regression passes, then
-        the probability of the final box."""
+        """((N,) fruit probability, (N, 4) regressed boxes) of each box: `iterations` regression passes on the
+        crop alone, then the final box's probability averaged over crop, mirror and transpose.
+        Averaging the views in every pass too measured no better on held-out orchard tiles (val F1 0.567 vs
+        0.575 this way) at 1.4x the time per image."""
         boxes = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
         if len(boxes) == 0:
             return np.zeros(0, np.float32), boxes
         with torch_threads(self.threads), torch.inference_mode():
             for _ in range(iterations):
-                _, delta = self._views(to_tensor(crops(image_rgb, boxes)))
+                _, delta = self.net(to_tensor(crops(image_rgb, boxes)))
                 boxes = apply_deltas(boxes, delta.numpy())
             logit, _ = self._views(to_tensor(crops(image_rgb, boxes)))
         return torch.sigmoid(logit).numpy().astype(np.float32), boxes
-
-    def probabilities(self, image_rgb: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarray:
-        """(N,) fruit probability of each box as it is (no regression)."""
-        return self.predict(image_rgb, boxes_xyxy, iterations=0)[0]
 
 
 def save_filter(path: Path, state: dict[str, torch.Tensor]) -> None:

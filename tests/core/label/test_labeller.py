@@ -14,7 +14,7 @@ from harvestcli.core.label.features import FEATURE_DIM, pyramid_features
 from harvestcli.core.label.fit import load_seed
 from harvestcli.core.label.scoring import box_iou
 from harvestcli.core.label.model import FILTER_NAME
-from harvestcli.core.label.refine import disc_template, refine_box
+from harvestcli.core.label.refine import disc_template, ncc_at, refine_box
 
 
 def _disc_map(size: int, discs: list[tuple[float, float, float]]) -> np.ndarray:
@@ -89,6 +89,15 @@ def test_ncc_refinement_recovers_shift_and_scale():
     assert score > 0.9
     assert box_iou(np.array([box]), np.array([true]))[0, 0] > 0.85
     assert box_iou(np.array([guess]), np.array([true]))[0, 0] < 0.6
+
+
+def test_ncc_at_a_box_is_highest_on_the_fruit():
+    fg = _disc_map(96, [(50, 44, 12)])
+    true = (38 * 4, 32 * 4, 62 * 4, 56 * 4)
+    on = ncc_at(fg, true, disc_template(), map_scale=4)
+    off = ncc_at(fg, (34 * 4, 35 * 4, 55 * 4, 56 * 4), disc_template(), map_scale=4)
+    assert on > 0.9 and off < on - 0.2
+    assert ncc_at(np.zeros((96, 96), np.float32), true, disc_template(), map_scale=4) == 0.0
 
 
 def test_save_load_round_trip_without_pickle(fitted_model, tmp_path):

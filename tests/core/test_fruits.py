@@ -17,12 +17,18 @@ from harvestcli.core.records import CameraIntrinsics
 K = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
 
 
-def visible_cap(center, radius, *, keep=None, sigma_at_1m=0.0, rng=None, step_px=1):
-    """The pixels of a sphere seen by camera K: (points with depth along the rays (+ noise ∝ z²), pixel mask)."""
-    c = np.asarray(center, float)
+def pixel_rays(step_px: int = 1):
+    """(u, v) pixel grids of camera K (every `step_px`-th pixel) and their (N, 3) unit viewing rays."""
     u, v = np.meshgrid(np.arange(0, K.width, step_px), np.arange(0, K.height, step_px))
     rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return u, v, rays
+
+
+def visible_cap(center, radius, *, keep=None, sigma_at_1m=0.0, rng=None, step_px=1):
+    """The pixels of a sphere seen by camera K: (points with depth along the rays (+ noise ∝ z²), pixel mask)."""
+    c = np.asarray(center, float)
+    u, v, rays = pixel_rays(step_px)
     pts, miss = surface_from_rays(rays, c, radius)
     hit = miss == 0
     pts = pts[hit]

@@ -8,7 +8,7 @@ import pytest
 from harvestcli.core.fruits import FruitConfig, fit_hough, model_points
 from harvestcli.core.fruits.points import denoise, voxel_downsample
 from harvestcli.core.fruits.sphere import _ray_residuals, depth_sigma, ray_polish
-from tests.core.test_fruits import visible_cap
+from tests.core.test_fruits import pixel_rays, visible_cap
 
 
 def _noisy_cap(rng, *, z_range, sigma_at_1m=0.008, keep_frac=None):
@@ -154,9 +154,7 @@ def test_background_rays_mark_the_silhouette_but_not_an_occluder_edge():
     from tests.core.test_fruits import K
 
     c, r = np.array([0.0, 0.0, 0.8]), 0.045
-    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
-    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    u, v, rays = pixel_rays()
     pts, miss = surface_from_rays(rays, c, r)
     depth = np.where(miss == 0, pts[:, 2], 1.6).reshape(K.height, K.width)  # the fruit before a far backdrop
     leaf = (u > K.cx + 10) & (np.abs(v - K.cy) < 60)  # a leaf in front covers the fruit's right side
@@ -180,9 +178,7 @@ def test_the_outline_pins_a_far_half_hidden_fruit():
     from tests.core.test_fruits import K
 
     c, r = np.array([0.02, -0.01, 1.2]), 0.04
-    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
-    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    u, v, rays = pixel_rays()
     pts, miss = surface_from_rays(rays, c, r)
     depth = np.where(miss == 0, pts[:, 2], 1.9).reshape(K.height, K.width)
     leaf = u > K.cx + 5  # a leaf 10 cm in front hides the fruit's right part
@@ -239,9 +235,7 @@ def test_scored_masks_take_the_axis_from_the_visible_surface_the_depth_shows():
     from tests.core.test_fruits import K
 
     c, r = np.array([0.03, 0.02, 0.5]), 0.04
-    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
-    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    u, v, rays = pixel_rays()
     pts, miss = surface_from_rays(rays, c, r)
     disc = (miss == 0).reshape(K.height, K.width)
     depth = np.where(miss == 0, pts[:, 2], 0.9).reshape(K.height, K.width)
@@ -283,9 +277,7 @@ def test_overlapping_masks_of_one_apple_give_one_fruit():
     from harvestcli.core.records import Annotation
     from tests.core.test_fruits import K
 
-    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
-    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    u, v, rays = pixel_rays()
     depth = np.full(K.height * K.width, 0.9)
     discs = []
     for c in (np.array([-0.05, 0.0, 0.5]), np.array([0.035, 0.0, 0.5])):  # two touching apples (8.5 cm apart)

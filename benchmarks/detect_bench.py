@@ -107,15 +107,19 @@ def main() -> None:
     ap.add_argument("--backbones", default="", help="comma-separated other backbones to time (bare forward)")
     ap.add_argument("--omp-wait", choices=("passive", "active", "unset"), default="passive",
                     help="OpenMP wait policy (harvest detect uses passive unless OMP_WAIT_POLICY is set)")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="leave glibc malloc's thresholds alone (harvest detect raises them: core/nn/allocator.py)")
     args = ap.parse_args()
     if args.omp_wait != "unset":
         os.environ["OMP_WAIT_POLICY"] = args.omp_wait.upper()
     import torch
 
     from harvestcli.core.io.sources import open_source
+    from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.predict import Detector, PredictConfig
 
     torch.set_num_threads(args.threads)
+    malloc = "default" if args.default_malloc else f"raised:{retain_freed_memory()}"  # as harvest detect
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "frames"
@@ -129,7 +133,7 @@ def main() -> None:
         dtype = "bf16-autocast" if args.half else "fp32"
         net_wh = "x".join(map(str, detector.input_shape(480, 640)[::-1]))
         settings = (f"threads={args.threads} omp_wait={args.omp_wait} batch={args.batch} dtype={dtype} "
-                    f"channels_last=1 imgsz={detector.imgsz} (input {net_wh}) frames={args.frames} 640x480 jpeg, "
+                    f"malloc={malloc} channels_last=1 imgsz={detector.imgsz} (input {net_wh}) frames={args.frames} 640x480 jpeg, "
                     f"weights={origin}, device={detector.device}")
         # warm-up: oneDNN builds its kernels for each shape on first use
         time_e2e(detector, folder)

@@ -86,6 +86,7 @@ def detect(
     omp_wait = prefer_passive_openmp()
     from harvestcli.core.errors import InputError, UsageError
     from harvestcli.core.io.sources import open_source
+    from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.predict import Detector, PredictConfig, PredictionsWriter, model_summary
 
     if mcap_images not in MCAP_IMAGE_FORMATS:
@@ -99,6 +100,7 @@ def detect(
                              "(a checkpoint from `harvest train`)")
     src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
                                              end=end, limit=limit))
+    retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     detector = Detector.load(weights, config=config)
     settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": detector.imgsz,
                 "half": half, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap if tile else None}

@@ -79,6 +79,9 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
     from .detect import prefer_passive_openmp
 
     prefer_passive_openmp()  # before torch loads: a shared CPU's cores are not spun away
+    from harvestcli.core.nn.allocator import retain_freed_memory
+
+    retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     from harvestcli.core.errors import InputError
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.pipeline import RunConfig, run_pipeline

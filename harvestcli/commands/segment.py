@@ -66,6 +66,7 @@ def segment(
     from harvestcli.core.atomic import write_yaml
     from harvestcli.core.errors import InputError
     from harvestcli.core.io.sources import open_source
+    from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.predict import PredictConfig, model_summary
     from harvestcli.core.segment import Segmenter, SegmentationWriter
 
@@ -78,6 +79,7 @@ def segment(
                              "(a checkpoint from `harvest train --model dasnet-v2`)")
     src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
                                              end=end, limit=limit))
+    retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     segmenter = Segmenter.load(weights, config=config)
     settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": segmenter.imgsz,
                 "half": half, "max_det": max_det}

@@ -41,6 +41,8 @@ class _Reporter:
                 self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                     TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=self.err)
                 self.bar.start()
+        elif kind == "init":
+            self.err.print(f"warm start: {ev['tensors']} of {ev['of']} tensors from {ev['path']}")
         elif kind == "anchors":
             fit = ev.get("mean_best_iou")
             self.err.print(f"anchors: {ev['anchors']}" + (f" (mean best IoU {fit:.3f})" if fit else ""))
@@ -102,6 +104,10 @@ def train(
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
     pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
                                                        "ResNet state dict); never downloaded.")] = None,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Warm start from a harvestcli checkpoint: every "
+                                                 "tensor whose name and shape the new model shares (e.g. the "
+                                                 "default detector into a DaSNet-v2's backbone, neck and detection "
+                                                 "head), and its anchors.")] = None,
     epochs: Annotated[int, typer.Option("--epochs", min=1, help="Epochs.")] = 30,
     batch: Annotated[int, typer.Option("--batch", min=1, help="Images per step (per process).")] = 8,
     imgsz: Annotated[int, typer.Option("--imgsz", min=32, help="Training size in pixels (square).")] = 320,
@@ -130,7 +136,8 @@ def train(
 
     config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
                          model=model, backbone=backbone, width=width,
-                         pretrained=str(pretrained) if pretrained else None, epochs=epochs, batch=batch,
+                         pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,
+                         epochs=epochs, batch=batch,
                          imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
                          amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs)
     rank = int(os.environ.get("RANK", 0))

@@ -67,6 +67,19 @@ def model_from_checkpoint(ckpt: dict[str, Any], *, path: str | Path = "checkpoin
     return model
 
 
+def warm_start(model: torch.nn.Module, ckpt: dict[str, Any], *, path: str | Path = "checkpoint") -> int:
+    """Copy into `model` every tensor of checkpoint `ckpt` whose name and shape it shares (a LedNet detector into
+    a DaSNet's backbone, neck and detection head); the rest keeps its initialisation. Returns how many tensors
+    were copied; InputError naming the file when none fit (another architecture or backbone)."""
+    own = model.state_dict()
+    fit = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()
+           if k in own and tuple(own[k].shape) == tuple(v.shape)}
+    if not fit:
+        raise InputError(path, "shares no weights with the model being trained (another backbone or width?)")
+    model.load_state_dict(fit, strict=False)
+    return len(fit)
+
+
 def load_model(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[LedNet, ModelConfig]:
     """(model in eval mode, float32, channels_last, on `device`; its ModelConfig) from a checkpoint file."""
     ckpt = load_checkpoint(path)

@@ -64,10 +64,10 @@ class SegTask:
         return int(self.config.freeze_epochs)
 
     def _default_freeze_epochs(self) -> int:
-        """v2: backbone-frozen epochs (default 2/3 of the epochs with --pretrained, else 0: a random backbone is
-        not worth freezing); v1 M2: the detection-only epochs (default 2/3)."""
+        """v2: backbone-frozen epochs (default 2/3 of the epochs with --pretrained or --init, else 0: a random
+        backbone is not worth freezing); v1 M2: the detection-only epochs (default 2/3)."""
         c = self.config
-        if self.v2 and not c.pretrained:
+        if self.v2 and not (c.pretrained or c.init):
             return 0
         return int(round(c.epochs * 2 / 3))
 

@@ -30,7 +30,7 @@ from harvestcli.core.atomic import write_json, write_text
 from harvestcli.core.errors import InputError, ModelError, UsageError
 from harvestcli.core.nn.anchors import anchors_per_level, kmeans_anchors, mean_best_iou
 from harvestcli.core.nn.backbone import BACKBONES, load_pretrained
-from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint, warm_start
 from harvestcli.core.nn.data import (AugmentConfig, Sample, TrainDataset, collate, epoch_order, resolve_image_path,
                                      samples_from_dataset,
                                      split_by_photo, training_box_sizes)
@@ -53,6 +53,7 @@ class TrainConfig:
     backbone: str = "lwnet"
     width: float = 1.0
     pretrained: str | None = None
+    init: str | None = None  # warm start: a harvestcli checkpoint's matching tensors (and its anchors)
     epochs: int = 30
     batch: int = 8  # per process
     imgsz: int = 320
@@ -106,6 +107,8 @@ class TrainConfig:
             raise UsageError(f"--imgsz must be a multiple of 32, got {self.imgsz}")
         if not self.data:
             raise UsageError("give at least one training DATASET")
+        if self.init and self.pretrained:
+            raise UsageError("give --init (a whole harvestcli checkpoint) or --pretrained (backbone weights), not both")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
@@ -314,6 +317,14 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     else:
         anchors = config.anchors
         anchor_fit = None
+        init_ckpt = load_checkpoint(config.init) if config.init else None
+        if init_ckpt is not None:
+            ic = init_ckpt["model_config"]
+            if (ic.backbone, ic.width) != (config.backbone, config.width):
+                raise InputError(config.init, f"is a {ic.backbone} (width {ic.width}) model; --backbone "
+                                 f"{config.backbone} --width {config.width} cannot start from it")
+        if anchors is None and init_ckpt is not None:  # the warm-started head predicts relative to these
+            anchors = init_ckpt["model_config"].anchors
         if anchors is None:
             wh = (task.box_sizes(train_samples, seed=config.seed) if task else
                   training_box_sizes(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug))
@@ -329,6 +340,10 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
         model = build_model(model_config)
         if config.pretrained:
             load_pretrained(model.backbone, config.pretrained)
+        if init_ckpt is not None:
+            n_init = warm_start(model, init_ckpt, path=config.init)
+            if cb:
+                cb({"event": "init", "path": config.init, "tensors": n_init, "of": len(model.state_dict())})
         if cb:
             cb({"event": "anchors", "anchors": model_config.anchors, "mean_best_iou": anchor_fit})
     model = model.to(device).to(memory_format=torch.channels_last)

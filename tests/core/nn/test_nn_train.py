@@ -134,3 +134,33 @@ def test_shift_objectness_moves_scores_only(tmp_path, tiny_dataset):
             d = (rb - ra).view(1, 2, 6, *ra.shape[-2:])
             assert torch.allclose(d[:, :, 4], torch.full_like(d[:, :, 4], 0.5), atol=1e-5)
             assert torch.equal(d[:, :, :4], torch.zeros_like(d[:, :, :4]))
+
+
+def test_init_warm_starts_a_dasnet_from_a_detector_checkpoint(tmp_path, tiny_dataset):
+    """--init copies every tensor the two models share (backbone, neck, detection head) and takes the detector's
+    anchors: after one epoch at lr 0 (Adam then leaves the weights as they started) the shared tensors equal the
+    detector's, and the DaSNet's own heads exist besides."""
+    det = tmp_path / "det"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(det), **{**TINY, "epochs": 1}))
+    src = _state(det / "weights" / "last.pt")
+    seg = tmp_path / "seg"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(seg), model="dasnet-v2", init=str(det / "weights" / "last.pt"),
+                      **{**TINY, "epochs": 1, "lr": 0.0}))
+    got = _state(seg / "weights" / "last.pt")
+    assert got["model_config"] and json.loads(got["model_config"])["anchors"] == json.loads(src["model_config"])["anchors"]
+    shared = [k for k in src["model"] if k in got["model"] and not k.endswith("num_batches_tracked")
+              and "running_" not in k]  # batch-norm statistics still move in train mode at lr 0
+    assert len(shared) > 100 and any(k.startswith("head.") for k in shared)
+    for k in shared:
+        assert torch.equal(src["model"][k].float(), got["model"][k].float()), k
+    assert {k.split(".")[0] for k in got["model"]} - {k.split(".")[0] for k in src["model"]} >= {"mask_decoder", "branch_head"}
+
+
+def test_init_rejects_another_backbone_and_pretrained_together(tmp_path, tiny_dataset):
+    det = tmp_path / "det"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(det), **{**TINY, "epochs": 1}))
+    w = str(det / "weights" / "last.pt")
+    with pytest.raises(InputError, match="cannot start from it"):
+        train(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "x"), init=w, **{**TINY, "width": 0.5}))
+    with pytest.raises(UsageError, match="not both"):
+        TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "y"), init=w, pretrained=w)

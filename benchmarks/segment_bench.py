@@ -11,7 +11,7 @@ runs as `harvest segment` does (reading and letterboxing on a prefetch thread, t
 
 Two bare forward passes, both the same model on a ready channels_last float tensor of the same batch:
 - the whole network: backbone, neck and heads plus DaSNet-v2's mask decoder on the kept boxes (box sampling
-  included; the boxes of the first frame). The decoder is part of the network (the instance head decodes each
+  included; each frame's own kept boxes, found once beforehand). The decoder is part of the network (the instance head decodes each
   mask from its positive cell), so this is the forward the overhead is quoted against;
 - backbone, neck and heads only (`model(x)`, no masks decoded), printed as well.
 
@@ -149,7 +149,8 @@ def main() -> None:
     frames_dir = tmp / "frames"
     frames_dir.mkdir()
     make_frames(frames_dir, args.frames, fmt=args.format)
-    config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, device="cpu")  # as harvest segment
+    # as harvest segment, except the batch (its default is 4; the bench's 1 is the latency case)
+    config = PredictConfig(conf_thr=args.conf, imgsz=640, batch=args.batch, device="cpu")
     seg = Segmenter.load(weights, config=config)
     if args.fold_bn:
         print(f"batch norms folded into convs: {seg.fold_batch_norms()}")

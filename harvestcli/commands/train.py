@@ -42,7 +42,9 @@ class _Reporter:
                                     TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=self.err)
                 self.bar.start()
         elif kind == "init":
-            self.err.print(f"warm start: {ev['tensors']} of {ev['of']} tensors from {ev['path']}")
+            dil = ("" if ev["init_aspp_dilations"] == ev["aspp_dilations"] else
+                   f" (its ASPP dilations {ev['init_aspp_dilations']} into this model's {ev['aspp_dilations']})")
+            self.err.print(f"warm start: {ev['tensors']} of {ev['of']} tensors from {ev['path']}{dil}")
         elif kind == "anchors":
             fit = ev.get("mean_best_iou")
             self.err.print(f"anchors: {ev['anchors']}" + (f" (mean best IoU {fit:.3f})" if fit else ""))

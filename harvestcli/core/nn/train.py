@@ -323,6 +323,9 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             if (ic.backbone, ic.width) != (config.backbone, config.width):
                 raise InputError(config.init, f"is a {ic.backbone} (width {ic.width}) model; --backbone "
                                  f"{config.backbone} --width {config.width} cannot start from it")
+            if list(ic.category_ids) != list(config.category_ids):  # the class logits would change meaning
+                raise InputError(config.init, f"predicts categories {list(ic.category_ids)}, this run "
+                                 f"{list(config.category_ids)}")
         if anchors is None and init_ckpt is not None:  # the warm-started head predicts relative to these
             anchors = init_ckpt["model_config"].anchors
         if anchors is None:
@@ -342,8 +345,10 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             load_pretrained(model.backbone, config.pretrained)
         if init_ckpt is not None:
             n_init = warm_start(model, init_ckpt, path=config.init)
-            if cb:
-                cb({"event": "init", "path": config.init, "tensors": n_init, "of": len(model.state_dict())})
+            if cb:  # shapes match, hyperparameters may not (DaSNet-v2's ASPP dilations 1,2,4 vs LedNet's 1,3,6)
+                cb({"event": "init", "path": config.init, "tensors": n_init, "of": len(model.state_dict()),
+                    "init_aspp_dilations": list(init_ckpt["model_config"].aspp_dilations),
+                    "aspp_dilations": list(model_config.aspp_dilations)})
         if cb:
             cb({"event": "anchors", "anchors": model_config.anchors, "mean_best_iou": anchor_fit})
     model = model.to(device).to(memory_format=torch.channels_last)

@@ -164,3 +164,20 @@ def test_init_rejects_another_backbone_and_pretrained_together(tmp_path, tiny_da
         train(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "x"), init=w, **{**TINY, "width": 0.5}))
     with pytest.raises(UsageError, match="not both"):
         TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "y"), init=w, pretrained=w)
+
+
+def test_resume_of_an_init_run_needs_no_init_file(tmp_path, tiny_dataset):
+    det = tmp_path / "det"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(det), **{**TINY, "epochs": 1}))
+    init = tmp_path / "init.pt"
+    (det / "weights" / "last.pt").rename(init)
+    seg = tmp_path / "seg"
+    cfg = dict(data=[str(tiny_dataset)], out=str(seg), model="dasnet-v2", init=str(init), **{**TINY, "epochs": 1})
+    train(TrainConfig(**cfg))
+    anchors = json.loads(_state(seg / "weights" / "last.pt")["model_config"])["anchors"]
+    init.unlink()
+    events = []
+    train(TrainConfig(**{**cfg, "epochs": 2}), resume=True, callback=events.append)
+    got = _state(seg / "weights" / "last.pt")
+    assert got["epoch"] == 2 and json.loads(got["model_config"])["anchors"] == anchors
+    assert not [e for e in events if e["event"] == "init"]

@@ -3,36 +3,46 @@
 # on synthetic frames (`harvest synth`: boxes, apple masks, branch PNGs) mixed with real orchard tiles (boxes
 # only; each loss term only where its labels exist).
 #
-#   [MORE_EPOCHS=N] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|eval|package]
+#   [MORE_EPOCHS=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|calibrate|eval|package]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
-# frames each), val seed 1002 (40 frames; best epoch by box F1), test seed 1003 (200 frames; final figures only, never seen in
-# training). Real tiles: the default detector's split (by photo, seed 0, 70/15/15) of
-# ../shared/data/orchard-rgb/{applebbch81,applebbch76}-dev; N_TILES (200) of the training tiles join the
-# training set; the validation photos give the real-tile figure.
-# Backbone: LW-net taken from the default detector (DETECTOR, default the bundled lednet_lwnet.pt), frozen for the
-# first 2/3 of the epochs (--freeze-epochs default with --pretrained), as the thesis freezes its pretrained one.
-# CPU: 1 torch thread + 1 data worker, bf16 autocast (the shared 2-core machine).
-# The bundled file: `MORE_EPOCHS=23 PICK=last scripts/train_default_segmenter.sh RUN 15` — 15 epochs (backbone
-# frozen for 10), resumed to 23, the LAST epoch packaged (PICK=last): validation F1 at 0.5 alone picked epoch 15,
-# whose branch IoU and best-threshold F1 trail the final epoch (val metrics.csv; figures in the sidecar).
-# DST=PATH packages elsewhere.
+# frames each), val seed 1002 (40 frames; best epoch by box F1, and the score calibration), test seed 1003 (200
+# frames; final figures only, never seen in training). Real tiles: the default detector's split (by photo, seed 0,
+# 70/15/15) of ../shared/data/orchard-rgb/{applebbch81,applebbch76}-dev; all its training tiles (N_TILES, default
+# all) join the training set. Real-tile figures on its validation photos (never trained on by either network, but
+# the detector this run starts from chose its epoch and fitted its score offset on them) and on its test photos
+# (used by neither recipe for anything).
+# Start: `--init` from the default detector (DETECTOR, default the bundled lednet_lwnet.pt): its LW-net backbone,
+# FPN, ASPP and detection head and its anchors (DaSNet-v2's detection path has the same layers and shapes; its
+# ASPP dilations are SPEC's 1, 2, 4 where the detector's are 1, 3, 6, so those kernels start from the detector's
+# and adapt); the mask embedding, mask decoder and branch head start from scratch. Backbone frozen for the first 2/3 of the epochs
+# (--freeze-epochs default), as the thesis freezes its pretrained one.
+# CPU: THREADS torch threads (default 1) + 1 data worker, bf16 autocast (the shared 2-core machine).
+# Calibration (as the detector's recipe): one objectness-logit offset that moves the packaged epoch's best
+# threshold on the synthetic validation frames to 0.5, so `harvest segment`'s default --conf 0.5 is the validated
+# operating point (score = objectness x class probability, the class probability ~1 for a one-class model: the
+# ranking, AP and NMS change at most slightly).
+# The bundled file: `MORE_EPOCHS=26 THREADS=2 PICK=last scripts/train_default_segmenter.sh RUN 16` — 16 epochs
+# (backbone frozen for 11), resumed to 26, the LAST epoch packaged (PICK=last; figures in the sidecar; ~45 min on
+# the 2-core machine). DST=PATH packages elsewhere.
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
-# Stages: data -> train -> eval (synth test at --conf 0.5 and at the validation-best conf, real-tile validation
-# photos at 0.5) -> package (fp16 weights + sidecar with the eval figures). No warm start: the backbone comes from
-# the detector, everything else is trained from scratch.
+# Stages: data -> train -> calibrate -> eval (synth test at --conf 0.5, real-tile validation photos at 0.5)
+# -> package (fp16 weights + sidecar with the eval figures).
 set -euo pipefail
 RUN=${1:-runs/default-segmenter}
 EPOCHS=${2:-15}
 STAGE=${3:-all}
+PICK=${PICK:-best}
+case "$PICK" in best|last) ;; *) echo "PICK must be best or last, got $PICK" >&2; exit 2 ;; esac
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 DATA=${HARVEST_SHARED_DATA:-$(cd "$HERE/.." && pwd)/shared/data}/orchard-rgb
 DETECTOR=${DETECTOR:-$HERE/harvestcli/data/lednet_lwnet.pt}
-N_TILES=${N_TILES:-200}
+N_TILES=${N_TILES:-100000}  # per set at most N_TILES/2: all of them by default
 SEED=0
 HARVEST=${HARVEST:-harvest}
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+THREADS=${THREADS:-1}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$THREADS}
 mkdir -p "$RUN/splits" "$RUN/synth"
 S="$RUN/splits"
 
@@ -43,17 +53,15 @@ data() {
       $HARVEST synth --out "$RUN/synth/$1" --frames "$3" --seed "$2" --occlusion medium --size 640x480 --workers 1 --no-progress
     fi
   done
-  python3 - "$DATA" "$S" "$SEED" "$N_TILES" "$DETECTOR" <<'PY'
+  python3 - "$DATA" "$S" "$SEED" "$N_TILES" <<'PY'
 import json, sys
 from dataclasses import replace
 from pathlib import Path
 import numpy as np
-import torch
 from harvestcli.core.io.formats.coco import load_coco, save_coco
-from harvestcli.core.nn.checkpoint import load_checkpoint
 from harvestcli.core.nn.data import resolve_image_path, split_by_photo
 from harvestcli.core.records import Dataset
-data, out, seed, n_tiles, detector = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+data, out, seed, n_tiles = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 fractions = {"train": 0.70, "val": 0.15, "test": 0.15}  # = scripts/train_default_detector.sh
 train_parts = []
 for name in ("applebbch81-dev", "applebbch76-dev"):
@@ -75,25 +83,21 @@ for sub in train_parts:
         images.append(replace(im, id=new))
         anns += [replace(a, id=len(anns) + 1 + k, image_id=new) for k, a in enumerate(by_img.get(im.id, []))]
 save_coco(out / "tiles-train.json", Dataset(images=images, annotations=anns, categories=list(train_parts[0].categories)))
-# the detector's LW-net backbone as a plain state dict (what --pretrained takes)
-ck = load_checkpoint(detector)
-bb = {k[len("backbone."):]: v.float() for k, v in ck["model"].items() if k.startswith("backbone.")}
-torch.save(bb, out / "backbone_lwnet.pt")
-print(f"tiles-train.json: {len(images)} tiles, {len(anns)} boxes; backbone from {detector}: {len(bb)} tensors")
+print(f"tiles-train.json: {len(images)} tiles, {len(anns)} boxes")
 PY
 }
 
 train() {
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "$S/tiles-train.json" --val "$RUN/synth/val/annotations.json" \
-    --out "$RUN" --model dasnet-v2 --backbone lwnet --pretrained "$S/backbone_lwnet.pt" --epochs "$EPOCHS" \
-    --batch 8 --imgsz 320 --val-imgsz 640 --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16
+    --out "$RUN" --model dasnet-v2 --backbone lwnet --init "$DETECTOR" --epochs "$EPOCHS" \
+    --batch 8 --imgsz 320 --val-imgsz 640 --lr 1e-3 --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
   if [ -n "${MORE_EPOCHS:-}" ]; then  # then continue to MORE_EPOCHS (same schedule: backbone frozen 2/3 of EPOCHS)
-    $HARVEST train "$RUN/synth/train/annotations.json" --out "$RUN" --resume --epochs "$MORE_EPOCHS" --workers 1 --threads 1 --device cpu
+    $HARVEST train "$RUN/synth/train/annotations.json" --out "$RUN" --resume --epochs "$MORE_EPOCHS" --workers 1 --threads "$THREADS" --device cpu
   fi
 }
 
 package() {
-  python3 - "$RUN" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "${PICK:-best}" <<'PY'
+  python3 - "$RUN" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" <<'PY'
 import json, sys
 from pathlib import Path
 from harvestcli.core.nn.release import package_weights
@@ -111,48 +115,73 @@ sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; {chosen}", "trai
 def read(p):
     return json.loads(p.read_text()) if p.is_file() else None
 test = {}
-for d in sorted(run.glob("eval-test-conf*")):
-    conf = d.name.removeprefix("eval-test-conf")
-    test[f"conf_{conf}"] = {"segment": read(d / "segment" / "metrics.json"), "semantic": read(d / "semantic" / "metrics.json")}
+for name, key in (("eval-test-conf0.5", "conf_0.5"), ("eval-test-uncalibrated-conf0.5", "uncalibrated_conf_0.5")):
+    d = run / name
+    if d.is_dir():
+        test[key] = {"segment": read(d / "segment" / "metrics.json"), "semantic": read(d / "semantic" / "metrics.json")}
 if test:
     sidecar["test_synth_seed1003_200_frames"] = test
-real = {name: read(run / f"eval-real-{name}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
-if any(real.values()):
-    sidecar["real_val_photos_conf_0.5"] = real
-info = package_weights(run / "weights" / f"{pick}.pt", dst, sidecar=sidecar)
+for part in ("val", "test"):
+    real = {name: read(run / f"eval-real-{name}-{part}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
+    if any(real.values()):
+        sidecar[f"real_{part}_photos_conf_0.5"] = real
+cal = json.loads((run / "calibration.json").read_text())
+if cal["pick"] != pick or cal["epoch"] != (metrics["epoch"] if pick == "last" else metrics.get("best_epoch")):
+    sys.exit(f"calibration.json is of {cal['pick']} epoch {cal['epoch']}, not the {pick} epoch: run the calibrate stage again")
+sidecar["score_calibration"] = cal
+info = package_weights(run / "weights" / "calibrated.pt", dst, sidecar=sidecar)
 print(json.dumps(info["file"]["bytes"]), "bytes")
 PY
 }
 
-evaluate() {
-  W=${WEIGHTS:-$RUN/weights/${PICK:-best}.pt}
-  T="$RUN/synth/test"
-  # the packaged epoch's validation-best threshold (metrics.json holds the best epoch's, metrics.csv every epoch's)
-  BEST=$(python3 - "$RUN" "${PICK:-best}" <<'PY'
-import csv, json, sys
+calibrate() {
+  # the packaged epoch's best threshold on the synthetic validation frames (metrics.csv: every epoch's row,
+  # metrics.json: the best epoch's) -> one objectness-logit offset moving it to 0.5 -> weights/calibrated.pt
+  python3 - "$RUN" "$PICK" <<'PY'
+import csv, json, math, sys
+import torch
 from pathlib import Path
+from harvestcli.core.nn.release import shift_objectness
 run, pick = Path(sys.argv[1]), sys.argv[2]
-row = list(csv.DictReader(open(run / "metrics.csv")))[-1] if pick == "last" else json.loads((run / "metrics.json").read_text())
-print(round(float(row["best_conf"]), 2))
+src = run / "weights" / f"{pick}.pt"
+epoch = int(torch.load(src, map_location="cpu", weights_only=True)["epoch"])
+row = next(r for r in csv.DictReader(open(run / "metrics.csv")) if int(r["epoch"]) == epoch)
+best = min(max(float(row["best_conf"]), 0.01), 0.99)
+offset = -math.log(best / (1 - best))
+shift_objectness(src, run / "weights" / "calibrated.pt", offset=offset)
+(run / "calibration.json").write_text(json.dumps({"objectness_logit_offset": offset, "val_best_conf_before": best,
+                                                  "pick": pick, "epoch": epoch,
+                                                  "fitted_on": "synthetic validation frames (seed 1002)"}))
+print(f"calibration: validation-best threshold {best} -> 0.5 (objectness logit offset {offset:+.3f})")
 PY
-)
-  for conf in 0.5 "$BEST"; do
-    E="$RUN/eval-test-conf$conf"
-    $HARVEST segment "$T/annotations.json" --weights "$W" --out "$E/seg" --conf "$conf" --imgsz 640 --no-progress --json | tail -1
-    $HARVEST evaluate "$E/seg/predictions.json" --gt "$T/annotations.json" --task segment --conf "$conf" --out "$E/segment" --json | tail -1
-    $HARVEST evaluate "$E/seg/predictions.json" --gt "$T/annotations.json" --task semantic --out "$E/semantic" --json | tail -1
-  done
+}
+
+eval_synth_test() {  # NAME WEIGHTS: harvest segment at --conf 0.5 on the synthetic test set, then its metrics
+  local e="$RUN/$1"
+  $HARVEST segment "$RUN/synth/test/annotations.json" --weights "$2" --out "$e/seg" --conf 0.5 --imgsz 640 --no-progress --json | tail -1
+  $HARVEST evaluate "$e/seg/predictions.json" --gt "$RUN/synth/test/annotations.json" --task segment --conf 0.5 --out "$e/segment" --json | tail -1
+  $HARVEST evaluate "$e/seg/predictions.json" --gt "$RUN/synth/test/annotations.json" --task semantic --out "$e/semantic" --json | tail -1
+}
+
+evaluate() {
+  local w="${WEIGHTS:-$RUN/weights/calibrated.pt}"
+  rm -rf "$RUN"/eval-test-* "$RUN"/eval-real-*  # no stale figures from an earlier recipe in the sidecar
+  eval_synth_test eval-test-conf0.5 "$w"
+  [ -n "${WEIGHTS:-}" ] || eval_synth_test eval-test-uncalibrated-conf0.5 "$RUN/weights/$PICK.pt"
   for name in applebbch81-dev applebbch76-dev; do
-    $HARVEST segment "$S/$name-val.json" --weights "$W" --out "$RUN/real-$name" --imgsz 640 --no-progress --json | tail -1
-    $HARVEST evaluate "$RUN/real-$name/predictions.json" --gt "$S/$name-val.json" --task detect --out "$RUN/eval-real-$name" --json | tail -1
+    for part in val test; do
+      $HARVEST segment "$S/$name-$part.json" --weights "$w" --out "$RUN/real-$name-$part" --imgsz 640 --no-progress --json | tail -1
+      $HARVEST evaluate "$RUN/real-$name-$part/predictions.json" --gt "$S/$name-$part.json" --task detect --out "$RUN/eval-real-$name-$part" --json | tail -1
+    done
   done
 }
 
 case "$STAGE" in
-  all) data; train; evaluate; package ;;
+  all) data; train; calibrate; evaluate; package ;;
   data) data ;;
   train) train ;;
+  calibrate) calibrate ;;
   package) package ;;
   eval) evaluate ;;
-  *) echo "unknown stage $STAGE (all|data|train|eval|package)" >&2; exit 2 ;;
+  *) echo "unknown stage $STAGE (all|data|train|calibrate|eval|package)" >&2; exit 2 ;;
 esac

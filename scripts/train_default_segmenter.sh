@@ -22,8 +22,8 @@
 # threshold on the synthetic validation frames to 0.5, so `harvest segment`'s default --conf 0.5 is the validated
 # operating point (score = objectness x class probability, the class probability ~1 for a one-class model: the
 # ranking, AP and NMS change at most slightly).
-# The bundled file: `MORE_EPOCHS=26 THREADS=2 PICK=last scripts/train_default_segmenter.sh RUN 16` — 16 epochs
-# (backbone frozen for 11), resumed to 26, the LAST epoch packaged (PICK=last; figures in the sidecar; ~45 min on
+# The bundled file: `MORE_EPOCHS=34 THREADS=2 PICK=last scripts/train_default_segmenter.sh RUN 16` — 16 epochs
+# (backbone frozen for 11), resumed to 34, the LAST epoch packaged (PICK=last; figures in the sidecar; ~65 min on
 # the 2-core machine). DST=PATH packages elsewhere.
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).

@@ -56,12 +56,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
+def float_state(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The checkpoint's state dict with floating tensors in float32 (exported weights may be float16)."""
+    return {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+
+
 def model_from_checkpoint(ckpt: dict[str, Any], *, path: str | Path = "checkpoint") -> LedNet:
     cfg: ModelConfig = ckpt["model_config"]
     model = build_model(cfg)
-    sd = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
     try:
-        model.load_state_dict(sd, strict=True)
+        model.load_state_dict(float_state(ckpt), strict=True)
     except RuntimeError as err:
         raise InputError(path, f"weights do not fit the model its config describes ({str(err).splitlines()[0]})") from err
     return model
@@ -72,8 +76,7 @@ def warm_start(model: torch.nn.Module, ckpt: dict[str, Any], *, path: str | Path
     a DaSNet's backbone, neck and detection head); the rest keeps its initialisation. Returns how many tensors
     were copied; InputError naming the file when none fit (another architecture or backbone)."""
     own = model.state_dict()
-    fit = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()
-           if k in own and tuple(own[k].shape) == tuple(v.shape)}
+    fit = {k: v for k, v in float_state(ckpt).items() if k in own and tuple(own[k].shape) == tuple(v.shape)}
     if not fit:
         raise InputError(path, "shares no weights with the model being trained (another backbone or width?)")
     model.load_state_dict(fit, strict=False)

@@ -327,7 +327,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
                 raise InputError(config.init, f"predicts categories {list(ic.category_ids)}, this run "
                                  f"{list(config.category_ids)}")
         if anchors is None and init_ckpt is not None:  # the warm-started head predicts relative to these
-            anchors = init_ckpt["model_config"].anchors
+            anchors = ic.anchors
         if anchors is None:
             wh = (task.box_sizes(train_samples, seed=config.seed) if task else
                   training_box_sizes(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug))

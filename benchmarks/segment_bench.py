@@ -77,7 +77,7 @@ def bare_with_decoder(seg, frames_dir: Path, x, *, batch: int):
     import torch
 
     from harvestcli.core.io.sources import open_source
-    from harvestcli.core.nn.mask_head import decode_masks
+    from harvestcli.core.nn.mask_head import decode_masks, mask_boxes
     from harvestcli.core.nn.postprocess import decode
     from harvestcli.core.segment import _gather_embeddings, _select
 
@@ -90,7 +90,7 @@ def bare_with_decoder(seg, frames_dir: Path, x, *, batch: int):
             boxes, scores, labels = decode(out.det, anchors=cfg.anchors, strides=cfg.strides)
             s = _select(boxes[0], scores[0], labels[0], conf_thr=pc.conf_thr, iou_thr=pc.iou_thr,
                         max_det=pc.max_det)
-        kept.append((s, boxes[0][s]))
+        kept.append((s, mask_boxes(boxes[0][s], scale=seg.model.mask_decoder.box_scale)))
     batches = [kept[k:k + batch] for k in range(0, len(kept), batch)]
 
     def timed() -> float:

@@ -10,7 +10,8 @@ prefetching and streaming. Decoding per image (`decode_outputs`):
   image's pixels;
 - DaSNet-v2 masks: each kept box's embedding (its cell and anchor) through the shared decoder (a box-reading
   decoder also samples the box's input pixels and stride-8 map) -> an m x m mask -> pasted into the box (in image
-  pixels, bilinear, threshold 0.5);
+  pixels, bilinear, threshold 0.5); the box scaled by the model's `mask_box_scale` about its centre, where that
+  is above 1, so a mask may reach a little past its detected box;
 - DaSNet-v1 masks: the semantic map's apple pixels inside each box, boxes taken by descending score (a pixel
   belongs to the first box that claims it);
 - semantic map: the logits of the image's region of the letterboxed input, resized to the image (bilinear),
@@ -190,6 +191,7 @@ class _NetDecoded:
     with_mask: np.ndarray  # (N,) bool: the boxes that get a mask
     probs: np.ndarray | None  # v2: (with_mask.sum(), m, m) float32 mask probabilities
     v2: bool
+    mask_boxes: np.ndarray | None = None  # v2: (with_mask.sum(), 4) float64 image px, the boxes `probs` cover
 
 
 def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
@@ -198,7 +200,7 @@ def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
     argmax; per image."""
     import torch
 
-    from harvestcli.core.nn.mask_head import decode_masks
+    from harvestcli.core.nn.mask_head import decode_masks, mask_boxes
     from harvestcli.core.nn.postprocess import decode
 
     v2 = model_config.model == "dasnet-v2"
@@ -216,16 +218,19 @@ def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
         lab = labels[i][keep].cpu().numpy().astype(np.int64)
         sem = semantic_from_logits(out.semantic[i], params=(k, px, py), size_hw=(h, w))
         with_mask = np.ones(len(sc), bool) if masks_from is None else sc >= masks_from
-        probs = None
+        probs = mb = None
         if v2 and with_mask.any():
             sel = keep[torch.as_tensor(with_mask)]
             with torch.inference_mode():  # the box in input pixels, as in training
                 z = _gather_embeddings(out.mask_embed, image=i, flat_index=sel, num_anchors=n_a)
+                net_boxes = mask_boxes(boxes[i][sel], scale=model.mask_decoder.box_scale)
                 logits = decode_masks(model.mask_decoder, z, mask_maps=maps,
-                                      image_index=torch.full((len(sel),), i, dtype=torch.long), boxes=boxes[i][sel])
+                                      image_index=torch.full((len(sel),), i, dtype=torch.long), boxes=net_boxes)
                 probs = logits.sigmoid().cpu().numpy()
+            if model.mask_decoder.box_scale != 1.0:
+                mb = (net_boxes.cpu().numpy().astype(np.float64) - np.array([px, py, px, py])) / float(k)
         results.append(_NetDecoded(boxes=b, scores=sc, labels=lab, semantic=sem, with_mask=with_mask, probs=probs,
-                                   v2=v2))
+                                   v2=v2, mask_boxes=mb))
     return results
 
 
@@ -243,7 +248,8 @@ def decode_host(d: _NetDecoded, *, size_hw: tuple[int, int],
         masks = empty_masks(len(sc), height=h, width=w)
         rows = np.flatnonzero(with_mask)
         if len(rows):
-            for j, r in zip(rows.tolist(), paste_masks_into(masks, d.probs, b[rows], rows=rows.tolist())):
+            pasted = b[rows] if d.mask_boxes is None else d.mask_boxes
+            for j, r in zip(rows.tolist(), paste_masks_into(masks, d.probs, pasted, rows=rows.tolist())):
                 regions[j] = r
         sem = np.where(d.semantic == 1, np.uint8(2), np.uint8(0))
         for j, r in enumerate(regions):  # apple on the union of the masks, box region by box region

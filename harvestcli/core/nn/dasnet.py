@@ -223,7 +223,7 @@ class DaSNetV2(nn.Module):
 
 def build_dasnet(config) -> nn.Module:
     """A fresh DaSNet for a `ModelConfig` whose `model` is dasnet-v1 or dasnet-v2 (`variant` picks v1's sharing;
-    `mask_size`, `mask_dim`, `mask_box_channels` size v2's masks)."""
+    `mask_size`, `mask_dim`, `mask_box_channels`, `mask_box_scale` shape v2's masks)."""
     backbone = build_backbone(config.backbone, width=config.width)
     w = config.width
     if config.model == "dasnet-v1":
@@ -253,7 +253,8 @@ def build_dasnet(config) -> nn.Module:
         head = YoloHead((nc,) * 3, num_classes=config.num_classes, num_anchors=2)
         embed = MaskEmbedHead((nc,) * 3, dim=config.mask_dim, num_anchors=2)
         bx = config.mask_box_channels
-        decoder = MaskDecoder(config.mask_dim, size=config.mask_size, channels=max(_scaled(32, w), 8), box_channels=bx)
+        decoder = MaskDecoder(config.mask_dim, size=config.mask_size, channels=max(_scaled(32, w), 8), box_channels=bx,
+                              box_scale=config.mask_box_scale)
         proj = ConvBNAct(nc, bx, 1) if bx else None
         branch = BranchHead(backbone.out_channels, channels=nc, num_classes=len(V2_CLASSES),
                             dilations=tuple(config.aspp_dilations))

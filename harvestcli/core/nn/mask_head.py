@@ -60,11 +60,15 @@ class MaskDecoder(nn.Module):
     two 3x3 convs; a 1x1 conv gives one logit per pixel. No batch norm: the number of positives varies from batch
     to batch."""
 
-    def __init__(self, dim: int, *, size: int = 28, channels: int = 32, box_channels: int = 0) -> None:
+    def __init__(self, dim: int, *, size: int = 28, channels: int = 32, box_channels: int = 0,
+                 box_scale: float = 1.0) -> None:
         super().__init__()
         if size % 4:
             raise ValueError(f"mask size must be a multiple of 4, got {size}")
+        if box_scale < 1.0:
+            raise ValueError(f"mask box scale must be at least 1, got {box_scale}")
         self.size = size
+        self.box_scale = float(box_scale)  # the mask covers the box scaled by this about its centre (`mask_boxes`)
         self.seed_hw = size // 4
         self.channels = channels
         self.box_channels = box_channels
@@ -118,6 +122,34 @@ def sample_in_boxes(maps: tuple[torch.Tensor, ...], *, image_index: torch.Tensor
                  for m in maps]  # (1, C, k * size, size)
         out[sel] = torch.cat(parts, 1).view(-1, len(sel), size, size).transpose(0, 1)
     return out
+
+
+def mask_boxes(boxes: torch.Tensor, *, scale: float) -> torch.Tensor:
+    """The boxes (n, 4) xyxy a mask is relative to: `boxes` scaled by `scale` about their centres (1: the boxes
+    themselves). A scale above 1 lets the mask reach past a detected box that cuts the fruit short."""
+    if scale == 1.0:
+        return boxes
+    c = (boxes[:, :2] + boxes[:, 2:]) / 2
+    half = (boxes[:, 2:] - boxes[:, :2]) * (scale / 2)
+    return torch.cat([c - half, c + half], 1)
+
+
+def resample_box_masks(masks: torch.Tensor, *, src_boxes: torch.Tensor, dst_boxes: torch.Tensor) -> torch.Tensor:
+    """Box-relative masks (n, m, m) of `src_boxes` (n, 4) -> the same masks relative to `dst_boxes` (n, 4), by
+    bilinear sampling in this module's pixel convention; zero outside the source box. Exact up to interpolation
+    when each mask lies within its source box (a ground-truth mask and its tight box)."""
+    n, m = masks.shape[0], masks.shape[-1]
+    if not n:
+        return masks
+    src, dst = src_boxes.float(), dst_boxes.float()
+    t = (torch.arange(m, device=masks.device, dtype=torch.float32) + 0.5) / m
+    sw = (src[:, 2:3] - src[:, 0:1]).clamp_min(1e-6)
+    sh = (src[:, 3:4] - src[:, 1:2]).clamp_min(1e-6)
+    gx = (dst[:, 0:1] + t[None] * (dst[:, 2:3] - dst[:, 0:1]) - src[:, 0:1]) / sw * 2 - 1  # (n, m)
+    gy = (dst[:, 1:2] + t[None] * (dst[:, 3:4] - dst[:, 1:2]) - src[:, 1:2]) / sh * 2 - 1
+    grid = torch.stack([gx[:, None, :].expand(n, m, m), gy[:, :, None].expand(n, m, m)], -1)
+    out = F.grid_sample(masks.float()[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out[:, 0]
 
 
 def decode_masks(decoder: MaskDecoder, z: torch.Tensor, *, mask_maps: tuple[torch.Tensor, ...],

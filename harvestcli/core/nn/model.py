@@ -47,6 +47,9 @@ class ModelConfig:
     # dasnet-v2: channels of the stride-8 map (plus the RGB input) the mask decoder samples inside each box;
     # 0: the decoder reads the positive pixel's embedding only (checkpoints made before this field)
     mask_box_channels: int = 0
+    # dasnet-v2: each mask covers its box scaled by this about the centre, so it can reach past a detected box
+    # that cuts the fruit short; 1.0: the box itself (checkpoints made before this field)
+    mask_box_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:

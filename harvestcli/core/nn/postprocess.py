@@ -33,11 +33,23 @@ def decode_level(p: torch.Tensor, *, anchors: torch.Tensor, stride: int) -> torc
     `anchors` (A, 2) pixels."""
     _, a, h, w, _ = p.shape
     gx, gy = _grid(h, w, device=p.device, dtype=p.dtype)
-    s = p[..., :4].sigmoid()
+    return _boxes(p[..., :4].sigmoid(), gx=gx, gy=gy, aw=anchors[:, 0].view(1, a, 1, 1).to(p),
+                  ah=anchors[:, 1].view(1, a, 1, 1).to(p), stride=stride)
+
+
+def decode_cells(p: torch.Tensor, *, gx: torch.Tensor, gy: torch.Tensor, anchor_wh: torch.Tensor,
+                 stride: int) -> torch.Tensor:
+    """Boxes xyxy (N, 4) in input pixels of N single cells: raw outputs `p` (N, 5+C) at cell columns `gx`,
+    rows `gy` (N,) with anchors `anchor_wh` (N, 2) pixels; what `decode_level` gives at those cells."""
+    p = p.float()
+    return _boxes(p[:, :4].sigmoid(), gx=gx.to(p), gy=gy.to(p), aw=anchor_wh[:, 0].to(p), ah=anchor_wh[:, 1].to(p),
+                  stride=stride)
+
+
+def _boxes(s: torch.Tensor, *, gx, gy, aw, ah, stride: int) -> torch.Tensor:
+    """YOLOv5-style box decoding of the sigmoids `s` (..., 4) (all arguments broadcast)."""
     cx = (s[..., 0] * 2 - 0.5 + gx) * stride
     cy = (s[..., 1] * 2 - 0.5 + gy) * stride
-    aw = anchors[:, 0].view(1, a, 1, 1).to(p)
-    ah = anchors[:, 1].view(1, a, 1, 1).to(p)
     bw = aw * (s[..., 2] * 2) ** 2
     bh = ah * (s[..., 3] * 2) ** 2
     return torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], -1)

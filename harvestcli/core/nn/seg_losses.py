@@ -4,8 +4,12 @@
   DaSNet-v2 uses the focal objectness with α=8, β=0.5, γ=2 and `-β p^γ log(1-p)` negatives);
 - instance masks (DaSNet-v2): binary cross-entropy between the shared decoder's mask, reconstructed from each
   positive cell's embedding (the one anchor/cell YOLOv3 assigns the object to; a box-reading decoder also samples
-  the ground-truth box's pixels), and the box-relative target,
-  over the objects whose mask is known (`mask_valid`); summed over objects and divided by the batch size;
+  the box's pixels), and the target resampled into the same box, over the objects whose mask is known
+  (`mask_valid`); summed over objects and divided by the batch size. The box is the one the network itself
+  predicts at that cell (detached; the ground-truth box where that one overlaps it less than `min_iou`), scaled
+  by the decoder's `box_scale`: at inference the mask is decoded from a detected box, and a decoder that only
+  ever saw ground-truth boxes cannot correct one that is off (measured: mean mask IoU 0.842 with the detected
+  boxes, 0.890 with the ground-truth boxes, same embeddings);
 - semantics: pixel cross-entropy (mean over labelled pixels, 255 ignored) over the images with a semantic map
   (`has_semantic`); v1 learns background/apple/branch, v2's branch head background/branch (apple pixels count
   as background there).
@@ -20,7 +24,8 @@ import torch
 import torch.nn.functional as F
 
 from harvestcli.core.nn.losses import LossConfig, assign_targets, yolo_loss
-from harvestcli.core.nn.mask_head import decode_masks, gather_embeddings
+from harvestcli.core.nn.mask_head import decode_masks, gather_embeddings, mask_boxes, resample_box_masks
+from harvestcli.core.nn.postprocess import decode_cells, split_level
 
 IGNORE = 255
 
@@ -29,6 +34,7 @@ IGNORE = 255
 class SegLossConfig:
     det: LossConfig = field(default_factory=LossConfig)
     mask_weight: float = 1.0
+    mask_on_predicted_boxes: bool = True  # False: the decoder reads the ground-truth boxes (the first bundles)
     sem_weight: float = 2.0
     branch_only: bool = False  # v2's branch head: targets 2 -> 1, everything else labelled -> 0
 
@@ -41,7 +47,8 @@ def semantic_targets(semantic: torch.Tensor, *, branch_only: bool) -> torch.Tens
     return torch.where(semantic == IGNORE, torch.full_like(out, IGNORE), out)
 
 
-def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module, anchors, strides) -> tuple[torch.Tensor, int]:
+def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module, anchors, strides,
+              predicted_boxes: bool = True, min_iou: float = 0.5) -> tuple[torch.Tensor, int]:
     """(sum over objects with masks of the mean pixel BCE, number of such objects)."""
     targets = labels["targets"]
     dev = out.det[0].device
@@ -52,21 +59,36 @@ def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module,
     grid_sizes = [(r.shape[2], r.shape[3]) for r in out.det]
     assigned = assign_targets(targets, anchors=anchors, strides=strides, grid_sizes=grid_sizes)
     valid = labels["mask_valid"].to(dev)
-    zs, ts = [], []
+    zs, ts, pbs = [], [], []
     for lvl, asg in enumerate(assigned):
         keep = valid[asg.t]
         if not keep.any():
             continue
-        zs.append(gather_embeddings(out.mask_embed, level=lvl, b=asg.b[keep], a=asg.a[keep], gy=asg.gy[keep],
-                                    gx=asg.gx[keep], num_anchors=n_a))
+        b, a, gy, gx = asg.b[keep], asg.a[keep], asg.gy[keep], asg.gx[keep]
+        zs.append(gather_embeddings(out.mask_embed, level=lvl, b=b, a=a, gy=gy, gx=gx, num_anchors=n_a))
         ts.append(asg.t[keep])
+        if predicted_boxes:
+            cells = split_level(out.det[lvl].detach().float(), num_anchors=n_a)[b, a, gy, gx]
+            anc = torch.as_tensor(anchors[lvl], dtype=torch.float32, device=dev)[a]
+            pbs.append(decode_cells(cells, gx=gx, gy=gy, anchor_wh=anc, stride=int(strides[lvl])))
     if not zs:
         return zero, 0
     z = torch.cat(zs).float()
     t = torch.cat(ts)
+    gt = targets[t, 2:6].float()
+    boxes = gt
+    if predicted_boxes:
+        pb = torch.cat(pbs)
+        lt, rb = torch.maximum(pb[:, :2], gt[:, :2]), torch.minimum(pb[:, 2:], gt[:, 2:])
+        inter = (rb - lt).clamp_min(0).prod(1)
+        union = (pb[:, 2:] - pb[:, :2]).clamp_min(0).prod(1) + (gt[:, 2:] - gt[:, :2]).prod(1) - inter
+        boxes = torch.where((inter >= min_iou * union.clamp_min(1e-9))[:, None], pb, gt)
+    boxes = mask_boxes(boxes, scale=float(getattr(decoder, "box_scale", 1.0)))
     logits = decode_masks(decoder, z, mask_maps=tuple(getattr(out, "mask_maps", ())), image_index=targets[t, 0].long(),
-                          boxes=targets[t, 2:6])  # the ground-truth box: the targets are relative to it
-    target = labels["masks"].to(dev)[t].float()
+                          boxes=boxes)
+    target = labels["masks"].to(dev)[t].float()  # relative to the ground-truth box
+    if boxes is not gt:
+        target = resample_box_masks(target, src_boxes=gt, dst_boxes=boxes)
     per_obj = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((1, 2))
     return per_obj.sum(), int(len(t))
 
@@ -99,7 +121,8 @@ def dasnet_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Modul
         parts.update({k: dp[k] for k in ("box", "obj", "cls", "n_pos")})
     if segmentation:
         if decoder is not None:
-            s, n = mask_loss(out, labels, decoder=decoder, anchors=anchors, strides=strides)
+            s, n = mask_loss(out, labels, decoder=decoder, anchors=anchors, strides=strides,
+                             predicted_boxes=config.mask_on_predicted_boxes)
             l_mask = s * config.mask_weight / bsz
             total = total + l_mask
             parts["mask"], parts["n_mask"] = float(l_mask.detach()), n

@@ -27,6 +27,9 @@ Callback = Callable[[dict[str, Any]], None]
 EXTRA_COLUMNS = ("loss_mask", "loss_sem", "iou_mask", "iou_apple", "iou_branch", "miou")
 METRIC_KEYS = ("iou_mask", "iou_apple", "iou_branch", "miou")
 MASK_BOX_CHANNELS = 16  # DaSNet-v2 trained here: its mask decoder also reads the box's pixels (nn.mask_head)
+# ... inside the detected box scaled by this: room for the mask past a box that cuts the fruit short (the loss
+# trains the decoder on the network's own boxes, nn.seg_losses)
+MASK_BOX_SCALE = 1.15
 
 
 def check_options(config) -> None:
@@ -73,7 +76,8 @@ class SegTask:
 
     def model_fields(self) -> dict[str, Any]:
         if self.v2:
-            return {"aspp_dilations": [1, 2, 4], "mask_size": self.mask_size, "mask_box_channels": MASK_BOX_CHANNELS}
+            return {"aspp_dilations": [1, 2, 4], "mask_size": self.mask_size, "mask_box_channels": MASK_BOX_CHANNELS,
+                    "mask_box_scale": MASK_BOX_SCALE}
         return {"variant": self.config.variant, "aspp_branch_channels": 64, "aspp_dilations": [1, 3, 6]}
 
     def loss_config(self) -> SegLossConfig:

@@ -167,6 +167,97 @@ def test_box_targets_and_paste_round_trip():
     assert iou > 0.95
 
 
+def test_mask_boxes_scale_about_the_centre():
+    from harvestcli.core.nn.mask_head import mask_boxes
+
+    b = torch.tensor([[10.0, 20.0, 30.0, 60.0]])
+    assert mask_boxes(b, scale=1.0) is b
+    assert torch.allclose(mask_boxes(b, scale=1.5), torch.tensor([[5.0, 10.0, 35.0, 70.0]]))
+
+
+def test_resampled_targets_land_on_the_same_pixels():
+    """A disc's target in its tight box, resampled into a larger, shifted box and pasted with that box, is the
+    disc again; resampling into the same box changes nothing."""
+    import cv2
+
+    from harvestcli.core.nn.mask_head import box_mask_targets, mask_boxes, paste_masks, resample_box_masks
+
+    h, w = 120, 160
+    disc = np.zeros((h, w), np.uint8)
+    cv2.circle(disc, (70, 50), 21, 1, -1)
+    ys, xs = np.nonzero(disc)
+    gt = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], np.float64)
+    t = torch.from_numpy(box_mask_targets(disc[None].astype(bool), gt, size=28))
+    same = resample_box_masks(t, src_boxes=torch.from_numpy(gt), dst_boxes=torch.from_numpy(gt))
+    assert torch.allclose(same, t, atol=1e-5)
+    dst = mask_boxes(torch.from_numpy(gt) + torch.tensor([[4.0, -3.0, 4.0, -3.0]]), scale=1.15)
+    moved = resample_box_masks(t, src_boxes=torch.from_numpy(gt), dst_boxes=dst)
+    back = paste_masks(moved.numpy(), dst.numpy(), height=h, width=w)[0]
+    iou = (back & (disc > 0)).sum() / (back | (disc > 0)).sum()
+    assert iou > 0.93
+    assert moved[0, :2].max() < 0.05  # the top rows of the larger, raised box lie above the disc's box: zero
+
+
+def test_decode_cells_is_decode_level_at_those_cells():
+    from harvestcli.core.nn.postprocess import decode_cells, decode_level, split_level
+
+    torch.manual_seed(0)
+    raw = torch.randn(2, 2 * 6, 5, 7)
+    anchors = torch.tensor([[10.0, 12.0], [20.0, 18.0]])
+    p = split_level(raw, num_anchors=2)
+    full = decode_level(p, anchors=anchors, stride=16)
+    b, a, gy, gx = torch.tensor([0, 1, 1]), torch.tensor([1, 0, 1]), torch.tensor([0, 4, 2]), torch.tensor([6, 0, 3])
+    cells = decode_cells(p[b, a, gy, gx], gx=gx, gy=gy, anchor_wh=anchors[a], stride=16)
+    assert torch.allclose(cells, full[b, a, gy, gx])
+
+
+@pytest.mark.parametrize("predicted", [True, False])
+def test_mask_loss_decodes_in_the_networks_own_box(monkeypatch, predicted):
+    """The decoder reads the box the network predicts at the positive cell (scaled by its box_scale) and the
+    target is resampled into it; a predicted box overlapping the ground truth less than 0.5 is not used."""
+    from harvestcli.core.nn import seg_losses
+    from harvestcli.core.nn.losses import assign_targets
+    from harvestcli.core.nn.postprocess import encode_boxes
+
+    cfg = _cfg("dasnet-v2", mask_box_channels=8, mask_box_scale=1.2)
+    net = build_model(cfg)
+    assert net.mask_decoder.box_scale == 1.2
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, 64, 64) * 255)
+    gt = torch.tensor([[10.0, 10.0, 24.0, 26.0], [30.0, 30.0, 44.0, 46.0]])
+    labels = {"targets": torch.cat([torch.zeros(2, 2), gt], 1), "masks": torch.ones(2, 28, 28),
+              "mask_valid": torch.ones(2, dtype=torch.bool)}
+    small = torch.tensor([37.0 - 2.5, 38.0 - 2.5, 37.0 + 2.5, 38.0 + 2.5])  # inside the second box: IoU 0.11
+    wanted = [gt[0] + torch.tensor([2.0, 1.0, 2.0, 1.0]), small]  # the first: IoU 0.7
+    grids = [(r.shape[2], r.shape[3]) for r in out.det]
+    det = [r.clone() for r in out.det]
+    rows = []
+    for lvl, asg in enumerate(assign_targets(labels["targets"], anchors=cfg.anchors, strides=cfg.strides,
+                                             grid_sizes=grids)):
+        for b, a, gy, gx, t in zip(asg.b, asg.a, asg.gy, asg.gx, asg.t):
+            enc = encode_boxes(wanted[int(t)][None], anchor_wh=torch.tensor([cfg.anchors[lvl][int(a)]]),
+                               stride=cfg.strides[lvl], cell_xy=torch.tensor([[gx, gy]]).float())
+            assert torch.isfinite(enc).all()
+            det[lvl].view(1, 2, 6, *grids[lvl])[b, a, :4, gy, gx] = enc[0]
+            rows.append(int(t))
+    seen = {}
+
+    def spy(decoder, z, *, mask_maps, image_index, boxes):
+        seen["boxes"] = boxes.clone()
+        return torch.zeros(len(z), 28, 28)
+
+    monkeypatch.setattr(seg_losses, "decode_masks", spy)
+    out = out._replace(det=det)
+    seg_losses.mask_loss(out, labels, decoder=net.mask_decoder, anchors=cfg.anchors, strides=cfg.strides,
+                         predicted_boxes=predicted)
+    got = dict(zip(rows, seen["boxes"]))
+    c, half = (gt[1, :2] + gt[1, 2:]) / 2, (gt[1, 2:] - gt[1, :2]) * 0.6
+    assert torch.allclose(got[1], torch.cat([c - half, c + half]), atol=1e-3)  # too far off: the ground truth's
+    first = wanted[0] if predicted else gt[0]
+    c, half = (first[:2] + first[2:]) / 2, (first[2:] - first[:2]) * 0.6
+    assert torch.allclose(got[0], torch.cat([c - half, c + half]), atol=1e-3)
+
+
 def test_rles_from_masks_equal_pycocotools_per_mask():
     import cv2
 
@@ -403,12 +494,35 @@ def test_v2_semantic_composes_branches_and_apple_masks():
     assert set(np.unique(semantic)) <= {0, 1, 2}
 
 
+def test_v2_mask_covers_the_scaled_box():
+    """With mask_box_scale > 1 the mask is decoded in, and pasted into, the detected box scaled about its centre:
+    an all-mask decoder fills that larger box; the reported box stays the detected one."""
+    from harvestcli.core.nn.dasnet import DaSNetOutput
+    from harvestcli.core.segment import decode_outputs
+
+    torch.manual_seed(0)
+    cfg = _cfg("dasnet-v2", mask_box_channels=8, mask_box_scale=1.5)
+    net = build_model(cfg).eval()
+    with torch.no_grad():
+        out = net(torch.rand(1, 3, 64, 64) * 255)
+        net.mask_decoder.out.bias.fill_(20.0)
+    det = [torch.full_like(r, -10.0) for r in out.det]
+    det[2].view(1, 2, 6, 2, 2)[0, 1, :4, 1, 1] = 0.0  # box centre (48, 48), 32 x 32 px (anchor 1 at stride 32)
+    det[2].view(1, 2, 6, 2, 2)[0, 1, 4:, 1, 1] = 10.0
+    raw = DaSNetOutput(det=det, mask_embed=out.mask_embed, semantic=torch.zeros(1, 2, 64, 64), mask_maps=out.mask_maps)
+    (b, s, lab, masks, semantic), = decode_outputs(raw, model=net, model_config=cfg, params=np.array([[1.0, 0, 0]]),
+                                                   sizes_hw=[(64, 64)], conf_thr=0.5, iou_thr=0.45, max_det=10)
+    assert np.allclose(b[0], [32, 32, 64, 64])
+    ys, xs = np.nonzero(masks[0])
+    assert (xs.min(), ys.min(), xs.max(), ys.max()) == (24, 24, 63, 63)  # 48 -/+ 24, clipped to the image
+
+
 # -- learning -------------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("box_channels", [0, 8])
-def test_tiny_v2_overfits_masks(tmp_path, box_channels):
+@pytest.mark.parametrize("box_channels,box_scale", [(0, 1.0), (8, 1.0), (8, 1.15)])
+def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale):
     """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames to mask IoU >= 0.8 (embedding-only
-    decoder and the box-reading one)."""
+    decoder, the box-reading one, and that one decoding in the scaled box)."""
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
     from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
@@ -418,7 +532,7 @@ def test_tiny_v2_overfits_masks(tmp_path, box_channels):
     ds = load_dataset(make_seg_dataset(tmp_path / "d", n=3, size=64, seed=1))
     samples = seg_samples_from_dataset(ds, category_ids=[1])
     images, labels = seg_collate([SegTrainDataset(samples, imgsz=64, seed=0, augment_images=False)[i] for i in range(3)])
-    cfg = _cfg("dasnet-v2", width=0.5, mask_box_channels=box_channels)
+    cfg = _cfg("dasnet-v2", width=0.5, mask_box_channels=box_channels, mask_box_scale=box_scale)
     torch.manual_seed(0)
     net = build_model(cfg)
     assert (net.mask_proj is not None) == bool(box_channels)

@@ -3,7 +3,7 @@
 # on synthetic frames (`harvest synth`: boxes, apple masks, branch PNGs) mixed with real orchard tiles (boxes
 # only; each loss term only where its labels exist).
 #
-#   [MORE_EPOCHS=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|calibrate|eval|package]
+#   [MORE_EPOCHS=N] [FINETUNE=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|finetune|calibrate|eval|package]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
 # frames each), val seed 1002 (40 frames; best epoch by box F1, and the score calibration), test seed 1003 (200
@@ -22,12 +22,21 @@
 # threshold on the synthetic validation frames to 0.5, so `harvest segment`'s default --conf 0.5 is the validated
 # operating point (score = objectness x class probability, the class probability ~1 for a one-class model: the
 # ranking, AP and NMS change at most slightly).
-# The bundled file: `MORE_EPOCHS=34 THREADS=2 PICK=last scripts/train_default_segmenter.sh RUN 16` — 16 epochs
-# (backbone frozen for 11), resumed to 34, the LAST epoch packaged (PICK=last; figures in the sidecar; ~65 min on
-# the 2-core machine). DST=PATH packages elsewhere.
+# Fine-tuning (FINETUNE=N): N more epochs in RUN/finetune, `--init` from RUN's last epoch (every tensor), lr
+# FT_LR (default 2e-4), backbone frozen for the first FT_FREEZE epochs (default N/2); calibrate, eval and package
+# then work on RUN/finetune.
+# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 THREADS=2 PICK=best scripts/train_default_segmenter.sh
+# RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16 (backbone frozen 4), the fine-tune's
+# BEST epoch by validation F1 packaged (epoch 15; figures in the sidecar; ~65 + 35 min on the 2-core machine).
+# DST=PATH packages elsewhere. How it was run: the 34 epochs are the previous bundle's run, trained before the mask
+# decoder read the network's own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0);
+# the fine-tune then taught it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that
+# way from the first epoch, so a rerun of the whole recipe is the same method, not bit for bit the same weights
+# (check out c9578a0 for the first 34 epochs). The fine-tune ran 8 epochs, then was resumed to 16 (resume is
+# bit-exact and the schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
-# Stages: data -> train -> calibrate -> eval (synth test at --conf 0.5, real-tile validation photos at 0.5)
+# Stages: data -> train -> finetune (with FINETUNE) -> calibrate -> eval (synth test at --conf 0.5, real-tile validation photos at 0.5)
 # -> package (fp16 weights + sidecar with the eval figures).
 set -euo pipefail
 RUN=${1:-runs/default-segmenter}
@@ -45,6 +54,9 @@ THREADS=${THREADS:-1}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$THREADS}
 mkdir -p "$RUN/splits" "$RUN/synth"
 S="$RUN/splits"
+FINETUNE=${FINETUNE:-}
+FINAL="$RUN"  # the run whose last/best epoch is calibrated, evaluated and packaged
+[ -z "$FINETUNE" ] || FINAL="$RUN/finetune"
 
 data() {
   for spec in "train 1001 320" "train-b 1004 320" "val 1002 40" "test 1003 200"; do
@@ -96,15 +108,25 @@ train() {
   fi
 }
 
+finetune() {
+  local n=$FINETUNE
+  [ -n "$n" ] || { echo "the finetune stage needs FINETUNE=N (epochs)" >&2; exit 2; }
+  $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "$S/tiles-train.json" --val "$RUN/synth/val/annotations.json" \
+    --out "$FINAL" --model dasnet-v2 --backbone lwnet --init "$RUN/weights/last.pt" --epochs "$n" --freeze-epochs "${FT_FREEZE:-$((n / 2))}" \
+    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT_LR:-2e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
+}
+
 package() {
-  python3 - "$RUN" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" <<'PY'
+  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "${FT_LR:-2e-4}" "${FT_FREEZE:-$(( ${FINETUNE:-0} / 2 ))}" <<'PY'
 import json, sys
 from pathlib import Path
 from harvestcli.core.nn.release import package_weights
-run, dst, epochs, more, pick = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5]
+run, dst, epochs, more, pick, ft, ft_lr, ft_freeze = Path(sys.argv[1]), *sys.argv[2:9]
 import csv
 metrics = json.loads((run / "metrics.json").read_text())
 recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
+if ft:
+    recipe += f", then FINETUNE={ft} (--init the last epoch, lr {ft_lr}, backbone frozen {ft_freeze})"
 if pick == "last":
     last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
     metrics = {k: (float(v) if k != "epoch" else int(v)) for k, v in last.items() if v not in ("", None)}
@@ -137,7 +159,7 @@ PY
 calibrate() {
   # the packaged epoch's best threshold on the synthetic validation frames (metrics.csv: every epoch's row,
   # metrics.json: the best epoch's) -> one objectness-logit offset moving it to 0.5 -> weights/calibrated.pt
-  python3 - "$RUN" "$PICK" <<'PY'
+  python3 - "$FINAL" "$PICK" <<'PY'
 import csv, json, math, sys
 import torch
 from pathlib import Path
@@ -157,31 +179,32 @@ PY
 }
 
 eval_synth_test() {  # NAME WEIGHTS: harvest segment at --conf 0.5 on the synthetic test set, then its metrics
-  local e="$RUN/$1"
+  local e="$FINAL/$1"
   $HARVEST segment "$RUN/synth/test/annotations.json" --weights "$2" --out "$e/seg" --conf 0.5 --imgsz 640 --no-progress --json | tail -1
   $HARVEST evaluate "$e/seg/predictions.json" --gt "$RUN/synth/test/annotations.json" --task segment --conf 0.5 --out "$e/segment" --json | tail -1
   $HARVEST evaluate "$e/seg/predictions.json" --gt "$RUN/synth/test/annotations.json" --task semantic --out "$e/semantic" --json | tail -1
 }
 
 evaluate() {
-  local w="${WEIGHTS:-$RUN/weights/calibrated.pt}"
-  rm -rf "$RUN"/eval-test-* "$RUN"/eval-real-*  # no stale figures from an earlier recipe in the sidecar
+  local w="${WEIGHTS:-$FINAL/weights/calibrated.pt}"
+  rm -rf "$FINAL"/eval-test-* "$FINAL"/eval-real-*  # no stale figures from an earlier recipe in the sidecar
   eval_synth_test eval-test-conf0.5 "$w"
-  [ -n "${WEIGHTS:-}" ] || eval_synth_test eval-test-uncalibrated-conf0.5 "$RUN/weights/$PICK.pt"
+  [ -n "${WEIGHTS:-}" ] || eval_synth_test eval-test-uncalibrated-conf0.5 "$FINAL/weights/$PICK.pt"
   for name in applebbch81-dev applebbch76-dev; do
     for part in val test; do
-      $HARVEST segment "$S/$name-$part.json" --weights "$w" --out "$RUN/real-$name-$part" --imgsz 640 --no-progress --json | tail -1
-      $HARVEST evaluate "$RUN/real-$name-$part/predictions.json" --gt "$S/$name-$part.json" --task detect --out "$RUN/eval-real-$name-$part" --json | tail -1
+      $HARVEST segment "$S/$name-$part.json" --weights "$w" --out "$FINAL/real-$name-$part" --imgsz 640 --no-progress --json | tail -1
+      $HARVEST evaluate "$FINAL/real-$name-$part/predictions.json" --gt "$S/$name-$part.json" --task detect --out "$FINAL/eval-real-$name-$part" --json | tail -1
     done
   done
 }
 
 case "$STAGE" in
-  all) data; train; calibrate; evaluate; package ;;
+  all) data; train; [ -z "$FINETUNE" ] || finetune; calibrate; evaluate; package ;;
   data) data ;;
   train) train ;;
+  finetune) finetune ;;
   calibrate) calibrate ;;
   package) package ;;
   eval) evaluate ;;
-  *) echo "unknown stage $STAGE (all|data|train|calibrate|eval|package)" >&2; exit 2 ;;
+  *) echo "unknown stage $STAGE (all|data|train|finetune|calibrate|eval|package)" >&2; exit 2 ;;
 esac

@@ -23,7 +23,7 @@ MaxDt = Annotated[float, typer.Option("--max-dt", help="Pair depth with colour w
 DepthDir = Annotated[Optional[Path], typer.Option("--depth-dir", help="Folder of depth images named like the colour images (uint16 mm PNG or .npy metres).", rich_help_panel=SOURCE_PANEL)]
 IntrinsicsFile = Annotated[Optional[Path], typer.Option("--intrinsics", help="ROS camera_info YAML or JSON {fx, fy, cx, cy, width, height}.", rich_help_panel=SOURCE_PANEL)]
 DepthScale = Annotated[float, typer.Option("--depth-scale", help="Metres per unit of a uint16 depth PNG.", rich_help_panel=SOURCE_PANEL)]
-Recursive = Annotated[bool, typer.Option("--recursive", help="Search image folders recursively.", rich_help_panel=SOURCE_PANEL)]
+Recursive = Annotated[bool, typer.Option("--recursive", help="Search image folders recursively (leaving out --depth-dir, and the depth/ and semantic/ folders beside a color/ folder).", rich_help_panel=SOURCE_PANEL)]
 Every = Annotated[int, typer.Option("--every", min=1, help="Take every N-th frame.", rich_help_panel=SOURCE_PANEL)]
 Start = Annotated[Optional[float], typer.Option("--start", help="Skip frames before S seconds from the recording's start.", rich_help_panel=SOURCE_PANEL)]
 End = Annotated[Optional[float], typer.Option("--end", help="Stop at S seconds from the recording's start.", rich_help_panel=SOURCE_PANEL)]

@@ -262,6 +262,20 @@ class _ImageListSource(Source):
         }
 
 
+NON_COLOUR_FOLDERS = ("depth", "semantic")  # beside a color/ folder: what harvest extract and harvest synth write
+
+
+def _non_colour_folders(files: list[Path], *, depth_dir: Path | None) -> set[Path]:
+    """The folders a recursive listing leaves out: the --depth-dir, and the depth/ and semantic/ folders beside a
+    color/ folder (a recorded or synthetic data set's layout: their PNGs are depth in mm and class ids, not
+    colour frames)."""
+    skip = {Path(depth_dir).resolve()} if depth_dir is not None else set()
+    for parent in {f.parent.parent for f in files}:
+        if (parent / "color").is_dir():
+            skip.update((parent / name).resolve() for name in NON_COLOUR_FOLDERS)
+    return skip
+
+
 class ImageFolderSource(_ImageListSource):
     """One image file, or a folder of images sorted by name (`recursive` descends into sub-folders)."""
 
@@ -271,10 +285,11 @@ class ImageFolderSource(_ImageListSource):
         if self.path.is_file():
             return [(self.path.name, self.path)]
         pattern = "**/*" if self.options.recursive else "*"
-        files = sorted(
-            (p for p in self.path.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
-            key=lambda p: p.relative_to(self.path).as_posix(),
-        )
+        files = [p for p in self.path.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+        if self.options.recursive:
+            skip = _non_colour_folders(files, depth_dir=self.options.depth_dir)
+            files = [p for p in files if not skip or not any(d in skip for d in p.resolve().parents)]
+        files.sort(key=lambda p: p.relative_to(self.path).as_posix())
         if not files:
             hint = "" if self.options.recursive else " (use --recursive to search sub-folders)"
             raise InputError(self.path, f"folder holds no images ({', '.join(IMAGE_SUFFIXES)}){hint}")

@@ -49,6 +49,22 @@ def test_recursive_keys_are_relative(tmp_path):
     assert keys == ["b/x.jpg"]
 
 
+def test_recursive_leaves_depth_and_semantic_folders_out(tmp_path):
+    """A data set's depth/ and semantic/ PNGs (beside its color/) and the --depth-dir are not colour frames."""
+    (tmp_path / "run1").mkdir()
+    _folder(tmp_path / "run1", n=2)
+    (tmp_path / "run1" / "semantic").mkdir()
+    write_image(tmp_path / "run1" / "semantic" / "f00.png", np.zeros((48, 64), np.uint8))
+    (tmp_path / "other" / "depth").mkdir(parents=True)  # no color/ beside it: an ordinary folder of images
+    write_image(tmp_path / "other" / "depth" / "x.jpg", np.zeros((8, 8, 3), np.uint8))
+    keys = [f.key for f in open_source(tmp_path, SourceOptions(recursive=True)).frames()]
+    assert keys == ["other/depth/x.jpg", "run1/color/f00.png", "run1/color/f01.png"]
+    (tmp_path / "mydepth").mkdir()
+    write_image(tmp_path / "mydepth" / "f00.png", np.full((48, 64), 700, np.uint16))
+    src = open_source(tmp_path, SourceOptions(recursive=True, depth_dir=tmp_path / "mydepth"))
+    assert [k for k in (f.key for f in src.frames()) if k.startswith("mydepth")] == []
+
+
 @pytest.mark.parametrize(
     "setup, match",
     [

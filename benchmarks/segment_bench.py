@@ -64,9 +64,10 @@ def make_frames(folder: Path, n: int, *, fmt: str = "png") -> None:
 
 def model_config(model: str, variant: str = ""):
     from harvestcli.core.nn.model import ModelConfig
-    from harvestcli.core.nn.seg_train import MASK_BOX_CHANNELS
+    from harvestcli.core.nn.seg_train import MASK_BOX_CHANNELS, MASK_BOX_SCALE
 
-    extra = ({"aspp_dilations": [1, 2, 4], "mask_box_channels": MASK_BOX_CHANNELS} if model == "dasnet-v2"
+    extra = ({"aspp_dilations": [1, 2, 4], "mask_box_channels": MASK_BOX_CHANNELS, "mask_box_scale": MASK_BOX_SCALE}
+             if model == "dasnet-v2"
              else {"variant": variant, "aspp_branch_channels": 64})
     return ModelConfig(model=model, **extra)
 

@@ -57,6 +57,11 @@ S="$RUN/splits"
 FINETUNE=${FINETUNE:-}
 FINAL="$RUN"  # the run whose last/best epoch is calibrated, evaluated and packaged
 [ -z "$FINETUNE" ] || FINAL="$RUN/finetune"
+case "$STAGE" in calibrate|eval|package)  # stages run one call at a time must all read the same run
+  if [ -z "$FINETUNE" ] && [ -f "$RUN/finetune/metrics.json" ]; then
+    echo "$RUN/finetune holds a fine-tune: give FINETUNE=N (as for its finetune stage) to $STAGE it, or remove it" >&2; exit 2
+  fi ;;
+esac
 
 data() {
   for spec in "train 1001 320" "train-b 1004 320" "val 1002 40" "test 1003 200"; do
@@ -141,8 +146,9 @@ for name, key in (("eval-test-conf0.5", "conf_0.5"), ("eval-test-uncalibrated-co
     d = run / name
     if d.is_dir():
         test[key] = {"segment": read(d / "segment" / "metrics.json"), "semantic": read(d / "semantic" / "metrics.json")}
-if test:
-    sidecar["test_synth_seed1003_200_frames"] = test
+if not test:
+    sys.exit(f"{run} holds no eval-test-* figures: run the eval stage (with the same FINETUNE) first")
+sidecar["test_synth_seed1003_200_frames"] = test
 for part in ("val", "test"):
     real = {name: read(run / f"eval-real-{name}-{part}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
     if any(real.values()):

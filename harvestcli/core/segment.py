@@ -184,7 +184,8 @@ def v1_instance_masks(semantic: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarra
 class _NetDecoded:
     """One image's decoding as far as torch goes (`decode_network`); `decode_host` makes the masks from it."""
 
-    boxes: np.ndarray  # (N, 4) float64 xyxy image px, unclipped (the masks are relative to these boxes)
+    boxes: np.ndarray  # (N, 4) float64 xyxy image px, unclipped (the masks are relative to these boxes scaled
+    # by the model's mask_box_scale: `mask_boxes`)
     scores: np.ndarray  # (N,) float32
     labels: np.ndarray  # (N,) int64, 0-based
     semantic: np.ndarray  # (H, W) uint8: v1 its classes, v2 the branch head's 0/1
@@ -213,7 +214,7 @@ def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
     for i, ((k, px, py), (h, w)) in enumerate(zip(params, sizes_hw)):
         keep = _select(boxes[i], scores[i], labels[i], conf_thr=conf_thr, iou_thr=iou_thr, max_det=max_det)
         b = boxes[i][keep].cpu().numpy().astype(np.float64)
-        b = (b - np.array([px, py, px, py])) / float(k)  # unclipped: the mask is relative to this box
+        b = (b - np.array([px, py, px, py])) / float(k)  # unclipped: the mask is relative to this box (scaled)
         sc = scores[i][keep].cpu().numpy().astype(np.float32)
         lab = labels[i][keep].cpu().numpy().astype(np.int64)
         sem = semantic_from_logits(out.semantic[i], params=(k, px, py), size_hw=(h, w))

@@ -265,15 +265,22 @@ class _ImageListSource(Source):
 NON_COLOUR_FOLDERS = ("depth", "semantic")  # beside a color/ folder: what harvest extract and harvest synth write
 
 
-def _non_colour_folders(files: list[Path], *, depth_dir: Path | None) -> set[Path]:
-    """The folders a recursive listing leaves out: the --depth-dir, and the depth/ and semantic/ folders beside a
-    color/ folder (a recorded or synthetic data set's layout: their PNGs are depth in mm and class ids, not
-    colour frames)."""
-    skip = {Path(depth_dir).resolve()} if depth_dir is not None else set()
-    for parent in {f.parent.parent for f in files}:
-        if (parent / "color").is_dir():
-            skip.update((parent / name).resolve() for name in NON_COLOUR_FOLDERS)
-    return skip
+def _colour_files(root: Path, files: list[Path], *, depth_dir: Path | None) -> list[Path]:
+    """`files` (found under `root`) less those in a folder below `root` that holds no colour frames: the
+    --depth-dir, and a depth/ or semantic/ folder beside a color/ folder (a recorded or synthetic data set's
+    layout: their PNGs are depth in mm and class ids). Folders, not files, are resolved (a linked file is judged
+    by where it sits), once each; `root` itself is never left out."""
+    depth = Path(depth_dir).resolve() if depth_dir is not None else None
+    verdict: dict[Path, bool] = {root: False}
+
+    def skipped(folder: Path) -> bool:
+        if folder not in verdict:
+            verdict[folder] = skipped(folder.parent) or (
+                folder.name in NON_COLOUR_FOLDERS and (folder.parent / "color").is_dir()) or (
+                depth is not None and folder.resolve() == depth)
+        return verdict[folder]
+
+    return [f for f in files if not skipped(f.parent)]
 
 
 class ImageFolderSource(_ImageListSource):
@@ -287,8 +294,7 @@ class ImageFolderSource(_ImageListSource):
         pattern = "**/*" if self.options.recursive else "*"
         files = [p for p in self.path.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
         if self.options.recursive:
-            skip = _non_colour_folders(files, depth_dir=self.options.depth_dir)
-            files = [p for p in files if not skip or not any(d in skip for d in p.resolve().parents)]
+            files = _colour_files(self.path, files, depth_dir=self.options.depth_dir)
         files.sort(key=lambda p: p.relative_to(self.path).as_posix())
         if not files:
             hint = "" if self.options.recursive else " (use --recursive to search sub-folders)"

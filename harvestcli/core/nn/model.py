@@ -8,6 +8,7 @@ Decoding, scores and NMS live in `postprocess`; losses in `losses`.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -60,6 +61,9 @@ class ModelConfig:
             raise ValueError("anchors must be 3 levels x 2 anchors of (w, h) pixels")
         if len(self.category_ids) != self.num_classes:
             raise ValueError(f"{len(self.category_ids)} category ids for {self.num_classes} classes")
+        if not (isinstance(self.mask_box_scale, (int, float)) and math.isfinite(self.mask_box_scale)
+                and self.mask_box_scale >= 1.0):
+            raise ValueError(f"mask_box_scale must be a finite number >= 1, got {self.mask_box_scale!r}")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

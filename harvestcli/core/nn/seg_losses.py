@@ -34,7 +34,9 @@ IGNORE = 255
 class SegLossConfig:
     det: LossConfig = field(default_factory=LossConfig)
     mask_weight: float = 1.0
-    mask_on_predicted_boxes: bool = True  # False: the decoder reads the ground-truth boxes (the first bundles)
+    # False: the decoder reads the ground-truth boxes, as runs made before `mask_box_scale` did (SegTask.loss
+    # keeps those runs, resumed, on their own recipe)
+    mask_on_predicted_boxes: bool = True
     sem_weight: float = 2.0
     branch_only: bool = False  # v2's branch head: targets 2 -> 1, everything else labelled -> 0
 
@@ -50,8 +52,8 @@ def semantic_targets(semantic: torch.Tensor, *, branch_only: bool) -> torch.Tens
 def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module, anchors, strides,
               predicted_boxes: bool = True, min_iou: float = 0.5) -> tuple[torch.Tensor, int]:
     """(sum over objects with masks of the mean pixel BCE, number of such objects)."""
-    targets = labels["targets"]
     dev = out.det[0].device
+    targets = labels["targets"].to(dev)
     zero = torch.zeros((), device=dev)
     if not len(targets) or not out.mask_embed:
         return zero, 0

@@ -11,6 +11,7 @@ on the images with a semantic map.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any, Callable
 
 import numpy as np
@@ -117,6 +118,11 @@ class SegTask:
 
     def loss(self, out, labels: dict[str, torch.Tensor], *, model: torch.nn.Module, model_config,
              loss_config: SegLossConfig) -> tuple[torch.Tensor, dict[str, Any]]:
+        # a run whose model predates mask_box_scale (1.0) trained its decoder on the ground-truth boxes: resumed,
+        # it goes on that way; runs made since (MASK_BOX_SCALE) train it on the network's own boxes
+        own_boxes = float(getattr(model_config, "mask_box_scale", 1.0)) != 1.0
+        if loss_config.mask_on_predicted_boxes != own_boxes:
+            loss_config = replace(loss_config, mask_on_predicted_boxes=own_boxes)
         return dasnet_loss(out, labels, decoder=getattr(model, "mask_decoder", None), anchors=model_config.anchors,
                            strides=model_config.strides, config=loss_config, detection=self.detection_on,
                            segmentation=self.segmentation_on)

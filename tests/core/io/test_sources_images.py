@@ -65,6 +65,23 @@ def test_recursive_leaves_depth_and_semantic_folders_out(tmp_path):
     assert [k for k in (f.key for f in src.frames()) if k.startswith("mydepth")] == []
 
 
+def test_recursive_judges_folders_not_link_targets_and_nested_layouts(tmp_path):
+    """Linked files are judged by the folder they sit in; depth/rowA/ is left out as depth/ is; a source that is
+    itself a depth folder still lists its images."""
+    store = tmp_path / "store"
+    store.mkdir()
+    write_image(store / "blob.png", np.zeros((8, 8, 3), np.uint8))
+    root = tmp_path / "run"
+    for sub in ("color/rowA", "depth/rowA"):
+        (root / sub).mkdir(parents=True)
+    write_image(root / "color" / "rowA" / "f00.png", np.zeros((8, 8, 3), np.uint8))
+    (root / "depth" / "rowA" / "f00.png").symlink_to(store / "blob.png")
+    keys = [f.key for f in open_source(root, SourceOptions(recursive=True)).frames()]
+    assert keys == ["color/rowA/f00.png"]
+    keys = [f.key for f in open_source(root / "depth", SourceOptions(recursive=True)).frames()]
+    assert keys == ["rowA/f00.png"]
+
+
 @pytest.mark.parametrize(
     "setup, match",
     [

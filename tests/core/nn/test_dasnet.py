@@ -175,6 +175,30 @@ def test_mask_boxes_scale_about_the_centre():
     assert torch.allclose(mask_boxes(b, scale=1.5), torch.tensor([[5.0, 10.0, 35.0, 70.0]]))
 
 
+@pytest.mark.parametrize("bad", [0.9, float("nan"), None])
+def test_mask_box_scale_is_checked(bad):
+    with pytest.raises(ValueError, match="mask_box_scale"):
+        _cfg("dasnet-v2", mask_box_scale=bad)
+
+
+def test_runs_before_mask_box_scale_keep_ground_truth_boxes(monkeypatch):
+    """SegTask.loss: a model at scale 1.0 (made before the field) trains its decoder on the ground-truth boxes,
+    one made since on its own boxes, whatever the loss config says."""
+    from types import SimpleNamespace
+
+    from harvestcli.core.nn import seg_train
+    from harvestcli.core.nn.seg_losses import SegLossConfig
+
+    seen = []
+    monkeypatch.setattr(seg_train, "dasnet_loss", lambda *a, config, **k: seen.append(config.mask_on_predicted_boxes))
+    task = seg_train.SegTask.__new__(seg_train.SegTask)
+    task.detection_on = task.segmentation_on = True
+    model = SimpleNamespace(mask_decoder=None)
+    for scale in (1.0, seg_train.MASK_BOX_SCALE):
+        task.loss(None, {}, model=model, model_config=_cfg("dasnet-v2", mask_box_scale=scale), loss_config=SegLossConfig())
+    assert seen == [False, True]
+
+
 def test_resampled_targets_land_on_the_same_pixels():
     """A disc's target in its tight box, resampled into a larger, shifted box and pasted with that box, is the
     disc again; resampling into the same box changes nothing."""

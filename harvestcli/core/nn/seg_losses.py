@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from harvestcli.core.nn.losses import LossConfig, assign_targets, yolo_loss
 from harvestcli.core.nn.mask_head import decode_masks, gather_embeddings, mask_boxes, resample_box_masks
-from harvestcli.core.nn.postprocess import decode_cells, split_level
+from harvestcli.core.nn.postprocess import box_iou, decode_cells, split_level
 
 IGNORE = 255
 
@@ -81,10 +81,7 @@ def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module,
     boxes = gt
     if predicted_boxes:
         pb = torch.cat(pbs)
-        lt, rb = torch.maximum(pb[:, :2], gt[:, :2]), torch.minimum(pb[:, 2:], gt[:, 2:])
-        inter = (rb - lt).clamp_min(0).prod(1)
-        union = (pb[:, 2:] - pb[:, :2]).clamp_min(0).prod(1) + (gt[:, 2:] - gt[:, :2]).prod(1) - inter
-        boxes = torch.where((inter >= min_iou * union.clamp_min(1e-9))[:, None], pb, gt)
+        boxes = torch.where((box_iou(pb, gt).diagonal() >= min_iou)[:, None], pb, gt)
     boxes = mask_boxes(boxes, scale=float(getattr(decoder, "box_scale", 1.0)))
     logits = decode_masks(decoder, z, mask_maps=tuple(getattr(out, "mask_maps", ())), image_index=targets[t, 0].long(),
                           boxes=boxes)

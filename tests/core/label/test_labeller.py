@@ -6,7 +6,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from conftest import disc_image, write_seed  # noqa: E402  (tests/core/label/conftest.py)
+from tests.core.label.conftest import disc_image, write_seed  # noqa: E402
 from harvestcli.core.errors import InputError
 from harvestcli.core.label import Labeller, default_model_path, load_model, save_model
 from harvestcli.core.label.centres import find_candidates, level_candidates

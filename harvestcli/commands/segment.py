@@ -14,6 +14,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from ._console import print_json_line, stdout_console
+from .detect import prefer_passive_openmp
 from ._predict_loop import predict_frames
 from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
@@ -63,6 +64,7 @@ def segment(
 
         harvest segment samples/synth_ros1/recording.bag --out runs/bag --mcap-out runs/bag/masks.mcap
     """
+    omp_wait = prefer_passive_openmp()  # before torch loads, as harvest detect
     from harvestcli.core.atomic import write_yaml
     from harvestcli.core.errors import InputError
     from harvestcli.core.io.sources import open_source
@@ -89,7 +91,7 @@ def segment(
         "iou": iou, "imgsz": segmenter.imgsz, "batch": batch, "max_det": max_det, "overlays": overlays,
         "mcap_out": str(mcap_out) if mcap_out else None, "device": device, "half": half, "resume": resume,
         "color_topic": color_topic, "recursive": recursive, "every": every, "start": start, "end": end,
-        "limit": limit,
+        "limit": limit, "omp_wait_policy": omp_wait,
     })
     overlay_dir = out / "overlays" if overlays else None
 

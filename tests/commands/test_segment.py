@@ -83,6 +83,9 @@ def test_schema_semantic_files_overlays_and_mcap(run_cli, weights, tmp_path):
                         tmp_path / "seg.mcap", "--limit", "2")
     assert code == 0, err
     assert s["command"] == "segment" and s["images"] == 2 and s["annotations"] > 0 and s["model"] == "dasnet-v2"
+    import yaml
+
+    assert "omp_wait_policy" in yaml.safe_load((out / "args.yaml").read_text())  # as harvest detect records it
     data = _check_predictions(out)
     assert [im["file_name"] for im in data["images"]] == ["color/000000.png", "color/000001.png"]
     assert sorted(p.name for p in (out / "semantic").iterdir()) == ["color_000000.png", "color_000001.png"]

@@ -126,6 +126,7 @@ def main() -> None:
                     help="fold batch norms into the convs first (both sides; not what harvest segment does)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as harvest segment runs (both sides of the ratio)
     import torch
 
     from harvestcli.core.io.sources import open_source

@@ -3,41 +3,49 @@
 # on synthetic frames (`harvest synth`: boxes, apple masks, branch PNGs) mixed with real orchard tiles (boxes
 # only; each loss term only where its labels exist).
 #
-#   [MORE_EPOCHS=N] [FINETUNE=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS] [all|data|train|finetune|calibrate|eval|package]
+#   [MORE_EPOCHS=N] [FINETUNE=N] [FINETUNE2=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS]
+#       [all|data|train|finetune|finetune2|calibrate|eval|package]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
-# frames each), val seed 1002 (40 frames; best epoch by box F1, and the score calibration), test seed 1003 (200
-# frames; final figures only, never seen in training). Real tiles: the default detector's split (by photo, seed 0,
-# 70/15/15) of ../shared/data/orchard-rgb/{applebbch81,applebbch76}-dev; all its training tiles (N_TILES, default
-# all) join the training set. Real-tile figures on its validation photos (never trained on by either network, but
-# the detector this run starts from chose its epoch and fitted its score offset on them) and on its test photos
-# (used by neither recipe for anything).
+# frames each), val seed 1002 (40 frames; best epoch by box F1), calib seed 1005 (200 frames; the second
+# fine-tune's best epoch and the score calibration), test seed 1003 (200 frames; final figures only, never seen in
+# training or selection). Real tiles: the default detector's split (by photo, seed 0, 70/15/15) of
+# ../shared/data/orchard-rgb/{applebbch81,applebbch76}-dev; all its training tiles (N_TILES, default all) join the
+# training set. Real-tile figures on its validation photos (never trained on by either network, but the detector
+# this run starts from chose its epoch and fitted its score offset on them, and so does this recipe's calibration)
+# and on its test photos (used by neither recipe for anything).
 # Start: `--init` from the default detector (DETECTOR, default the bundled lednet_lwnet.pt): its LW-net backbone,
 # FPN, ASPP and detection head and its anchors (DaSNet-v2's detection path has the same layers and shapes; its
 # ASPP dilations are SPEC's 1, 2, 4 where the detector's are 1, 3, 6, so those kernels start from the detector's
-# and adapt); the mask embedding, mask decoder and branch head start from scratch. Backbone frozen for the first 2/3 of the epochs
-# (--freeze-epochs default), as the thesis freezes its pretrained one.
+# and adapt); the mask embedding, mask decoder and branch head start from scratch. Backbone frozen for the first
+# 2/3 of the epochs (--freeze-epochs default), as the thesis freezes its pretrained one.
 # CPU: THREADS torch threads (default 1) + 1 data worker, bf16 autocast (the shared 2-core machine).
-# Calibration (as the detector's recipe): one objectness-logit offset that moves the packaged epoch's best
-# threshold on the synthetic validation frames to 0.5, so `harvest segment`'s default --conf 0.5 is the validated
-# operating point (score = objectness x class probability, the class probability ~1 for a one-class model: the
-# ranking, AP and NMS change at most slightly).
 # Fine-tuning (FINETUNE=N): N more epochs in RUN/finetune, `--init` from RUN's last epoch (every tensor), lr
-# FT_LR (default 2e-4), backbone frozen for the first FT_FREEZE epochs (default N/2); calibrate, eval and package
-# then work on RUN/finetune.
-# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 THREADS=2 PICK=best scripts/train_default_segmenter.sh
-# RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16 (backbone frozen 4), the fine-tune's
-# BEST epoch by validation F1 packaged (epoch 15; figures in the sidecar; ~65 + 35 min on the 2-core machine).
-# DST=PATH packages elsewhere. How it was run: the 34 epochs are the previous bundle's run, trained before the mask
-# decoder read the network's own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0);
-# the fine-tune then taught it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that
-# way from the first epoch, so a rerun of the whole recipe is the same method, not bit for bit the same weights
-# (check out c9578a0 for the first 34 epochs). The fine-tune ran 8 epochs, then was resumed to 16 (resume is
-# bit-exact and the schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4).
+# FT_LR (default 2e-4), backbone frozen for the first FT_FREEZE epochs (default N/2).
+# Second fine-tune (FINETUNE2=N, with FINETUNE): N epochs in RUN/finetune2, `--init` from the fine-tune's PICK
+# epoch, lr FT2_LR (default 1e-4), backbone frozen FT2_FREEZE epochs (default N/3 rounded up), the real tiles
+# FT2_TILES times per epoch (default 2), best epoch on the 200 calib frames. Calibrate, eval and package work on the
+# last stage given (RUN, RUN/finetune or RUN/finetune2).
+# Calibration: one objectness-logit offset that moves the threshold maximising the mean of two validation F1s (the
+# synthetic calib frames' and the real tiles' validation photos', both sets pooled) to 0.5, so `harvest segment`'s
+# default --conf 0.5 is the operating point validated on both kinds of frame (score = objectness x class
+# probability, the class probability ~1 for a one-class model: the ranking, AP and NMS change at most slightly).
+# Bundles before session 6 fitted it on the 40 synthetic validation frames alone, which set the photos' operating
+# point too high (their recall suffered: real validation F1 0.787 where their own best threshold gave 0.816).
+# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 THREADS=2 PICK=best
+# scripts/train_default_segmenter.sh RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16
+# (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice; its best epoch 7
+# packaged; figures in the sidecar; ~65 + 35 + 21 min on the 2-core machine). DST=PATH packages elsewhere.
+# How it was run: the 34 epochs are an earlier bundle's run, trained before the mask decoder read the network's
+# own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0); the fine-tune then taught
+# it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that way from the first
+# epoch, so a rerun of the whole recipe is the same method, not bit for bit the same weights (check out c9578a0
+# for the first 34 epochs). The first fine-tune ran 8 epochs, then was resumed to 16 (resume is bit-exact and the
+# schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
-# Stages: data -> train -> finetune (with FINETUNE) -> calibrate -> eval (synth test at --conf 0.5, real-tile validation photos at 0.5)
-# -> package (fp16 weights + sidecar with the eval figures).
+# Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> calibrate -> eval (synth test
+# at --conf 0.5, real-tile validation and test photos at 0.5) -> package (fp16 weights + sidecar with the figures).
 set -euo pipefail
 RUN=${1:-runs/default-segmenter}
 EPOCHS=${2:-15}
@@ -55,16 +63,24 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$THREADS}
 mkdir -p "$RUN/splits" "$RUN/synth"
 S="$RUN/splits"
 FINETUNE=${FINETUNE:-}
+FINETUNE2=${FINETUNE2:-}
 FINAL="$RUN"  # the run whose last/best epoch is calibrated, evaluated and packaged
 [ -z "$FINETUNE" ] || FINAL="$RUN/finetune"
+if [ -n "$FINETUNE2" ]; then
+  [ -n "$FINETUNE" ] || { echo "FINETUNE2 continues the first fine-tune: give FINETUNE=N too" >&2; exit 2; }
+  FINAL="$RUN/finetune2"
+fi
 case "$STAGE" in calibrate|eval|package)  # stages run one call at a time must all read the same run
   if [ -z "$FINETUNE" ] && [ -f "$RUN/finetune/metrics.json" ]; then
     echo "$RUN/finetune holds a fine-tune: give FINETUNE=N (as for its finetune stage) to $STAGE it, or remove it" >&2; exit 2
+  fi
+  if [ -z "$FINETUNE2" ] && [ -f "$RUN/finetune2/metrics.json" ]; then
+    echo "$RUN/finetune2 holds a second fine-tune: give FINETUNE2=N too to $STAGE it, or remove it" >&2; exit 2
   fi ;;
 esac
 
 data() {
-  for spec in "train 1001 320" "train-b 1004 320" "val 1002 40" "test 1003 200"; do
+  for spec in "train 1001 320" "train-b 1004 320" "val 1002 40" "calib 1005 200" "test 1003 200"; do
     set -- $spec
     if [ ! -f "$RUN/synth/$1/annotations.json" ]; then
       $HARVEST synth --out "$RUN/synth/$1" --frames "$3" --seed "$2" --occlusion medium --size 640x480 --workers 1 --no-progress
@@ -121,17 +137,32 @@ finetune() {
     --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT_LR:-2e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 
+finetune2() {  # a second, gentler fine-tune from the first one's $PICK epoch: the real tiles FT2_TILES times in each
+  # epoch (default 2: the photos' recall at the synthetic frames' operating point was short), validated on the 200
+  # calib frames
+  local n=$FINETUNE2 tiles=()
+  [ -n "$n" ] || { echo "the finetune2 stage needs FINETUNE2=N (epochs)" >&2; exit 2; }
+  for _ in $(seq "${FT2_TILES:-2}"); do tiles+=("$S/tiles-train.json"); done
+  $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "${tiles[@]}" --val "$RUN/synth/calib/annotations.json" \
+    --out "$RUN/finetune2" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune/weights/$PICK.pt" --epochs "$n" --freeze-epochs "${FT2_FREEZE:-$(((n + 2) / 3))}" \
+    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT2_LR:-1e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
+}
+
 package() {
-  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "${FT_LR:-2e-4}" "${FT_FREEZE:-$(( ${FINETUNE:-0} / 2 ))}" <<'PY'
+  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "${FT_LR:-2e-4}" "${FT_FREEZE:-$(( ${FINETUNE:-0} / 2 ))}" \
+      "$FINETUNE2" "${FT2_LR:-1e-4}" "${FT2_FREEZE:-$(( (${FINETUNE2:-0} + 2) / 3 ))}" "${FT2_TILES:-2}" <<'PY'
 import json, sys
 from pathlib import Path
 from harvestcli.core.nn.release import package_weights
-run, dst, epochs, more, pick, ft, ft_lr, ft_freeze = Path(sys.argv[1]), *sys.argv[2:9]
+run, dst, epochs, more, pick, ft, ft_lr, ft_freeze, ft2, ft2_lr, ft2_freeze, ft2_tiles = Path(sys.argv[1]), *sys.argv[2:13]
 import csv
 metrics = json.loads((run / "metrics.json").read_text())
 recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
 if ft:
     recipe += f", then FINETUNE={ft} (--init the last epoch, lr {ft_lr}, backbone frozen {ft_freeze})"
+if ft2:
+    recipe += (f", then FINETUNE2={ft2} (--init the fine-tune's {pick} epoch, lr {ft2_lr}, backbone frozen {ft2_freeze}, "
+               f"the real tiles {ft2_tiles}x per epoch, validated on the calib frames)")
 if pick == "last":
     last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
     metrics = {k: (float(v) if k != "epoch" else int(v)) for k, v in last.items() if v not in ("", None)}
@@ -163,24 +194,51 @@ PY
 }
 
 calibrate() {
-  # the packaged epoch's best threshold on the synthetic validation frames (metrics.csv: every epoch's row,
-  # metrics.json: the best epoch's) -> one objectness-logit offset moving it to 0.5 -> weights/calibrated.pt
-  python3 - "$FINAL" "$PICK" <<'PY'
-import csv, json, math, sys
-import torch
+  # one objectness-logit offset moving the threshold that maximises the mean of two validation F1s, the synthetic
+  # calibration frames' (seed 1005) and the real tiles' validation photos' (both sets, pooled), to 0.5: the default
+  # --conf serves both kinds of frame (each alone would pick a different threshold: the synthetic frames ~0.66,
+  # the ripe photos ~0.6, the green ones higher); the packaged epoch's predictions at --conf 0.2, per-image F1 at
+  # IoU 0.5 on a 0.01 grid (core.metrics, as harvest evaluate), ties to the lower threshold -> weights/calibrated.pt
+  local src="$FINAL/weights/$PICK.pt" c="$FINAL/calib"
+  $HARVEST segment "$RUN/synth/calib/annotations.json" --weights "$src" --out "$c/synth" --conf 0.2 --imgsz 640 --no-progress --json | tail -1
+  for name in applebbch81-dev applebbch76-dev; do
+    $HARVEST segment "$S/$name-val.json" --weights "$src" --out "$c/$name-val" --conf 0.2 --imgsz 640 --no-progress --json | tail -1
+  done
+  python3 - "$FINAL" "$PICK" "$RUN/synth/calib/annotations.json" "$S" <<'PY'
+import json, math, sys
 from pathlib import Path
+import numpy as np
+import torch
+from harvestcli.core.io.formats.coco import load_coco
+from harvestcli.core.metrics.detection import conf_curves, match_images
+from harvestcli.core.metrics.evaluate import load_predictions
 from harvestcli.core.nn.release import shift_objectness
-run, pick = Path(sys.argv[1]), sys.argv[2]
+run, pick, synth_gt, splits = Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3]), Path(sys.argv[4])
 src = run / "weights" / f"{pick}.pt"
 epoch = int(torch.load(src, map_location="cpu", weights_only=True)["epoch"])
-row = next(r for r in csv.DictReader(open(run / "metrics.csv")) if int(r["epoch"]) == epoch)
-best = min(max(float(row["best_conf"]), 0.01), 0.99)
+def matches(pred, gt_path):
+    gt = load_coco(gt_path)
+    return match_images(gt, load_predictions(pred, gt=gt, gt_path=gt_path).dataset, iou_thr=0.5)
+grid = np.round(np.arange(0.2, 0.951, 0.01), 4)
+synth = conf_curves(matches(run / "calib" / "synth" / "predictions.json", synth_gt), grid=grid).f1
+real = conf_curves([m for name in ("applebbch81-dev", "applebbch76-dev")
+                    for m in matches(run / "calib" / f"{name}-val" / "predictions.json", splits / f"{name}-val.json")],
+                   grid=grid).f1
+joint = (synth + real) / 2
+j = int(np.nanargmax(joint))
+best = float(grid[j])
 offset = -math.log(best / (1 - best))
 shift_objectness(src, run / "weights" / "calibrated.pt", offset=offset)
-(run / "calibration.json").write_text(json.dumps({"objectness_logit_offset": offset, "val_best_conf_before": best,
-                                                  "pick": pick, "epoch": epoch,
-                                                  "fitted_on": "synthetic validation frames (seed 1002)"}))
-print(f"calibration: validation-best threshold {best} -> 0.5 (objectness logit offset {offset:+.3f})")
+at = lambda c, t: round(float(c[int(np.argmin(abs(grid - t)))]), 4)
+(run / "calibration.json").write_text(json.dumps({
+    "objectness_logit_offset": offset, "joint_best_conf_before": best, "pick": pick, "epoch": epoch,
+    "f1_at_joint_best": {"synth": at(synth, best), "real": at(real, best), "mean": at(joint, best)},
+    "synth_only_best_conf_before": float(grid[int(np.nanargmax(synth))]),
+    "real_only_best_conf_before": float(grid[int(np.nanargmax(real))]),
+    "fitted_on": "synthetic calibration frames (seed 1005, 200) and the real tiles' validation photos "
+                 "(applebbch81-dev, applebbch76-dev): the mean of their per-image F1 at IoU 0.5"}, indent=1))
+print(f"calibration: joint best threshold {best} (synth F1 {at(synth, best)}, real val F1 {at(real, best)}) -> 0.5 "
+      f"(objectness logit offset {offset:+.3f})")
 PY
 }
 
@@ -205,12 +263,13 @@ evaluate() {
 }
 
 case "$STAGE" in
-  all) data; train; [ -z "$FINETUNE" ] || finetune; calibrate; evaluate; package ;;
+  all) data; train; [ -z "$FINETUNE" ] || finetune; [ -z "$FINETUNE2" ] || finetune2; calibrate; evaluate; package ;;
   data) data ;;
   train) train ;;
   finetune) finetune ;;
+  finetune2) finetune2 ;;
   calibrate) calibrate ;;
   package) package ;;
   eval) evaluate ;;
-  *) echo "unknown stage $STAGE (all|data|train|finetune|calibrate|eval|package)" >&2; exit 2 ;;
+  *) echo "unknown stage $STAGE (all|data|train|finetune|finetune2|calibrate|eval|package)" >&2; exit 2 ;;
 esac

@@ -30,8 +30,9 @@
 # synthetic calib frames' and the real tiles' validation photos', both sets pooled) to 0.5, so `harvest segment`'s
 # default --conf 0.5 is the operating point validated on both kinds of frame (score = objectness x class
 # probability, the class probability ~1 for a one-class model: the ranking, AP and NMS change at most slightly).
-# Bundles before session 6 fitted it on the 40 synthetic validation frames alone, which set the photos' operating
-# point too high (their recall suffered: real validation F1 0.787 where their own best threshold gave 0.816).
+# Earlier bundles fitted it on the 40 synthetic validation frames alone, which set the photos' operating point too
+# high: applebbch81-dev's validation photos scored F1 0.787 at 0.5 where 0.43 gave 0.816 (a hand run at --conf 0.1).
+# So the real validation figures in the sidecar are in-sample for this one scalar; the test photos' are not.
 # The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 THREADS=2 PICK=best
 # scripts/train_default_segmenter.sh RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16
 # (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice; its best epoch 7
@@ -133,7 +134,7 @@ finetune() {
   local n=$FINETUNE
   [ -n "$n" ] || { echo "the finetune stage needs FINETUNE=N (epochs)" >&2; exit 2; }
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "$S/tiles-train.json" --val "$RUN/synth/val/annotations.json" \
-    --out "$FINAL" --model dasnet-v2 --backbone lwnet --init "$RUN/weights/last.pt" --epochs "$n" --freeze-epochs "${FT_FREEZE:-$((n / 2))}" \
+    --out "$RUN/finetune" --model dasnet-v2 --backbone lwnet --init "$RUN/weights/last.pt" --epochs "$n" --freeze-epochs "${FT_FREEZE:-$((n / 2))}" \
     --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT_LR:-2e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 
@@ -142,6 +143,7 @@ finetune2() {  # a second, gentler fine-tune from the first one's $PICK epoch: t
   # calib frames
   local n=$FINETUNE2 tiles=()
   [ -n "$n" ] || { echo "the finetune2 stage needs FINETUNE2=N (epochs)" >&2; exit 2; }
+  [[ ${FT2_TILES:-2} =~ ^[0-9]+$ ]] || { echo "FT2_TILES must be a whole number, got ${FT2_TILES}" >&2; exit 2; }
   for _ in $(seq "${FT2_TILES:-2}"); do tiles+=("$S/tiles-train.json"); done
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "${tiles[@]}" --val "$RUN/synth/calib/annotations.json" \
     --out "$RUN/finetune2" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune/weights/$PICK.pt" --epochs "$n" --freeze-epochs "${FT2_FREEZE:-$(((n + 2) / 3))}" \
@@ -149,20 +151,26 @@ finetune2() {  # a second, gentler fine-tune from the first one's $PICK epoch: t
 }
 
 package() {
-  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "${FT_LR:-2e-4}" "${FT_FREEZE:-$(( ${FINETUNE:-0} / 2 ))}" \
-      "$FINETUNE2" "${FT2_LR:-1e-4}" "${FT2_FREEZE:-$(( (${FINETUNE2:-0} + 2) / 3 ))}" "${FT2_TILES:-2}" <<'PY'
+  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "$FINETUNE2" "$RUN" <<'PY'
 import json, sys
 from pathlib import Path
+import yaml
 from harvestcli.core.nn.release import package_weights
-run, dst, epochs, more, pick, ft, ft_lr, ft_freeze, ft2, ft2_lr, ft2_freeze, ft2_tiles = Path(sys.argv[1]), *sys.argv[2:13]
+run, dst, epochs, more, pick, ft, ft2, root = Path(sys.argv[1]), *sys.argv[2:9]
 import csv
 metrics = json.loads((run / "metrics.json").read_text())
+def trained(stage):  # what a fine-tune stage ran with (its args.yaml), not what this call's environment says
+    a = yaml.safe_load((Path(root) / stage / "args.yaml").read_text())
+    tiles = sum(Path(d).name == "tiles-train.json" for d in a["data"])
+    return a["lr"], a["freeze_epochs"], tiles
 recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
 if ft:
-    recipe += f", then FINETUNE={ft} (--init the last epoch, lr {ft_lr}, backbone frozen {ft_freeze})"
+    lr, freeze, _ = trained("finetune")
+    recipe += f", then FINETUNE={ft} (--init the last epoch, lr {lr:g}, backbone frozen {freeze})"
 if ft2:
-    recipe += (f", then FINETUNE2={ft2} (--init the fine-tune's {pick} epoch, lr {ft2_lr}, backbone frozen {ft2_freeze}, "
-               f"the real tiles {ft2_tiles}x per epoch, validated on the calib frames)")
+    lr, freeze, tiles = trained("finetune2")
+    recipe += (f", then FINETUNE2={ft2} (--init the fine-tune's {pick} epoch, lr {lr:g}, backbone frozen {freeze}, "
+               f"the real tiles {tiles}x per epoch, validated on the calib frames)")
 if pick == "last":
     last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
     metrics = {k: (float(v) if k != "epoch" else int(v)) for k, v in last.items() if v not in ("", None)}
@@ -178,15 +186,21 @@ for name, key in (("eval-test-conf0.5", "conf_0.5"), ("eval-test-uncalibrated-co
     if d.is_dir():
         test[key] = {"segment": read(d / "segment" / "metrics.json"), "semantic": read(d / "semantic" / "metrics.json")}
 if not test:
-    sys.exit(f"{run} holds no eval-test-* figures: run the eval stage (with the same FINETUNE) first")
+    sys.exit(f"{run} holds no eval-test-* figures: run the eval stage (with the same FINETUNE / FINETUNE2) first")
 sidecar["test_synth_seed1003_200_frames"] = test
 for part in ("val", "test"):
     real = {name: read(run / f"eval-real-{name}-{part}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
     if any(real.values()):
         sidecar[f"real_{part}_photos_conf_0.5"] = real
+        if part == "val":  # the calibration's threshold was fitted on these photos (with the calib frames)
+            sidecar["real_val_photos_conf_0.5_note"] = "in-sample for the score calibration"
 cal = json.loads((run / "calibration.json").read_text())
-if cal["pick"] != pick or cal["epoch"] != (metrics["epoch"] if pick == "last" else metrics.get("best_epoch")):
-    sys.exit(f"calibration.json is of {cal['pick']} epoch {cal['epoch']}, not the {pick} epoch: run the calibrate stage again")
+import hashlib
+if (cal["pick"] != pick or cal["epoch"] != (metrics["epoch"] if pick == "last" else metrics.get("best_epoch"))
+        or "joint_best_conf_before" not in cal
+        or cal.get("source_sha256") != hashlib.sha256((run / "weights" / f"{pick}.pt").read_bytes()).hexdigest()):
+    sys.exit(f"calibration.json ({cal['pick']} epoch {cal['epoch']}) was not made from this run's weights/{pick}.pt by "
+             "today's calibrate stage: run the calibrate and eval stages again")
 sidecar["score_calibration"] = cal
 info = package_weights(run / "weights" / "calibrated.pt", dst, sidecar=sidecar)
 print(json.dumps(info["file"]["bytes"]), "bytes")
@@ -229,9 +243,13 @@ j = int(np.nanargmax(joint))
 best = float(grid[j])
 offset = -math.log(best / (1 - best))
 shift_objectness(src, run / "weights" / "calibrated.pt", offset=offset)
+import hashlib, shutil
+for stale in list(run.glob("eval-test-*")) + list(run.glob("eval-real-*")):  # figures of an earlier calibrated.pt
+    shutil.rmtree(stale)
 at = lambda c, t: round(float(c[int(np.argmin(abs(grid - t)))]), 4)
 (run / "calibration.json").write_text(json.dumps({
     "objectness_logit_offset": offset, "joint_best_conf_before": best, "pick": pick, "epoch": epoch,
+    "source_sha256": hashlib.sha256(src.read_bytes()).hexdigest(),
     "f1_at_joint_best": {"synth": at(synth, best), "real": at(real, best), "mean": at(joint, best)},
     "synth_only_best_conf_before": float(grid[int(np.nanargmax(synth))]),
     "real_only_best_conf_before": float(grid[int(np.nanargmax(real))]),

@@ -196,7 +196,7 @@ def main() -> None:
     te, tf, td = statistics.median(e2e), statistics.median(fwd), statistics.median(fwd_dec)
     n = args.frames
     print(f"load average (1 min) {load0[0]:.2f} before, {load1[0]:.2f} after; {args.rounds} rounds, medians; "
-          f"frames {args.format}; malloc {malloc}")
+          f"frames {args.format}; malloc {malloc}; OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY')}")
     print(f"segment end to end, 640x480, batch {args.batch}, {args.threads} threads: {n / te:.2f} images/s "
           f"({found} apples in {n} frames)")
     print(f"bare forward, whole network (mask decoder on the kept boxes included): {n / td:.2f} images/s")

@@ -1,5 +1,6 @@
 """The frame loop `detect` and `segment` share: stream predictions into a resumable writer, draw overlays, log
-Foxglove frames, and close or abort everything together."""
+Foxglove frames, and close or abort everything together; and the OpenMP wait policy they (and `run`) set before
+torch loads."""
 
 from __future__ import annotations
 
@@ -62,3 +63,19 @@ def predict_frames(stream: Iterable[Any], *, writer, total: int | None, descript
             log.abort()
         raise
     return LoopResult(images=n_new, skipped=n_skipped, found=n_found, seconds=elapsed, counts=counts)
+
+
+def prefer_passive_openmp() -> str:
+    """Make OpenMP threads sleep, not spin, while they wait (unless OMP_WAIT_POLICY is set already); returns the
+    policy in force. Must run before torch is imported to take effect.
+
+    On a machine whose cores other processes also use (a shared 2-core box, a robot computer running ROS nodes)
+    spinning threads steal the cores their team-mates need: a 2-thread LW-net forward pass measured 2-5 s instead
+    of 0.08 s with the passive policy under a load of 10 (benchmarks/detect_bench.py --omp-wait compares both).
+    """
+    import os
+    import sys
+
+    if "torch" in sys.modules:
+        return os.environ.get("OMP_WAIT_POLICY", "default (torch already loaded)")
+    return os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -13,7 +13,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from ._console import print_json_line, stdout_console
-from ._predict_loop import predict_frames
+from ._predict_loop import predict_frames, prefer_passive_openmp
 from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
     source_options,
@@ -24,22 +24,6 @@ app = typer.Typer()
 DEFAULT_WEIGHTS_NAME = "lednet_lwnet.pt"
 MCAP_IMAGE_FORMATS = ("jpeg", "png", "raw")
 IMAGE_SOURCE_PERIOD_NS = 100_000_000  # image folders have no stamps: frames are laid 0.1 s apart in the MCAP
-
-
-def prefer_passive_openmp() -> str:
-    """Make OpenMP threads sleep, not spin, while they wait (unless OMP_WAIT_POLICY is set already); returns the
-    policy in force. Must run before torch is imported to take effect.
-
-    On a machine whose cores other processes also use (a shared 2-core box, a robot computer running ROS nodes)
-    spinning threads steal the cores their team-mates need: a 2-thread LW-net forward pass measured 2-5 s instead
-    of 0.08 s with the passive policy under a load of 10 (benchmarks/detect_bench.py --omp-wait compares both).
-    """
-    import os
-    import sys
-
-    if "torch" in sys.modules:
-        return os.environ.get("OMP_WAIT_POLICY", "default (torch already loaded)")
-    return os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def default_weights() -> Path:

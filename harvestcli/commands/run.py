@@ -76,7 +76,7 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
                 fuse: bool = False, device: str = "auto", half: bool = False, resume: bool = False,
                 no_progress: bool = False, options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Parse the settings into the core's configs and run the pipeline (shared with `harvest demo`)."""
-    from .detect import prefer_passive_openmp
+    from ._predict_loop import prefer_passive_openmp
 
     prefer_passive_openmp()  # before torch loads: a shared CPU's cores are not spun away
     from harvestcli.core.nn.allocator import retain_freed_memory

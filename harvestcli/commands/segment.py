@@ -14,8 +14,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from ._console import print_json_line, stdout_console
-from .detect import prefer_passive_openmp
-from ._predict_loop import predict_frames
+from ._predict_loop import predict_frames, prefer_passive_openmp
 from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
     source_options,

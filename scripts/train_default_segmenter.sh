@@ -3,8 +3,8 @@
 # on synthetic frames (`harvest synth`: boxes, apple masks, branch PNGs) mixed with real orchard tiles (boxes
 # only; each loss term only where its labels exist).
 #
-#   [MORE_EPOCHS=N] [FINETUNE=N] [FINETUNE2=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR] [EPOCHS]
-#       [all|data|train|finetune|finetune2|calibrate|eval|package]
+#   [MORE_EPOCHS=N] [FINETUNE=N] [FINETUNE2=N] [MASKFT=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR]
+#       [EPOCHS] [all|data|train|finetune|finetune2|maskft|calibrate|eval|package]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
 # frames each), val seed 1002 (40 frames; best epoch by box F1), calib seed 1005 (200 frames; the second
@@ -24,8 +24,13 @@
 # FT_LR (default 2e-4), backbone frozen for the first FT_FREEZE epochs (default N/2).
 # Second fine-tune (FINETUNE2=N, with FINETUNE): N epochs in RUN/finetune2, `--init` from the fine-tune's PICK
 # epoch, lr FT2_LR (default 1e-4), backbone frozen FT2_FREEZE epochs (default N/3 rounded up), the real tiles
-# FT2_TILES times per epoch (default 2), best epoch on the 200 calib frames. Calibrate, eval and package work on the
-# last stage given (RUN, RUN/finetune or RUN/finetune2).
+# FT2_TILES times per epoch (default 2), best epoch on the 200 calib frames.
+# Mask fine-tune (MASKFT=N, with FINETUNE2): N epochs in RUN/maskft, `--init` from the second fine-tune's PICK epoch,
+# `--mask-only` (the mask embeddings and decoder alone train, so the boxes, scores and branch maps stay bit for bit
+# those of the epoch it starts from) with `--mask-lovasz MF_LOVASZ` (default 1: each mask's Lovasz hinge beside its
+# BCE, a surrogate of the IoU it is judged by), lr MF_LR (default 3e-4), on the synthetic frames only (the tiles have
+# no masks), best epoch by mask IoU on the 200 calib frames. Calibrate, eval and package work on the last stage
+# given (RUN, RUN/finetune, RUN/finetune2 or RUN/maskft).
 # Calibration: one objectness-logit offset that moves the threshold maximising the mean of two validation F1s (the
 # synthetic calib frames' and the real tiles' validation photos', both sets pooled) to 0.5, so `harvest segment`'s
 # default --conf 0.5 is the operating point validated on both kinds of frame (score = objectness x class
@@ -65,11 +70,16 @@ mkdir -p "$RUN/splits" "$RUN/synth"
 S="$RUN/splits"
 FINETUNE=${FINETUNE:-}
 FINETUNE2=${FINETUNE2:-}
+MASKFT=${MASKFT:-}
 FINAL="$RUN"  # the run whose last/best epoch is calibrated, evaluated and packaged
 [ -z "$FINETUNE" ] || FINAL="$RUN/finetune"
 if [ -n "$FINETUNE2" ]; then
   [ -n "$FINETUNE" ] || { echo "FINETUNE2 continues the first fine-tune: give FINETUNE=N too" >&2; exit 2; }
   FINAL="$RUN/finetune2"
+fi
+if [ -n "$MASKFT" ]; then
+  [ -n "$FINETUNE2" ] || { echo "MASKFT continues the second fine-tune: give FINETUNE=N FINETUNE2=N too" >&2; exit 2; }
+  FINAL="$RUN/maskft"
 fi
 case "$STAGE" in calibrate|eval|package)  # stages run one call at a time must all read the same run
   if [ -z "$FINETUNE" ] && [ -f "$RUN/finetune/metrics.json" ]; then
@@ -77,6 +87,9 @@ case "$STAGE" in calibrate|eval|package)  # stages run one call at a time must a
   fi
   if [ -z "$FINETUNE2" ] && [ -f "$RUN/finetune2/metrics.json" ]; then
     echo "$RUN/finetune2 holds a second fine-tune: give FINETUNE2=N too to $STAGE it, or remove it" >&2; exit 2
+  fi
+  if [ -z "$MASKFT" ] && [ -f "$RUN/maskft/metrics.json" ]; then
+    echo "$RUN/maskft holds a mask fine-tune: give MASKFT=N too to $STAGE it, or remove it" >&2; exit 2
   fi ;;
 esac
 
@@ -150,33 +163,46 @@ finetune2() {  # a second, gentler fine-tune from the first one's $PICK epoch: t
     --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT2_LR:-1e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 
+maskft() {  # the mask path alone, from the second fine-tune's $PICK epoch (detection and branches stay as they are)
+  local n=$MASKFT
+  [ -n "$n" ] || { echo "the maskft stage needs MASKFT=N (epochs)" >&2; exit 2; }
+  $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" --val "$RUN/synth/calib/annotations.json" \
+    --out "$RUN/maskft" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune2/weights/$PICK.pt" --epochs "$n" \
+    --mask-only --mask-lovasz "${MF_LOVASZ:-1}" \
+    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${MF_LR:-3e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
+}
+
 package() {
-  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "$FINETUNE2" "$RUN" <<'PY'
+  python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "$FINETUNE2" "$RUN" "$MASKFT" <<'PY'
 import json, sys
 from pathlib import Path
 import yaml
 from harvestcli.core.nn.release import package_weights
-run, dst, epochs, more, pick, ft, ft2, root = Path(sys.argv[1]), *sys.argv[2:9]
+run, dst, epochs, more, pick, ft, ft2, root, mft = Path(sys.argv[1]), *sys.argv[2:10]
 import csv
 metrics = json.loads((run / "metrics.json").read_text())
 def trained(stage):  # what a fine-tune stage ran with (its args.yaml), not what this call's environment says
     a = yaml.safe_load((Path(root) / stage / "args.yaml").read_text())
     tiles = sum(Path(d).name == "tiles-train.json" for d in a["data"])
-    return a["lr"], a["freeze_epochs"], tiles
+    return a["lr"], a["freeze_epochs"], tiles, a.get("mask_lovasz", 0.0)
 recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
 if ft:
-    lr, freeze, _ = trained("finetune")
+    lr, freeze, _, _ = trained("finetune")
     recipe += f", then FINETUNE={ft} (--init the last epoch, lr {lr:g}, backbone frozen {freeze})"
 if ft2:
-    lr, freeze, tiles = trained("finetune2")
+    lr, freeze, tiles, _ = trained("finetune2")
     recipe += (f", then FINETUNE2={ft2} (--init the fine-tune's {pick} epoch, lr {lr:g}, backbone frozen {freeze}, "
                f"the real tiles {tiles}x per epoch, validated on the calib frames)")
+if mft:
+    lr, _, _, lovasz = trained("maskft")
+    recipe += (f", then MASKFT={mft} (--init the second fine-tune's {pick} epoch, --mask-only --mask-lovasz {lovasz:g}, "
+               f"lr {lr:g}, synthetic frames only, validated on the calib frames)")
 if pick == "last":
     last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
     metrics = {k: (float(v) if k != "epoch" else int(v)) for k, v in last.items() if v not in ("", None)}
     chosen = f"last epoch {metrics['epoch']} (PICK=last)"
 else:
-    chosen = f"best epoch {metrics.get('best_epoch')} by validation F1"
+    chosen = f"best epoch {metrics.get('best_epoch')} by validation " + ("mask IoU" if mft else "F1")
 sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; {chosen}", "training_metrics": metrics}
 def read(p):
     return json.loads(p.read_text()) if p.is_file() else None
@@ -281,13 +307,15 @@ evaluate() {
 }
 
 case "$STAGE" in
-  all) data; train; [ -z "$FINETUNE" ] || finetune; [ -z "$FINETUNE2" ] || finetune2; calibrate; evaluate; package ;;
+  all) data; train; [ -z "$FINETUNE" ] || finetune; [ -z "$FINETUNE2" ] || finetune2; [ -z "$MASKFT" ] || maskft
+       calibrate; evaluate; package ;;
   data) data ;;
   train) train ;;
   finetune) finetune ;;
   finetune2) finetune2 ;;
+  maskft) maskft ;;
   calibrate) calibrate ;;
   package) package ;;
   eval) evaluate ;;
-  *) echo "unknown stage $STAGE (all|data|train|finetune|finetune2|calibrate|eval|package)" >&2; exit 2 ;;
+  *) echo "unknown stage $STAGE (all|data|train|finetune|finetune2|maskft|calibrate|eval|package)" >&2; exit 2 ;;
 esac

@@ -103,6 +103,11 @@ def train(
                                                          "for the first N epochs (default 2/3 of --epochs with "
                                                          "--pretrained, else 0); dasnet-v1 M2: detection-only epochs "
                                                          "(default 2/3).")] = None,
+    mask_only: Annotated[bool, typer.Option("--mask-only", help="dasnet-v2, with --init: train the mask path alone "
+                                            "(embeddings, decoder); the boxes, scores and branch maps stay "
+                                            "--init's, bit for bit; best epoch by mask IoU.")] = False,
+    mask_lovasz: Annotated[float, typer.Option("--mask-lovasz", min=0.0, help="dasnet-v2: add this weight times "
+                                               "each mask's Lovasz hinge (the IoU's surrogate) to its BCE.")] = 0.0,
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
     pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
                                                        "ResNet state dict); never downloaded.")] = None,
@@ -131,6 +136,9 @@ def train(
     Example: harvest train synth/labels.json --out runs/apples --epochs 30 --imgsz 320
 
     Example: harvest train synth/annotations.json tiles.json --model dasnet-v2 --out runs/seg --epochs 12
+
+    Example: harvest train synth/annotations.json --model dasnet-v2 --init runs/seg/weights/best.pt --mask-only
+    --mask-lovasz 1 --out runs/seg-masks --epochs 6 --lr 3e-4
     """
     import os
 
@@ -141,7 +149,8 @@ def train(
                          pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,
                          epochs=epochs, batch=batch,
                          imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
-                         amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs)
+                         amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
+                         mask_only=mask_only, mask_lovasz=mask_lovasz)
     rank = int(os.environ.get("RANK", 0))
     reporter = _Reporter(enabled=not no_progress and rank == 0)
     try:

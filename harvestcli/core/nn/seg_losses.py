@@ -9,7 +9,9 @@
   predicts at that cell (detached; the ground-truth box where that one overlaps it less than `min_iou`), scaled
   by the decoder's `box_scale`: at inference the mask is decoded from a detected box, and a decoder that only
   ever saw ground-truth boxes cannot correct one that is off (measured: mean mask IoU 0.842 with the detected
-  boxes, 0.890 with the ground-truth boxes, same embeddings);
+  boxes, 0.890 with the ground-truth boxes, same embeddings); with `mask_lovasz` > 0, that weight times each
+  object's Lovasz hinge (Berman et al. 2018: the convex surrogate of 1 - IoU) is added to its BCE, so the
+  decoder is trained on the figure it is judged by (the thresholded mask's IoU) and not on per-pixel error alone;
 - semantics: pixel cross-entropy (mean over labelled pixels, 255 ignored) over the images with a semantic map
   (`has_semantic`); v1 learns background/apple/branch, v2's branch head background/branch (apple pixels count
   as background there).
@@ -34,6 +36,7 @@ IGNORE = 255
 class SegLossConfig:
     det: LossConfig = field(default_factory=LossConfig)
     mask_weight: float = 1.0
+    mask_lovasz: float = 0.0  # weight of each object's Lovasz hinge, added to its mask BCE
     # False: the decoder reads the ground-truth boxes, as runs made before `mask_box_scale` did (SegTask.loss
     # keeps those runs, resumed, on their own recipe)
     mask_on_predicted_boxes: bool = True
@@ -49,9 +52,28 @@ def semantic_targets(semantic: torch.Tensor, *, branch_only: bool) -> torch.Tens
     return torch.where(semantic == IGNORE, torch.full_like(out, IGNORE), out)
 
 
+def lovasz_hinge(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """(n,) Lovasz hinge of each row: `logits` (n, p) against binary `labels` (n, p); 0 when every pixel is on
+    the right side with a margin of 1 (a row without foreground: its largest error).
+
+    The errors 1 - logit * sign, sorted in decreasing order, weighted by the steps of the Jaccard loss along that
+    order (the Lovasz extension of 1 - IoU)."""
+    labels = labels.to(logits.dtype)
+    errors = 1.0 - logits * (2.0 * labels - 1.0)
+    errors_sorted, order = torch.sort(errors, dim=1, descending=True)
+    gt_sorted = torch.gather(labels, 1, order)
+    n_fg = gt_sorted.sum(1, keepdim=True)
+    intersection = n_fg - gt_sorted.cumsum(1)
+    union = n_fg + (1.0 - gt_sorted).cumsum(1)
+    jaccard = 1.0 - intersection / union  # union >= 1 from the first pixel on
+    steps = torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], 1)
+    return (F.relu(errors_sorted) * steps).sum(1)
+
+
 def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module, anchors, strides,
-              predicted_boxes: bool = True, min_iou: float = 0.5) -> tuple[torch.Tensor, int]:
-    """(sum over objects with masks of the mean pixel BCE, number of such objects)."""
+              predicted_boxes: bool = True, min_iou: float = 0.5, lovasz: float = 0.0) -> tuple[torch.Tensor, int]:
+    """(sum over objects with masks of the mean pixel BCE [+ `lovasz` x the object's Lovasz hinge], number of
+    such objects)."""
     dev = out.det[0].device
     targets = labels["targets"].to(dev)
     zero = torch.zeros((), device=dev)
@@ -88,7 +110,11 @@ def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module,
     target = labels["masks"].to(dev)[t].float()  # relative to the ground-truth box
     if boxes is not gt:
         target = resample_box_masks(target, src_boxes=gt, dst_boxes=boxes)
+    logits = logits.float()
     per_obj = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((1, 2))
+    if lovasz:
+        n = len(t)
+        per_obj = per_obj + lovasz * lovasz_hinge(logits.reshape(n, -1), (target.reshape(n, -1) >= 0.5).float())
     return per_obj.sum(), int(len(t))
 
 
@@ -104,10 +130,10 @@ def semantic_loss(out, labels: dict[str, torch.Tensor], *, branch_only: bool) ->
 
 
 def dasnet_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module | None, anchors, strides,
-                config: SegLossConfig, detection: bool = True,
-                segmentation: bool = True) -> tuple[torch.Tensor, dict[str, Any]]:
+                config: SegLossConfig, detection: bool = True, segmentation: bool = True,
+                semantics: bool = True) -> tuple[torch.Tensor, dict[str, Any]]:
     """Total loss and its parts (box, obj, cls, mask, sem, n_pos, n_mask); `detection`/`segmentation` switch the
-    task's terms off (schedule M2)."""
+    task's terms off (schedule M2), `semantics` the semantic term alone (`--mask-only`)."""
     dev = out.det[0].device
     labels = {k: v.to(dev) for k, v in labels.items()}
     bsz = out.det[0].shape[0]
@@ -121,11 +147,12 @@ def dasnet_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Modul
     if segmentation:
         if decoder is not None:
             s, n = mask_loss(out, labels, decoder=decoder, anchors=anchors, strides=strides,
-                             predicted_boxes=config.mask_on_predicted_boxes)
+                             predicted_boxes=config.mask_on_predicted_boxes, lovasz=config.mask_lovasz)
             l_mask = s * config.mask_weight / bsz
             total = total + l_mask
             parts["mask"], parts["n_mask"] = float(l_mask.detach()), n
-        l_sem = semantic_loss(out, labels, branch_only=config.branch_only) * config.sem_weight
-        total = total + l_sem
-        parts["sem"] = float(l_sem.detach())
+        if semantics:
+            l_sem = semantic_loss(out, labels, branch_only=config.branch_only) * config.sem_weight
+            total = total + l_sem
+            parts["sem"] = float(l_sem.detach())
     return total, parts

@@ -41,6 +41,14 @@ def check_options(config) -> None:
         raise UsageError(f"--schedule must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
     if config.model == "dasnet-v2" and config.schedule != "M1":
         raise UsageError("--schedule M2 applies to dasnet-v1; dasnet-v2 trains jointly with --freeze-epochs")
+    if config.mask_only and config.model != "dasnet-v2":
+        raise UsageError("--mask-only applies to dasnet-v2 (its mask decoder)")
+    if config.mask_only and not config.init:
+        raise UsageError("--mask-only trains the mask path of a trained network: give it with --init")
+    if config.mask_lovasz and config.model != "dasnet-v2":
+        raise UsageError("--mask-lovasz applies to dasnet-v2 (its mask decoder)")
+    if config.mask_lovasz < 0:
+        raise UsageError(f"--mask-lovasz must be at least 0, got {config.mask_lovasz}")
     if config.freeze_epochs is not None and not 0 <= config.freeze_epochs <= config.epochs:
         raise UsageError(f"--freeze-epochs must lie in 0..--epochs ({config.epochs}), got {config.freeze_epochs}")
 
@@ -57,6 +65,7 @@ class SegTask:
         self.v2 = config.model == "dasnet-v2"
         self.detection_on = True
         self.segmentation_on = True
+        self.semantics_on = True  # the semantic term within segmentation (off with --mask-only)
         self.mask_size = 28
         if config.freeze_epochs is None:  # resolved once and saved with the run, so --resume with more epochs
             config.freeze_epochs = self._default_freeze_epochs()  # keeps the schedule it started with
@@ -87,7 +96,8 @@ class SegTask:
         if self.v2 and alpha == 1.0 and neg == "square":  # LedNet's defaults untouched: DaSNet-v2's focal form
             alpha, neg = 8.0, "focal"
         det = LossConfig(alpha=alpha, beta=c.beta, gamma=c.gamma, neg_form=neg, box_weight=c.box_weight)
-        return SegLossConfig(det=det, mask_weight=c.mask_weight, sem_weight=c.sem_weight, branch_only=self.v2)
+        return SegLossConfig(det=det, mask_weight=c.mask_weight, mask_lovasz=c.mask_lovasz, sem_weight=c.sem_weight,
+                             branch_only=self.v2)
 
     def samples(self, ds: Dataset) -> list[SegSample]:
         return seg_samples_from_dataset(ds, category_ids=self.config.category_ids)
@@ -112,8 +122,12 @@ class SegTask:
         """Freeze what this epoch freezes (after the loop's `train()`), switch the loss terms."""
         set_trainable([model], True)
         model.train()
-        frozen, self.detection_on, self.segmentation_on = frozen_modules(
-            model, epoch=epoch, schedule=self.config.schedule, freeze_epochs=self.freeze_epochs)
+        self.semantics_on = not self.config.mask_only
+        if self.config.mask_only:
+            frozen, self.detection_on, self.segmentation_on = mask_only_frozen_modules(model), False, True
+        else:
+            frozen, self.detection_on, self.segmentation_on = frozen_modules(
+                model, epoch=epoch, schedule=self.config.schedule, freeze_epochs=self.freeze_epochs)
         set_trainable(frozen, False)
 
     def loss(self, out, labels: dict[str, torch.Tensor], *, model: torch.nn.Module, model_config,
@@ -125,7 +139,7 @@ class SegTask:
             loss_config = replace(loss_config, mask_on_predicted_boxes=own_boxes)
         return dasnet_loss(out, labels, decoder=getattr(model, "mask_decoder", None), anchors=model_config.anchors,
                            strides=model_config.strides, config=loss_config, detection=self.detection_on,
-                           segmentation=self.segmentation_on)
+                           segmentation=self.segmentation_on, semantics=self.semantics_on)
 
     def best_eligible(self, epoch: int) -> bool:
         """Whether epoch (1-based) may become best.pt: in DaSNet-v1's M2 the segmentation heads train only after
@@ -133,11 +147,11 @@ class SegTask:
         semantic head is untrained."""
         return self.v2 or self.config.schedule != "M2" or epoch > self.freeze_epochs
 
-    @staticmethod
-    def tie_break(row: dict[str, Any]) -> float:
-        """Between epochs of equal box F1 (M2's segmentation phase): the better validation segmentation."""
-        miou = row.get("miou")
-        return float(miou) if miou is not None else -1.0
+    def tie_break(self, row: dict[str, Any]) -> float:
+        """Between epochs of equal box F1 (M2's segmentation phase; every epoch of `--mask-only`, whose boxes do
+        not change): the better validation segmentation, mIoU (the instance masks' IoU with `--mask-only`)."""
+        value = row.get("iou_mask" if self.config.mask_only else "miou")
+        return float(value) if value is not None else -1.0
 
     # -- validation ---------------------------------------------------------------------------------------------
 
@@ -147,6 +161,13 @@ class SegTask:
         return validate_segmentation(model, gt=gt, model_config=model_config, imgsz=c.val_imgsz or c.imgsz,
                                      batch=c.batch, conf_thr=c.conf_thr, iou_thr=c.iou_thr, nms_iou=c.nms_iou,
                                      val_conf=c.val_conf, max_dets=c.max_dets, amp=c.amp, callback=callback)
+
+
+def mask_only_frozen_modules(model: torch.nn.Module) -> list[torch.nn.Module]:
+    """`--mask-only`: everything but DaSNet-v2's mask path (embeddings, the box maps' projection, the shared
+    decoder) is frozen, batch norms included, so the boxes, scores and branch maps stay those of `--init`."""
+    keep = {id(m) for m in model.segmentation_modules() if m is not model.branch_head}
+    return [m for m in model.children() if id(m) not in keep]
 
 
 def validate_segmentation(model: torch.nn.Module, *, gt: Dataset, model_config, imgsz: int, batch: int = 8,

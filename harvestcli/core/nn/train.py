@@ -87,6 +87,8 @@ class TrainConfig:
     freeze_epochs: int | None = None
     mask_weight: float = 1.0
     sem_weight: float = 2.0
+    mask_only: bool = False  # dasnet-v2: train the mask path alone (nn.seg_train.mask_only_frozen_modules)
+    mask_lovasz: float = 0.0  # dasnet-v2: weight of each mask's Lovasz hinge beside its BCE (nn.seg_losses)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -95,6 +97,8 @@ class TrainConfig:
             from harvestcli.core.nn.seg_train import check_options
 
             check_options(self)
+        elif self.mask_only or self.mask_lovasz:
+            raise UsageError("--mask-only and --mask-lovasz apply to dasnet-v2 (its mask decoder)")
         if self.backbone not in BACKBONES:
             raise UsageError(f"unknown --backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         if self.neg_form not in NEG_FORMS:

@@ -192,7 +192,7 @@ def test_runs_before_mask_box_scale_keep_ground_truth_boxes(monkeypatch):
     seen = []
     monkeypatch.setattr(seg_train, "dasnet_loss", lambda *a, config, **k: seen.append(config.mask_on_predicted_boxes))
     task = seg_train.SegTask.__new__(seg_train.SegTask)
-    task.detection_on = task.segmentation_on = True
+    task.detection_on = task.segmentation_on = task.semantics_on = True
     model = SimpleNamespace(mask_decoder=None)
     for scale in (1.0, seg_train.MASK_BOX_SCALE):
         task.loss(None, {}, model=model, model_config=_cfg("dasnet-v2", mask_box_scale=scale), loss_config=SegLossConfig())
@@ -628,3 +628,85 @@ def test_best_epoch_rule_for_m2_and_plain_runs():
     # a plain run: strictly higher F1 only
     assert _improves(rows[1], rows[0], task=None) and not _improves(rows[2], rows[1], task=None)
     assert _improves(rows[0], None, task=None)
+
+
+# -- mask-only fine-tuning and the Lovasz hinge -------------------------------------------------------------------
+
+def test_lovasz_hinge_is_the_jaccard_loss_on_binary_errors():
+    """With hinge errors of 0 or 1 (logit = the sign on right pixels, 0 on wrong ones) the Lovasz extension is the
+    Jaccard loss of the set it describes: 1 - IoU of (the ground truth, right pixels kept, wrong ones flipped)."""
+    from harvestcli.core.nn.seg_losses import lovasz_hinge
+
+    rng = np.random.default_rng(3)
+    labels = (rng.random((5, 40)) < 0.4).astype(np.float32)
+    wrong = rng.random((5, 40)) < 0.25
+    logits = np.where(wrong, 0.0, 2.0 * labels - 1.0).astype(np.float32)
+    got = lovasz_hinge(torch.from_numpy(logits), torch.from_numpy(labels)).numpy()
+    pred = np.where(wrong, 1 - labels, labels).astype(bool)
+    gt = labels.astype(bool)
+    iou = (pred & gt).sum(1) / (pred | gt).sum(1)
+    np.testing.assert_allclose(got, 1.0 - iou, atol=1e-6)
+    margin = torch.from_numpy(3.0 * (2.0 * labels - 1.0))
+    assert torch.all(lovasz_hinge(margin, torch.from_numpy(labels)) == 0)  # right with a margin: nothing to learn
+
+
+def test_mask_lovasz_adds_to_the_mask_term_only():
+    from harvestcli.core.nn.losses import LossConfig
+    from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
+
+    cfg = _cfg("dasnet-v2", mask_box_channels=4)
+    torch.manual_seed(0)
+    net = build_model(cfg)
+    out = net(torch.rand(2, 3, 64, 64) * 255)
+    labels = _labels(2, masks=True, semantic=True)
+    kw = {"decoder": net.mask_decoder, "anchors": cfg.anchors, "strides": cfg.strides}
+    det = LossConfig(alpha=8.0, neg_form="focal")
+    _, plain = dasnet_loss(out, labels, config=SegLossConfig(det=det, branch_only=True), **kw)
+    _, lov = dasnet_loss(out, labels, config=SegLossConfig(det=det, branch_only=True, mask_lovasz=1.0), **kw)
+    assert lov["mask"] > plain["mask"] and lov["n_mask"] == plain["n_mask"] > 0
+    assert (lov["box"], lov["obj"], lov["sem"]) == (plain["box"], plain["obj"], plain["sem"])
+    _, no_sem = dasnet_loss(out, labels, config=SegLossConfig(det=det, branch_only=True), semantics=False, **kw)
+    assert no_sem["sem"] == 0.0 and no_sem["mask"] == plain["mask"]
+
+
+def test_mask_only_options_are_checked():
+    from harvestcli.core.errors import UsageError
+    from harvestcli.core.nn.train import TrainConfig
+
+    with pytest.raises(UsageError, match="--init"):
+        TrainConfig(data=["x"], out="o", model="dasnet-v2", mask_only=True)
+    with pytest.raises(UsageError, match="dasnet-v2"):
+        TrainConfig(data=["x"], out="o", model="dasnet-v1", mask_only=True, init="w.pt")
+    with pytest.raises(UsageError, match="dasnet-v2"):
+        TrainConfig(data=["x"], out="o", model="lednet", mask_lovasz=1.0)
+
+
+def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_path):
+    """--mask-only from a trained run: only the mask path's tensors change, every other tensor (batch-norm
+    statistics included) is --init's, so the predictions' boxes and scores are too; best epoch by mask IoU."""
+    from harvestcli.core.nn.checkpoint import load_model
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig, _improves, train
+
+    synth = make_seg_dataset(tmp_path / "s", n=3)
+    common = dict(val=[str(synth)], model="dasnet-v2", batch=2, imgsz=64, width=0.25, warmup_iters=1, threads=1,
+                  seed=0)
+    train(TrainConfig(data=[str(synth)], out=str(tmp_path / "base"), epochs=1, **common))
+    init = tmp_path / "base" / "weights" / "last.pt"
+    train(TrainConfig(data=[str(synth)], out=str(tmp_path / "masks"), epochs=2, init=str(init), mask_only=True,
+                      mask_lovasz=1.0, lr=1e-2, **common))
+    before, _ = load_model(init)
+    after, _ = load_model(tmp_path / "masks" / "weights" / "last.pt")
+    a, b = before.state_dict(), after.state_dict()
+    mask_path = ("mask_embed.", "mask_decoder.", "mask_proj.")
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert changed and all(k.startswith(mask_path) for k in changed), sorted(changed)[:5]
+    assert any(k.startswith("mask_decoder.") for k in changed)
+    task = SegTask(TrainConfig(data=["x"], out="o", model="dasnet-v2", init="w.pt", mask_only=True))
+    net = build_model(_cfg("dasnet-v2", mask_box_channels=4))
+    task.begin_epoch(net, 0)
+    assert not task.detection_on and task.segmentation_on and not task.semantics_on
+    assert _trainable([net.mask_embed, net.mask_decoder, net.mask_proj])
+    assert _frozen([net.backbone, net.neck, net.aspp, net.head, net.branch_head]) and not net.backbone.training
+    rows = [{"epoch": 1, "f1": 0.7, "iou_mask": 0.80, "miou": 0.9}, {"epoch": 2, "f1": 0.7, "iou_mask": 0.82, "miou": 0.8}]
+    assert _improves(rows[1], rows[0], task=task) and not _improves(rows[0], rows[1], task=task)

@@ -50,7 +50,7 @@
 # schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
-# Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> calibrate -> eval (synth test
+# Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) -> calibrate -> eval (synth test
 # at --conf 0.5, real-tile validation and test photos at 0.5) -> package (fp16 weights + sidecar with the figures).
 set -euo pipefail
 RUN=${1:-runs/default-segmenter}
@@ -212,7 +212,7 @@ for name, key in (("eval-test-conf0.5", "conf_0.5"), ("eval-test-uncalibrated-co
     if d.is_dir():
         test[key] = {"segment": read(d / "segment" / "metrics.json"), "semantic": read(d / "semantic" / "metrics.json")}
 if not test:
-    sys.exit(f"{run} holds no eval-test-* figures: run the eval stage (with the same FINETUNE / FINETUNE2) first")
+    sys.exit(f"{run} holds no eval-test-* figures: run the eval stage (with the same FINETUNE / FINETUNE2 / MASKFT) first")
 sidecar["test_synth_seed1003_200_frames"] = test
 for part in ("val", "test"):
     real = {name: read(run / f"eval-real-{name}-{part}" / "metrics.json") for name in ("applebbch81-dev", "applebbch76-dev")}
@@ -228,6 +228,17 @@ if (cal["pick"] != pick or cal["epoch"] != (metrics["epoch"] if pick == "last" e
     sys.exit(f"calibration.json ({cal['pick']} epoch {cal['epoch']}) was not made from this run's weights/{pick}.pt by "
              "today's calibrate stage: run the calibrate and eval stages again")
 sidecar["score_calibration"] = cal
+if mft:  # the mask stage must have started from this finetune2 (not a stale one) and changed the mask path only
+    import torch
+    start = Path(root) / "finetune2" / "weights" / f"{pick}.pt"
+    a = torch.load(start, map_location="cpu", weights_only=True)["model"]
+    b = torch.load(run / "weights" / f"{pick}.pt", map_location="cpu", weights_only=True)["model"]
+    moved = sorted(k for k in a if not torch.equal(a[k], b[k]) and not k.startswith(("mask_embed.", "mask_decoder.", "mask_proj.")))
+    if a.keys() != b.keys() or moved:
+        sys.exit(f"{run} does not continue {start} in its mask path alone ({(moved or ['other tensors'])[0]} differs): "
+                 "run the maskft stage again")
+    before = json.loads((Path(root) / "finetune2" / "metrics.json").read_text()).get("iou_mask")
+    sidecar["mask_finetune"] = {"calib_iou_mask_before": before, "calib_iou_mask_after": metrics.get("iou_mask")}
 info = package_weights(run / "weights" / "calibrated.pt", dst, sidecar=sidecar)
 print(json.dumps(info["file"]["bytes"]), "bytes")
 PY

@@ -104,8 +104,8 @@ def train(
                                                          "--pretrained, else 0); dasnet-v1 M2: detection-only epochs "
                                                          "(default 2/3).")] = None,
     mask_only: Annotated[bool, typer.Option("--mask-only", help="dasnet-v2, with --init: train the mask path alone "
-                                            "(embeddings, decoder); the boxes, scores and branch maps stay "
-                                            "--init's, bit for bit; best epoch by mask IoU.")] = False,
+                                            "(embeddings, decoder) on the frames with masks; boxes, scores and "
+                                            "branch logits stay --init's, bit for bit; best epoch by mask IoU.")] = False,
     mask_lovasz: Annotated[float, typer.Option("--mask-lovasz", min=0.0, help="dasnet-v2: add this weight times "
                                                "each mask's Lovasz hinge (the IoU's surrogate) to its BCE.")] = 0.0,
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",

@@ -58,6 +58,7 @@ def lovasz_hinge(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
 
     The errors 1 - logit * sign, sorted in decreasing order, weighted by the steps of the Jaccard loss along that
     order (the Lovasz extension of 1 - IoU)."""
+    logits = logits.float()  # the cumulative pixel counts are not exact in bf16
     labels = labels.to(logits.dtype)
     errors = 1.0 - logits * (2.0 * labels - 1.0)
     errors_sorted, order = torch.sort(errors, dim=1, descending=True)
@@ -76,7 +77,9 @@ def mask_loss(out, labels: dict[str, torch.Tensor], *, decoder: torch.nn.Module,
     such objects)."""
     dev = out.det[0].device
     targets = labels["targets"].to(dev)
-    zero = torch.zeros((), device=dev)
+    # a zero that is still part of the graph: with --mask-only this term is the whole loss, and a batch without
+    # a masked object (a crop that missed every apple) must still be able to step
+    zero = out.mask_embed[0].sum() * 0.0 if out.mask_embed else torch.zeros((), device=dev)
     if not len(targets) or not out.mask_embed:
         return zero, 0
     n_a = len(anchors[0])

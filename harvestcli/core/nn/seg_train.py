@@ -17,7 +17,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from harvestcli.core.errors import UsageError
+from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.nn.dasnet import SCHEDULES, VARIANTS, frozen_modules, set_trainable
 from harvestcli.core.nn.losses import LossConfig
 from harvestcli.core.nn.seg_data import SegSample, SegTrainDataset, seg_collate, seg_samples_from_dataset
@@ -45,6 +45,8 @@ def check_options(config) -> None:
         raise UsageError("--mask-only applies to dasnet-v2 (its mask decoder)")
     if config.mask_only and not config.init:
         raise UsageError("--mask-only trains the mask path of a trained network: give it with --init")
+    if config.mask_only and config.freeze_epochs not in (None, 0):
+        raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
     if config.mask_lovasz and config.model != "dasnet-v2":
         raise UsageError("--mask-lovasz applies to dasnet-v2 (its mask decoder)")
     if config.mask_lovasz < 0:
@@ -80,7 +82,7 @@ class SegTask:
         """v2: backbone-frozen epochs (default 2/3 of the epochs with --pretrained or --init, else 0: a random
         backbone is not worth freezing); v1 M2: the detection-only epochs (default 2/3)."""
         c = self.config
-        if self.v2 and not (c.pretrained or c.init):
+        if self.v2 and (c.mask_only or not (c.pretrained or c.init)):
             return 0
         return int(round(c.epochs * 2 / 3))
 
@@ -99,8 +101,34 @@ class SegTask:
         return SegLossConfig(det=det, mask_weight=c.mask_weight, mask_lovasz=c.mask_lovasz, sem_weight=c.sem_weight,
                              branch_only=self.v2)
 
+    @property
+    def best_key(self) -> str:
+        """The validation figure the best epoch maximises: box F1, or with --mask-only (whose boxes do not change)
+        the instance masks' IoU."""
+        return "iou_mask" if self.config.mask_only else "f1"
+
     def samples(self, ds: Dataset) -> list[SegSample]:
-        return seg_samples_from_dataset(ds, category_ids=self.config.category_ids)
+        """The training samples; with --mask-only only the frames with instance masks (the rest teach nothing)."""
+        samples = seg_samples_from_dataset(ds, category_ids=self.config.category_ids)
+        if self.config.mask_only:
+            samples = [s for s in samples if s.has_masks]
+            if not samples:
+                raise InputError(self.config.data[0], "--mask-only: no training image has instance masks")
+        return samples
+
+    def check_init(self, init_config, *, copied: int, total: int) -> None:
+        """--mask-only freezes all but the mask path where --init left it: every tensor and every setting that
+        shapes the frozen outputs must be --init's (InputError naming it otherwise)."""
+        if not self.config.mask_only:
+            return
+        if init_config.model != "dasnet-v2" or copied != total:
+            raise InputError(self.config.init, f"--mask-only needs a DaSNet-v2 of this design to start from: "
+                             f"it is a {init_config.model} and gives {copied} of the {total} tensors")
+        want = self.model_fields()
+        for name in ("aspp_dilations", "mask_size", "mask_box_channels", "mask_box_scale"):
+            got = getattr(init_config, name, None)
+            if (list(got) if isinstance(got, (list, tuple)) else got) != want[name]:
+                raise InputError(self.config.init, f"--mask-only: its {name} is {got}, this run's {want[name]}")
 
     def box_sizes(self, samples: list[SegSample], *, seed: int, draws: int = 4) -> np.ndarray:
         """Box sizes (N, 2) as training sees them: native size times the crop's scale (0.5-1.5)."""
@@ -147,11 +175,11 @@ class SegTask:
         semantic head is untrained."""
         return self.v2 or self.config.schedule != "M2" or epoch > self.freeze_epochs
 
-    def tie_break(self, row: dict[str, Any]) -> float:
-        """Between epochs of equal box F1 (M2's segmentation phase; every epoch of `--mask-only`, whose boxes do
-        not change): the better validation segmentation, mIoU (the instance masks' IoU with `--mask-only`)."""
-        value = row.get("iou_mask" if self.config.mask_only else "miou")
-        return float(value) if value is not None else -1.0
+    @staticmethod
+    def tie_break(row: dict[str, Any]) -> float:
+        """Between epochs of equal box F1 (M2's segmentation phase): the better validation segmentation."""
+        miou = row.get("miou")
+        return float(miou) if miou is not None else -1.0
 
     # -- validation ---------------------------------------------------------------------------------------------
 
@@ -165,7 +193,8 @@ class SegTask:
 
 def mask_only_frozen_modules(model: torch.nn.Module) -> list[torch.nn.Module]:
     """`--mask-only`: everything but DaSNet-v2's mask path (embeddings, the box maps' projection, the shared
-    decoder) is frozen, batch norms included, so the boxes, scores and branch maps stay those of `--init`."""
+    decoder) is frozen, batch norms included, so the boxes, scores and branch logits stay those of `--init` (the
+    semantic map's apple pixels, painted from the instance masks, follow the new masks)."""
     keep = {id(m) for m in model.segmentation_modules() if m is not model.branch_head}
     return [m for m in model.children() if id(m) not in keep]
 

@@ -349,6 +349,8 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             load_pretrained(model.backbone, config.pretrained)
         if init_ckpt is not None:
             n_init = warm_start(model, init_ckpt, path=config.init)
+            if task:
+                task.check_init(init_ckpt["model_config"], copied=n_init, total=len(model.state_dict()))
             if cb:  # shapes match, hyperparameters may not (DaSNet-v2's ASPP dilations 1,2,4 vs LedNet's 1,3,6)
                 cb({"event": "init", "path": config.init, "tensors": n_init, "of": len(model.state_dict()),
                     "init_aspp_dilations": list(init_ckpt["model_config"].aspp_dilations),
@@ -491,16 +493,18 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
 
 
 def _improves(row: dict[str, Any], best_row: dict[str, Any] | None, *, task: Any) -> bool:
-    """Whether this epoch's row replaces the best one: higher validation F1. With a task that limits which epochs
-    may be best (DaSNet-v1 M2: only the segmentation phase, where detection is frozen so F1 ties), the first
-    eligible epoch replaces an ineligible best, and a tie in F1 goes to the task's tie-break (segmentation mIoU)."""
+    """Whether this epoch's row replaces the best one: higher validation F1 (or the task's `best_key`: the mask
+    IoU with --mask-only, whose boxes do not change). With a task that limits which epochs may be best (DaSNet-v1
+    M2: only the segmentation phase, where detection is frozen so F1 ties), the first eligible epoch replaces an
+    ineligible best, and a tie goes to the task's tie-break (segmentation mIoU)."""
     if best_row is None:
         return True
     eligible = task.best_eligible(row["epoch"]) if task else True
     best_eligible = task.best_eligible(best_row["epoch"]) if task else True
     if eligible != best_eligible:
         return eligible
-    f1, best = row.get("f1"), best_row.get("f1")
+    key = getattr(task, "best_key", "f1") if task else "f1"
+    f1, best = row.get(key), best_row.get(key)
     if f1 is None:
         return False
     if best is None or f1 > best:

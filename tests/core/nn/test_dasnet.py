@@ -650,6 +650,32 @@ def test_lovasz_hinge_is_the_jaccard_loss_on_binary_errors():
     assert torch.all(lovasz_hinge(margin, torch.from_numpy(labels)) == 0)  # right with a margin: nothing to learn
 
 
+def test_lovasz_hinge_integrates_the_jaccard_loss_over_error_levels():
+    """Real-valued errors m >= 0: the Lovasz extension is the integral over t of the Jaccard loss of the pixels
+    whose error exceeds t (counted on a fine grid here, an independent route); bf16 logits give the same, and a
+    row without foreground scores its largest error."""
+    from harvestcli.core.nn.seg_losses import lovasz_hinge
+
+    rng = np.random.default_rng(5)
+    labels = (rng.random((4, 30)) < 0.5).astype(np.float32)
+    logits = rng.normal(0.0, 1.5, (4, 30)).astype(np.float32)
+    got = lovasz_hinge(torch.from_numpy(logits), torch.from_numpy(labels)).numpy()
+    errors = np.maximum(1.0 - logits * (2.0 * labels - 1.0), 0.0)
+    dt = 1e-3
+    ts = np.arange(0.0, errors.max() + dt, dt) + dt / 2
+    gt = labels.astype(bool)
+    want = np.zeros(len(labels))
+    for t in ts:
+        wrong = errors > t
+        pred = np.where(wrong, ~gt, gt)
+        want += dt * (1.0 - (pred & gt).sum(1) / np.maximum((pred | gt).sum(1), 1))
+    np.testing.assert_allclose(got, want, atol=5e-3)
+    bf16 = lovasz_hinge(torch.from_numpy(logits).bfloat16(), torch.from_numpy(labels)).numpy()
+    np.testing.assert_allclose(bf16, got, atol=2e-2)
+    empty = lovasz_hinge(torch.tensor([[0.5, -2.0, 1.0]]), torch.zeros(1, 3))
+    assert float(empty) == pytest.approx(2.0)  # 1 + the largest logit
+
+
 def test_mask_lovasz_adds_to_the_mask_term_only():
     from harvestcli.core.nn.losses import LossConfig
     from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
@@ -689,12 +715,14 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
     from harvestcli.core.nn.train import TrainConfig, _improves, train
 
     synth = make_seg_dataset(tmp_path / "s", n=3)
+    tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)  # box-only frames: left out
     common = dict(val=[str(synth)], model="dasnet-v2", batch=2, imgsz=64, width=0.25, warmup_iters=1, threads=1,
                   seed=0)
     train(TrainConfig(data=[str(synth)], out=str(tmp_path / "base"), epochs=1, **common))
     init = tmp_path / "base" / "weights" / "last.pt"
-    train(TrainConfig(data=[str(synth)], out=str(tmp_path / "masks"), epochs=2, init=str(init), mask_only=True,
-                      mask_lovasz=1.0, lr=1e-2, **common))
+    s = train(TrainConfig(data=[str(synth), str(tiles)], out=str(tmp_path / "masks"), epochs=2, init=str(init),
+                          mask_only=True, mask_lovasz=1.0, lr=1e-2, amp="bf16", **common))
+    assert s["train_images"] == 3
     before, _ = load_model(init)
     after, _ = load_model(tmp_path / "masks" / "weights" / "last.pt")
     a, b = before.state_dict(), after.state_dict()
@@ -707,6 +735,27 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
     task.begin_epoch(net, 0)
     assert not task.detection_on and task.segmentation_on and not task.semantics_on
     assert _trainable([net.mask_embed, net.mask_decoder, net.mask_proj])
-    assert _frozen([net.backbone, net.neck, net.aspp, net.head, net.branch_head]) and not net.backbone.training
-    rows = [{"epoch": 1, "f1": 0.7, "iou_mask": 0.80, "miou": 0.9}, {"epoch": 2, "f1": 0.7, "iou_mask": 0.82, "miou": 0.8}]
+    frozen = [net.backbone, net.neck, net.aspp, net.head, net.branch_head]
+    assert _frozen(frozen) and not any(m.training for m in frozen) and net.mask_decoder.training
+    # best epoch by mask IoU, whatever box F1 does (equal on CPU; a GPU's kernels may move it in the last digit)
+    rows = [{"epoch": 1, "f1": 0.7, "iou_mask": 0.80, "miou": 0.9}, {"epoch": 2, "f1": 0.69, "iou_mask": 0.82, "miou": 0.8}]
     assert _improves(rows[1], rows[0], task=task) and not _improves(rows[0], rows[1], task=task)
+
+
+def test_mask_only_needs_a_dasnet_v2_of_the_same_design(tmp_path):
+    from harvestcli.core.errors import InputError, UsageError
+    from harvestcli.core.nn.train import TrainConfig, train
+
+    synth = make_seg_dataset(tmp_path / "s", n=2)
+    tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)
+    common = dict(val=[str(synth)], batch=2, imgsz=64, width=0.25, warmup_iters=1, threads=1, seed=0, epochs=1)
+    train(TrainConfig(data=[str(synth)], out=str(tmp_path / "det"), model="lednet", **common))
+    det = tmp_path / "det" / "weights" / "last.pt"
+    with pytest.raises(InputError, match="lednet"):
+        train(TrainConfig(data=[str(synth)], out=str(tmp_path / "m"), model="dasnet-v2", init=str(det),
+                          mask_only=True, **common))
+    with pytest.raises(InputError, match="no training image has instance masks"):
+        train(TrainConfig(data=[str(tiles)], out=str(tmp_path / "m2"), model="dasnet-v2", init=str(det),
+                          mask_only=True, **common))
+    with pytest.raises(UsageError, match="freeze-epochs"):
+        TrainConfig(data=["x"], out="o", model="dasnet-v2", init="w.pt", mask_only=True, epochs=3, freeze_epochs=2)

@@ -26,10 +26,11 @@
 # epoch, lr FT2_LR (default 1e-4), backbone frozen FT2_FREEZE epochs (default N/3 rounded up), the real tiles
 # FT2_TILES times per epoch (default 2), best epoch on the 200 calib frames.
 # Mask fine-tune (MASKFT=N, with FINETUNE2): N epochs in RUN/maskft, `--init` from the second fine-tune's PICK epoch,
-# `--mask-only` (the mask embeddings and decoder alone train, so the boxes, scores and branch maps stay bit for bit
-# those of the epoch it starts from) with `--mask-lovasz MF_LOVASZ` (default 1: each mask's Lovasz hinge beside its
-# BCE, a surrogate of the IoU it is judged by), lr MF_LR (default 3e-4), on the synthetic frames only (the tiles have
-# no masks), best epoch by mask IoU on the 200 calib frames. Calibrate, eval and package work on the last stage
+# `--mask-only` (the mask embeddings and decoder alone train, so the boxes, scores and branch logits stay bit for
+# bit those of the epoch it starts from, and so does the calibration) with `--mask-lovasz MF_LOVASZ` (default 3:
+# each mask's Lovasz hinge beside its BCE, a surrogate of the IoU it is judged by; on the calib frames BCE alone
+# gained nothing, weight 1 and 3 about the same over 4 epochs, 3 ahead by 0.001), lr MF_LR (default 3e-4), on the
+# synthetic frames only (the tiles have no masks), best epoch by mask IoU on the 200 calib frames. Calibrate, eval and package work on the last stage
 # given (RUN, RUN/finetune, RUN/finetune2 or RUN/maskft).
 # Calibration: one objectness-logit offset that moves the threshold maximising the mean of two validation F1s (the
 # synthetic calib frames' and the real tiles' validation photos', both sets pooled) to 0.5, so `harvest segment`'s
@@ -38,16 +39,19 @@
 # Earlier bundles fitted it on the 40 synthetic validation frames alone, which set the photos' operating point too
 # high: applebbch81-dev's validation photos scored F1 0.787 at 0.5 where 0.43 gave 0.816 (a hand run at --conf 0.1).
 # So the real validation figures in the sidecar are in-sample for this one scalar; the test photos' are not.
-# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 THREADS=2 PICK=best
+# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 MASKFT=16 THREADS=2 PICK=best
 # scripts/train_default_segmenter.sh RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16
-# (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice; its best epoch 7
-# packaged; figures in the sidecar; ~65 + 35 + 21 min on the 2-core machine). DST=PATH packages elsewhere.
+# (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice; its best epoch
+# 7), then the mask path alone 16 epochs (Lovasz weight 3; its best epoch 14 packaged; figures in the sidecar;
+# ~65 + 35 + 21 + 17 min on the 2-core machine). DST=PATH packages elsewhere.
 # How it was run: the 34 epochs are an earlier bundle's run, trained before the mask decoder read the network's
 # own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0); the fine-tune then taught
 # it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that way from the first
 # epoch, so a rerun of the whole recipe is the same method, not bit for bit the same weights (check out c9578a0
 # for the first 34 epochs). The first fine-tune ran 8 epochs, then was resumed to 16 (resume is bit-exact and the
-# schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4).
+# schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4). The maskft stage ran as
+# `MASKFT=16 MF_LOVASZ=3 ... RUN 16 maskft` with commit d8f9a40's --mask-only (its best epoch a box-F1 tie broken
+# by mask IoU, the same pick as today's ranking by mask IoU; it also trained on the same frames and batches).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
 # Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) -> calibrate -> eval (synth test
@@ -168,7 +172,7 @@ maskft() {  # the mask path alone, from the second fine-tune's $PICK epoch (dete
   [ -n "$n" ] || { echo "the maskft stage needs MASKFT=N (epochs)" >&2; exit 2; }
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" --val "$RUN/synth/calib/annotations.json" \
     --out "$RUN/maskft" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune2/weights/$PICK.pt" --epochs "$n" \
-    --mask-only --mask-lovasz "${MF_LOVASZ:-1}" \
+    --mask-only --mask-lovasz "${MF_LOVASZ:-3}" \
     --batch 8 --imgsz 320 --val-imgsz 640 --lr "${MF_LR:-3e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 

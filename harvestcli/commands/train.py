@@ -138,7 +138,7 @@ def train(
     Example: harvest train synth/annotations.json tiles.json --model dasnet-v2 --out runs/seg --epochs 12
 
     Example: harvest train synth/annotations.json --model dasnet-v2 --init runs/seg/weights/best.pt --mask-only
-    --mask-lovasz 1 --out runs/seg-masks --epochs 6 --lr 3e-4
+    --mask-lovasz 3 --out runs/seg-masks --epochs 16 --lr 3e-4
     """
     import os
 

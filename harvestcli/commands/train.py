@@ -144,6 +144,10 @@ def train(
 
     from harvestcli.core.nn.train import TrainConfig, train as run_train
 
+    from harvestcli.core.errors import UsageError
+
+    if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
+        raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
     config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
                          model=model, backbone=backbone, width=width,
                          pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,

@@ -65,3 +65,14 @@ def test_train_rejects_bad_input(tmp_path, run_cli):
     (tmp_path / "r2" / "weights" / "last.pt").write_bytes(b"garbage")
     code, _, err = run_cli("train", data, "--out", tmp_path / "r2", "--resume")
     assert code == 3 and "last.pt" in err and "not a harvestcli checkpoint" in err
+
+
+def test_train_mask_only_refuses_what_it_cannot_use(tmp_path, run_cli):
+    data = _tiny(tmp_path / "d", n=2)
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v2", "--mask-only")
+    assert code == 2 and "--init" in err
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v2", "--mask-only",
+                           "--init", tmp_path / "w.pt", "--freeze-epochs", "2")
+    assert code == 2 and "--freeze-epochs" in err
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--mask-lovasz", "1")
+    assert code == 2 and "dasnet-v2" in err

@@ -45,8 +45,6 @@ def check_options(config) -> None:
         raise UsageError("--mask-only applies to dasnet-v2 (its mask decoder)")
     if config.mask_only and not config.init:
         raise UsageError("--mask-only trains the mask path of a trained network: give it with --init")
-    if config.mask_only and config.freeze_epochs not in (None, 0):
-        raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
     if config.mask_lovasz and config.model != "dasnet-v2":
         raise UsageError("--mask-lovasz applies to dasnet-v2 (its mask decoder)")
     if config.mask_lovasz < 0:

@@ -757,5 +757,5 @@ def test_mask_only_needs_a_dasnet_v2_of_the_same_design(tmp_path):
     with pytest.raises(InputError, match="no training image has instance masks"):
         train(TrainConfig(data=[str(tiles)], out=str(tmp_path / "m2"), model="dasnet-v2", init=str(det),
                           mask_only=True, **common))
-    with pytest.raises(UsageError, match="freeze-epochs"):
-        TrainConfig(data=["x"], out="o", model="dasnet-v2", init="w.pt", mask_only=True, epochs=3, freeze_epochs=2)
+    # a run saved with a resolved --freeze-epochs resumes (--mask-only ignores it); the CLI refuses it given
+    TrainConfig(data=["x"], out="o", model="dasnet-v2", init="w.pt", mask_only=True, epochs=3, freeze_epochs=2)

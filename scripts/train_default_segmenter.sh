@@ -39,11 +39,11 @@
 # Earlier bundles fitted it on the 40 synthetic validation frames alone, which set the photos' operating point too
 # high: applebbch81-dev's validation photos scored F1 0.787 at 0.5 where 0.43 gave 0.816 (a hand run at --conf 0.1).
 # So the real validation figures in the sidecar are in-sample for this one scalar; the test photos' are not.
-# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 MASKFT=16 THREADS=2 PICK=best
+# The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 MASKFT=24 THREADS=2 PICK=best
 # scripts/train_default_segmenter.sh RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16
 # (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice; its best epoch
-# 7), then the mask path alone 16 epochs (Lovasz weight 3; its best epoch 14 packaged; figures in the sidecar;
-# ~65 + 35 + 21 + 17 min on the 2-core machine). DST=PATH packages elsewhere.
+# 7), then the mask path alone 24 epochs (Lovasz weight 3; its best epoch 24 packaged; figures in the sidecar;
+# ~65 + 35 + 21 + 25 min on the 2-core machine). DST=PATH packages elsewhere.
 # How it was run: the 34 epochs are an earlier bundle's run, trained before the mask decoder read the network's
 # own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0); the fine-tune then taught
 # it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that way from the first
@@ -51,7 +51,8 @@
 # for the first 34 epochs). The first fine-tune ran 8 epochs, then was resumed to 16 (resume is bit-exact and the
 # schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4). The maskft stage ran as
 # `MASKFT=16 MF_LOVASZ=3 ... RUN 16 maskft` with commit d8f9a40's --mask-only (its best epoch a box-F1 tie broken
-# by mask IoU, the same pick as today's ranking by mask IoU; it also trained on the same frames and batches).
+# by mask IoU, the same pick as today's ranking by mask IoU; the same frames and batches), then was resumed to 24
+# (`harvest train ... --out RUN/maskft --resume --epochs 24`: equal to MASKFT=24, as above).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
 # Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) -> calibrate -> eval (synth test

@@ -142,9 +142,8 @@ def train(
     """
     import os
 
-    from harvestcli.core.nn.train import TrainConfig, train as run_train
-
     from harvestcli.core.errors import UsageError
+    from harvestcli.core.nn.train import TrainConfig, train as run_train
 
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")

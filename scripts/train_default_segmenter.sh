@@ -8,8 +8,8 @@
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
 # frames each), val seed 1002 (40 frames; best epoch by box F1), calib seed 1005 (200 frames; the second
-# fine-tune's best epoch and the score calibration), test seed 1003 (200 frames; final figures only, never seen in
-# training or selection). Real tiles: the default detector's split (by photo, seed 0, 70/15/15) of
+# fine-tune's and the mask fine-tune's best epochs and the score calibration), test seed 1003 (200 frames; final
+# figures only, never seen in training or selection). Real tiles: the default detector's split (by photo, seed 0, 70/15/15) of
 # ../shared/data/orchard-rgb/{applebbch81,applebbch76}-dev; all its training tiles (N_TILES, default all) join the
 # training set. Real-tile figures on its validation photos (never trained on by either network, but the detector
 # this run starts from chose its epoch and fitted its score offset on them, and so does this recipe's calibration)
@@ -30,8 +30,8 @@
 # bit those of the epoch it starts from, and so does the calibration) with `--mask-lovasz MF_LOVASZ` (default 3:
 # each mask's Lovasz hinge beside its BCE, a surrogate of the IoU it is judged by; on the calib frames BCE alone
 # gained nothing, weight 1 and 3 about the same over 4 epochs, 3 ahead by 0.001), lr MF_LR (default 3e-4), on the
-# synthetic frames only (the tiles have no masks), best epoch by mask IoU on the 200 calib frames. Calibrate, eval and package work on the last stage
-# given (RUN, RUN/finetune, RUN/finetune2 or RUN/maskft).
+# synthetic frames only (the tiles have no masks), best epoch by mask IoU on the 200 calib frames.
+# Calibrate, eval and package work on the last stage given (RUN, RUN/finetune, RUN/finetune2 or RUN/maskft).
 # Calibration: one objectness-logit offset that moves the threshold maximising the mean of two validation F1s (the
 # synthetic calib frames' and the real tiles' validation photos', both sets pooled) to 0.5, so `harvest segment`'s
 # default --conf 0.5 is the operating point validated on both kinds of frame (score = objectness x class
@@ -55,8 +55,9 @@
 # (`harvest train ... --out RUN/maskft --resume --epochs 24`: equal to MASKFT=24, as above).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
-# Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) -> calibrate -> eval (synth test
-# at --conf 0.5, real-tile validation and test photos at 0.5) -> package (fp16 weights + sidecar with the figures).
+# Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) ->
+# calibrate -> eval (synth test at --conf 0.5, real-tile validation and test photos at 0.5) -> package (fp16
+# weights + sidecar with the figures).
 set -euo pipefail
 RUN=${1:-runs/default-segmenter}
 EPOCHS=${2:-15}

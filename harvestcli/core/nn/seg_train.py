@@ -41,12 +41,8 @@ def check_options(config) -> None:
         raise UsageError(f"--schedule must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
     if config.model == "dasnet-v2" and config.schedule != "M1":
         raise UsageError("--schedule M2 applies to dasnet-v1; dasnet-v2 trains jointly with --freeze-epochs")
-    if config.mask_only and config.model != "dasnet-v2":
-        raise UsageError("--mask-only applies to dasnet-v2 (its mask decoder)")
     if config.mask_only and not config.init:
         raise UsageError("--mask-only trains the mask path of a trained network: give it with --init")
-    if config.mask_lovasz and config.model != "dasnet-v2":
-        raise UsageError("--mask-lovasz applies to dasnet-v2 (its mask decoder)")
     if config.mask_lovasz < 0:
         raise UsageError(f"--mask-lovasz must be at least 0, got {config.mask_lovasz}")
     if config.freeze_epochs is not None and not 0 <= config.freeze_epochs <= config.epochs:

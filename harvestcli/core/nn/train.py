@@ -93,12 +93,12 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise UsageError(f"unknown --model {self.model!r}; choose one of {', '.join(MODELS)}")
+        if (self.mask_only or self.mask_lovasz) and self.model != "dasnet-v2":
+            raise UsageError("--mask-only and --mask-lovasz apply to dasnet-v2 (its mask decoder)")
         if self.model != "lednet":
             from harvestcli.core.nn.seg_train import check_options
 
             check_options(self)
-        elif self.mask_only or self.mask_lovasz:
-            raise UsageError("--mask-only and --mask-lovasz apply to dasnet-v2 (its mask decoder)")
         if self.backbone not in BACKBONES:
             raise UsageError(f"unknown --backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         if self.neg_form not in NEG_FORMS:

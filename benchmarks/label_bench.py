@@ -13,10 +13,15 @@
         pooled precision/recall, box IoU of matched labels; `--out` writes the labels as COCO, so
         `harvest evaluate labels.json --gt /tmp/lb/applebbch81/heldout.json --out DIR` gives the same figures.
 
-The built-in model (harvestcli/data/labeller*) was fitted on /tmp/lb/applebbch81/seed.json (the 10 seed tiles
-of the first split, `--n-val 0` leaves them unchanged) by
-    harvest label /tmp/lb/applebbch81/seed.json --fit /tmp/lb/applebbch81/seed.json --out /tmp/lbfit
-and copying /tmp/lbfit/labeller{.npz,.json,_filter.pt} into harvestcli/data/.
+The built-in model (harvestcli/data/labeller*) was fitted on /tmp/lb/seed.json, the 20 seed tiles of the first
+split pooled over both sets (10 red-fruit tiles of applebbch81, 10 green-fruit tiles of applebbch76), by
+    harvest label /tmp/lb/seed.json --fit /tmp/lb/seed.json --out /tmp/lbfit
+and copying /tmp/lbfit/labeller{.npz,.json,_filter.pt} into harvestcli/data/. Pooling serves fruit of either
+colour: on the held-out tiles, F1 applebbch81 0.595 / applebbch76 0.406, against 0.598 / 0.177 for a model
+fitted on the applebbch81 seed alone (the earlier built-in model), at 0.205 vs 0.136 s per image (`speed`).
+The acceptance figure of `--fit` on at most 10 images of one set:
+    harvest label /tmp/lb/applebbch81/seed.json --fit /tmp/lb/applebbch81/seed.json --out /tmp/lbfit81
+    python3 benchmarks/label_bench.py f1 --gt /tmp/lb/applebbch81/heldout.json --model /tmp/lbfit81
 """
 
 from __future__ import annotations

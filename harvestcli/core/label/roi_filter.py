@@ -37,6 +37,21 @@ MAX_LOG_SCALE = (-2.0, 1.5)  # a pass may shrink a box at most e^2 and grow it a
 Sample = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
+class MaxPool2x2(nn.Module):
+    """nn.MaxPool2d(2) with the same output, in inference computed as the elementwise maximum of the four strided
+    views: torch's CPU max_pool2d kernel took a fifth of the labeller's time on these small crops, the maximum of
+    views is ~6x faster (benchmarks/label_bench.py speed). Training keeps max_pool2d (its gradient goes to one
+    element of a tie, so fits stay as they were)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            return nn.functional.max_pool2d(x, 2)
+        h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2
+        x = x[..., :h, :w]
+        return torch.maximum(torch.maximum(x[..., 0::2, 0::2], x[..., 0::2, 1::2]),
+                             torch.maximum(x[..., 1::2, 0::2], x[..., 1::2, 1::2]))
+
+
 class FruitNet(nn.Module):
     """4 conv blocks (16, 32, 64, 64 channels) on a 32 px crop, one hidden layer, a fruit logit and 4 box deltas
     (~130k parameters)."""
@@ -46,7 +61,7 @@ class FruitNet(nn.Module):
 
         def block(cin: int, cout: int) -> nn.Sequential:
             return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
-                                 nn.ReLU(inplace=True), nn.MaxPool2d(2))
+                                 nn.ReLU(inplace=True), MaxPool2x2())
 
         self.features = nn.Sequential(block(3, 16), block(16, 32), block(32, 64), block(64, 64))
         self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(64 * (CROP_PX // 16) ** 2, 128), nn.ReLU(inplace=True))

@@ -202,3 +202,14 @@ def test_roi_head_moves_a_shifted_box_onto_its_disc(tmp_path):
     probs, moved = head.predict(image, np.concatenate([shifted, [[230, 40, 280, 90]]]))
     assert box_iou(shifted, truth)[0, 0] < 0.4 and box_iou(moved[:1], truth)[0, 0] > 0.6
     assert probs[0] > 0.5 > probs[1]
+
+
+def test_fast_max_pool_equals_max_pool2d():
+    torch = pytest.importorskip("torch")
+    from harvestcli.core.label.roi_filter import MaxPool2x2
+
+    pool = MaxPool2x2().eval()
+    for shape in [(3, 4, 32, 32), (2, 1, 7, 9)]:
+        x = torch.randn(*shape)
+        assert torch.equal(pool(x), torch.nn.functional.max_pool2d(x, 2))
+    assert pool.train().training and torch.equal(pool(x), torch.nn.functional.max_pool2d(x, 2))

@@ -18,7 +18,8 @@ split pooled over both sets (10 red-fruit tiles of applebbch81, 10 green-fruit t
     harvest label /tmp/lb/seed.json --fit /tmp/lb/seed.json --out /tmp/lbfit
 and copying /tmp/lbfit/labeller{.npz,.json,_filter.pt} into harvestcli/data/. Pooling serves fruit of either
 colour: on the held-out tiles, F1 applebbch81 0.595 / applebbch76 0.406, against 0.598 / 0.177 for a model
-fitted on the applebbch81 seed alone (the earlier built-in model), at 0.205 vs 0.136 s per image (`speed`).
+fitted on the applebbch81 seed alone (the earlier built-in model), at 0.181 vs 0.111 s per image (`speed`;
+the pooled model passes more candidates to the ROI head).
 The acceptance figure of `--fit` on at most 10 images of one set:
     harvest label /tmp/lb/applebbch81/seed.json --fit /tmp/lb/applebbch81/seed.json --out /tmp/lbfit81
     python3 benchmarks/label_bench.py f1 --gt /tmp/lb/applebbch81/heldout.json --model /tmp/lbfit81

@@ -126,9 +126,12 @@ def load_fruits(path: str | os.PathLike[str]) -> list[FruitFrame]:
 
 def obstacles_from_doc(doc: Any, *, path: Path | None = None) -> ObstacleFile:
     """octree.json (SPEC §2) → its obstacle boxes (still in its frame_id)."""
-    if not isinstance(doc, dict) or not isinstance(doc.get("obstacles", []), list):
-        raise InputError(path, 'not an octree.json: expected {"frame_id", "obstacles": [{"id", "class", "min_m", '
-                               '"max_m"}]}')
+    # "obstacles" must be there (build-octree writes it even when empty): a fruits.json or predictions.json given
+    # by mistake must not plan as a free workspace
+    if not isinstance(doc, dict) or not isinstance(doc.get("obstacles"), list):
+        what = "no 'obstacles' list" if isinstance(doc, dict) else f"a JSON {type(doc).__name__}"
+        raise InputError(path, f'not an octree.json ({what}): expected {{"frame_id", "obstacles": [{{"id", "class", '
+                               '"min_m", "max_m"}]}')
     ids, classes, lo, hi = [], [], [], []
     for i, ob in enumerate(doc.get("obstacles", [])):
         where = f"obstacles[{i}]"

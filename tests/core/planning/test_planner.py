@@ -219,3 +219,8 @@ def test_obstacles_doc_validation():
         obstacles_from_doc({"obstacles": [{"id": 1, "min_m": [2, 0, 0], "max_m": [1, 1, 1]}]})
     with pytest.raises(InputError, match=r"obstacles\[0\]: min_m and max_m"):
         obstacles_from_doc({"obstacles": [{"id": 1, "min_m": [0, 0], "max_m": [1, 1, 1]}]})
+    assert obstacles_from_doc({"frame_id": "cam", "obstacles": []}).obstacles.ids == ()  # an empty workspace
+    # another file given as --obstacles by mistake must not plan as a free workspace
+    for wrong in ({}, {"frames": [{"key": "k0", "fruits": []}]}, {"images": [], "annotations": []}, [1, 2]):
+        with pytest.raises(InputError, match="not an octree.json"):
+            obstacles_from_doc(wrong)

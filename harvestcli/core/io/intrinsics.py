@@ -1,4 +1,7 @@
-"""Camera intrinsics files: ROS camera_info YAML, or JSON {fx, fy, cx, cy, width, height}."""
+"""Camera intrinsics files: ROS camera_info YAML (the camera_calibration_parsers file, or a sensor_msgs/CameraInfo
+message as `rostopic echo` / `ros2 topic echo` print it), an OpenCV FileStorage YAML (`!!opencv-matrix`, the calibration
+samples' camera_matrix / distortion_coefficients / image_width / image_height), or JSON {fx, fy, cx, cy, width,
+height}."""
 
 from __future__ import annotations
 
@@ -28,6 +31,21 @@ def intrinsics_from_mapping(data: Any, *, source: object) -> CameraIntrinsics:
                 distortion_model=str(data.get("distortion_model") or "plumb_bob"),
                 distortion=tuple(float(v) for v in (dist.get("data") or [])),
             )
+        for key in ("k", "K"):  # a sensor_msgs/CameraInfo message (ROS2 lower case, ROS1 upper case)
+            if key in data and "fx" not in data:
+                k = data[key]
+                if not isinstance(k, (list, tuple)) or len(k) != 9:
+                    raise InputError(source, f"{key} must hold 9 numbers (the row-major camera matrix)")
+                missing = [n for n in ("width", "height") if n not in data]
+                if missing:
+                    raise InputError(source, f"camera_info lacks {', '.join(missing)}")
+                dist = data.get("d", data.get("D")) or []
+                return CameraIntrinsics(
+                    fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5]),
+                    width=int(data["width"]), height=int(data["height"]),
+                    distortion_model=str(data.get("distortion_model") or "plumb_bob"),
+                    distortion=tuple(float(v) for v in dist),
+                )
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
         if missing:
             raise InputError(source, f"intrinsics lack {', '.join(missing)}")
@@ -56,14 +74,45 @@ def load_intrinsics(path: str | os.PathLike[str]) -> CameraIntrinsics:
             data = json.loads(text)
         except json.JSONDecodeError as err:
             raise InputError(p, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
+    elif text.lstrip().startswith("%YAML:1.0") or "!!opencv-matrix" in text:
+        # OpenCV FileStorage (`%YAML:1.0` up to OpenCV 4, `%YAML 1.2` after): PyYAML cannot read its matrix tags
+        data = _opencv_storage(p)
     else:
         import yaml
 
         try:
-            data = yaml.safe_load(text)
+            # the first document: a topic echo ends its message with `---`
+            data = next((d for d in yaml.safe_load_all(text) if d is not None), None)
         except yaml.YAMLError as err:
             raise InputError(p, f"malformed YAML: {str(err).splitlines()[0]}") from None
     return intrinsics_from_mapping(data, source=p)
+
+
+def _opencv_storage(path: Path) -> dict[str, Any]:
+    """An OpenCV FileStorage YAML → the camera_calibration_parsers mapping intrinsics_from_mapping reads."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as err:
+        raise InputError(path, f"malformed OpenCV YAML: {str(err).strip().splitlines()[-1]}") from None
+    try:
+        k = fs.getNode("camera_matrix").mat()
+        if k is None or k.size != 9:
+            k = fs.getNode("K").mat()
+        if k is None or k.size != 9:
+            raise InputError(path, "OpenCV YAML without a 3x3 camera_matrix")
+        d = fs.getNode("distortion_coefficients").mat()
+        if d is None:
+            d = fs.getNode("D").mat()
+        w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
+        if not w or not h:
+            raise InputError(path, "OpenCV YAML without image_width and image_height")
+        return {"camera_matrix": {"data": [float(v) for v in k.ravel()]}, "image_width": int(w),
+                "image_height": int(h), "distortion_coefficients": {"data": [] if d is None else
+                                                                   [float(v) for v in d.ravel()]}}
+    finally:
+        fs.release()
 
 
 def camera_info_yaml(intrinsics: CameraIntrinsics, *, camera_name: str = "camera") -> dict[str, Any]:

@@ -34,6 +34,7 @@ def predict_frames(stream: Iterable[Any], *, writer, total: int | None, descript
 
         log = FoxgloveMcapWriter(mcap_out)
     n_new = n_skipped = n_found = 0
+    overlay_names = None
     t0 = time.perf_counter()
     try:
         for index, pred in enumerate(progress(stream, total=total, description=description, enabled=not no_progress,
@@ -46,9 +47,12 @@ def predict_frames(stream: Iterable[Any], *, writer, total: int | None, descript
             else:
                 n_skipped += 1
             if overlay_dir is not None and draw is not None:
-                from harvestcli.core.render import overlay_name, write_overlay  # noqa: PLC0415
+                from harvestcli.core.names import FrameNames  # noqa: PLC0415
+                from harvestcli.core.render import write_overlay  # noqa: PLC0415
 
-                path = overlay_dir / overlay_name(pred.frame.key)
+                # every frame of the stream claims its name, done or not, so a resumed run names them as before
+                overlay_names = overlay_names or FrameNames()
+                path = overlay_dir / f"{overlay_names.stem(pred.frame.key)}.jpg"
                 if is_new or not path.is_file():
                     write_overlay(path, draw(pred))
             if log is not None and log_frame is not None:

@@ -260,9 +260,8 @@ def run_pipeline(
     from harvestcli.core.planning import Obstacles, PoseSource, load_robot, obstacles_from_doc
     from harvestcli.core.planning.api import prepare_robot
     from harvestcli.core.predict import detections_rows, model_summary
-    from harvestcli.core.render.overlays import overlay_name
+    from harvestcli.core.names import FrameNames
     from harvestcli.core.segment import Segmenter, SegmentationWriter
-    from harvestcli.core.synth.generate import file_safe
     from harvestcli.core.workspace import WorkspaceBuilder, write_outputs
 
     from . import report as rp
@@ -307,6 +306,11 @@ def run_pipeline(
                                     cloud_max_per_frame=FUSED_CLOUD_POINTS_PER_FRAME)
     records: list[dict[str, Any]] = []
     seen: set[str] = set()
+    names = FrameNames()  # a frame's overlay and octree folder stem, unique (core/names.py)
+    for rec in previous.values():
+        ov = rec.get("overlay")
+        if isinstance(ov, str) and ov.startswith(f"{OVERLAY_DIR}/") and ov.endswith(".jpg"):
+            names.reserve(rec["key"], ov[len(OVERLAY_DIR) + 1:-4])
     n_new = n_resumed = 0
     ann_cache = (-1, 0)  # (len(writer.records), their annotation count)
     t = segmenter.timings
@@ -367,7 +371,7 @@ def run_pipeline(
                 b = WorkspaceBuilder(config.workspace, frame_id=fp.frame_id)
                 b.add(fp)
                 ws = b.finish()
-                rel = file_safe(key)
+                rel = names.stem(key)
                 write_outputs(ws, out / OCTREE_DIR / "frames" / rel)
                 octree_rec = {"dir": f"frames/{rel}", "occupied": len(ws.occupied), "removed_by_clearance": ws.removed,
                               "obstacles": len(ws.obstacles), "fruits": len(ws.fruits), "points": ws.points_in}
@@ -382,7 +386,7 @@ def run_pipeline(
             timing["plan"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
-            overlay_rel = f"{OVERLAY_DIR}/{overlay_name(key)}"
+            overlay_rel = f"{OVERLAY_DIR}/{names.stem(key)}.jpg"
             ids = [f["id"] for f in frec["fruits"]]
             status = [f["status"] for f in frec["fruits"]]
             rp.write_overlay_jpeg(out / overlay_rel, rp.draw_overlay(

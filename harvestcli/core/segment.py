@@ -39,6 +39,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from harvestcli.core.errors import InputError
+from harvestcli.core.names import FrameNames
 from harvestcli.core.predict import (Detector, FrameDetections, PredictConfig, PredictionsWriter, _Done,
                                      detections_rows, image_record)
 from harvestcli.core.records import CATEGORIES, Frame
@@ -55,11 +56,10 @@ class FrameSegmentation(FrameDetections):
     rles: list[dict[str, Any]] | None = None  # the masks' COCO RLEs when already encoded (else the writer does it)
 
 
-def semantic_name(key: str) -> str:
-    """DIR-relative path of a frame's semantic PNG: 'semantic/' + the key made file-safe + '.png'."""
-    from harvestcli.core.synth.generate import file_safe
-
-    return f"{SEMANTIC_DIR}/{file_safe(key)}.png"
+def semantic_name(key: str, names: FrameNames | None = None) -> str:
+    """DIR-relative path of a frame's semantic PNG: 'semantic/' + the key made file-safe (unique among `names`'
+    frames, core/names.py) + '.png'."""
+    return f"{SEMANTIC_DIR}/{(names or FrameNames()).stem(key)}.png"
 
 
 # -- masks -> COCO RLE ------------------------------------------------------------------------------------------
@@ -367,6 +367,16 @@ class SegmentationWriter(PredictionsWriter):
         """[x, y, w, h, score, category_id, rle or None]: the detection row plus its mask."""
         return [*PredictionsWriter._det_row(ann), dict(ann.rle) if ann.rle is not None else None]
 
+    def _semantic_names(self) -> FrameNames:
+        """The frames' semantic PNG stems, those of an earlier run (resume) reserved first."""
+        if getattr(self, "_names", None) is None:
+            self._names = FrameNames()
+            for rec in self.records:
+                rel = rec.image.get("semantic_file")
+                if isinstance(rel, str) and rel.startswith(f"{SEMANTIC_DIR}/") and rel.endswith(".png"):
+                    self._names.reserve(rec.image["file_name"], rel[len(SEMANTIC_DIR) + 1:-4])
+        return self._names
+
     def _semantic_ok(self, rec: _Done) -> bool:
         rel = rec.image.get("semantic_file")
         return isinstance(rel, str) and (self.out_dir / rel).is_file()
@@ -399,7 +409,7 @@ class SegmentationWriter(PredictionsWriter):
         from harvestcli.core.io.formats.coco import rle_from_mask
 
         image = image_record(det.frame)
-        rel = semantic_name(det.frame.key)
+        rel = semantic_name(det.frame.key, self._semantic_names())
         _write_png(self.out_dir / rel, det.semantic)
         image["semantic_file"] = rel
         rles = det.rles if det.rles is not None else rles_from_masks(det.masks)

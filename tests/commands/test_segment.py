@@ -171,3 +171,30 @@ def test_detect_takes_dasnet_weights_for_boxes(run_cli, weights, tmp_path):
 def test_export_refuses_dasnet_clearly(run_cli, weights, tmp_path):
     code, _, err = run_cli("export", "--weights", weights, "--format", "onnx", "--out", tmp_path / "m.onnx")
     assert code == 2 and "dasnet-v2" in err and "not exportable" in err
+
+
+def test_frames_whose_keys_share_a_stem_get_their_own_files(run_cli, weights, tmp_path):
+    """x.png and x.jpg (and sub/y.png beside sub_y.png) make the same file-safe stem: each frame keeps its own
+    semantic PNG and overlay, also across --resume."""
+    import cv2
+
+    src = tmp_path / "in"
+    (src / "sub").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    sizes = {"x.png": (32, 48), "x.jpg": (64, 96), "sub/y.png": (40, 40), "sub_y.png": (48, 32)}
+    for name, (h, w) in sizes.items():
+        cv2.imwrite(str(src / name), rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+    out = tmp_path / "seg"
+    code, _, err = _run(run_cli, src, "--recursive", "--weights", weights, "--out", out, "--overlays", "--limit", "2")
+    assert code == 0, err
+    code, s, err = _run(run_cli, src, "--recursive", "--weights", weights, "--out", out, "--overlays", "--resume")
+    assert code == 0, err
+    assert s["skipped"] == 2 and s["images"] == 2
+    data = _check_predictions(out)  # each semantic PNG has its own frame's size
+    rels = [im["semantic_file"] for im in data["images"]]
+    assert len(set(rels)) == 4
+    assert len(list((out / "semantic").glob("*.png"))) == 4
+    assert len(list((out / "overlays").glob("*.jpg"))) == 4
+    code, out_e, err = run_cli("evaluate", out / "predictions.json", "--gt", out / "predictions.json", "--task",
+                               "semantic", "--out", tmp_path / "ev")
+    assert code == 0, err

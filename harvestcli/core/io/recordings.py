@@ -160,7 +160,8 @@ class RecordingSource(Source):
         hits = [t.name for t in self.topics if t.name == name] or \
             [t.name for t in self.topics if _strip(t.name) == _strip(name)]
         if not hits:
-            raise InputError(self.path, f"no {what} topic {name!r} in this recording; topics: {self._listing()}")
+            raise InputError(self.path, f"no topic {name!r} in this recording (wanted {what} topic); "
+                                        f"topics: {self._listing()}")
         found = hits[0]
         if self._types[found] not in types:
             raise InputError(self.path, f"topic {found} is {self._types[found] or 'schema-less'}, not {what} "

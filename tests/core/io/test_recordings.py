@@ -436,7 +436,7 @@ def test_ambiguous_and_missing_topics(tmp_path):
     f = next(open_source(path, SourceOptions(color_topic="a/image", depth_topic="/b/depth")).frames())
     assert f.depth is not None
     assert next(open_source(path, SourceOptions(color_topic="/a/image", depth_topic="none")).frames()).depth is None
-    with pytest.raises(InputError, match="no an image topic '/x'|no an image topic|no .*topic '/x'"):
+    with pytest.raises(InputError, match=r"no topic '/x' in this recording \(wanted an image topic\)"):
         open_source(path, SourceOptions(color_topic="/x")).plan()
     assert open_source(path).info()["problem"].startswith("several colour image topics")
 

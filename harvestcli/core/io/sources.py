@@ -243,7 +243,7 @@ class _ImageListSource(Source):
 
         unreadable = 0
         for _, p in self._items[:50]:  # a sample: info must stay fast on big folders
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # as the frames are read: EXIF orientation applied
             if img is None:
                 unreadable += 1
             else:

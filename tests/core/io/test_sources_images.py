@@ -175,3 +175,16 @@ def test_dataset_depth_and_intrinsics_fill_in_separately(tmp_path):
     depth_only = SourceOptions(depth_dir=SAMPLES / "synth" / "depth")
     frame = next(iter(open_source(SAMPLES / "synth", depth_only).frames()))
     assert frame.depth is not None and frame.intrinsics is not None  # camera.yaml beside the data set
+
+
+def test_info_reports_sizes_as_the_frames_come(tmp_path):
+    """An EXIF-rotated JPEG (orientation 6, stored 320x240) is read as 240x320; info says the same."""
+    Image = pytest.importorskip("PIL.Image")
+    im = Image.fromarray(np.zeros((240, 320, 3), np.uint8))
+    exif = im.getexif()
+    exif[0x0112] = 6
+    im.save(tmp_path / "rot.jpg", exif=exif)
+    src = open_source(tmp_path)
+    frame = next(src.frames())
+    assert frame.color.shape[:2] == (320, 240)
+    assert src.info()["image_sizes"] == {"240x320": 1}

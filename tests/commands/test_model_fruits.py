@@ -81,6 +81,15 @@ def test_coco_source_and_resume(run_cli, synth_dir, tmp_path):
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["resumed"] == 2 and summary["fruits"] == 0
     assert json.loads(out.read_text())["frames"] == json.loads(first)["frames"]
+    # a resume with another method, source or predictions file would keep results that do not match them
+    other = tmp_path / "other.json"
+    other.write_text((synth_dir / "annotations.json").read_text())
+    for i, swap in enumerate([("--method", "ransac"), ("--predictions", other)]):
+        changed = list(args)
+        changed[changed.index(swap[0]) + 1] = swap[1]
+        code, _, stderr = run_cli("model-fruits", *changed, "--resume")
+        assert code == 2 and "--resume" in stderr and str(out) in stderr, stderr
+    assert json.loads(out.read_text())["frames"] == json.loads(first)["frames"]
 
 
 def test_frame_without_depth_is_an_input_error(run_cli, synth_dir, tmp_path):

@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from harvestcli.core.atomic import write_json
-from harvestcli.core.errors import InputError
+from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.records import Annotation, Dataset, Frame, ImageEntry
 
 from .model import FruitConfig, FruitResult, model_instances
@@ -126,8 +126,10 @@ def result_from_record(rec: dict[str, Any]) -> FruitResult:
         n_points=int(rec.get("n_points", 0)), votes=int(rec.get("votes", 0)))
 
 
-def load_previous(path: Path) -> list[dict[str, Any]]:
-    """The frames of an earlier fruits.json (for --resume); InputError when it is not one."""
+def load_previous(path: Path, *, expect: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The frames of an earlier fruits.json (for --resume); InputError when it is not one, UsageError when it was
+    made from other inputs or settings than `expect` ({"config": ..., "inputs": ...}; keys an older file lacks are
+    not checked)."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
@@ -139,6 +141,14 @@ def load_previous(path: Path) -> list[dict[str, Any]]:
     for i, fr in enumerate(data["frames"]):
         if not isinstance(fr, dict) or not isinstance(fr.get("key"), str) or not isinstance(fr.get("fruits"), list):
             raise InputError(path, f"cannot resume: frames[{i}] needs 'key' and a 'fruits' list")
+    differ = []
+    for section, now in (expect or {}).items():
+        before = data.get(section)
+        if isinstance(before, dict) and isinstance(now, dict):
+            differ += [f"{k} {before[k]!r} (now {now[k]!r})" for k in now if k in before and before[k] != now[k]]
+    if differ:
+        raise UsageError(f"--resume: {path} was made with {', '.join(differ)}; use the same inputs and settings "
+                         "or a new --out")
     return data["frames"]
 
 
@@ -164,8 +174,11 @@ def run_model_fruits(
     source = open_source(source_path, options)
     base = _source_base(source)
     previous: dict[str, dict[str, Any]] = {}
+    # what a resumed file must have been made from: the same source, predictions and fitting settings
+    inputs = {"source": str(Path(source_path).resolve()), "predictions": str(predictions_path.resolve())}
     if resume and out_path.exists():
-        previous = {fr["key"]: fr for fr in load_previous(out_path)}
+        previous = {fr["key"]: fr for fr in load_previous(out_path, expect={"config": json.loads(json.dumps(
+            config.to_dict())), "inputs": inputs})}
     scene = SceneWriter(mcap_out) if mcap_out else None
     records: list[dict[str, Any]] = []
     seen: set[str] = set()
@@ -176,7 +189,7 @@ def run_model_fruits(
 
     def save() -> None:
         rest = [fr for k, fr in previous.items() if k not in seen]
-        write_json(out_path, {"frames": records + rest, "config": config.to_dict()})
+        write_json(out_path, {"frames": records + rest, "config": config.to_dict(), "inputs": inputs})
 
     try:
         for n, frame in enumerate(wrap(source.frames(), source.count_hint())):

@@ -66,18 +66,32 @@ def rle_area(rle: dict[str, Any]) -> float:
 
 def resolve_image_file(root: Path, file_name: str) -> Path:
     """Where a COCO `file_name` lives: relative to the JSON's folder, or in its `images/` sub-folder (the common
-    COCO layout, e.g. `annotations.json` beside `images/`). Returns the first that exists, else the first form."""
+    COCO layout, e.g. `annotations.json` beside `images/`); a name with Windows `\\` separators is also looked up
+    with `/`. Returns the first that exists, else the first form."""
     direct = root / file_name
-    if direct.exists():
-        return direct
-    nested = root / "images" / file_name
-    return nested if nested.exists() else direct
+    names = [file_name] + ([file_name.replace("\\", "/")] if "\\" in file_name else [])
+    for name in names:
+        for cand in (root / name, root / "images" / name):
+            if cand.exists():
+                return cand
+    return direct
 
 
 # -- reading ------------------------------------------------------------------------------------------------------
 
 def _num(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _int(value: Any) -> bool:
+    """An integer, or a float with an integral value (1.0); not a string, bool, NaN or infinity."""
+    return _num(value) and math.isfinite(value) and int(value) == value
+
+
+def _check_ids(obj: dict[str, Any], keys: tuple[str, ...], *, where: str, path: Path) -> None:
+    for key in keys:
+        if key in obj and not _int(obj[key]):
+            raise InputError(path, f"{where}: {key!r} must be an integer, got {obj[key]!r}")
 
 
 def _parse_image(i: int, im: Any, path: Path) -> ImageEntry:
@@ -87,10 +101,11 @@ def _parse_image(i: int, im: Any, path: Path) -> ImageEntry:
     for key in ("id", "file_name", "width", "height"):
         if key not in im:
             raise InputError(path, f"{where}: missing key '{key}'")
+    _check_ids(im, ("id",), where=where, path=path)
     if not isinstance(im["file_name"], str) or not im["file_name"]:
         raise InputError(path, f"{where}: 'file_name' must be a non-empty string")
     for key in ("width", "height"):
-        if not _num(im[key]) or int(im[key]) != im[key] or im[key] <= 0:
+        if not _int(im[key]) or im[key] <= 0:
             raise InputError(path, f"{where}: '{key}' must be a positive integer, got {im[key]!r}")
     extra = {k: v for k, v in im.items() if k not in _IMAGE_KEYS}
     return ImageEntry(id=int(im["id"]), file_name=im["file_name"], width=int(im["width"]), height=int(im["height"]),
@@ -146,6 +161,7 @@ def _parse_annotation(i: int, ann: Any, *, path: Path, images: dict[int, ImageEn
     for key in ("image_id", "category_id", "bbox"):
         if key not in ann:
             raise InputError(path, f"{where}: missing key '{key}'")
+    _check_ids(ann, ("id", "image_id", "category_id"), where=where, path=path)
     image = images.get(ann["image_id"])
     if need_image and image is None:
         raise InputError(path, f"{where}: image_id {ann['image_id']!r} is not in 'images'")
@@ -209,6 +225,8 @@ def dataset_from_dict(data: Any, *, path: Path) -> Dataset:
     else:
         if not isinstance(cats, list) or not all(isinstance(c, dict) and "id" in c for c in cats):
             raise InputError(path, "'categories' must be a list of objects with 'id'")
+        for i, c in enumerate(cats):
+            _check_ids(c, ("id",), where=f"categories[{i}]", path=path)
         categories = cats
     category_ids = {c["id"] for c in categories}
     annotations = [

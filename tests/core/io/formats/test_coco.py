@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.io.formats.coco import load_coco, mask_from_rle, rle_from_mask, save_coco
+from harvestcli.core.io.formats.coco import load_coco, mask_from_rle, resolve_image_file, rle_from_mask, save_coco
 
 
 def _write(tmp_path, data, name="d.json"):
@@ -63,3 +63,47 @@ def test_missing_key(tmp_path):
     del data["annotations"][0]["bbox"]
     with pytest.raises(InputError, match="missing key 'bbox'"):
         load_coco(_write(tmp_path, data))
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d["images"][0].update(id="img1"), r"images\[0\]: 'id' must be an integer, got 'img1'"),
+        (lambda d: d["annotations"][0].update(id="a1"), r"annotations\[0\]: 'id' must be an integer, got 'a1'"),
+        (lambda d: d["annotations"][0].update(image_id="img1"),
+         r"annotations\[0\]: 'image_id' must be an integer, got 'img1'"),
+        (lambda d: d["annotations"][0].update(category_id="1"),
+         r"annotations\[0\]: 'category_id' must be an integer, got '1'"),
+        (lambda d: d["categories"][1].update(id="2"), r"categories\[1\]: 'id' must be an integer, got '2'"),
+        (lambda d: d["images"][0].update(id=True), r"images\[0\]: 'id' must be an integer, got True"),
+        (lambda d: d["images"][0].update(width=float("nan")), r"images\[0\]: 'width' must be a positive integer"),
+    ],
+)
+def test_ids_must_be_integers(tmp_path, edit, match):
+    data = _ds()
+    edit(data)
+    p = _write(tmp_path, data)
+    with pytest.raises(InputError, match=match) as info:
+        load_coco(p)
+    assert str(info.value).startswith(f"{p}: ")
+
+
+def test_string_ids_on_image_and_its_annotations(tmp_path):
+    data = _ds(image_id="img1")
+    data["images"][0]["id"] = "img1"
+    with pytest.raises(InputError, match=r"d.json: images\[0\]: 'id' must be an integer"):
+        load_coco(_write(tmp_path, data))
+
+
+def test_integral_float_ids_accepted(tmp_path):
+    data = _ds(image_id=1.0, id=3.0)
+    ds = load_coco(_write(tmp_path, data))
+    assert (ds.annotations[0].id, ds.annotations[0].image_id) == (3, 1)
+
+
+@pytest.mark.parametrize("where", ["", "images/"])
+def test_resolve_image_file_accepts_backslashes(tmp_path, where):
+    (tmp_path / where / "sub").mkdir(parents=True)
+    (tmp_path / where / "sub/x.jpg").write_bytes(b"")
+    assert resolve_image_file(tmp_path, "sub\\x.jpg") == tmp_path / where / "sub/x.jpg"
+    assert resolve_image_file(tmp_path, "sub\\y.jpg") == tmp_path / "sub\\y.jpg"  # nowhere: the plain path

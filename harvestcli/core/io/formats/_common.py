@@ -78,12 +78,16 @@ def safe_relpath(file_name: str) -> str:
     return _UNSAFE_CHARS.sub("_", file_name).strip("_") or "image"
 
 
-def output_names(ds: Dataset) -> dict[int, str]:
-    """image id → relative output path, unique even when ignoring the suffix (label files are named by stem)."""
+def output_names(ds: Dataset, *, strip_dir: str | None = None) -> dict[int, str]:
+    """image id → relative output path, unique even when ignoring the suffix (label files are named by stem).
+    `strip_dir` drops that leading folder (YOLO puts the images in `images/` itself: `images/x.jpg` stays
+    `images/x.jpg`, not `images/images/x.jpg`)."""
     out: dict[int, str] = {}
     taken: set[str] = set()
     for im in ds.images:
         rel = safe_relpath(im.file_name)
+        if strip_dir is not None and rel.startswith(strip_dir + "/"):
+            rel = rel[len(strip_dir) + 1:]
         p = PurePosixPath(rel)
         stem_key = str(p.with_suffix("")).lower()
         n = 1
@@ -98,20 +102,32 @@ def output_names(ds: Dataset) -> dict[int, str]:
 
 
 def image_source_path(ds: Dataset, im: ImageEntry) -> Path:
-    p = Path(im.file_name)
-    if p.is_absolute() or ds.root is None:
-        return p
-    return ds.root / p
+    """Where an image's file is: `file_name` under the dataset's root (or absolute), found the way COCO sources
+    find it (`coco.resolve_image_file`: also in the root's `images/` folder, and with Windows `\\` separators
+    read as `/`); the plain path when it is nowhere."""
+    if ds.root is None:
+        return Path(im.file_name)
+    from .coco import resolve_image_file
+
+    return resolve_image_file(ds.root, im.file_name)
 
 
-def check_images_exist(ds: Dataset, *, where: Mapping[int, str] | None = None, label_file: object = None) -> None:
-    """InputError naming the label file and entry for the first image whose file is missing."""
+def check_images_exist(ds: Dataset, *, where: Mapping[int, str] | None = None, label_file: object = None,
+                       sizes: bool = False) -> None:
+    """InputError naming the label file and entry for the first image whose file is missing; with `sizes`, also
+    for the first whose declared width x height is not the file's (read from the header)."""
     for i, im in enumerate(ds.images):
         src = image_source_path(ds, im)
+        entry = (where or {}).get(im.id, f"images[{i}]")
         if not src.is_file():
-            entry = (where or {}).get(im.id, f"images[{i}]")
             raise InputError(label_file if label_file is not None else ds.root,
                              f"{entry}: image file {im.file_name!r} not found (looked for {src})")
+        if sizes:
+            real = image_sizes_wh(src)
+            if (im.width, im.height) not in real:
+                raise InputError(label_file if label_file is not None else ds.root,
+                                 f"{entry} {im.file_name!r}: declared {im.width}x{im.height} but the file is "
+                                 f"{real[0][0]}x{real[0][1]}")
 
 
 @dataclass
@@ -249,6 +265,25 @@ def mask_from_png_bytes(data: bytes, *, source: object) -> np.ndarray:
     if arr.ndim == 3:
         arr = arr[..., 0] if arr.shape[2] < 4 else arr[..., 3]
     return arr > 0
+
+
+def image_sizes_wh(path: Path) -> list[tuple[int, int]]:
+    """The (width, height) an image may be taken to have, from its header: as stored, then (for a JPEG whose
+    EXIF orientation turns it by 90 degrees) as displayed, which is what decoders that apply EXIF give."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            w, h = int(img.size[0]), int(img.size[1])
+            try:
+                orientation = img.getexif().get(0x0112)
+            except Exception:  # a broken EXIF block does not make the size unknown
+                orientation = None
+    except FileNotFoundError:
+        raise InputError(path, "image file not found") from None
+    except (UnidentifiedImageError, OSError) as err:
+        raise InputError(path, f"cannot read image size (corrupt or not an image: {err})") from None
+    return [(w, h), (h, w)] if orientation in (5, 6, 7, 8) else [(w, h)]
 
 
 def image_size_wh(path: Path) -> tuple[int, int]:

@@ -1,5 +1,9 @@
 """YOLO (Ultralytics) labels: one `labels/NAME.txt` per `images/NAME.*`, plus `data.yaml`.
 
+Label files sit where Ultralytics looks for them (the last `images/` of the image's path made `labels/`, the
+suffix `.txt`); a COCO `file_name` `images/sub/x.jpg` is written as `images/sub/x.jpg` + `labels/sub/x.txt`.
+Reading also takes the mirror layout `images/images/x.jpg` + `labels/images/x.txt` (older writes).
+
 Each line is `class cx cy w h` (box centre and size normalised by the image width/height; class = the index
 of the category in `names`, 0 = apple, 1 = branch), or, for instance masks, YOLO-seg `class x1 y1 x2 y2 ...`
 (a normalised polygon). Reading also accepts a trailing confidence (`class cx cy w h conf`, what
@@ -154,7 +158,7 @@ def _is_rectangle(pts: np.ndarray) -> bool:
         return False
     xs = np.round(pts[:, 0], 6)
     ys = np.round(pts[:, 1], 6)
-    if len(set(xs.tolist())) != 2 or len(set(ys.tolist())) != 2:
+    if len(set(xs.tolist())) > 2 or len(set(ys.tolist())) > 2:  # a zero-width/height box's corners count too
         return False
     # consecutive points share x or y (an axis-aligned rectangle traced around)
     d = np.roll(pts, -1, axis=0) - pts
@@ -186,7 +190,7 @@ def annotations_to_yolo_lines(
         if mask is not None:
             st["empty_mask"] = st.get("empty_mask", 0) + 1
         x, y, w, h = ann.bbox_xywh
-        x0, y0 = max(0.0, x), max(0.0, y)
+        x0, y0 = min(max(0.0, x), float(width)), min(max(0.0, y), float(height))
         x1, y1 = min(float(width), x + w), min(float(height), y + h)
         if (x0, y0, x1, y1) != (x, y, x + w, y + h):
             st["clipped"] = st.get("clipped", 0) + 1
@@ -267,6 +271,26 @@ def label_path_for(image: Path) -> Path:
     return image.with_suffix(".txt")
 
 
+def _label_file(image: Path, *, base: Path) -> Path:
+    """The label file of `image`: where Ultralytics' rule puts it (`label_path_for`) when it is there, else
+    where the mirror layout puts it (an earlier `images` folder inside `base` swapped for `labels`, e.g.
+    `labels/images/x.txt` for `images/images/x.jpg`, what older versions of this writer made); the rule's path
+    when neither exists."""
+    rule = label_path_for(image)
+    if rule.is_file():
+        return rule
+    try:
+        rel = image.relative_to(base).parts
+    except ValueError:
+        return rule
+    for i in range(len(rel) - 2, -1, -1):
+        if rel[i] == "images":
+            cand = base.joinpath(*rel[:i], "labels", *rel[i + 1:]).with_suffix(".txt")
+            if cand.is_file():
+                return cand
+    return rule
+
+
 def find_yaml(folder: Path) -> Path | None:
     for name in ("data.yaml", "data.yml", "dataset.yaml"):
         if (folder / name).is_file():
@@ -345,6 +369,7 @@ def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None) -
         root = p / "images" if (p / "images").is_dir() else p
         image_paths = _images_in(root)
         label_source = p
+        base = p
     cats = CategoryMap()
     category_ids = [cats.id_for(n) for n in names]
     images: list[ImageEntry] = []
@@ -361,7 +386,7 @@ def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None) -
             rel = str(ip)
         im = ImageEntry(id=len(images) + 1, file_name=rel, width=width, height=height)
         images.append(im)
-        lp = label_path_for(ip)
+        lp = _label_file(ip, base=base)
         if not lp.is_file():
             missing_labels += 1
             continue
@@ -395,14 +420,15 @@ def save_yolo(
     names = [names_by_id[int(c["id"])] for c in ds.categories]
     result = SaveResult(path=out / "data.yaml", format="yolo", images=len(ds.images),
                         annotations=len(ds.annotations))
-    rel = output_names(ds)
+    # Ultralytics' layout: images/X.jpg ↔ labels/X.txt; a COCO file_name `images/X.jpg` is not nested again
+    rel = output_names(ds, strip_dir="images")
     place_images(ds, out_dir=out / "images", names=rel, mode=images, result=result)
     stats: dict[str, int] = {}
     by_image = ds.annotations_by_image()
     for im in ds.images:
         text = annotations_to_yolo_lines(by_image.get(im.id, []), size_wh=(im.width, im.height),
                                          class_index=class_index, segments=seg, stats=stats)
-        write_text((out / "labels" / rel[im.id]).with_suffix(".txt"), text)
+        write_text(label_path_for(out / "images" / rel[im.id]), text)
         result.files += 1
     write_text(out / "data.yaml", data_yaml_text(names, path=str(out.resolve())))
     result.files += 1

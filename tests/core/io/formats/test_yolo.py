@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -174,3 +176,102 @@ def test_labelimg_yolo_layout_with_classes_txt(tmp_path):
     (tmp_path / "classes.txt").write_text("branch\napple\n")
     ds = load_dataset(tmp_path)
     assert ds.annotations[0].category_id == 1  # class 1 = 'apple' here
+
+
+def _ultralytics_label(image: str) -> str:
+    """Ultralytics' img2label_paths, as a string rule: the last /images/ becomes /labels/, the suffix .txt."""
+    sa, sb = "/images/", "/labels/"
+    return sb.join(image.rsplit(sa, 1)).rsplit(".", 1)[0] + ".txt"
+
+
+def _coco_in_images_folder(tmp_path):
+    """COCO whose file_names sit in images/ (the orchard samples' layout), one of them one folder deeper."""
+    import cv2
+
+    from harvestcli.core.io.formats.coco import save_coco
+    from harvestcli.core.records import Dataset, ImageEntry
+
+    root = tmp_path / "src"
+    names = ["images/a.jpg", "images/b.png", "images/sub/c.png"]
+    images, anns = [], []
+    for i, name in enumerate(names, start=1):
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(root / name), np.zeros((30, 40, 3), np.uint8))
+        images.append(ImageEntry(id=i, file_name=name, width=40, height=30))
+        anns.append(Annotation(id=i, image_id=i, category_id=1, bbox_xywh=(2.0 * i, 3.0, 10.5, 7.25)))
+    save_coco(root / "annotations.json", Dataset(images=images, annotations=anns, root=root))
+    return root / "annotations.json"
+
+
+def test_writer_uses_ultralytics_layout_and_reads_back(tmp_path):
+    src = load_coco(_coco_in_images_folder(tmp_path))
+    save_dataset(src, tmp_path / "y", fmt="yolo")
+    out = tmp_path / "y"
+    written_images = sorted(p.relative_to(out).as_posix() for p in (out / "images").rglob("*") if p.is_file())
+    written_labels = sorted(p.relative_to(out).as_posix() for p in (out / "labels").rglob("*.txt"))
+    assert written_images == ["images/a.jpg", "images/b.png", "images/sub/c.png"]  # no images/images/
+    assert written_labels == ["labels/a.txt", "labels/b.txt", "labels/sub/c.txt"]
+    # Ultralytics maps every written image to its written label file
+    assert sorted(_ultralytics_label(str(out / p)) for p in written_images) == [str(out / p) for p in written_labels]
+    assert (out / "data.yaml").is_file()
+    # round trip to COCO: the same boxes per image
+    back = load_dataset(out)
+    save_dataset(back, tmp_path / "c", fmt="coco")
+    again = load_dataset(tmp_path / "c/labels.json", check_images=True)
+    def boxes(ds, strip=""):
+        names = {im.id: im.file_name.removeprefix(strip) for im in ds.images}
+        return sorted((names[a.image_id], a.category_id, a.bbox_xywh) for a in ds.annotations)
+
+    got, want = boxes(again), boxes(src, strip="images/")
+    assert [g[:2] for g in got] == [w[:2] for w in want]
+    assert np.allclose([g[2] for g in got], [w[2] for w in want], atol=1e-4)  # 8 decimals of the image size
+
+
+def test_writer_keeps_ultralytics_rule_with_inner_images_folder(tmp_path):
+    import cv2
+
+    from harvestcli.core.records import Dataset, ImageEntry
+
+    root = tmp_path / "src"
+    (root / "x/images").mkdir(parents=True)
+    cv2.imwrite(str(root / "x/images/d.png"), np.zeros((10, 20, 3), np.uint8))
+    ds = Dataset(images=[ImageEntry(id=1, file_name="x/images/d.png", width=20, height=10)],
+                 annotations=[Annotation(id=1, image_id=1, category_id=1, bbox_xywh=(1.0, 2.0, 3.0, 4.0))], root=root)
+    save_dataset(ds, tmp_path / "y", fmt="yolo")
+    image = tmp_path / "y/images/x/images/d.png"
+    assert image.is_file() and Path(_ultralytics_label(str(image))).is_file()
+    assert load_dataset(tmp_path / "y").annotations[0].bbox_xywh == (1.0, 2.0, 3.0, 4.0)
+
+
+@pytest.mark.parametrize("with_yaml", [True, False])
+def test_reader_accepts_mirror_layout_of_older_writer(tmp_path, with_yaml):
+    import cv2
+
+    # what earlier versions wrote for file_name images/e.png: images/images/e.png + labels/images/e.txt
+    (tmp_path / "images/images").mkdir(parents=True)
+    (tmp_path / "labels/images").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "images/images/e.png"), np.zeros((10, 20, 3), np.uint8))
+    (tmp_path / "labels/images/e.txt").write_text("1 0.5 0.5 0.5 0.5\n")
+    if with_yaml:
+        (tmp_path / "data.yaml").write_text("path: .\ntrain: images\nval: images\nnames: {0: apple, 1: branch}\n")
+    ds = load_yolo(tmp_path)
+    assert [im.file_name for im in ds.images] == ["images/e.png"]
+    assert [(a.category_id, a.bbox_xywh) for a in ds.annotations] == [(2, (5.0, 2.5, 10.0, 5.0))]
+
+
+@pytest.mark.parametrize("segments", [False, True])
+def test_zero_size_boxes_written_and_read_without_crash(tmp_path, segments):
+    anns = [Annotation(id=1, image_id=1, category_id=1, bbox_xywh=(10.0, 5.0, 0.0, 20.0)),
+            Annotation(id=2, image_id=1, category_id=1, bbox_xywh=(10.0, 5.0, 30.0, 0.0))]
+    text = annotations_to_yolo_lines(anns, size_wh=SIZE, class_index={1: 0, 2: 1}, segments=segments)
+    back = yolo_lines_to_annotations(text, size_wh=SIZE, category_ids=CATS)
+    assert [a.bbox_xywh for a in back] == [(10.0, 5.0, 0.0, 20.0), (10.0, 5.0, 30.0, 0.0)]
+    assert all(a.rle is None for a in back)
+
+
+def test_box_beyond_declared_width_stays_in_unit_range():
+    stats = {}
+    ann = Annotation(id=1, image_id=1, category_id=1, bbox_xywh=(150.0, 10.0, 20.0, 10.0))  # image is 100 wide
+    text = annotations_to_yolo_lines([ann], size_wh=SIZE, class_index={1: 0}, stats=stats)
+    values = [float(v) for v in text.split()[1:]]
+    assert values[0] + values[2] / 2 <= 1.0 and stats["clipped"] == 1

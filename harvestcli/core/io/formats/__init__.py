@@ -134,7 +134,8 @@ def _coco_file(p: Path) -> Path:
 def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_images: bool = False,
                  notes: list[str] | None = None) -> Dataset:
     """Read a dataset in any supported format (auto-detected unless `fmt` is given). With `check_images`,
-    an image file that is not there is an InputError naming the label file and the entry."""
+    an image file that is not there is an InputError naming the label file and the entry (for COCO, so is an
+    image whose declared width/height is not its file's)."""
     p = Path(path)
     if not p.exists():
         raise InputError(p, "no such file or folder")
@@ -145,7 +146,7 @@ def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_
         f = _coco_file(p)
         ds = load_coco(f)
         if check_images:
-            check_images_exist(ds, label_file=f)
+            check_images_exist(ds, label_file=f, sizes=True)  # the boxes are in the declared sizes' pixels
         return ds
     if kind == "yolo":
         from .yolo import load_yolo

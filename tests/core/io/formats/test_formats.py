@@ -61,6 +61,42 @@ def test_missing_image_in_coco_names_entry(coco_file):
         load_dataset(path, check_images=True)
 
 
+def test_declared_size_not_the_files_names_entry(coco_file):
+    path, _ = coco_file(masks=False)
+    data = json.loads(path.read_text())
+    data["images"][1]["width"] = 20  # b.png is 40x30
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match=r"gt.json: images\[1\] 'b.png': declared 20x30 but the file is 40x30$"):
+        load_dataset(path, check_images=True)
+    assert load_dataset(path).images[1].width == 20  # labels only (--images none): nothing to compare with
+
+
+def test_declared_size_may_be_the_exif_turned_one(tmp_path):
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif[0x0112] = 6  # stored 40x30, shown turned by 90 degrees: 30x40
+    Image.new("RGB", (40, 30)).save(tmp_path / "t.jpg", exif=exif)
+    for w, h in [(40, 30), (30, 40)]:
+        data = {"images": [{"id": 1, "file_name": "t.jpg", "width": w, "height": h}], "annotations": []}
+        (tmp_path / "t.json").write_text(json.dumps(data))
+        assert load_dataset(tmp_path / "t.json", check_images=True).images[0].width == w
+
+
+def test_coco_windows_separators_found_and_converted(coco_file, tmp_path, same):
+    path, _ = coco_file(masks=False)
+    data = json.loads(path.read_text())
+    data["images"][2]["file_name"] = "sub\\c.png"
+    path.write_text(json.dumps(data))
+    src = load_dataset(path, check_images=True)
+    save_dataset(src, tmp_path / "y", fmt="yolo")
+    assert (tmp_path / "y/images/sub/c.png").is_file() and (tmp_path / "y/labels/sub/c.txt").is_file()
+    save_dataset(src, tmp_path / "c", fmt="coco")
+    back = load_dataset(tmp_path / "c/labels.json", check_images=True)
+    assert back.images[2].file_name == "sub/c.png"
+    assert [a.bbox_xywh for a in back.annotations] == [a.bbox_xywh for a in src.annotations]
+
+
 @pytest.mark.parametrize(
     "setup, match",
     [

@@ -14,7 +14,7 @@ except ImportError:  # pragma: no cover
     from click import exceptions as _click_exceptions
 
 from harvestcli import __version__
-from harvestcli.core.errors import HarvestError
+from harvestcli.core.errors import HarvestError, InputError
 
 # Each module owns a Typer app with one working command. Heavy libraries (torch, open3d) are imported
 # inside the command bodies so `harvest --help` stays fast.
@@ -69,6 +69,17 @@ def _error_line(message: str) -> str:
     return "harvest: error: " + " ".join(str(message).split())
 
 
+def _os_error_line(err: BaseException) -> str | None:
+    """`PATH: reason` for an OSError that names a path (a late write into a folder, no permission, a full disk);
+    None for anything else, which stays an internal error."""
+    if not isinstance(err, OSError) or err.filename is None:
+        return None
+    reason = err.strerror or str(err)
+    if err.filename2 is not None:
+        return f"{err.filename} → {err.filename2}: {reason}"  # rename, link: both paths
+    return f"{err.filename}: {reason}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 ok, 2 usage, 3 bad input, 4 known failure, 1 bug)."""
     debug = os.environ.get("HARVEST_DEBUG", "") not in ("", "0")
@@ -96,6 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # noqa: BLE001 - the one place that catches everything
         if debug:
             raise
+        line = _os_error_line(err)
+        if line is not None:  # the system refused a named path (permissions, a folder for a file, ...): bad input
+            print(_error_line(line), file=sys.stderr)
+            return InputError.exit_code
         print(
             _error_line(f"internal error: {type(err).__name__}: {err} (set HARVEST_DEBUG=1 for the traceback; "
                         "please report it)"),

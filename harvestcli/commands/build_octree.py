@@ -54,9 +54,13 @@ def build_octree(
     Example: harvest build-octree samples/synth/annotations.json --predictions samples/synth/annotations.json
     --depth-dir samples/synth/depth --intrinsics samples/synth/camera.yaml --limit 1 --out ws
     """
+    from harvestcli.core.paths import check_output_dir, check_output_file
     from harvestcli.core.workspace import run_build_octree
     from harvestcli.core.workspace import WorkspaceConfig
 
+    check_output_dir(out)  # a wrong-kind output fails now, not after fusing every frame
+    if mcap_out is not None:
+        check_output_file(mcap_out)
     config = WorkspaceConfig(voxel_m=voxel, min_points=min_points, clearance_m=clearance, mode=mode,
                              max_range_m=max_range, canopy_band_m=canopy_band if canopy_band > 0 else None)
     opts = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,

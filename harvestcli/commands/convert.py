@@ -41,6 +41,9 @@ def convert(
         raise UsageError(f"--to must be one of {', '.join(FORMAT_CHOICES)}, got {to!r}")
     if images not in IMAGE_MODES:
         raise UsageError(f"--images must be one of {', '.join(IMAGE_MODES)}, got {images!r}")
+    from harvestcli.core.paths import check_output_dir
+
+    check_output_dir(out)  # a wrong-kind output fails now, not after loading the input
     in_fmt = detect_format(input_path)
     in_dir = input_path if input_path.is_dir() else input_path.parent
     if out.exists() and out.resolve() == in_dir.resolve():

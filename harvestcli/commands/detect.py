@@ -71,10 +71,16 @@ def detect(
     from harvestcli.core.errors import InputError, UsageError
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
+    from harvestcli.core.paths import check_output_dir, check_output_file
     from harvestcli.core.predict import Detector, PredictConfig, PredictionsWriter, model_summary
 
     if mcap_images not in MCAP_IMAGE_FORMATS:
         raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
+    check_output_dir(out)  # a wrong-kind output fails now, not after the whole run
+    if overlays:
+        check_output_dir(out / "overlays")
+    if mcap_out is not None:
+        check_output_file(mcap_out)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det, tile=tile, tile_overlap=tile_overlap)
     if weights is None:

@@ -164,7 +164,9 @@ def evaluate(
     """
     from harvestcli.core.atomic import write_json, write_text, write_yaml
     from harvestcli.core.metrics.evaluate import evaluate as run_evaluate
+    from harvestcli.core.paths import check_output_dir
 
+    check_output_dir(out)  # a wrong-kind output fails now, not after scoring
     task_name = task.value
     by_name = by.value if by is not None else None
     ev = run_evaluate(pred, gt_path=gt, task=task_name, iou_thr=iou, conf_thr=conf, max_dets=max_dets, by=by_name,

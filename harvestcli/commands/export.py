@@ -44,6 +44,9 @@ def export(
             raise InputError(weights, "the bundled default detector is not installed; pass --weights W")
     if out is None:
         out = Path(weights).with_suffix(".onnx")
+    from harvestcli.core.paths import check_output_file
+
+    check_output_file(out)  # a wrong-kind output fails now, not after the export and its parity check
     report = export_onnx(weights, out, imgsz=imgsz, opset=opset, check=not no_check)
     summary = {"command": "export", "format": fmt, "weights": str(weights), **report}
     if json_out:

@@ -65,7 +65,10 @@ def extract(
 
     if resume and overwrite:
         raise UsageError("--resume and --overwrite contradict each other")
-    out = Path(out)
+    from harvestcli.core.paths import check_output_dir
+
+    out = check_output_dir(out)  # a wrong-kind output fails now, not after reading the source
+    check_output_dir(out / "color")
     index_path = out / "images.json"
     if index_path.exists() and not (resume or overwrite):
         raise UsageError(f"{out} already holds an extraction (images.json): pass --resume to continue it, "

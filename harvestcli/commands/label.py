@@ -61,6 +61,11 @@ def label(
         raise UsageError("give either --fit SEED.json (learn a new model) or --model M (reuse one), not both")
     if fit_seed is not None and not fit_seed.is_file():
         raise InputError(fit_seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
+    from harvestcli.core.paths import check_output_dir
+
+    check_output_dir(out)  # a wrong-kind output fails now, not after labelling every frame
+    if fmt != "coco":
+        check_output_dir(out / fmt)
 
     from harvestcli.core.atomic import write_yaml
     from harvestcli.core.io.formats.coco import load_coco, save_coco

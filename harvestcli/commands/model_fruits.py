@@ -68,7 +68,13 @@ def model_fruits(
     from harvestcli.core.errors import UsageError
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.fruits.run import run_model_fruits
+    from harvestcli.core.paths import check_output_dir, check_output_file
 
+    check_output_file(out)  # a wrong-kind output fails now, not after the whole fit
+    if ply is not None:
+        check_output_dir(ply)
+    if mcap_out is not None:
+        check_output_file(mcap_out)
     if clamp not in ("angles", "cone", "none"):
         raise UsageError(f"--clamp must be angles, cone or none, got {clamp!r}")
     px = {} if silhouette_px is None else {"silhouette_px": silhouette_px, "silhouette_px_scored": silhouette_px}

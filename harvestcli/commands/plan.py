@@ -38,8 +38,12 @@ def plan(
     Example: harvest plan --fruits fruits.json --obstacles octree/octree.json --robot robot.yaml --out plan.json
     """
     from harvestcli.core.atomic import write_json
+    from harvestcli.core.paths import check_output_file
     from harvestcli.core.planning import plan_files
 
+    check_output_file(out)  # a wrong-kind output fails now, not after planning
+    if mcap_out is not None:
+        check_output_file(mcap_out)
     def wrap(it, total):
         return progress(it, total=total, description="plan", enabled=not no_progress)
 

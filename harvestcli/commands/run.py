@@ -76,6 +76,9 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
                 fuse: bool = False, device: str = "auto", half: bool = False, resume: bool = False,
                 no_progress: bool = False, options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Parse the settings into the core's configs and run the pipeline (shared with `harvest demo`)."""
+    from harvestcli.core.paths import check_output_dir
+
+    check_output_dir(out)  # a wrong-kind output fails now, not after the first stage
     from ._predict_loop import prefer_passive_openmp
 
     prefer_passive_openmp()  # before torch loads: a shared CPU's cores are not spun away

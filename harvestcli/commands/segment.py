@@ -68,9 +68,16 @@ def segment(
     from harvestcli.core.errors import InputError
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
+    from harvestcli.core.paths import check_output_dir, check_output_file
     from harvestcli.core.predict import PredictConfig, model_summary
     from harvestcli.core.segment import Segmenter, SegmentationWriter
 
+    check_output_dir(out)  # a wrong-kind output fails now, not after the whole run
+    check_output_dir(out / "semantic")
+    if overlays:
+        check_output_dir(out / "overlays")
+    if mcap_out is not None:
+        check_output_file(mcap_out)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det)
     if weights is None:

@@ -37,8 +37,10 @@ def synth(
 
     Example: harvest synth --out synth --frames 20 --seed 1 --format ros2 --occlusion high --workers 2
     """
+    from harvestcli.core.paths import check_output_dir
     from harvestcli.core.synth import SynthConfig, default_workers, parse_range, parse_size, run_synth
 
+    check_output_dir(out)  # a file, or a path under a file, fails now
     width, height = parse_size(size)
     config = SynthConfig(frames=frames, seed=seed, format=fmt, width=width, height=height,
                          distance_m=parse_range(distance), occlusion=occlusion, look=look)

@@ -147,6 +147,9 @@ def train(
 
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
+    from harvestcli.core.paths import check_output_dir
+
+    check_output_dir(out)  # a wrong-kind output fails now, not after loading the data and training
     config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
                          model=model, backbone=backbone, width=width,
                          pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,

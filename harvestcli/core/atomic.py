@@ -9,15 +9,18 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
+from harvestcli.core.paths import check_output_file
+
 
 @contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success it replaces `path`, on error it is removed.
 
     The temporary name keeps the target's suffix so writers that choose a format by extension
-    (OpenCV, PLY writers) still work.
+    (OpenCV, PLY writers) still work. A target that cannot be a file (a folder, a parent that is a file) is an
+    InputError naming it, before anything is written.
     """
-    target = Path(path)
+    target = check_output_file(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}", dir=target.parent)
     os.close(fd)

@@ -173,7 +173,9 @@ def test_same_files_as_the_stage_commands(run_dir, synth, tmp_path):
     preds = run_dir / "predictions.json"
     run_model_fruits(synth / "color", predictions_path=preds, out_path=tmp_path / "fruits.json", config=FruitConfig(),
                      source_options=_options(synth))
-    assert json.loads((tmp_path / "fruits.json").read_text()) == json.loads((run_dir / "fruits.json").read_text())
+    alone = json.loads((tmp_path / "fruits.json").read_text())
+    assert alone.pop("inputs")["predictions"] == str(preds.resolve())  # what model-fruits --resume checks
+    assert alone == json.loads((run_dir / "fruits.json").read_text())
     run_build_octree(source=synth / "color", options=_options(synth), predictions=preds, fruits=tmp_path / "fruits.json",
                      out=tmp_path / "oct", config=_workspace(), per_frame=True)
     for name in ("000000", "000001"):

@@ -92,8 +92,9 @@ def detect(
                                              end=end, limit=limit))
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     detector = Detector.load(weights, config=config)
-    settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": detector.imgsz,
-                "half": half, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap if tile else None}
+    settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
+                "iou": iou, "imgsz": detector.imgsz, "half": half, "max_det": max_det, "tile": tile,
+                "tile_overlap": tile_overlap if tile else None}
     writer = PredictionsWriter(out, settings=settings, resume=resume)
 
     from harvestcli.core.atomic import write_yaml

@@ -89,8 +89,8 @@ def segment(
                                              end=end, limit=limit))
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     segmenter = Segmenter.load(weights, config=config)
-    settings = {"weights": str(Path(weights).resolve()), "conf": conf, "iou": iou, "imgsz": segmenter.imgsz,
-                "half": half, "max_det": max_det}
+    settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
+                "iou": iou, "imgsz": segmenter.imgsz, "half": half, "max_det": max_det}
     writer = SegmentationWriter(out, settings=settings, resume=resume)
     write_yaml(out / "args.yaml", {
         "command": "segment", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf,

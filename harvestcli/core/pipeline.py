@@ -289,8 +289,9 @@ def run_pipeline(
         prev_settings, prev_records = _read_part(part) if part.is_file() else _read_finished(out)
         _check_settings(prev_settings, settings, part if part.is_file() else out / SUMMARY_NAME)
         previous = {r["key"]: r for r in prev_records}
-    seg_settings = {"weights": str(weights.resolve()), "conf": config.predict.conf_thr, "iou": config.predict.iou_thr,
-                    "imgsz": segmenter.imgsz, "half": config.predict.half, "max_det": config.predict.max_det}
+    seg_settings = {"source": str(source_path.resolve()), "weights": str(weights.resolve()),
+                    "conf": config.predict.conf_thr, "iou": config.predict.iou_thr, "imgsz": segmenter.imgsz,
+                    "half": config.predict.half, "max_det": config.predict.max_det}
     writer = SegmentationWriter(out, settings=seg_settings, resume=resume)
     if args is not None:
         write_yaml(out / "args.yaml", args)

@@ -548,7 +548,7 @@ class PredictionsWriter:
     def _check_settings(self, previous: dict[str, Any] | None, where: Path) -> None:
         if not previous:
             return
-        differ = [k for k in ("weights", "conf", "iou", "imgsz", "half", "tile")
+        differ = [k for k in ("source", "weights", "conf", "iou", "imgsz", "half", "tile")
                   if k in previous and k in self.settings and previous[k] != self.settings[k]]
         if differ:
             said = ", ".join(f"{k} {previous[k]!r} (now {self.settings[k]!r})" for k in differ)

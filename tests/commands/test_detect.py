@@ -151,6 +151,14 @@ def test_resume_skips_done_frames_and_equals_a_full_run(run_cli, weights, folder
     # other settings on resume are refused
     code, _, err = _run(run_cli, folder, "--weights", weights, "--out", part, "--resume", "--conf", "0.3")
     assert code == 2 and "conf" in err
+    # and so is another source: its frames would be mixed with the earlier source's under one summary
+    other = tmp_path / "other"
+    other.mkdir()
+    for f in sorted(folder.iterdir())[:1]:
+        (other / f.name).write_bytes(f.read_bytes())
+    code, _, err = _run(run_cli, other, "--weights", weights, "--out", part, "--resume")
+    assert code == 2 and "source" in err
+    assert json.loads((part / "predictions.json").read_text()) == b
 
 
 def test_bad_weights_and_missing_source_exit_3(run_cli, weights, folder, tmp_path, monkeypatch):

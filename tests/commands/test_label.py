@@ -122,3 +122,10 @@ def test_fit_and_model_together_is_usage_error(run_cli, tmp_path):
     seed = _write_disc_folder(tmp_path / "imgs", DISCS[:1])
     code, _, _ = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--fit", seed, "--model", tmp_path)
     assert code == 2
+
+
+def test_conf_outside_the_ncc_range_is_usage_error(run_cli, tmp_path):
+    """The score is an NCC value: a threshold outside [-1, 1] would silently keep nothing or everything."""
+    for conf in ("2", "-1.5"):
+        code, _, err = run_cli("label", SAMPLES / "orchard" / "images", "--out", tmp_path / "o", "--conf", conf)
+        assert code == 2 and "--conf" in err

@@ -88,6 +88,9 @@ def _render(doc: dict[str, Any], *, out: Path, mcap_out: Path | None) -> None:
                       p["reason"] or "", f"{x:.3f}", f"{y:.3f}", f"{z:.3f}", src, _fmt(p["travel"]),
                       ", ".join(str(b) for b in (p["blocked_by"] or p["own_blocked_by"])) or "")
     con.print(table)
+    if s.get("frames_posed_by_fallback"):
+        con.print(f"[yellow]note:[/yellow] {s['frames_posed_by_fallback']} of {s['frames']} frames are not listed "
+                  "under robot.yaml's frames: and were planned with its top-level T_base_ee")
     unit = "rad" if s["arm"] == "ur5" else "m"
     reasons = ", ".join(f"{k} {v}" for k, v in s["by_reason"].items()) or "none"
     con.print(f"{s['planned']} of {s['fruits']} fruits planned ({s['approach_from_cone']} with an approach from the "

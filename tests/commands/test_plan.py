@@ -132,3 +132,23 @@ def test_tf_topic_gives_the_same_poses(run_cli, synth_ros2, tmp_path):
     assert [p["status"] for p in a["picks"]] == [p["status"] for p in b["picks"]]
     for pa, pb in zip(a["picks"], b["picks"]):
         assert np.allclose(pa["T_base_fruit"], pb["T_base_fruit"], atol=1e-6)
+
+
+def test_frames_missing_from_robot_yaml_are_counted_and_noted(run_cli, synth_dir, tmp_path):
+    """robot.yaml lists per-frame poses, the fruits come from frames it does not list: they are planned with
+    the top-level T_base_ee, and the summary and the table's footer say how many."""
+    fruits = json.loads((synth_dir / "fruits_gt.json").read_text())
+    for fr in fruits["frames"]:
+        fr["key"] = "other/" + fr["key"].replace("/", "_")
+    (tmp_path / "fruits.json").write_text(json.dumps(fruits))
+    out = tmp_path / "plan.json"
+    args = ["plan", "--fruits", tmp_path / "fruits.json", "--robot", synth_dir / "robot.yaml", "--out", out,
+            "--no-progress"]
+    code, stdout, stderr = run_cli(*args, "--json")
+    assert code == 0, stderr
+    assert json.loads(stdout.strip().splitlines()[-1])["frames_posed_by_fallback"] == len(fruits["frames"])
+    code, stdout, stderr = run_cli(*args)
+    assert code == 0 and "not listed under robot.yaml's frames:" in stdout
+    code, stdout, _ = run_cli("plan", "--fruits", synth_dir / "fruits_gt.json", "--robot", synth_dir / "robot.yaml",
+                              "--out", out, "--no-progress", "--json")
+    assert json.loads(stdout.strip().splitlines()[-1])["frames_posed_by_fallback"] == 0

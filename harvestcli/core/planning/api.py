@@ -68,6 +68,8 @@ def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
     doc = finish_plan(cfg, picks, obstacles=obs_base, frames=frame_docs, home_T_base_ee=first_ee)
     doc["summary"]["frames"] = len(frames)
     doc["summary"]["obstacles_frame"] = obs_frame
+    # robot.yaml lists per-frame poses but not these frames' keys (fruits of another recording?): say so
+    doc["summary"]["frames_posed_by_fallback"] = len(poses.fallback_keys)
     return PlanResult(doc=doc, robot=cfg, obstacles=obs_base, frames=frames)
 
 

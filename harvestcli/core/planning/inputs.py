@@ -169,6 +169,7 @@ class PoseSource:
     def __init__(self, robot: RobotConfig, *, recording: Path | None = None) -> None:
         self.robot = robot
         self.tf = None
+        self.fallback_keys: list[str] = []  # frames posed by the top-level T_base_ee though `frames:` lists others
         rec = recording or robot.recording
         if robot.tf_topic is not None:
             if rec is None:
@@ -212,6 +213,8 @@ class PoseSource:
         if len(hits) == 1:
             return r.frame_poses[hits[0]]
         if r.T_base_ee is not None:
+            if r.frame_poses and key not in self.fallback_keys:
+                self.fallback_keys.append(key)
             return r.T_base_ee
         listed = ", ".join(list(r.frame_poses)[:5]) + (" ..." if len(r.frame_poses) > 5 else "")
         raise InputError(r.path, f"key frames: no T_base_ee for frame {key!r} (listed: {listed}) and no "

@@ -108,6 +108,11 @@ def train(
                                             "branch logits stay --init's, bit for bit; best epoch by mask IoU.")] = False,
     mask_lovasz: Annotated[float, typer.Option("--mask-lovasz", min=0.0, help="dasnet-v2: add this weight times "
                                                "each mask's Lovasz hinge (the IoU's surrogate) to its BCE.")] = 0.0,
+    min_visible: Annotated[float, typer.Option("--min-visible", min=0.0, max=1.0, help="Augmentation: a box-only "
+                                               "object cut by the random crop stays a target while this share of "
+                                               "its box remains (masked objects: while any pixel does). Lower it "
+                                               "when the labels box the visible part of fruit cut by the image "
+                                               "edge, as tiles cut from larger photos do.")] = 0.4,
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
     pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
                                                        "ResNet state dict); never downloaded.")] = None,
@@ -156,7 +161,7 @@ def train(
                          epochs=epochs, batch=batch,
                          imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
                          amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
-                         mask_only=mask_only, mask_lovasz=mask_lovasz)
+                         mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible)
     rank = int(os.environ.get("RANK", 0))
     reporter = _Reporter(enabled=not no_progress and rank == 0)
     try:

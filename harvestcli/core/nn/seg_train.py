@@ -20,7 +20,8 @@ import torch
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.nn.dasnet import SCHEDULES, VARIANTS, frozen_modules, set_trainable
 from harvestcli.core.nn.losses import LossConfig
-from harvestcli.core.nn.seg_data import SegSample, SegTrainDataset, seg_collate, seg_samples_from_dataset
+from harvestcli.core.nn.seg_data import (SegAugmentConfig, SegSample, SegTrainDataset, seg_collate,
+                                         seg_samples_from_dataset)
 from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
 from harvestcli.core.records import Annotation, Dataset
 
@@ -134,7 +135,8 @@ class SegTask:
         return np.concatenate([wh * rng.uniform(0.5, 1.5, (len(wh), 1)) for _ in range(draws)])
 
     def dataset(self, samples: list[SegSample], *, imgsz: int, seed: int) -> SegTrainDataset:
-        return SegTrainDataset(samples, imgsz=imgsz, seed=seed, mask_size=self.mask_size)
+        return SegTrainDataset(samples, imgsz=imgsz, seed=seed, mask_size=self.mask_size,
+                               aug=SegAugmentConfig(min_visible=self.config.min_visible))
 
     collate = staticmethod(seg_collate)
 

@@ -89,10 +89,16 @@ class TrainConfig:
     sem_weight: float = 2.0
     mask_only: bool = False  # dasnet-v2: train the mask path alone (nn.seg_train.mask_only_frozen_modules)
     mask_lovasz: float = 0.0  # dasnet-v2: weight of each mask's Lovasz hinge beside its BCE (nn.seg_losses)
+    # a box-only object cut by the augmentation's crop stays a target while this share of its box remains
+    # (masked objects stay while any of their pixels does); lower where the labels box the visible part of fruit
+    # cut by the image edge, as orchard tiles' do (nn.data / nn.seg_data)
+    min_visible: float = 0.4
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise UsageError(f"unknown --model {self.model!r}; choose one of {', '.join(MODELS)}")
+        if not 0.0 <= self.min_visible <= 1.0:
+            raise UsageError(f"--min-visible must lie in [0, 1], got {self.min_visible}")
         if (self.mask_only or self.mask_lovasz) and self.model != "dasnet-v2":
             raise UsageError("--mask-only and --mask-lovasz apply to dasnet-v2 (its mask decoder)")
         if self.model != "lednet":
@@ -313,7 +319,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     if not train_samples:
         raise InputError(config.data[0], "no training images")
     val_samples = samples_from_dataset(val_ds, category_ids=config.category_ids) if val_ds else []
-    aug = AugmentConfig()
+    aug = AugmentConfig(min_visible=config.min_visible)
 
     if ckpt is not None:
         model_config: ModelConfig = ckpt["model_config"]

@@ -759,3 +759,36 @@ def test_mask_only_needs_a_dasnet_v2_of_the_same_design(tmp_path):
                           mask_only=True, **common))
     # a run saved with a resolved --freeze-epochs resumes (--mask-only ignores it); the CLI refuses it given
     TrainConfig(data=["x"], out="o", model="dasnet-v2", init="w.pt", mask_only=True, epochs=3, freeze_epochs=2)
+
+
+def test_min_visible_decides_which_cut_box_only_objects_stay_targets(tmp_path):
+    """Box-only labels (real tiles) of fruit cut by the augmentation's crop: kept while min_visible of the box
+    remains; lower min_visible keeps the slivers the tiles' own labels box at their edges (TrainConfig wiring)."""
+    import cv2
+
+    from harvestcli.core.errors import UsageError
+    from harvestcli.core.nn.seg_data import SegAugmentConfig, SegSample, make_training_example
+    from harvestcli.core.nn.seg_train import SegTask
+    from harvestcli.core.nn.train import TrainConfig
+
+    cv2.imwrite(str(tmp_path / "t.png"), np.full((128, 128, 3), 90, np.uint8))
+    xs = np.arange(4) * 32.0 + 1
+    boxes = np.array([[x, y, x + 30, y + 30] for y in xs for x in xs], np.float32)
+    sample = SegSample(path=tmp_path / "t.png", boxes=boxes, classes=np.zeros(len(boxes), np.int64),
+                       rles=(None,) * len(boxes), width=128, height=128)
+
+    def targets(min_visible: float, seed: int) -> np.ndarray:
+        aug = SegAugmentConfig(scale_min=1.0, scale_max=1.0, rotate_p=0.0, flip_p=0.0, value=(1, 1),
+                               saturation=(1, 1), min_visible=min_visible)
+        return make_training_example(sample, imgsz=64, mask_size=28, rng=np.random.default_rng(seed), aug=aug)["targets"]
+
+    kept = {m: [len(targets(m, s)) for s in range(12)] for m in (0.1, 0.4)}
+    assert all(a >= b for a, b in zip(kept[0.1], kept[0.4])) and sum(kept[0.1]) > sum(kept[0.4])
+    for s in range(12):  # what 0.4 keeps has at least 0.4 of its 30 x 30 box; 0.1 keeps boxes down to 0.1
+        for m in (0.1, 0.4):
+            t = targets(m, s)
+            assert ((t[:, 3] - t[:, 1]) * (t[:, 4] - t[:, 2]) >= m * 900 - 1e-3).all()
+    config = TrainConfig(data=["x"], out=str(tmp_path / "o"), model="dasnet-v2", min_visible=0.1)
+    assert SegTask(config).dataset([sample], imgsz=64, seed=0).aug.min_visible == 0.1
+    with pytest.raises(UsageError, match="min-visible"):
+        TrainConfig(data=["x"], out=str(tmp_path / "o"), min_visible=1.5)

@@ -24,7 +24,10 @@
 # FT_LR (default 2e-4), backbone frozen for the first FT_FREEZE epochs (default N/2).
 # Second fine-tune (FINETUNE2=N, with FINETUNE): N epochs in RUN/finetune2, `--init` from the fine-tune's PICK
 # epoch, lr FT2_LR (default 1e-4), backbone frozen FT2_FREEZE epochs (default N/3 rounded up), the real tiles
-# FT2_TILES times per epoch (default 2), best epoch on the 200 calib frames.
+# FT2_TILES times per epoch (default 2), --min-visible FT2_MIN_VISIBLE (default 0.1: a real tile's apple cut by the
+# random crop stays a target down to a tenth of its box, as the tiles' own labels box apples cut by the tile edge,
+# down to about that share; at train's default 0.4 the crop taught the network that such slivers are background,
+# and the photos' edge apples cut below 0.4 were found 26% of the time), best epoch on the 200 calib frames.
 # Mask fine-tune (MASKFT=N, with FINETUNE2): N epochs in RUN/maskft, `--init` from the second fine-tune's PICK epoch,
 # `--mask-only` (the mask embeddings and decoder alone train, so the boxes, scores and branch logits stay bit for
 # bit those of the epoch it starts from, and so does the calibration) with `--mask-lovasz MF_LOVASZ` (default 3:
@@ -41,9 +44,9 @@
 # So the real validation figures in the sidecar are in-sample for this one scalar; the test photos' are not.
 # The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 MASKFT=24 THREADS=2 PICK=best
 # scripts/train_default_segmenter.sh RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16
-# (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice; its best epoch
-# 7), then the mask path alone 24 epochs (Lovasz weight 3; its best epoch 24 packaged; figures in the sidecar;
-# ~65 + 35 + 21 + 25 min on the 2-core machine). DST=PATH packages elsewhere.
+# (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice, --min-visible
+# 0.1; its best epoch 5), then the mask path alone 24 epochs (Lovasz weight 3; its best epoch 24 packaged; figures
+# in the sidecar; ~65 + 35 + 25 + 25 min on the 2-core machine). DST=PATH packages elsewhere.
 # How it was run: the 34 epochs are an earlier bundle's run, trained before the mask decoder read the network's
 # own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0); the fine-tune then taught
 # it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that way from the first
@@ -52,7 +55,10 @@
 # schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4). The maskft stage ran as
 # `MASKFT=16 MF_LOVASZ=3 ... RUN 16 maskft` with commit d8f9a40's --mask-only (its best epoch a box-F1 tie broken
 # by mask IoU, the same pick as today's ranking by mask IoU; the same frames and batches), then was resumed to 24
-# (`harvest train ... --out RUN/maskft --resume --epochs 24`: equal to MASKFT=24, as above).
+# (`harvest train ... --out RUN/maskft --resume --epochs 24`: equal to MASKFT=24, as above). That was the bundle
+# of commit 530d2ef; today's bundle redid the finetune2 and maskft stages from the same first fine-tune with the
+# min_visible of box-only objects at 0.1, set by an environment override of SegAugmentConfig's default before the
+# --min-visible option existed (the same SegAugmentConfig; args.yaml of that finetune2 was given the key by hand).
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
 # Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) ->
@@ -166,7 +172,8 @@ finetune2() {  # a second, gentler fine-tune from the first one's $PICK epoch: t
   for _ in $(seq "${FT2_TILES:-2}"); do tiles+=("$S/tiles-train.json"); done
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "${tiles[@]}" --val "$RUN/synth/calib/annotations.json" \
     --out "$RUN/finetune2" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune/weights/$PICK.pt" --epochs "$n" --freeze-epochs "${FT2_FREEZE:-$(((n + 2) / 3))}" \
-    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT2_LR:-1e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
+    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT2_LR:-1e-4}" --min-visible "${FT2_MIN_VISIBLE:-0.1}" \
+    --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 
 maskft() {  # the mask path alone, from the second fine-tune's $PICK epoch (detection and branches stay as they are)
@@ -190,17 +197,17 @@ metrics = json.loads((run / "metrics.json").read_text())
 def trained(stage):  # what a fine-tune stage ran with (its args.yaml), not what this call's environment says
     a = yaml.safe_load((Path(root) / stage / "args.yaml").read_text())
     tiles = sum(Path(d).name == "tiles-train.json" for d in a["data"])
-    return a["lr"], a["freeze_epochs"], tiles, a.get("mask_lovasz", 0.0)
+    return a["lr"], a["freeze_epochs"], tiles, a.get("mask_lovasz", 0.0), a.get("min_visible", 0.4)
 recipe = f"scripts/train_default_segmenter.sh RUN {epochs}" + (f", then MORE_EPOCHS={more} (--resume)" if more else "")
 if ft:
-    lr, freeze, _, _ = trained("finetune")
+    lr, freeze, _, _, _ = trained("finetune")
     recipe += f", then FINETUNE={ft} (--init the last epoch, lr {lr:g}, backbone frozen {freeze})"
 if ft2:
-    lr, freeze, tiles, _ = trained("finetune2")
+    lr, freeze, tiles, _, min_visible = trained("finetune2")
     recipe += (f", then FINETUNE2={ft2} (--init the fine-tune's {pick} epoch, lr {lr:g}, backbone frozen {freeze}, "
-               f"the real tiles {tiles}x per epoch, validated on the calib frames)")
+               f"the real tiles {tiles}x per epoch, --min-visible {min_visible:g}, validated on the calib frames)")
 if mft:
-    lr, _, _, lovasz = trained("maskft")
+    lr, _, _, lovasz, _ = trained("maskft")
     recipe += (f", then MASKFT={mft} (--init the second fine-tune's {pick} epoch, --mask-only --mask-lovasz {lovasz:g}, "
                f"lr {lr:g}, synthetic frames only, validated on the calib frames)")
 if pick == "last":

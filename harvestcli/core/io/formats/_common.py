@@ -287,16 +287,8 @@ def image_sizes_wh(path: Path) -> list[tuple[int, int]]:
 
 
 def image_size_wh(path: Path) -> tuple[int, int]:
-    """(width, height) from the image header, without decoding the pixels."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as img:
-            return int(img.size[0]), int(img.size[1])
-    except FileNotFoundError:
-        raise InputError(path, "image file not found") from None
-    except (UnidentifiedImageError, OSError) as err:
-        raise InputError(path, f"cannot read image size (corrupt or not an image: {err})") from None
+    """(width, height) from the image header as stored, without decoding the pixels."""
+    return image_sizes_wh(path)[0]
 
 
 # -- polygons -----------------------------------------------------------------------------------------------------

@@ -97,17 +97,6 @@ def detect(
                 "tile_overlap": tile_overlap if tile else None}
     writer = PredictionsWriter(out, settings=settings, resume=resume)
 
-    from harvestcli.core.atomic import write_yaml
-
-    write_yaml(out / "args.yaml", {
-        "command": "detect", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf, "iou": iou,
-        "imgsz": detector.imgsz, "batch": batch, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap,
-        "overlays": overlays,
-        "mcap_out": str(mcap_out) if mcap_out else None, "mcap_images": mcap_images, "device": device, "half": half,
-        "resume": resume, "omp_wait_policy": omp_wait, "color_topic": color_topic, "recursive": recursive,
-        "every": every, "start": start,
-        "end": end, "limit": limit,
-    })
 
     overlay_dir = out / "overlays" if overlays else None
     names = {int(c): n for c, n in zip(detector.category_ids, detector.model_config.category_names)}
@@ -124,6 +113,19 @@ def detect(
         info={"description": "harvest detect", "model": model_summary(detector)}, overlay_dir=overlay_dir,
         draw=draw, mcap_out=mcap_out,
         log_frame=lambda log, det, index: _log_frame(log, det, index=index, image_format=mcap_images))
+    # written with the outputs, so it describes the run that made them (a run failing on bad input leaves the
+    # earlier run's args.yaml beside the earlier run's predictions)
+    from harvestcli.core.atomic import write_yaml
+
+    write_yaml(out / "args.yaml", {
+        "command": "detect", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf, "iou": iou,
+        "imgsz": detector.imgsz, "batch": batch, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap,
+        "overlays": overlays,
+        "mcap_out": str(mcap_out) if mcap_out else None, "mcap_images": mcap_images, "device": device, "half": half,
+        "resume": resume, "omp_wait_policy": omp_wait, "color_topic": color_topic, "recursive": recursive,
+        "every": every, "start": start,
+        "end": end, "limit": limit,
+    })
     n_new, n_skipped, n_boxes, elapsed, counts = done.images, done.skipped, done.found, done.seconds, done.counts
     t = detector.timings
     summary: dict[str, Any] = {

@@ -108,17 +108,21 @@ def label(
     next_image = max((im.id for im in images), default=0) + 1
     next_ann = max((a.id for a in annotations), default=0) + 1
 
-    write_yaml(out / "args.yaml", {
+    args = {  # written with labels.json, so it describes the run that made them (see save)
         "command": "label", "source": str(source), "out": str(out), "fit": str(fit_seed) if fit_seed else None,
         "model": str(model_path), "filter": labeller.use_filter, "conf": threshold, "format": fmt,
         "resume": resume, "every": every, "start": start, "end": end, "limit": limit, "color_topic": color_topic,
         "workers": workers,
-    })
+    }
 
     def dataset() -> Dataset:
         return Dataset(images=images, annotations=annotations, categories=[dict(CATEGORIES[0])],
                        info={"description": "harvest label (automatic labels)", "labeller": str(model_path),
                              "score": "NCC of the template refinement", "conf": threshold})
+
+    def save(ds: Dataset) -> None:
+        save_coco(labels_path, ds)
+        write_yaml(out / "args.yaml", args)
 
     n_new = n_labels = skipped = 0
     t0 = time.perf_counter()
@@ -153,10 +157,10 @@ def label(
             n_labels += 1
         n_new += 1
         if n_new % CHECKPOINT_EVERY == 0:
-            save_coco(labels_path, dataset())
+            save(dataset())
     elapsed = time.perf_counter() - t0
     ds = dataset()
-    save_coco(labels_path, ds)
+    save(ds)
     if fmt != "coco":
         from harvestcli.core.io.formats import save_dataset
 

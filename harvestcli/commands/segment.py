@@ -92,13 +92,6 @@ def segment(
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
                 "iou": iou, "imgsz": segmenter.imgsz, "half": half, "max_det": max_det}
     writer = SegmentationWriter(out, settings=settings, resume=resume)
-    write_yaml(out / "args.yaml", {
-        "command": "segment", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf,
-        "iou": iou, "imgsz": segmenter.imgsz, "batch": batch, "max_det": max_det, "overlays": overlays,
-        "mcap_out": str(mcap_out) if mcap_out else None, "device": device, "half": half, "resume": resume,
-        "color_topic": color_topic, "recursive": recursive, "every": every, "start": start, "end": end,
-        "limit": limit, "omp_wait_policy": omp_wait,
-    })
     overlay_dir = out / "overlays" if overlays else None
 
     def draw(seg):
@@ -112,6 +105,15 @@ def segment(
         total=src.count_hint(), description="segment", no_progress=no_progress,
         info={"description": "harvest segment", "model": model_summary(segmenter)}, overlay_dir=overlay_dir,
         draw=draw, mcap_out=mcap_out, log_frame=_log_frame)
+    # written with the outputs, so it describes the run that made them (a run failing on bad input leaves the
+    # earlier run's args.yaml beside the earlier run's predictions)
+    write_yaml(out / "args.yaml", {
+        "command": "segment", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf,
+        "iou": iou, "imgsz": segmenter.imgsz, "batch": batch, "max_det": max_det, "overlays": overlays,
+        "mcap_out": str(mcap_out) if mcap_out else None, "device": device, "half": half, "resume": resume,
+        "color_topic": color_topic, "recursive": recursive, "every": every, "start": start, "end": end,
+        "limit": limit, "omp_wait_policy": omp_wait,
+    })
     n_new, n_skipped, n_apples, elapsed, counts = done.images, done.skipped, done.found, done.seconds, done.counts
     summary: dict[str, Any] = {
         "command": "segment", "predictions": str(writer.path), "semantic_dir": str(out / "semantic"),

@@ -179,6 +179,24 @@ def test_bad_weights_and_missing_source_exit_3(run_cli, weights, folder, tmp_pat
     assert not (tmp_path / "o").exists()
 
 
+def test_a_run_failing_on_a_corrupt_frame_keeps_the_earlier_runs_args(run_cli, weights, folder, tmp_path):
+    """args.yaml is written with the outputs: a rerun into the same folder that stops on bad input leaves the
+    earlier run's args.yaml beside the earlier run's predictions.json."""
+    import yaml
+
+    out = tmp_path / "det"
+    code, _, err = _run(run_cli, folder, "--weights", weights, "--out", out)
+    assert code == 0, err
+    before = (out / "args.yaml").read_text(), (out / "predictions.json").read_text()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "a.jpg").write_bytes(b"not a jpeg")
+    code, _, err = _run(run_cli, bad, "--weights", weights, "--out", out, "--conf", "0.3")
+    assert code == 3 and "a.jpg" in err
+    assert ((out / "args.yaml").read_text(), (out / "predictions.json").read_text()) == before
+    assert yaml.safe_load(before[0])["source"] == str(folder)
+
+
 def test_help_has_an_example(run_cli):
     code, out, _ = run_cli("detect", "--help")
     assert code == 0 and "harvest detect" in out and "--mcap-out" in out

@@ -113,6 +113,9 @@ def train(
                                                "its box remains (masked objects: while any pixel does). Lower it "
                                                "when the labels box the visible part of fruit cut by the image "
                                                "edge, as tiles cut from larger photos do.")] = 0.4,
+    keep_epochs: Annotated[bool, typer.Option("--keep-epochs", help="Also keep every epoch's weights as "
+                                              "OUT/weights/epochNNN.pt (beside best.pt and last.pt), to choose "
+                                              "an epoch afterwards on other data.")] = False,
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
     pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
                                                        "ResNet state dict); never downloaded.")] = None,
@@ -161,7 +164,8 @@ def train(
                          epochs=epochs, batch=batch,
                          imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
                          amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
-                         mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible)
+                         mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible,
+                         keep_epochs=keep_epochs)
     rank = int(os.environ.get("RANK", 0))
     reporter = _Reporter(enabled=not no_progress and rank == 0)
     try:

@@ -39,11 +39,11 @@ def test_train_one_epoch_writes_run(tmp_path, run_cli):
     data = _tiny(tmp_path / "d")
     out = tmp_path / "run"
     code, stdout, stderr = run_cli("train", data, "--val", data, "--out", out, "--epochs", "1", "--batch", "2",
-                                   "--imgsz", "64", "--width", "0.25", "--device", "cpu", "--json")
+                                   "--imgsz", "64", "--width", "0.25", "--device", "cpu", "--keep-epochs", "--json")
     assert code == 0, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["epochs"] == 1 and summary["best_epoch"] == 1
-    for f in ("weights/best.pt", "weights/last.pt", "metrics.csv", "metrics.json", "args.yaml"):
+    for f in ("weights/best.pt", "weights/last.pt", "weights/epoch001.pt", "metrics.csv", "metrics.json", "args.yaml"):
         assert (out / f).is_file(), f
     assert (out / "metrics.csv").read_text().splitlines()[0].startswith("epoch,lr,loss")
     assert "epoch 1/1" in stderr

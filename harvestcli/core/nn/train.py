@@ -93,6 +93,9 @@ class TrainConfig:
     # (masked objects stay while any of their pixels does); lower where the labels box the visible part of fruit
     # cut by the image edge, as orchard tiles' do (nn.data / nn.seg_data)
     min_visible: float = 0.4
+    # also keep every epoch's weights as weights/epoch{N:03d}.pt, for choosing an epoch afterwards on figures
+    # the validation set cannot give (other data, the threshold a later calibration fits)
+    keep_epochs: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -127,6 +130,11 @@ class TrainConfig:
 
 
 # -- setup --------------------------------------------------------------------------------------------------------
+
+def epoch_weights_path(out: str | Path, epoch: int) -> Path:
+    """Where `--keep-epochs` keeps epoch `epoch`'s (1-based) weights."""
+    return Path(out) / "weights" / f"epoch{epoch:03d}.pt"
+
 
 def _dist_env() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
@@ -474,6 +482,9 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             save_checkpoint(last_path, model_config=model_config, model_state=state, extra=extra)
             if improved:
                 save_checkpoint(best_path, model_config=model_config, model_state=state, extra=extra)
+            if config.keep_epochs:
+                save_checkpoint(epoch_weights_path(out, epoch + 1), model_config=model_config, model_state=state,
+                                extra=extra)
             _write_csv(out / "metrics.csv", rows, columns=columns)
             best_row = next(r for r in rows if r["epoch"] == best_epoch)
             write_json(out / "metrics.json", _metrics_json(best_row, rows, config=config, columns=columns), indent=2)

@@ -73,6 +73,25 @@ def test_resume_is_bit_exact(tmp_path, tiny_dataset):
     assert {"f1", "precision", "recall", "ap50", "best_epoch", "iou_thr", "conf_thr"} <= set(m)
 
 
+def test_keep_epochs_keeps_every_epochs_weights(tmp_path, tiny_dataset):
+    """--keep-epochs: weights/epochNNN.pt of every epoch, each the state that epoch ended with (the last one equals
+    last.pt); without it only best.pt and last.pt."""
+    from harvestcli.core.nn.train import epoch_weights_path
+
+    kept, plain = tmp_path / "kept", tmp_path / "plain"
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(kept), keep_epochs=True, **TINY))
+    train(TrainConfig(data=[str(tiny_dataset)], out=str(plain), **TINY))
+    assert sorted(p.name for p in (kept / "weights").glob("epoch*.pt")) == ["epoch001.pt", "epoch002.pt"]
+    assert epoch_weights_path(kept, 2) == kept / "weights" / "epoch002.pt"
+    assert not list((plain / "weights").glob("epoch*.pt"))
+    first, second, last = (_state(kept / "weights" / f) for f in ("epoch001.pt", "epoch002.pt", "last.pt"))
+    assert first["epoch"] == 1 and second["epoch"] == 2
+    assert all(torch.equal(v, last["model"][k]) for k, v in second["model"].items())
+    assert not all(torch.equal(v, second["model"][k]) for k, v in first["model"].items())
+    model, _ = load_model(kept / "weights" / "epoch001.pt")  # a checkpoint like the others
+    assert not model.training
+
+
 def test_checkpoints_load_and_reject_foreign_files(tmp_path, tiny_dataset):
     run = tmp_path / "run"
     train(TrainConfig(data=[str(tiny_dataset)], out=str(run), **{**TINY, "epochs": 1}))

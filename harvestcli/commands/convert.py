@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from harvestcli.commands._console import print_json_line, stdout_console
-from harvestcli.commands._options import JsonFlag, OutDir
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir
 
 app = typer.Typer()
 
@@ -27,6 +27,7 @@ def convert(
                                         "none (labels only; the output is then not self-contained).")] = "link",
     no_masks: Annotated[bool, typer.Option("--no-masks", help="Drop instance masks (YOLO: boxes, not polygons).")]
     = False,
+    no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Convert a label set to another format, with its images, into a self-contained folder.
@@ -49,8 +50,13 @@ def convert(
     if out.exists() and out.resolve() == in_dir.resolve():
         raise UsageError(f"--out {out} is the input's own folder; choose another folder")
     notes: list[str] = []
-    ds = load_dataset(input_path, fmt=in_fmt, check_images=images != "none", notes=notes)
-    result = save_dataset(ds, out, fmt=fmt, images=images, masks=not no_masks)
+
+    def wrap(items, total, stage):  # one display per per-image loop of the reader and the writer
+        return progress(items, total=total, description=f"convert ({stage})", enabled=not no_progress,
+                        unit="images")
+
+    ds = load_dataset(input_path, fmt=in_fmt, check_images=images != "none", notes=notes, progress=wrap)
+    result = save_dataset(ds, out, fmt=fmt, images=images, masks=not no_masks, progress=wrap)
     console = stdout_console()
     console.print(f"{input_path} ({in_fmt}: {len(ds.images)} images, {len(ds.annotations)} objects, "
                   f"{sum(a.rle is not None for a in ds.annotations)} masks) → {result.path} ({fmt})")

@@ -14,8 +14,8 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, stdout_console
-from ._options import JsonFlag, OutDir
+from ._console import print_json_line, progress, stdout_console
+from ._options import JsonFlag, NoProgress, OutDir
 
 app = typer.Typer()
 
@@ -155,6 +155,7 @@ def evaluate(
                                               "(COCO box area small/medium/large).")] = None,
     ignore_extra: Annotated[bool, typer.Option("--ignore-extra", help="Skip prediction images (frames) that are not "
                                                "in the ground truth instead of failing.")] = False,
+    no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Score predictions against ground truth: per-image and pooled P/R/F1, box/mask IoU, COCO AP (equal to
@@ -169,8 +170,13 @@ def evaluate(
     check_output_dir(out)  # a wrong-kind output fails now, not after scoring
     task_name = task.value
     by_name = by.value if by is not None else None
+    unit = "frames" if task_name == "fruits" else "images"
+
+    def wrap(items, total, stage):  # one display per per-image (fruits: per-frame) loop
+        return progress(items, total=total, description=f"evaluate ({stage})", enabled=not no_progress, unit=unit)
+
     ev = run_evaluate(pred, gt_path=gt, task=task_name, iou_thr=iou, conf_thr=conf, max_dets=max_dets, by=by_name,
-                      ignore_extra=ignore_extra)
+                      ignore_extra=ignore_extra, progress=wrap)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_yaml(out / "args.yaml", {"command": "evaluate", "pred": str(pred), "gt": str(gt), "task": task_name,

@@ -6,10 +6,10 @@ from typing import Any
 
 import typer
 
-from ._console import print_json_line, stdout_console
+from ._console import print_json_line, progress, stdout_console
 from ._options import (
-    ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, Recursive, SourceArg,
-    source_options,
+    ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, NoProgress, Recursive,
+    SourceArg, source_options,
 )
 
 app = typer.Typer()
@@ -26,6 +26,7 @@ def info(
     intrinsics: IntrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
+    no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Show what SOURCE holds: format, duration, topics with types and message counts, image encodings and
@@ -39,7 +40,11 @@ def info(
         color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
         depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
     )
-    data = open_source(source, opts).info()
+
+    def wrap(items, total, stage):  # image sources decode a sample of their images for the sizes
+        return progress(items, total=total, description=f"info ({stage})", enabled=not no_progress, unit="images")
+
+    data = open_source(source, opts).info(progress=wrap)
     if json_out:
         print_json_line(data)
         return

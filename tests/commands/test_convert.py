@@ -96,3 +96,35 @@ def test_bad_yolo_line_exit_3(run_cli, tmp_path):
 def test_help_has_example(run_cli):
     code, out, _ = run_cli("convert", "--help")
     assert code == 0 and "Example: harvest convert" in out
+
+
+@pytest.mark.parametrize("fmt, stages", [
+    ("coco", ["checking images", "linking images"]),
+    ("yolo", ["checking images", "linking images", "writing labels"]),
+    ("voc", ["checking images", "linking images", "writing labels"]),
+    ("labelme", ["checking images", "linking images", "writing labels"]),
+    ("cvat", ["checking images", "linking images", "writing labels"]),
+])
+def test_progress_on_stderr_and_no_progress(run_cli, tmp_path, fmt, stages):
+    gt = _coco(tmp_path, n=3)
+    out = tmp_path / "out"
+    code, shown, err = run_cli("convert", gt, "--to", fmt, "--out", out, "--json")
+    assert code == 0, err
+    # run_cli's stderr is not a terminal: plain lines, one per stage at least (the final 'done' line)
+    for stage in stages:
+        assert f"convert ({stage}): 3 images done in" in err
+    code, quiet, err = run_cli("convert", gt, "--to", fmt, "--out", out, "--json", "--no-progress")
+    assert code == 0 and err == ""
+    assert quiet == shown  # stdout, --json summary last, is the same either way
+    assert json.loads(quiet.strip().splitlines()[-1])["images"] == 3
+
+
+@pytest.mark.parametrize("fmt", ["yolo", "voc", "labelme", "cvat"])
+def test_progress_while_reading_each_format(run_cli, tmp_path, fmt):
+    gt = _coco(tmp_path, n=3)
+    code, _, err = run_cli("convert", gt, "--to", fmt, "--out", tmp_path / fmt, "--no-progress")
+    assert code == 0 and err == ""
+    code, _, err = run_cli("convert", tmp_path / fmt, "--to", "coco", "--out", tmp_path / "back", "--json")
+    assert code == 0, err
+    stage = "checking images" if fmt == "cvat" else "reading labels"
+    assert f"convert ({stage}): 3 images done in" in err

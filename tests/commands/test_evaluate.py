@@ -234,6 +234,7 @@ def test_semantic_task(run_cli, tmp_path):
     assert code == 0, err
     s = json.loads(stdout.strip().splitlines()[-1])
     assert s["iou_apple"] == 1.0 and s["iou_branch"] == 1.0 and s["miou"] == 1.0
+    assert "evaluate (scoring): 1 images done in" in err  # the per-image loop's progress, on stderr
     assert (out / "per_image.csv").exists() and not (out / "pr_curve.png").exists()
 
 
@@ -254,6 +255,7 @@ def test_fruits_task(run_cli, tmp_path):
     out = tmp_path / "out"
     code, stdout, err = run_cli("evaluate", pred, "--gt", gt, "--task", "fruits", "--out", out)
     assert code == 0, err
+    assert "evaluate (matching): 1 frames done in" in err  # the per-frame loop's progress, on stderr
     assert "centre acc (5 cm)" in stdout and "0.3-0.5m" in stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["centre_acc_5cm"] == pytest.approx(1 / 3) and m["orient_acc_10deg"] == pytest.approx(1 / 3)
@@ -265,3 +267,19 @@ def test_fruits_task(run_cli, tmp_path):
                                                                               "center_m": [0, 0, 1]}]}]})
     code, _, err = run_cli("evaluate", bad, "--gt", gt, "--task", "fruits", "--out", out)
     assert code == 3 and "bad.json" in err and "frames[0].fruits[0]: missing key 'radius_m'" in err
+
+
+@pytest.mark.parametrize("task, stages", [("detect", ["matching"]), ("segment", ["matching", "mask IoU"])])
+def test_progress_on_stderr_and_no_progress(run_cli, files, task, stages):
+    out = files["dir"] / "e"
+    args = ("evaluate", files["pred"], "--gt", files["gt"], "--task", task, "--out", out, "--json")
+    code, shown, err = run_cli(*args)
+    assert code == 0, err
+    # run_cli's stderr is not a terminal: plain lines, at least the final one of each per-image loop
+    for stage in stages:
+        assert f"evaluate ({stage}): 3 images done in" in err
+    metrics = (out / "metrics.json").read_text()
+    code, quiet, err = run_cli(*args, "--no-progress")
+    assert code == 0 and err == ""
+    assert quiet == shown and (out / "metrics.json").read_text() == metrics
+    assert json.loads(quiet.strip().splitlines()[-1])["n_images"] == 3

@@ -70,3 +70,19 @@ def test_image_folder(run_cli, tmp_path):
 def test_missing_path(run_cli, tmp_path):
     code, _, err = run_cli("info", tmp_path / "nope.bag")
     assert code == 3 and "nope.bag: no such file" in err
+
+
+def test_image_folder_progress_and_no_progress(run_cli, tmp_path):
+    import cv2
+
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((4, 6, 3), np.uint8))
+    for args in ([], ["--json"]):
+        code, shown, err = run_cli("info", tmp_path, *args)
+        assert code == 0, err
+        # run_cli's stderr is not a terminal: plain progress lines over the sampled images
+        assert "info (image sizes): 3 images done in" in err
+        code, quiet, err = run_cli("info", tmp_path, *args, "--no-progress")
+        assert code == 0 and err == ""
+        assert quiet == shown
+    assert json.loads(quiet.strip().splitlines()[-1])["images"] == 3

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Iterator, NamedTuple
 
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn
 from harvestcli.core.records import CameraIntrinsics, Frame
 
 from .sources import Source, SourceOptions, selected_count
@@ -458,7 +459,9 @@ class RecordingSource(Source):
 
     # -- info ---------------------------------------------------------------------------------------------
 
-    def info(self) -> dict[str, Any]:
+    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+        """Topics, counts and the first message of each image/CameraInfo topic: read from the index and one
+        message per topic, no per-frame loop, so `progress` is accepted and not called."""
         from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
 
         plan = self._plan

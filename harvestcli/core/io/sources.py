@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import CameraIntrinsics, Frame
 
 from .formats.coco import resolve_image_file
@@ -65,8 +66,9 @@ class Source(abc.ABC):
         """Frames in order, after the selection options (every/start/end/limit) are applied."""
 
     @abc.abstractmethod
-    def info(self) -> dict[str, Any]:
-        """What the source holds, JSON-able: format, counts, topics, sizes, RGB-D pairing."""
+    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+        """What the source holds, JSON-able: format, counts, topics, sizes, RGB-D pairing. `progress` wraps a
+        per-image loop, where there is one (see `core.progress`)."""
 
     def count_hint(self) -> int | None:
         """How many frames `frames()` will yield, when known cheaply (for progress bars)."""
@@ -235,14 +237,15 @@ class _ImageListSource(Source):
                 return
             yield self._frame(key, image_path)
 
-    def info(self) -> dict[str, Any]:
+    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
         sizes: dict[str, int] = {}
         from .images import _cv2
 
         cv2 = _cv2()  # quiet: a missing file is counted, not warned about
 
         unreadable = 0
-        for _, p in self._items[:50]:  # a sample: info must stay fast on big folders
+        # a sample: info must stay fast on big folders
+        for _, p in tracked(self._items[:50], progress=progress, stage="image sizes"):
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # as the frames are read: EXIF orientation applied
             if img is None:
                 unreadable += 1

@@ -33,6 +33,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset
 
 CONF_GRID = np.round(np.linspace(0.0, 1.0, 101), 10)
@@ -155,8 +156,10 @@ class ImageMatches:
         return len(self.gt)
 
 
-def match_images(gt: Dataset, pred: Dataset, *, iou_thr: float) -> list[ImageMatches]:
-    """Match every prediction of every GT image (all scores); `pred` uses GT's image ids.
+def match_images(gt: Dataset, pred: Dataset, *, iou_thr: float,
+                 progress: ProgressFn | None = None) -> list[ImageMatches]:
+    """Match every prediction of every GT image (all scores); `pred` uses GT's image ids. `progress` wraps the
+    per-image loop (see `core.progress`).
 
     Because matching is greedy by score, the matches of the predictions with score >= c are the same whether
     or not lower-scored predictions exist, so one matching serves every confidence threshold. Categories are
@@ -183,7 +186,7 @@ def match_images(gt: Dataset, pred: Dataset, *, iou_thr: float) -> list[ImageMat
     from pycocotools import mask as mask_utils
 
     out: list[ImageMatches] = []
-    for k, im in enumerate(gt.images):
+    for k, im in enumerate(tracked(gt.images, progress=progress, stage="matching")):
         gs = g_order[g_start[k]:g_start[k + 1]]
         ps = p_order[p_start[k]:p_start[k + 1]]
         crowd = g_crowd[gs]
@@ -290,12 +293,14 @@ def summarise_counts(rows: Sequence[ImageCounts]) -> dict[str, Any]:
     }
 
 
-def mask_pair_ious(matches: Sequence[ImageMatches], *, conf_thr: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per image: (prediction positions, mask IoUs) of the box-matched pairs with score >= conf_thr."""
+def mask_pair_ious(matches: Sequence[ImageMatches], *, conf_thr: float,
+                   progress: ProgressFn | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per image: (prediction positions, mask IoUs) of the box-matched pairs with score >= conf_thr.
+    `progress` wraps the per-image loop (see `core.progress`)."""
     from pycocotools import mask as mask_utils
 
     out = []
-    for m in matches:
+    for m in tracked(matches, progress=progress, stage="mask IoU"):
         idx = np.flatnonzero((m.scores >= conf_thr) & m.tp)
         if len(idx) == 0:
             out.append((idx, np.zeros(0)))

@@ -20,6 +20,7 @@ from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.io.formats.coco import dataset_from_dict, load_coco, read_json, results_to_dataset
 from harvestcli.core.metrics import detection as det
 from harvestcli.core.metrics.bins import BY_ATTRIBUTE, BY_BINS, bin_of
+from harvestcli.core.progress import ProgressFn
 from harvestcli.core.records import Annotation, Dataset
 
 TASKS = ("detect", "segment", "semantic", "fruits")
@@ -196,24 +197,27 @@ def _by_table(matches: list[det.ImageMatches], *, by: str, conf_thr: float, gt: 
 
 def evaluate_detection(gt: Dataset, pred: Dataset, *, task: str = "detect", iou_thr: float = 0.5,
                        conf_thr: float = 0.5, max_dets: int = 300, by: str | None = None,
-                       gt_path: Path | None = None, curves: bool = True) -> Evaluation:
-    """Box (and, for `segment`, mask) metrics of `pred` (GT image ids) against `gt`."""
+                       gt_path: Path | None = None, curves: bool = True,
+                       progress: ProgressFn | None = None) -> Evaluation:
+    """Box (and, for `segment`, mask) metrics of `pred` (GT image ids) against `gt`. `progress` wraps the
+    per-image loops (see `core.progress`)."""
     with det.gc_paused():
         return _evaluate_detection(gt, pred, task=task, iou_thr=iou_thr, conf_thr=conf_thr, max_dets=max_dets,
-                                   by=by, gt_path=gt_path, curves=curves)
+                                   by=by, gt_path=gt_path, curves=curves, progress=progress)
 
 
 def _evaluate_detection(gt: Dataset, pred: Dataset, *, task: str, iou_thr: float, conf_thr: float, max_dets: int,
-                        by: str | None, gt_path: Path | None, curves: bool) -> Evaluation:
+                        by: str | None, gt_path: Path | None, curves: bool,
+                        progress: ProgressFn | None) -> Evaluation:
     segment = task == "segment"
-    matches = det.match_images(gt, pred, iou_thr=iou_thr)
+    matches = det.match_images(gt, pred, iou_thr=iou_thr, progress=progress)
     rows = det.counts_at(matches, conf_thr=conf_thr)
     metrics: dict[str, Any] = {}
     metrics.update(det.summarise_counts(rows))
     mask_pairs: dict[tuple[int, int], float] | None = None
     if segment:
         mask_pairs = {}
-        pair_ious = det.mask_pair_ious(matches, conf_thr=conf_thr)
+        pair_ious = det.mask_pair_ious(matches, conf_thr=conf_thr, progress=progress)
         for m, r, (idx, ious) in zip(matches, rows, pair_ious):
             mask_pairs.update({(m.image_id, int(i)): float(v) for i, v in zip(idx, ious)})
             r.mask_iou_sum, r.mask_iou_n = float(ious.sum()), len(idx)
@@ -250,15 +254,18 @@ def _evaluate_detection(gt: Dataset, pred: Dataset, *, task: str, iou_thr: float
 # -- the entry point ----------------------------------------------------------------------------------------------
 
 def evaluate(pred_path: Path, *, gt_path: Path, task: str = "detect", iou_thr: float = 0.5, conf_thr: float = 0.5,
-             max_dets: int = 300, by: str | None = None, ignore_extra: bool = False) -> Evaluation:
-    """Load both files, check them, and compute `task`'s metrics; settings are added to the metrics."""
+             max_dets: int = 300, by: str | None = None, ignore_extra: bool = False,
+             progress: ProgressFn | None = None) -> Evaluation:
+    """Load both files, check them, and compute `task`'s metrics; settings are added to the metrics.
+    `progress(items, total, stage)` wraps the per-image (fruits: per-frame) loops so that a caller can show
+    progress (see `core.progress`); COCO AP is one pycocotools call and is not tracked."""
     with det.gc_paused():
         return _evaluate(Path(pred_path), gt_path=Path(gt_path), task=task, iou_thr=iou_thr, conf_thr=conf_thr,
-                         max_dets=max_dets, by=by, ignore_extra=ignore_extra)
+                         max_dets=max_dets, by=by, ignore_extra=ignore_extra, progress=progress)
 
 
 def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf_thr: float, max_dets: int,
-              by: str | None, ignore_extra: bool) -> Evaluation:
+              by: str | None, ignore_extra: bool, progress: ProgressFn | None) -> Evaluation:
     if task not in TASKS:
         raise UsageError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
     if by is not None and by not in BY_CHOICES:
@@ -280,7 +287,7 @@ def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf
         gt_frames = parse_fruits(read_json(gt_path), path=gt_path)
         pred_frames = parse_fruits(read_json(pred_path), path=pred_path)
         res = evaluate_fruits(gt_frames, pred_frames, pred_path=pred_path, ignore_extra=ignore_extra, by=by,
-                              gt_path=gt_path)
+                              gt_path=gt_path, progress=progress)
         return Evaluation(task=task, metrics={**res.metrics, **settings}, per_image=res.per_frame, by=by,
                           by_rows=res.by_rows)
 
@@ -300,12 +307,13 @@ def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf
         if aligned.form == "results":
             raise InputError(pred_path, "a COCO results list holds no semantic masks; --task semantic needs a "
                              "predictions file whose images carry 'semantic_file'")
-        res = evaluate_semantic(gt, aligned.dataset, gt_path=gt_path, pred_path=pred_path, pred_index=aligned.index)
+        res = evaluate_semantic(gt, aligned.dataset, gt_path=gt_path, pred_path=pred_path, pred_index=aligned.index,
+                                progress=progress)
         return Evaluation(task=task, metrics={**res.metrics, "n_images": len(gt.images), **counts, **settings},
                           per_image=res.per_image)
 
     ev = evaluate_detection(gt, aligned.dataset, task=task, iou_thr=iou_thr, conf_thr=conf_thr, max_dets=max_dets,
-                            by=by, gt_path=gt_path)
+                            by=by, gt_path=gt_path, progress=progress)
     ev.metrics.update(counts)
     ev.metrics.update(settings)
     return ev

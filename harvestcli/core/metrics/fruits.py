@@ -30,6 +30,7 @@ import numpy as np
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.metrics.bins import DISTANCE_BINS, OCCLUSION_BINS, THESIS_DISTANCE_BINS, bin_of
+from harvestcli.core.progress import ProgressFn, tracked
 
 CENTRE_TOL_M = 0.05
 ORIENT_TOL_DEG = 10.0
@@ -245,8 +246,9 @@ class FruitResult:
 
 def evaluate_fruits(gt: Sequence[FruitFrame], pred: Sequence[FruitFrame], *, pred_path: Path,
                     ignore_extra: bool = False, by: str | None = None, gt_path: Path | None = None,
-                    match_dist_m: float = 0.10) -> FruitResult:
-    """Score predicted fruits against the ground truth (see the module's conventions)."""
+                    match_dist_m: float = 0.10, progress: ProgressFn | None = None) -> FruitResult:
+    """Score predicted fruits against the ground truth (see the module's conventions). `progress` wraps the
+    per-frame loop (see `core.progress`)."""
     from harvestcli.core.metrics.keys import align_keys
 
     key_map = align_keys([fr.key for fr in pred], [f.key for f in gt], pred_path=pred_path, gt_path=gt_path)
@@ -263,7 +265,7 @@ def evaluate_fruits(gt: Sequence[FruitFrame], pred: Sequence[FruitFrame], *, pre
     outcomes: list[FruitOutcome] = []
     rows = []
     n_pred_ok = n_rejected = 0
-    for fr in gt:
+    for fr in tracked(gt, progress=progress, stage="matching"):
         g_ok = [f for f in fr.fruits if f.ok]
         p_fr = pred_by_key.get(fr.key)
         p_all = list(p_fr.fruits) if p_fr else []

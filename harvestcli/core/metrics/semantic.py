@@ -15,6 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Dataset
 
 CLASSES: tuple[str, ...] = ("background", "apple", "branch")
@@ -80,11 +81,12 @@ def _semantic_path(ds: Dataset, index: int, *, path: Path) -> Path:
 
 
 def evaluate_semantic(gt: Dataset, pred: Dataset, *, gt_path: Path, pred_path: Path,
-                      pred_index: dict[str, int]) -> SemanticResult:
-    """Per-class IoU over all GT images; `pred_index` maps a GT file_name to its index in `pred.images`."""
+                      pred_index: dict[str, int], progress: ProgressFn | None = None) -> SemanticResult:
+    """Per-class IoU over all GT images; `pred_index` maps a GT file_name to its index in `pred.images`.
+    `progress` wraps the per-image loop (see `core.progress`)."""
     total = np.zeros((3, 3), dtype=np.int64)
     rows = []
-    for i, im in enumerate(gt.images):
+    for i, im in enumerate(tracked(gt.images, progress=progress, stage="scoring")):
         g = read_semantic_png(_semantic_path(gt, i, path=gt_path), size_wh=(im.width, im.height), ground_truth=True)
         j = pred_index.get(im.file_name)
         if j is None:

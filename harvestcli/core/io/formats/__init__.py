@@ -15,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Dataset
 
 from ._common import IMAGE_MODES, SaveResult, check_images_exist, output_names, place_image, place_images, safe_relpath
@@ -132,10 +133,11 @@ def _coco_file(p: Path) -> Path:
 
 
 def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_images: bool = False,
-                 notes: list[str] | None = None) -> Dataset:
+                 notes: list[str] | None = None, progress: ProgressFn | None = None) -> Dataset:
     """Read a dataset in any supported format (auto-detected unless `fmt` is given). With `check_images`,
     an image file that is not there is an InputError naming the label file and the entry (for COCO, so is an
-    image whose declared width/height is not its file's)."""
+    image whose declared width/height is not its file's). `progress` wraps the per-image loops (see
+    `core.progress`)."""
     p = Path(path)
     if not p.exists():
         raise InputError(p, "no such file or folder")
@@ -146,24 +148,25 @@ def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_
         f = _coco_file(p)
         ds = load_coco(f)
         if check_images:
-            check_images_exist(ds, label_file=f, sizes=True)  # the boxes are in the declared sizes' pixels
+            # the boxes are in the declared sizes' pixels
+            check_images_exist(ds, label_file=f, sizes=True, progress=progress)
         return ds
     if kind == "yolo":
         from .yolo import load_yolo
 
-        return load_yolo(p, notes=notes)  # YOLO reads every image (for its size) anyway
+        return load_yolo(p, notes=notes, progress=progress)  # YOLO reads every image (for its size) anyway
     if kind == "voc":
         from .voc import load_voc
 
-        return load_voc(p, check_images=check_images, notes=notes)
+        return load_voc(p, check_images=check_images, notes=notes, progress=progress)
     if kind == "labelme":
         from .labelme import load_labelme
 
-        return load_labelme(p, check_images=check_images, notes=notes)
+        return load_labelme(p, check_images=check_images, notes=notes, progress=progress)
     if kind == "cvat":
         from .cvat import load_cvat
 
-        return load_cvat(p, check_images=check_images, notes=notes)
+        return load_cvat(p, check_images=check_images, notes=notes, progress=progress)
     raise UsageError(f"unknown label format {kind!r}; choose one of {', '.join(FORMATS)}")
 
 
@@ -172,8 +175,10 @@ def _without_masks(ds: Dataset) -> Dataset:
     return Dataset(images=ds.images, annotations=anns, categories=ds.categories, info=ds.info, root=ds.root)
 
 
-def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link") -> SaveResult:
-    """`out_dir/labels.json` with the images beside it at their `file_name` (renamed only when not file-safe)."""
+def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link",
+                     progress: ProgressFn | None = None) -> SaveResult:
+    """`out_dir/labels.json` with the images beside it at their `file_name` (renamed only when not file-safe).
+    `progress` wraps the per-image loops (see `core.progress`)."""
     from .coco import save_coco
 
     result = SaveResult(path=out_dir / COCO_FILE_NAME, format="coco", images=len(ds.images),
@@ -181,9 +186,10 @@ def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link") -> Sav
     out_ds = ds
     if images != "none":
         rel = output_names(ds)
-        place_images(ds, out_dir=out_dir, names=rel, mode=images, result=result)
+        place_images(ds, out_dir=out_dir, names=rel, mode=images, result=result, progress=progress)
         new_images = []
-        for im in ds.images:
+        with_semantic = any(isinstance(im.extra.get("semantic_file"), str) for im in ds.images)
+        for im in tracked(ds.images, progress=progress if with_semantic else None, stage="semantic masks"):
             extra = dict(im.extra)
             sem = extra.get("semantic_file")
             if isinstance(sem, str) and ds.root is not None:
@@ -207,9 +213,11 @@ def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link") -> Sav
 
 
 def save_dataset(ds: Dataset, out_dir: str | os.PathLike[str], *, fmt: str, images: str = "link",
-                 masks: bool = True) -> SaveResult:
+                 masks: bool = True, progress: ProgressFn | None = None) -> SaveResult:
     """Write `ds` as `fmt` into `out_dir`. `images`: 'link' (hard-link when possible, else copy), 'copy', or
-    'none' (labels only). `masks=False` drops instance masks (YOLO then writes boxes, not polygons)."""
+    'none' (labels only). `masks=False` drops instance masks (YOLO then writes boxes, not polygons).
+    `progress(items, total, stage)` wraps each per-image loop (placing the images, writing the label files) so
+    a caller can show progress (see `core.progress`); core itself prints nothing."""
     if fmt not in FORMATS:
         raise UsageError(f"unknown label format {fmt!r}; choose one of {', '.join(FORMATS)}")
     if images not in IMAGE_MODES:
@@ -218,23 +226,23 @@ def save_dataset(ds: Dataset, out_dir: str | os.PathLike[str], *, fmt: str, imag
     n_masks = sum(a.rle is not None for a in ds.annotations)
     src = ds if masks else _without_masks(ds)
     if fmt == "coco":
-        result = save_coco_folder(src, out, images=images)
+        result = save_coco_folder(src, out, images=images, progress=progress)
     elif fmt == "yolo":
         from .yolo import save_yolo
 
-        result = save_yolo(src, out, images=images, segments=None if masks else False)
+        result = save_yolo(src, out, images=images, segments=None if masks else False, progress=progress)
     elif fmt == "voc":
         from .voc import save_voc
 
-        result = save_voc(src, out, images=images, masks=masks)
+        result = save_voc(src, out, images=images, masks=masks, progress=progress)
     elif fmt == "labelme":
         from .labelme import save_labelme
 
-        result = save_labelme(src, out, images=images, masks=masks)
+        result = save_labelme(src, out, images=images, masks=masks, progress=progress)
     else:
         from .cvat import save_cvat
 
-        result = save_cvat(src, out, images=images, masks=masks)
+        result = save_cvat(src, out, images=images, masks=masks, progress=progress)
     if not masks and n_masks:
         result.notes.append(f"{n_masks} masks dropped (masks=False)")
     return result

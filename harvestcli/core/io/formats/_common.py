@@ -19,6 +19,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import CATEGORIES, Annotation, Dataset, ImageEntry
 
 
@@ -113,10 +114,11 @@ def image_source_path(ds: Dataset, im: ImageEntry) -> Path:
 
 
 def check_images_exist(ds: Dataset, *, where: Mapping[int, str] | None = None, label_file: object = None,
-                       sizes: bool = False) -> None:
+                       sizes: bool = False, progress: ProgressFn | None = None) -> None:
     """InputError naming the label file and entry for the first image whose file is missing; with `sizes`, also
-    for the first whose declared width x height is not the file's (read from the header)."""
-    for i, im in enumerate(ds.images):
+    for the first whose declared width x height is not the file's (read from the header). `progress` wraps the
+    per-image loop (see `core.progress`)."""
+    for i, im in enumerate(tracked(ds.images, progress=progress, stage="checking images")):
         src = image_source_path(ds, im)
         entry = (where or {}).get(im.id, f"images[{i}]")
         if not src.is_file():
@@ -185,11 +187,15 @@ def place_image(src: Path, dst: Path, *, mode: str, result: SaveResult) -> None:
     result.images_copied += 1
 
 
-def place_images(ds: Dataset, *, out_dir: Path, names: Mapping[int, str], mode: str, result: SaveResult) -> None:
+def place_images(ds: Dataset, *, out_dir: Path, names: Mapping[int, str], mode: str, result: SaveResult,
+                 progress: ProgressFn | None = None) -> None:
+    """Every image of `ds` to `out_dir / names[id]` (see `place_image`), after checking that all are there.
+    `progress` wraps the per-image loop (see `core.progress`)."""
     if mode == "none":
         return
     check_images_exist(ds)
-    for im in ds.images:
+    stage = "linking images" if mode == "link" else "copying images"
+    for im in tracked(ds.images, progress=progress, stage=stage):
         place_image(image_source_path(ds, im), out_dir / names[im.id], mode=mode, result=result)
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from harvestcli.core.atomic import write_text
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
 
 from ._common import (
@@ -208,7 +209,9 @@ def cvat_xml_to_dataset(text: str | bytes, *, source: object, notes: list[str] |
     return Dataset(images=images, annotations=anns, categories=cats.categories)
 
 
-def dataset_to_cvat_xml(ds: Dataset, *, names_by_image: Mapping[int, str] | None = None, masks: bool = True) -> str:
+def dataset_to_cvat_xml(ds: Dataset, *, names_by_image: Mapping[int, str] | None = None, masks: bool = True,
+                        progress: ProgressFn | None = None) -> str:
+    """CVAT for images 1.1 XML of `ds`; `progress` wraps the per-image loop (see `core.progress`)."""
     names = category_names(ds)
     with_score = any(a.score is not None for a in ds.annotations)
     root = ET.Element("annotations")
@@ -233,7 +236,7 @@ def dataset_to_cvat_xml(ds: Dataset, *, names_by_image: Mapping[int, str] | None
             ET.SubElement(a, "default_value").text = ""
             ET.SubElement(a, "values").text = ""
     by_image = ds.annotations_by_image()
-    for idx, im in enumerate(ds.images):
+    for idx, im in enumerate(tracked(ds.images, progress=progress, stage="writing labels")):
         el = ET.SubElement(root, "image", {"id": str(idx), "name": (names_by_image or {}).get(im.id, im.file_name),
                                            "width": str(im.width), "height": str(im.height)})
         group = 0
@@ -282,8 +285,10 @@ def is_cvat_xml(path: Path) -> bool:
     return b"<annotations" in head
 
 
-def load_cvat(path: str | os.PathLike[str], *, check_images: bool = False, notes: list[str] | None = None) -> Dataset:
-    """Read a CVAT for images 1.1 `annotations.xml` (or a folder holding one, images in `images/`)."""
+def load_cvat(path: str | os.PathLike[str], *, check_images: bool = False, notes: list[str] | None = None,
+              progress: ProgressFn | None = None) -> Dataset:
+    """Read a CVAT for images 1.1 `annotations.xml` (or a folder holding one, images in `images/`).
+    `progress` wraps the image check's loop (see `core.progress`)."""
     p = Path(path)
     xml_path = find_cvat_xml(p)
     if xml_path is None:
@@ -295,21 +300,23 @@ def load_cvat(path: str | os.PathLike[str], *, check_images: bool = False, notes
         root = base
     ds.root = root
     if check_images:
-        for im in ds.images:
+        for im in tracked(ds.images, progress=progress, stage="checking images"):
             if not (root / im.file_name).is_file():
                 raise InputError(xml_path, f"image {im.file_name!r}: image file not found (looked for "
                                  f"{root / im.file_name})")
     return ds
 
 
-def save_cvat(ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link", masks: bool = True) -> SaveResult:
-    """Write `out_dir/annotations.xml` and the images under `out_dir/images/` (CVAT's import layout)."""
+def save_cvat(ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link", masks: bool = True,
+              progress: ProgressFn | None = None) -> SaveResult:
+    """Write `out_dir/annotations.xml` and the images under `out_dir/images/` (CVAT's import layout).
+    `progress` wraps the per-image loops (see `core.progress`)."""
     out = Path(out_dir)
     result = SaveResult(path=out / "annotations.xml", format="cvat", images=len(ds.images),
                         annotations=len(ds.annotations))
     rel = output_names(ds)
-    place_images(ds, out_dir=out / "images", names=rel, mode=images, result=result)
-    write_text(out / "annotations.xml", dataset_to_cvat_xml(ds, names_by_image=rel, masks=masks))
+    place_images(ds, out_dir=out / "images", names=rel, mode=images, result=result, progress=progress)
+    write_text(out / "annotations.xml", dataset_to_cvat_xml(ds, names_by_image=rel, masks=masks, progress=progress))
     result.files += 1
     result.notes += lost_notes(ds, fmt="CVAT", scores=True, masks=masks, carried=("occluded",))
     return result

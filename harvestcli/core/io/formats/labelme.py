@@ -24,6 +24,7 @@ import numpy as np
 
 from harvestcli.core.atomic import write_json
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
 
 from ._common import (
@@ -198,8 +199,9 @@ def is_labelme_json(path: Path) -> bool:
 
 
 def load_labelme(path: str | os.PathLike[str], *, check_images: bool = False,
-                 notes: list[str] | None = None) -> Dataset:
-    """Read a folder of LabelMe JSON files (searched recursively) or one LabelMe JSON file."""
+                 notes: list[str] | None = None, progress: ProgressFn | None = None) -> Dataset:
+    """Read a folder of LabelMe JSON files (searched recursively) or one LabelMe JSON file. `progress` wraps
+    the per-file loop (see `core.progress`)."""
     p = Path(path)
     if p.is_file():
         root, files = p.parent, [p]
@@ -213,7 +215,7 @@ def load_labelme(path: str | os.PathLike[str], *, check_images: bool = False,
     anns: list[Annotation] = []
     skipped: dict[str, int] = {}
     not_labelme = 0
-    for jp in files:
+    for jp in tracked(files, progress=progress, stage="reading labels"):
         data = read_json(jp)
         if not (isinstance(data, dict) and "shapes" in data):
             if len(files) == 1:
@@ -249,15 +251,16 @@ def load_labelme(path: str | os.PathLike[str], *, check_images: bool = False,
 
 
 def save_labelme(ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link",
-                 masks: bool = True) -> SaveResult:
-    """Write `out_dir/NAME.json` beside each image copy `out_dir/NAME.ext`."""
+                 masks: bool = True, progress: ProgressFn | None = None) -> SaveResult:
+    """Write `out_dir/NAME.json` beside each image copy `out_dir/NAME.ext`. `progress` wraps the per-image
+    loops (see `core.progress`)."""
     out = Path(out_dir)
     result = SaveResult(path=out, format="labelme", images=len(ds.images), annotations=len(ds.annotations))
     rel = output_names(ds)
-    place_images(ds, out_dir=out, names=rel, mode=images, result=result)
+    place_images(ds, out_dir=out, names=rel, mode=images, result=result, progress=progress)
     names = category_names(ds)
     by_image = ds.annotations_by_image()
-    for im in ds.images:
+    for im in tracked(ds.images, progress=progress, stage="writing labels"):
         r = PurePosixPath(rel[im.id])
         data = annotations_to_labelme(im, by_image.get(im.id, []), names=names, image_path=r.name, masks=masks)
         write_json(out / r.with_suffix(".json"), data, indent=2)

@@ -29,6 +29,7 @@ import numpy as np
 
 from harvestcli.core.atomic import write_bytes, write_text
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
 
 from ._common import (
@@ -235,9 +236,10 @@ def _xml_files(p: Path) -> tuple[Path, list[Path]]:
     return (p if ann_dir != p else p), files
 
 
-def load_voc(path: str | os.PathLike[str], *, check_images: bool = False, notes: list[str] | None = None) -> Dataset:
+def load_voc(path: str | os.PathLike[str], *, check_images: bool = False, notes: list[str] | None = None,
+             progress: ProgressFn | None = None) -> Dataset:
     """Read a VOC folder (`Annotations/`, `JPEGImages/`, optional `SegmentationObject/`), a folder of VOC XML
-    files, or one XML file."""
+    files, or one XML file. `progress` wraps the per-image loop (see `core.progress`)."""
     p = Path(path)
     voc_root, files = _xml_files(p)
     ann_dir = files[0].parent if p.is_file() else (voc_root / "Annotations" if (voc_root / "Annotations").is_dir()
@@ -247,7 +249,7 @@ def load_voc(path: str | os.PathLike[str], *, check_images: bool = False, notes:
     cats = CategoryMap()
     images: list[ImageEntry] = []
     anns: list[Annotation] = []
-    for xml_path in files:
+    for xml_path in tracked(files, progress=progress, stage="reading labels"):
         image_id = len(images) + 1
         info, objs = voc_xml_to_annotations(read_text(xml_path).encode("utf-8"), source=xml_path, categories=cats,
                                             image_id=image_id, first_id=len(anns) + 1)
@@ -289,20 +291,21 @@ def load_voc(path: str | os.PathLike[str], *, check_images: bool = False, notes:
     return Dataset(images=images, annotations=anns, categories=cats.categories, root=img_dir)
 
 
-def save_voc(ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link", masks: bool = True) -> SaveResult:
+def save_voc(ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link", masks: bool = True,
+             progress: ProgressFn | None = None) -> SaveResult:
     """Write `out_dir/{Annotations, JPEGImages, ImageSets/Main/default.txt}` and, when masks exist,
-    `SegmentationObject/` and `SegmentationClass/`."""
+    `SegmentationObject/` and `SegmentationClass/`. `progress` wraps the per-image loops (see `core.progress`)."""
     out = Path(out_dir)
     result = SaveResult(path=out / "Annotations", format="voc", images=len(ds.images),
                         annotations=len(ds.annotations))
     rel = output_names(ds)
-    place_images(ds, out_dir=out / "JPEGImages", names=rel, mode=images, result=result)
+    place_images(ds, out_dir=out / "JPEGImages", names=rel, mode=images, result=result, progress=progress)
     names = category_names(ds)
     by_image = ds.annotations_by_image()
     with_masks = masks and any(a.rle is not None for a in ds.annotations)
     overlap_px = overlap_imgs = dropped = 0
     stems = []
-    for im in ds.images:
+    for im in tracked(ds.images, progress=progress, stage="writing labels"):
         objs = by_image.get(im.id, [])
         r = PurePosixPath(rel[im.id])
         stem = str(r.with_suffix(""))

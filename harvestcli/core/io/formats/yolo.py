@@ -34,6 +34,7 @@ import numpy as np
 
 from harvestcli.core.atomic import write_text
 from harvestcli.core.errors import InputError
+from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.io.images import IMAGE_SUFFIXES
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
 
@@ -320,9 +321,11 @@ def _list_split(entry: str, *, base: Path, yaml_path: Path) -> list[Path]:
     raise InputError(yaml_path, f"image folder or list {entry!r} not found (looked for {p})")
 
 
-def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None) -> Dataset:
+def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None,
+              progress: ProgressFn | None = None) -> Dataset:
     """Read a YOLO dataset: a `data.yaml`, or a folder holding one, or `images/` + `labels/`, or images with
-    `.txt` files beside them (+ `classes.txt`, LabelImg's YOLO layout)."""
+    `.txt` files beside them (+ `classes.txt`, LabelImg's YOLO layout). `progress` wraps the per-image loop
+    (see `core.progress`)."""
     p = Path(path)
     notes = notes if notes is not None else []
     yaml_path = p if p.is_file() else find_yaml(p)
@@ -376,7 +379,7 @@ def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None) -
     anns: list[Annotation] = []
     used_labels: set[Path] = set()
     missing_labels = 0
-    for ip in image_paths:
+    for ip in tracked(image_paths, progress=progress, stage="reading labels"):
         if not ip.is_file():
             raise InputError(label_source, f"image file {ip} not found")
         width, height = image_size_wh(ip)
@@ -409,10 +412,11 @@ def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None) -
 
 
 def save_yolo(
-    ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link", segments: bool | None = None
+    ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "link", segments: bool | None = None,
+    progress: ProgressFn | None = None,
 ) -> SaveResult:
     """Write `out_dir/{data.yaml, images/, labels/}`. `segments=None` writes YOLO-seg polygons when any
-    annotation has a mask; False writes boxes only."""
+    annotation has a mask; False writes boxes only. `progress` wraps the per-image loops (see `core.progress`)."""
     out = Path(out_dir)
     seg = any(a.rle is not None for a in ds.annotations) if segments is None else bool(segments)
     names_by_id = category_names(ds)
@@ -422,10 +426,10 @@ def save_yolo(
                         annotations=len(ds.annotations))
     # Ultralytics' layout: images/X.jpg ↔ labels/X.txt; a COCO file_name `images/X.jpg` is not nested again
     rel = output_names(ds, strip_dir="images")
-    place_images(ds, out_dir=out / "images", names=rel, mode=images, result=result)
+    place_images(ds, out_dir=out / "images", names=rel, mode=images, result=result, progress=progress)
     stats: dict[str, int] = {}
     by_image = ds.annotations_by_image()
-    for im in ds.images:
+    for im in tracked(ds.images, progress=progress, stage="writing labels"):
         text = annotations_to_yolo_lines(by_image.get(im.id, []), size_wh=(im.width, im.height),
                                          class_index=class_index, segments=seg, stats=stats)
         write_text(label_path_for(out / "images" / rel[im.id]), text)

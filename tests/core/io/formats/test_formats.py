@@ -167,3 +167,33 @@ def test_recording_keys_convert_with_images_none(tmp_path):
     assert (tmp_path / "v/Annotations/camera_color_image_raw_1700000000123456789.xml").is_file()
     r = save_dataset(load_dataset(tmp_path / "p.json"), tmp_path / "c", fmt="coco", images="none")
     assert json.loads((tmp_path / "c/labels.json").read_text())["images"][0]["file_name"] == key
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_progress_hook_wraps_each_per_image_loop(coco_file, tmp_path, fmt):
+    """Core prints nothing: it hands each per-image loop to the caller's `progress(items, total, stage)`, which
+    must see every item once and give them back in order (the output equals one written without the hook)."""
+    path, _ = coco_file(masks=True)
+    src = load_coco(path)
+    calls = []
+
+    def progress(items, total, stage):
+        seen = list(items)
+        calls.append((stage, total, len(seen)))
+        return iter(seen)
+
+    n = len(src.images)
+    save_dataset(src, tmp_path / "plain", fmt=fmt)
+    result = save_dataset(src, tmp_path / fmt, fmt=fmt, progress=progress)
+    assert ("linking images", n, n) in calls
+    if fmt != "coco":
+        assert ("writing labels", n, n) in calls
+    assert result.images == n
+    plain = sorted(p.relative_to(tmp_path / "plain").as_posix() for p in (tmp_path / "plain").rglob("*"))
+    tracked = sorted(p.relative_to(tmp_path / fmt).as_posix() for p in (tmp_path / fmt).rglob("*"))
+    assert tracked == plain
+    calls.clear()
+    back = load_dataset(tmp_path / fmt, check_images=True, progress=progress)
+    assert len(back.images) == n
+    assert [c[0] for c in calls] == ["checking images" if fmt in ("coco", "cvat") else "reading labels"]
+    assert calls[0][1] == calls[0][2] == n

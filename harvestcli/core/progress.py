@@ -1,0 +1,22 @@
+"""Progress hooks for core loops. Core never prints: a command passes a wrapper that shows the progress.
+
+A `ProgressFn` is called as `progress(items, total, stage)` and returns an iterable over the same items, in the
+same order (the command's `_console.progress` generator, say); `stage` names the loop ('placing images',
+'writing labels', ...) so that a function with several per-item loops shows each.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Iterable, Sized, TypeVar
+
+T = TypeVar("T")
+
+ProgressFn = Callable[[Iterable[Any], int, str], Iterable[Any]]
+
+
+def tracked(items: Iterable[T], *, progress: ProgressFn | None, stage: str, total: int | None = None) -> Iterable[T]:
+    """`items` through `progress` (`total` defaults to `len(items)`), or `items` themselves when it is None."""
+    if progress is None:
+        return items
+    n = total if total is not None else len(items) if isinstance(items, Sized) else 0
+    return progress(items, n, stage)

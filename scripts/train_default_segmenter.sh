@@ -4,7 +4,7 @@
 # only; each loss term only where its labels exist).
 #
 #   [MORE_EPOCHS=N] [FINETUNE=N] [FINETUNE2=N] [MASKFT=N] [THREADS=1] scripts/train_default_segmenter.sh [RUN_DIR]
-#       [EPOCHS] [all|data|train|finetune|finetune2|maskft|calibrate|eval|package]
+#       [EPOCHS] [all|data|train|finetune|finetune2|ft2pick|maskft|calibrate|eval|package]
 #
 # Data (made once, kept in RUN_DIR): synthetic 640x480 frames, medium occlusion: train seeds 1001 and 1004 (320
 # frames each), val seed 1002 (40 frames; best epoch by box F1), calib seed 1005 (200 frames; the second
@@ -27,8 +27,15 @@
 # FT2_TILES times per epoch (default 2), --min-visible FT2_MIN_VISIBLE (default 0.1: a real tile's apple cut by the
 # random crop stays a target down to a tenth of its box, as the tiles' own labels box apples cut by the tile edge,
 # down to about that share; at train's default 0.4 the crop taught the network that such slivers are background,
-# and the photos' edge apples cut below 0.4 were found 26% of the time), best epoch on the 200 calib frames.
-# Mask fine-tune (MASKFT=N, with FINETUNE2): N epochs in RUN/maskft, `--init` from the second fine-tune's PICK epoch,
+# and the photos' edge apples cut below 0.4 were found 26% of the time), validated on the 200 calib frames, every
+# epoch's weights kept (--keep-epochs).
+# Epoch choice (ft2pick, FT2_PICK=joint, the default): the second fine-tune's epoch whose best threshold gives the
+# highest joint validation F1 (scripts/segmenter_joint_f1.py: the mean of the calib frames' and the real validation
+# photos' per-image F1, the calibration's own objective) -> RUN/finetune2/weights/joint.pt and epoch_choice.json.
+# The training loop's best.pt is the best box F1 at the uncalibrated 0.5, a threshold the calibration then moves:
+# session 9's best.pt (epoch 5 of 8) was 7th of the 8 by its own best-threshold F1 on the calib frames (0.837
+# against 0.833-0.851). FT2_PICK=best or last starts the mask fine-tune from that file instead.
+# Mask fine-tune (MASKFT=N, with FINETUNE2): N epochs in RUN/maskft, `--init` from the second fine-tune's chosen epoch,
 # `--mask-only` (the mask embeddings and decoder alone train, so the boxes, scores and branch logits stay bit for
 # bit those of the epoch it starts from, and so does the calibration) with `--mask-lovasz MF_LOVASZ` (default 3:
 # each mask's Lovasz hinge beside its BCE, a surrogate of the IoU it is judged by; on the calib frames BCE alone
@@ -83,6 +90,9 @@ S="$RUN/splits"
 FINETUNE=${FINETUNE:-}
 FINETUNE2=${FINETUNE2:-}
 MASKFT=${MASKFT:-}
+export FT2_PICK=${FT2_PICK:-joint}  # the second fine-tune's epoch that maskft starts from: joint (ft2pick), best or last
+case "$FT2_PICK" in joint) FT2_WEIGHTS=joint ;; best|last) FT2_WEIGHTS=$FT2_PICK ;;
+  *) echo "FT2_PICK must be joint, best or last, got $FT2_PICK" >&2; exit 2 ;; esac
 FINAL="$RUN"  # the run whose last/best epoch is calibrated, evaluated and packaged
 [ -z "$FINETUNE" ] || FINAL="$RUN/finetune"
 if [ -n "$FINETUNE2" ]; then
@@ -172,25 +182,46 @@ finetune2() {  # a second, gentler fine-tune from the first one's $PICK epoch: t
   for _ in $(seq "${FT2_TILES:-2}"); do tiles+=("$S/tiles-train.json"); done
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" "${tiles[@]}" --val "$RUN/synth/calib/annotations.json" \
     --out "$RUN/finetune2" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune/weights/$PICK.pt" --epochs "$n" --freeze-epochs "${FT2_FREEZE:-$(((n + 2) / 3))}" \
-    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT2_LR:-1e-4}" --min-visible "${FT2_MIN_VISIBLE:-0.1}" \
+    --batch 8 --imgsz 320 --val-imgsz 640 --lr "${FT2_LR:-1e-4}" --min-visible "${FT2_MIN_VISIBLE:-0.1}" --keep-epochs \
     --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 
-maskft() {  # the mask path alone, from the second fine-tune's $PICK epoch (detection and branches stay as they are)
+ft2pick() {  # the second fine-tune's epoch with the best joint validation F1 (scripts/segmenter_joint_f1.py): each
+  # kept epoch's predictions at --conf 0.2 on the calib frames and the real validation photos -> finetune2/
+  # epoch_choice.json, weights/joint.pt
+  local d="$RUN/finetune2" w o
+  compgen -G "$d/weights/epoch[0-9][0-9][0-9].pt" >/dev/null || {
+    echo "$d/weights holds no epochNNN.pt: run the finetune2 stage (it keeps every epoch)" >&2; exit 2; }
+  for w in "$d"/weights/epoch[0-9][0-9][0-9].pt; do
+    o="$d/pick/$(basename "$w" .pt)"
+    if [ ! -f "$o/done" ] || [ "$w" -nt "$o/done" ]; then  # predictions of an earlier run's epoch are made again
+      rm -rf "$o"
+      $HARVEST segment "$RUN/synth/calib/annotations.json" --weights "$w" --out "$o/synth" --conf 0.2 --imgsz 640 --no-progress --json | tail -1
+      for name in applebbch81-dev applebbch76-dev; do
+        $HARVEST segment "$S/$name-val.json" --weights "$w" --out "$o/$name-val" --conf 0.2 --imgsz 640 --no-progress --json | tail -1
+      done
+      touch "$o/done"
+    fi
+  done
+  python3 "$HERE/scripts/segmenter_joint_f1.py" pick "$d" "$RUN/synth/calib/annotations.json" "$S"
+}
+
+maskft() {  # the mask path alone, from the second fine-tune's chosen epoch (detection and branches stay as they are)
   local n=$MASKFT
   [ -n "$n" ] || { echo "the maskft stage needs MASKFT=N (epochs)" >&2; exit 2; }
   $HARVEST train "$RUN/synth/train/annotations.json" "$RUN/synth/train-b/annotations.json" --val "$RUN/synth/calib/annotations.json" \
-    --out "$RUN/maskft" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune2/weights/$PICK.pt" --epochs "$n" \
+    --out "$RUN/maskft" --model dasnet-v2 --backbone lwnet --init "$RUN/finetune2/weights/$FT2_WEIGHTS.pt" --epochs "$n" \
     --mask-only --mask-lovasz "${MF_LOVASZ:-3}" \
     --batch 8 --imgsz 320 --val-imgsz 640 --lr "${MF_LR:-3e-4}" --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
 }
 
 package() {
   python3 - "$FINAL" "${DST:-$HERE/harvestcli/data/dasnet_v2_lwnet.pt}" "$EPOCHS" "${MORE_EPOCHS:-}" "$PICK" "$FINETUNE" "$FINETUNE2" "$RUN" "$MASKFT" <<'PY'
-import json, sys
+import json, os, sys
 from pathlib import Path
 import yaml
 from harvestcli.core.nn.release import package_weights
+sidecar_extra = {}
 run, dst, epochs, more, pick, ft, ft2, root, mft = Path(sys.argv[1]), *sys.argv[2:10]
 import csv
 metrics = json.loads((run / "metrics.json").read_text())
@@ -208,7 +239,14 @@ if ft2:
                f"the real tiles {tiles}x per epoch, --min-visible {min_visible:g}, validated on the calib frames)")
 if mft:
     lr, _, _, lovasz, _ = trained("maskft")
-    recipe += (f", then MASKFT={mft} (--init the second fine-tune's {pick} epoch, --mask-only --mask-lovasz {lovasz:g}, "
+    ft2_pick = os.environ.get("FT2_PICK", "joint")
+    if ft2_pick == "joint":
+        choice = json.loads((Path(root) / "finetune2" / "epoch_choice.json").read_text())
+        ft2_epoch = f"epoch {choice['epoch']} (the best joint validation F1 of its epochs, ft2pick)"
+        sidecar_extra["finetune2_epoch_choice"] = choice
+    else:
+        ft2_epoch = f"{ft2_pick} epoch"
+    recipe += (f", then MASKFT={mft} (--init the second fine-tune's {ft2_epoch}, --mask-only --mask-lovasz {lovasz:g}, "
                f"lr {lr:g}, synthetic frames only, validated on the calib frames)")
 if pick == "last":
     last = list(csv.DictReader(open(run / "metrics.csv")))[-1]
@@ -216,7 +254,7 @@ if pick == "last":
     chosen = f"last epoch {metrics['epoch']} (PICK=last)"
 else:
     chosen = f"best epoch {metrics.get('best_epoch')} by validation " + ("mask IoU" if mft else "F1")
-sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; {chosen}", "training_metrics": metrics}
+sidecar = {"model": "DaSNet-v2 (LW-net)", "recipe": f"{recipe}; {chosen}", "training_metrics": metrics, **sidecar_extra}
 def read(p):
     return json.loads(p.read_text()) if p.is_file() else None
 test = {}
@@ -268,27 +306,19 @@ calibrate() {
   for name in applebbch81-dev applebbch76-dev; do
     $HARVEST segment "$S/$name-val.json" --weights "$src" --out "$c/$name-val" --conf 0.2 --imgsz 640 --no-progress --json | tail -1
   done
-  python3 - "$FINAL" "$PICK" "$RUN/synth/calib/annotations.json" "$S" <<'PY'
+  python3 - "$FINAL" "$PICK" "$RUN/synth/calib/annotations.json" "$S" "$HERE/scripts" <<'PY'
 import json, math, sys
 from pathlib import Path
 import numpy as np
 import torch
-from harvestcli.core.io.formats.coco import load_coco
-from harvestcli.core.metrics.detection import conf_curves, match_images
-from harvestcli.core.metrics.evaluate import load_predictions
 from harvestcli.core.nn.release import shift_objectness
 run, pick, synth_gt, splits = Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3]), Path(sys.argv[4])
+sys.path.insert(0, sys.argv[5])
+from segmenter_joint_f1 import GRID as grid, at, joint_curves
 src = run / "weights" / f"{pick}.pt"
 epoch = int(torch.load(src, map_location="cpu", weights_only=True)["epoch"])
-def matches(pred, gt_path):
-    gt = load_coco(gt_path)
-    return match_images(gt, load_predictions(pred, gt=gt, gt_path=gt_path).dataset, iou_thr=0.5)
-grid = np.round(np.arange(0.2, 0.951, 0.01), 4)
-synth = conf_curves(matches(run / "calib" / "synth" / "predictions.json", synth_gt), grid=grid).f1
-real = conf_curves([m for name in ("applebbch81-dev", "applebbch76-dev")
-                    for m in matches(run / "calib" / f"{name}-val" / "predictions.json", splits / f"{name}-val.json")],
-                   grid=grid).f1
-joint = (synth + real) / 2
+c = joint_curves(run / "calib", synth_gt, splits)
+synth, real, joint = c["synth"], c["real"], c["joint"]
 j = int(np.nanargmax(joint))
 best = float(grid[j])
 offset = -math.log(best / (1 - best))
@@ -296,7 +326,6 @@ shift_objectness(src, run / "weights" / "calibrated.pt", offset=offset)
 import hashlib, shutil
 for stale in list(run.glob("eval-test-*")) + list(run.glob("eval-real-*")):  # figures of an earlier calibrated.pt
     shutil.rmtree(stale)
-at = lambda c, t: round(float(c[int(np.argmin(abs(grid - t)))]), 4)
 (run / "calibration.json").write_text(json.dumps({
     "objectness_logit_offset": offset, "joint_best_conf_before": best, "pick": pick, "epoch": epoch,
     "source_sha256": hashlib.sha256(src.read_bytes()).hexdigest(),
@@ -331,15 +360,17 @@ evaluate() {
 }
 
 case "$STAGE" in
-  all) data; train; [ -z "$FINETUNE" ] || finetune; [ -z "$FINETUNE2" ] || finetune2; [ -z "$MASKFT" ] || maskft
+  all) data; train; [ -z "$FINETUNE" ] || finetune; [ -z "$FINETUNE2" ] || finetune2
+       [ -z "$FINETUNE2" ] || [ "$FT2_PICK" != joint ] || ft2pick; [ -z "$MASKFT" ] || maskft
        calibrate; evaluate; package ;;
   data) data ;;
   train) train ;;
   finetune) finetune ;;
   finetune2) finetune2 ;;
+  ft2pick) ft2pick ;;
   maskft) maskft ;;
   calibrate) calibrate ;;
   package) package ;;
   eval) evaluate ;;
-  *) echo "unknown stage $STAGE (all|data|train|finetune|finetune2|maskft|calibrate|eval|package)" >&2; exit 2 ;;
+  *) echo "unknown stage $STAGE (all|data|train|finetune|finetune2|ft2pick|maskft|calibrate|eval|package)" >&2; exit 2 ;;
 esac

@@ -32,8 +32,8 @@ def progress(
 ) -> Iterator[T]:
     """Iterate with a progress display on stderr.
 
-    A live rich bar on a terminal; otherwise (CI, pipes, logs) one plain line per update, at most every
-    2 seconds or 10 % of the total, plus a final line.
+    A live rich bar on a terminal; otherwise (CI, pipes, logs) one plain line per update, every 2 seconds or
+    10 % of the total (at most two a second), plus a final line.
     """
     if not enabled:
         yield from items
@@ -64,7 +64,9 @@ def progress(
         yield item
         done += 1
         now = time.monotonic()
-        if now - last >= 2.0 or (total and done % step == 0 and done != total):
+        # a 10 % step prints only when the last line is 0.5 s old: a loop done in milliseconds gets its final line
+        # alone, not eleven lines in a row
+        if now - last >= 2.0 or (total and done % step == 0 and done != total and now - last >= 0.5):
             last = now
             rate = done / max(now - start, 1e-9)
             of = f"/{total}" if total else ""

@@ -52,20 +52,18 @@
 # The bundled file: `MORE_EPOCHS=34 FINETUNE=16 FT_FREEZE=4 FINETUNE2=8 MASKFT=24 THREADS=2 PICK=best
 # scripts/train_default_segmenter.sh RUN 16` — 16 epochs (backbone frozen for 11), resumed to 34, fine-tuned 16
 # (backbone frozen 4; its best epoch 15), fine-tuned again 8 (backbone frozen 3, real tiles twice, --min-visible
-# 0.1; its best epoch 5), then the mask path alone 24 epochs (Lovasz weight 3; its best epoch 24 packaged; figures
-# in the sidecar; ~65 + 35 + 25 + 25 min on the 2-core machine). DST=PATH packages elsewhere.
+# 0.1, every epoch kept; ft2pick chose epoch 8 by the joint F1), then the mask path alone 24 epochs (Lovasz weight
+# 3; its best epoch 24 packaged; figures in the sidecar; ~65 + 35 + 25 + 10 + 25 min on the 2-core machine).
+# DST=PATH packages elsewhere.
 # How it was run: the 34 epochs are an earlier bundle's run, trained before the mask decoder read the network's
 # own boxes (it decoded in the ground-truth boxes, mask_box_scale 1.0; commit c9578a0); the fine-tune then taught
 # it the detected boxes scaled 1.15 (nn/seg_losses.py). Today's `train` stage trains that way from the first
 # epoch, so a rerun of the whole recipe is the same method, not bit for bit the same weights (check out c9578a0
 # for the first 34 epochs). The first fine-tune ran 8 epochs, then was resumed to 16 (resume is bit-exact and the
-# schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4). The maskft stage ran as
-# `MASKFT=16 MF_LOVASZ=3 ... RUN 16 maskft` with commit d8f9a40's --mask-only (its best epoch a box-F1 tie broken
-# by mask IoU, the same pick as today's ranking by mask IoU; the same frames and batches), then was resumed to 24
-# (`harvest train ... --out RUN/maskft --resume --epochs 24`: equal to MASKFT=24, as above). That was the bundle
-# of commit 530d2ef; today's bundle redid the finetune2 and maskft stages from the same first fine-tune with the
-# min_visible of box-only objects at 0.1, set by an environment override of SegAugmentConfig's default before the
-# --min-visible option existed (the same SegAugmentConfig; args.yaml of that finetune2 was given the key by hand).
+# schedule does not depend on the total, so that equals FINETUNE=16 FT_FREEZE=4). From that first fine-tune (the
+# one of the bundles of commits 530d2ef and f57ccfc) the finetune2, ft2pick, maskft, calibrate, eval and package
+# stages ran as this file is (session 10); the finetune2's 8 epochs logged the same figures as session 9's, whose
+# bundle (f57ccfc) had started its mask fine-tune from the training loop's best.pt, epoch 5.
 # Mask decoder: the positive pixel's embedding plus the box's input pixels and a 16-channel stride-8 map
 # (mask_box_channels 16, what `harvest train --model dasnet-v2` builds; nn/mask_head.py says why).
 # Stages: data -> train -> finetune (with FINETUNE) -> finetune2 (with FINETUNE2) -> maskft (with MASKFT) ->
@@ -281,7 +279,8 @@ if (cal["pick"] != pick or cal["epoch"] != (metrics["epoch"] if pick == "last" e
 sidecar["score_calibration"] = cal
 if mft:  # the mask stage must have started from this finetune2 (not a stale one) and changed the mask path only
     import torch
-    start = Path(root) / "finetune2" / "weights" / f"{pick}.pt"
+    ft2_file = "joint" if os.environ.get("FT2_PICK", "joint") == "joint" else os.environ["FT2_PICK"]
+    start = Path(root) / "finetune2" / "weights" / f"{ft2_file}.pt"
     a = torch.load(start, map_location="cpu", weights_only=True)["model"]
     b = torch.load(run / "weights" / f"{pick}.pt", map_location="cpu", weights_only=True)["model"]
     moved = sorted(k for k in a if not torch.equal(a[k], b[k]) and not k.startswith(("mask_embed.", "mask_decoder.", "mask_proj.")))

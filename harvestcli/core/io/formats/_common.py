@@ -293,8 +293,9 @@ def image_sizes_wh(path: Path) -> list[tuple[int, int]]:
 
 
 def image_size_wh(path: Path) -> tuple[int, int]:
-    """(width, height) from the image header as stored, without decoding the pixels."""
-    return image_sizes_wh(path)[0]
+    """(width, height) from the image header, without decoding the pixels, as displayed (EXIF orientation
+    applied): what harvest's decoders give (OpenCV applies EXIF), Ultralytics' exif_size and LabelMe's loader."""
+    return image_sizes_wh(path)[-1]
 
 
 # -- polygons -----------------------------------------------------------------------------------------------------

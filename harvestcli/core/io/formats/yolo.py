@@ -382,7 +382,7 @@ def load_yolo(path: str | os.PathLike[str], *, notes: list[str] | None = None,
     for ip in tracked(image_paths, progress=progress, stage="reading labels"):
         if not ip.is_file():
             raise InputError(label_source, f"image file {ip} not found")
-        width, height = image_size_wh(ip)
+        width, height = image_size_wh(ip)  # as displayed: YOLO's fractions are of the EXIF-turned image
         try:
             rel = ip.relative_to(root).as_posix()
         except ValueError:

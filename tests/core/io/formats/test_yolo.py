@@ -157,6 +157,22 @@ def test_label_without_image_and_missing_label(tmp_path):
         load_yolo(tmp_path)
 
 
+def test_exif_turned_jpeg_takes_its_displayed_size(tmp_path):
+    """YOLO fractions are of the image as Ultralytics (exif_size) and OpenCV show it: an EXIF orientation 6 JPEG
+    stored 40x30 is 30x40."""
+    from PIL import Image
+
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labels").mkdir()
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.new("RGB", (40, 30)).save(tmp_path / "images/t.jpg", exif=exif)
+    (tmp_path / "labels/t.txt").write_text("0 0.5 0.25 0.2 0.1\n")
+    ds = load_yolo(tmp_path)
+    assert (ds.images[0].width, ds.images[0].height) == (30, 40)
+    assert ds.annotations[0].bbox_xywh == pytest.approx((12.0, 8.0, 6.0, 4.0))
+
+
 def test_bad_line_in_folder_names_the_file(tmp_path):
     import cv2
 

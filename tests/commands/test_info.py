@@ -67,6 +67,25 @@ def test_image_folder(run_cli, tmp_path):
     assert json.loads(out.strip().splitlines()[-1])["images"] == 3
 
 
+def test_truncated_jpeg_sized_from_its_header_without_libjpeg_noise(tmp_path):
+    """info reads sizes from headers: a truncated JPEG is listed with its size and libjpeg's "Premature end of
+    JPEG file" (printed by the C library straight to the stderr descriptor when pixels are decoded, so the
+    command runs in a subprocess here) stays out."""
+    import subprocess
+    import sys
+
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.random.default_rng(0).integers(0, 256, (40, 60, 3), dtype=np.uint8))
+    (tmp_path / "cut.jpg").write_bytes(buf.tobytes()[: len(buf) // 2])
+    (tmp_path / "junk.png").write_bytes(b"not a png")
+    proc = subprocess.run([sys.executable, "-m", "harvestcli", "info", str(tmp_path), "--json", "--no-progress"],
+                          capture_output=True, text=True, timeout=120)
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert proc.returncode == 0 and summary["image_sizes"] == {"60x40": 1} and summary["unreadable_in_sample"] == 1
+    assert "Premature" not in proc.stderr
+
+
 def test_missing_path(run_cli, tmp_path):
     code, _, err = run_cli("info", tmp_path / "nope.bag")
     assert code == 3 and "nope.bag: no such file" in err

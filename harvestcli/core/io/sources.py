@@ -238,20 +238,20 @@ class _ImageListSource(Source):
             yield self._frame(key, image_path)
 
     def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+        from .formats._common import image_size_wh
+
         sizes: dict[str, int] = {}
-        from .images import _cv2
-
-        cv2 = _cv2()  # quiet: a missing file is counted, not warned about
-
         unreadable = 0
-        # a sample: info must stay fast on big folders
+        # a sample: info must stay fast on big folders. Sizes from the headers, as the frames are decoded (EXIF
+        # orientation applied), without decoding the pixels: faster, and a truncated JPEG's libjpeg warning does
+        # not reach stderr
         for _, p in tracked(self._items[:50], progress=progress, stage="image sizes"):
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # as the frames are read: EXIF orientation applied
-            if img is None:
+            try:
+                w, h = image_size_wh(p)
+            except InputError:
                 unreadable += 1
             else:
-                size = f"{img.shape[1]}x{img.shape[0]}"
-                sizes[size] = sizes.get(size, 0) + 1
+                sizes[f"{w}x{h}"] = sizes.get(f"{w}x{h}", 0) + 1
         return {
             "format": self.kind,
             "path": str(self.path),

@@ -33,7 +33,9 @@ def _preds(path: Path, scored: list[tuple[list[int], float]]) -> None:
     path.write_text(json.dumps(rows))
 
 
-def test_the_epoch_best_at_its_own_threshold_is_chosen(tmp_path):
+def _stage(tmp_path: Path, scored: dict[int, list[tuple[list[int], float]]]) -> tuple[Path, Path, Path]:
+    """A second fine-tune's folder with epochs `scored` (epoch -> its predictions on every validation set), the
+    synthetic calib ground truth and the splits folder."""
     splits = tmp_path / "splits"
     splits.mkdir()
     synth_gt = _gt(tmp_path / "synth.json")
@@ -41,14 +43,18 @@ def test_the_epoch_best_at_its_own_threshold_is_chosen(tmp_path):
         _gt(splits / f"{name}-val.json")
     stage = tmp_path / "finetune2"
     (stage / "weights").mkdir(parents=True)
-    # epoch 1: F1 0.8 at 0.5 (a false positive at 0.7 above one apple's 0.55), its best; epoch 2: both apples at
-    # 0.4 and the false positive at 0.3, so F1 0 at 0.5 but 1 at a threshold in (0.3, 0.4]
-    scored = {1: [(BOXES[0], 0.9), (BOXES[1], 0.55), (FALSE, 0.7)], 2: [(BOXES[0], 0.4), (BOXES[1], 0.4), (FALSE, 0.3)]}
     for epoch, preds in scored.items():
         (stage / "weights" / f"epoch{epoch:03d}.pt").write_bytes(f"weights of epoch {epoch}".encode())
-        d = stage / "pick" / f"epoch{epoch:03d}"
         for sub in ("synth", *(f"{n}-val" for n in REAL_SETS)):
-            _preds(d / sub / "predictions.json", preds)
+            _preds(stage / "pick" / f"epoch{epoch:03d}" / sub / "predictions.json", preds)
+    return stage, synth_gt, splits
+
+
+def test_the_epoch_best_at_its_own_threshold_is_chosen(tmp_path):
+    # epoch 1: F1 0.8 at 0.5 (a false positive at 0.7 above one apple's 0.55), its best; epoch 2: both apples at
+    # 0.4 and the false positive at 0.3, so F1 0 at 0.5 but 1 at a threshold in (0.3, 0.4]
+    stage, synth_gt, splits = _stage(tmp_path, {1: [(BOXES[0], 0.9), (BOXES[1], 0.55), (FALSE, 0.7)],
+                                                2: [(BOXES[0], 0.4), (BOXES[1], 0.4), (FALSE, 0.3)]})
     curves = joint_curves(stage / "pick" / "epoch002", synth_gt, splits)
     assert curves["joint"][int(np.argmin(abs(GRID - 0.5)))] == 0.0
     assert float(np.nanmax(curves["joint"])) == 1.0
@@ -62,15 +68,6 @@ def test_the_epoch_best_at_its_own_threshold_is_chosen(tmp_path):
 
 
 def test_ties_go_to_the_earlier_epoch(tmp_path):
-    splits = tmp_path / "splits"
-    splits.mkdir()
-    synth_gt = _gt(tmp_path / "synth.json")
-    for name in REAL_SETS:
-        _gt(splits / f"{name}-val.json")
-    stage = tmp_path / "finetune2"
-    (stage / "weights").mkdir(parents=True)
-    for epoch in (1, 2):
-        (stage / "weights" / f"epoch{epoch:03d}.pt").write_bytes(f"weights of epoch {epoch}".encode())
-        for sub in ("synth", *(f"{n}-val" for n in REAL_SETS)):
-            _preds(stage / "pick" / f"epoch{epoch:03d}" / sub / "predictions.json", [(b, 0.9) for b in BOXES])
+    same = [(b, 0.9) for b in BOXES]
+    stage, synth_gt, splits = _stage(tmp_path, {1: same, 2: same})
     assert pick(stage, synth_gt, splits)["epoch"] == 1

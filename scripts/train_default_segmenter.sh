@@ -34,7 +34,8 @@
 # photos' per-image F1, the calibration's own objective) -> RUN/finetune2/weights/joint.pt and epoch_choice.json.
 # The training loop's best.pt is the best box F1 at the uncalibrated 0.5, a threshold the calibration then moves:
 # session 9's best.pt (epoch 5 of 8) was 7th of the 8 by its own best-threshold F1 on the calib frames (0.837
-# against 0.833-0.851). FT2_PICK=best or last starts the mask fine-tune from that file instead.
+# against 0.833-0.851). FT2_PICK=best or last starts the mask fine-tune from that file instead. Without MASKFT the
+# calibrate, eval and package stages take RUN/finetune2's PICK file as before (ft2pick's choice feeds maskft only).
 # Mask fine-tune (MASKFT=N, with FINETUNE2): N epochs in RUN/maskft, `--init` from the second fine-tune's chosen epoch,
 # `--mask-only` (the mask embeddings and decoder alone train, so the boxes, scores and branch logits stay bit for
 # bit those of the epoch it starts from, and so does the calibration) with `--mask-lovasz MF_LOVASZ` (default 3:

@@ -12,6 +12,7 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
     NoProgress, OutDir, Recursive, SourceArg, Start, source_options,
 )
+from ._options import finite, positive
 
 app = typer.Typer()
 
@@ -22,14 +23,14 @@ def build_octree(
     predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (or ground truth) with apple masks and semantic_file entries.", show_default=False)],
     out: OutDir,
     fruits: Annotated[Optional[Path], typer.Option("--fruits", help="fruits.json from model-fruits: fruit centres and radii for the clearance.")] = None,
-    voxel: Annotated[float, typer.Option("--voxel", help="Leaf voxel edge in metres.")] = 0.05,
-    min_points: Annotated[int, typer.Option("--min-points", help="Points a voxel needs in one frame to be occupied.")] = 50,
-    clearance: Annotated[float, typer.Option("--clearance", help="Remove voxels within this many metres of a fruit's surface.")] = 0.10,
+    voxel: Annotated[float, typer.Option("--voxel", min=0.001, max=10.0, callback=finite, help="Leaf voxel edge in metres.")] = 0.05,
+    min_points: Annotated[int, typer.Option("--min-points", min=1, help="Points a voxel needs in one frame to be occupied.")] = 50,
+    clearance: Annotated[float, typer.Option("--clearance", min=0.0, callback=finite, help="Remove voxels within this many metres of a fruit's surface.")] = 0.10,
     mode: Annotated[str, typer.Option("--mode", help="count (the thesis's binary rule) or logodds (OctoMap sensor model with ray-cast free space).")] = "count",
     poses: Annotated[Optional[str], typer.Option("--poses", help="robot.yaml with per-frame T_base_ee (or tf_topic), or 'tf' for the recording's /tf: fuse all frames in the base frame.")] = None,
     base_frame: Annotated[str, typer.Option("--base-frame", help="Reference frame for --poses tf.")] = "base",
-    max_range: Annotated[float, typer.Option("--max-range", help="Ignore depth beyond this many metres.")] = 1.5,
-    canopy_band: Annotated[float, typer.Option("--canopy-band", help="Leaf points must lie within this many metres of the canopy's median depth (0: off).")] = 0.5,
+    max_range: Annotated[float, typer.Option("--max-range", callback=positive, help="Ignore depth beyond this many metres.")] = 1.5,
+    canopy_band: Annotated[float, typer.Option("--canopy-band", min=0.0, callback=finite, help="Leaf points must lie within this many metres of the canopy's median depth (0: off).")] = 0.5,
     per_frame: Annotated[bool, typer.Option("--per-frame", help="One model per frame in DIR/frames/KEY/ (independent views, no poses).")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate cubes (obstacles, voxels, fruit) to this MCAP file.")] = None,
     color_topic: ColorTopic = None,

@@ -18,6 +18,7 @@ from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
     source_options,
 )
+from ._options import MAX_IMGSZ, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -35,13 +36,13 @@ def detect(
     source: SourceArg,
     out: OutDir,
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).")] = None,
-    conf: Annotated[float, typer.Option("--conf", help="Keep boxes scoring at least this.")] = 0.5,
-    iou: Annotated[float, typer.Option("--iou", help="NMS IoU threshold.")] = 0.45,
-    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
-    batch: Annotated[int, typer.Option("--batch", min=1, help="Frames per forward pass.")] = 4,
-    max_det: Annotated[int, typer.Option("--max-det", min=1, help="At most this many boxes per frame.")] = 300,
-    tile: Annotated[Optional[int], typer.Option("--tile", help="Cut frames larger than this many pixels into overlapping tiles (e.g. 640 for full-resolution photos), merged with NMS.")] = None,
-    tile_overlap: Annotated[float, typer.Option("--tile-overlap", help="Fraction of a tile its neighbours share.")] = 0.25,
+    conf: Annotated[float, typer.Option("--conf", min=0.0, max=1.0, callback=finite, help="Keep boxes scoring at least this.")] = 0.5,
+    iou: Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="NMS IoU threshold.")] = 0.45,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
+    batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Frames per forward pass.")] = 4,
+    max_det: Annotated[int, typer.Option("--max-det", min=1, max=100000, help="At most this many boxes per frame.")] = 300,
+    tile: Annotated[Optional[int], typer.Option("--tile", min=32, max=16384, help="Cut frames larger than this many pixels into overlapping tiles (e.g. 640 for full-resolution photos), merged with NMS.")] = None,
+    tile_overlap: Annotated[float, typer.Option("--tile-overlap", min=0.0, max=0.9, callback=finite, help="Fraction of a tile its neighbours share.")] = 0.25,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw boxes and scores into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + foxglove.ImageAnnotations.")] = None,
     mcap_images: Annotated[str, typer.Option("--mcap-images", help="Image messages in --mcap-out: jpeg, png (CompressedImage) or raw (RawImage rgb8).")] = "jpeg",

@@ -16,6 +16,7 @@ import typer
 
 from ._console import print_json_line, progress, stdout_console
 from ._options import JsonFlag, NoProgress, OutDir
+from ._options import finite, positive
 
 app = typer.Typer()
 
@@ -145,10 +146,10 @@ def evaluate(
     out: OutDir,
     task: Annotated[Task, typer.Option("--task", help="What to score: boxes, boxes + masks, semantic PNGs or "
                                        "fruit models.")] = Task.detect,
-    iou: Annotated[float, typer.Option("--iou", help="Box IoU a prediction needs with an unmatched GT box to be a "
+    iou: Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="Box IoU a prediction needs with an unmatched GT box to be a "
                                        "true positive.")] = 0.5,
-    conf: Annotated[float, typer.Option("--conf", help="Score a prediction needs to count for P/R/F1 and IoU.")] = 0.5,
-    max_dets: Annotated[int, typer.Option("--max-dets", help="Detections per image kept for AP (COCO maxDets; AP "
+    conf: Annotated[float, typer.Option("--conf", min=0.0, max=1.0, callback=finite, help="Score a prediction needs to count for P/R/F1 and IoU.")] = 0.5,
+    max_dets: Annotated[int, typer.Option("--max-dets", min=1, max=100000, help="Detections per image kept for AP (COCO maxDets; AP "
                                           "is read at this value).")] = 300,
     by: Annotated[Optional[By], typer.Option("--by", help="Also split the metrics by a GT attribute: distance "
                                               "(annotation distance_m), occlusion (annotation occlusion) or size "

@@ -9,6 +9,7 @@ import typer
 
 from ._console import print_json_line, stdout_console
 from ._options import JsonFlag
+from ._options import MAX_IMGSZ, stride32
 
 app = typer.Typer()
 
@@ -18,8 +19,8 @@ def export(
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A harvestcli checkpoint (default: the bundled detector).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Export format: onnx.")] = "onnx",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output file (default: the weights' name with .onnx).")] = None,
-    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Example input size (square; height and width stay dynamic).")] = None,
-    opset: Annotated[int, typer.Option("--opset", help="ONNX opset.")] = 17,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Example input size (square; height and width stay dynamic).")] = None,
+    opset: Annotated[int, typer.Option("--opset", min=7, max=23, help="ONNX opset.")] = 17,
     no_check: Annotated[bool, typer.Option("--no-check", help="Skip the onnxruntime parity check.")] = False,
     json_out: JsonFlag = False,
 ) -> None:

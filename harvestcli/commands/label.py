@@ -25,11 +25,11 @@ def label(
     model: Annotated[Optional[Path], typer.Option("--model", help="A labeller.npz (or its folder) from an earlier "
                                                  "--fit. Default: the built-in model.")] = None,
     no_filter: Annotated[bool, typer.Option("--no-filter", help="Skip the CNN ROI head: no fruit check, no box regression (no torch).")] = False,
-    conf: Annotated[Optional[float], typer.Option("--conf", min=-1.0, max=1.0, help="Keep labels with NCC score >= this "
+    conf: Annotated[Optional[float], typer.Option("--conf", min=-1.0, max=1.0, callback=opt.finite, help="Keep labels with NCC score >= this "
                                                  "(default: the threshold chosen when the model was fitted).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Also write this format into DIR/FORMAT/ (with the images "
                                      "linked beside it): " + ", ".join(FORMATS) + ".")] = "coco",
-    workers: Annotated[int, typer.Option("--workers", min=1, help="Label frames on this many processes "
+    workers: Annotated[int, typer.Option("--workers", min=1, max=opt.MAX_WORKERS, help="Label frames on this many processes "
                                          "(one thread each); the labels are the same as with 1.")] = 1,
     json_out: opt.JsonFlag = False,
     no_progress: opt.NoProgress = False,

@@ -10,6 +10,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag,
                        Limit, MaxDt, NoProgress, Recursive, Resume, SourceArg, Start, source_options)
+from ._options import finite, positive
 
 app = typer.Typer()
 
@@ -33,10 +34,10 @@ def model_fruits(
     out: Annotated[Path, typer.Option("--out", "-o", help="fruits.json to write.", show_default=False)],
     method: Annotated[str, typer.Option("--method", help="hough (3D sphere Hough), ransac or lsq (plain least squares).")] = "hough",
     radius_range: Annotated[str, typer.Option("--radius-range", help="Apple radii searched, metres LOW-HIGH.")] = "0.035-0.05",
-    conf: Annotated[float, typer.Option("--conf", help="Skip predictions scored below this (annotations without a score are kept).")] = 0.5,
-    min_points: Annotated[int, typer.Option("--min-points", help="Reject fruits with fewer depth points.")] = 20,
+    conf: Annotated[float, typer.Option("--conf", min=0.0, max=1.0, callback=finite, help="Skip predictions scored below this (annotations without a score are kept).")] = 0.5,
+    min_points: Annotated[int, typer.Option("--min-points", min=4, help="Reject fruits with fewer depth points.")] = 20,
     silhouette: Annotated[bool, typer.Option("--silhouette/--no-silhouette", help="Fit the mask's outline too (mask pixels without depth meet the sphere, background just outside passes it).")] = True,
-    silhouette_px: Annotated[Optional[float], typer.Option("--silhouette-px", help="Outline uncertainty in pixels (default 0.5 for masks without a score, 2 for scored predictions).", show_default=False)] = None,
+    silhouette_px: Annotated[Optional[float], typer.Option("--silhouette-px", max=100.0, callback=positive, help="Outline uncertainty in pixels (default 0.5 for masks without a score, 2 for scored predictions).", show_default=False)] = None,
     orient_map: Annotated[str, typer.Option("--orient-map", help="How pixels map onto the fitted sphere for the approach axis: 'ray' (along each pixel's viewing ray) or 'radial' (points radially about the centre).")] = "ray",
     orient_surface: Annotated[str, typer.Option("--orient-surface", help="Pixels the approach axis is taken from: 'mask', 'depth' (the fitted sphere's disc where the depth lies on its surface: the visible fruit, whatever the mask missed or spilled) or 'auto' (depth for scored predictions, mask for ground-truth masks).")] = "auto",
     dedupe: Annotated[bool, typer.Option("--dedupe/--no-dedupe", help="Reject a fruit whose centre lies within half the radii's sum of one with more points (one apple found by two overlapping masks).")] = True,

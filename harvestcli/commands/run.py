@@ -11,6 +11,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile,
                        JsonFlag, Limit, MaxDt, NoProgress, OutDir, Recursive, Resume, SourceArg, Start, source_options)
+from ._options import MAX_IMGSZ, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -22,12 +23,12 @@ def run(
                                                         "tf_topic), arm, home joints, workspace.", show_default=False)],
     out: OutDir,
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")] = None,
-    conf: Annotated[float, typer.Option("--conf", help="Keep (and model) apples scoring at least this.")] = 0.5,
-    iou: Annotated[float, typer.Option("--iou", help="NMS IoU threshold.")] = 0.45,
-    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
+    conf: Annotated[float, typer.Option("--conf", min=0.0, max=1.0, callback=finite, help="Keep (and model) apples scoring at least this.")] = 0.5,
+    iou: Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="NMS IoU threshold.")] = 0.45,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
     method: Annotated[str, typer.Option("--method", help="Fruit centres: hough (3D sphere Hough), ransac or lsq.")] = "hough",
-    voxel: Annotated[float, typer.Option("--voxel", help="Octree leaf voxel edge in metres.")] = 0.05,
-    clearance: Annotated[float, typer.Option("--clearance", help="Octree: remove voxels within this many metres of a fruit's surface.")] = 0.10,
+    voxel: Annotated[float, typer.Option("--voxel", min=0.001, max=10.0, callback=finite, help="Octree leaf voxel edge in metres.")] = 0.05,
+    clearance: Annotated[float, typer.Option("--clearance", min=0.0, callback=finite, help="Octree: remove voxels within this many metres of a fruit's surface.")] = 0.10,
     fuse: Annotated[bool, typer.Option("--fuse", help="One scene seen by a moving camera: fuse all frames into one base-frame octree and plan every fruit against it (default: one octree per frame, each frame's fruits planned against its own obstacles).")] = False,
     device: Device = "auto",
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,

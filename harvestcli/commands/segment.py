@@ -19,6 +19,7 @@ from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
     source_options,
 )
+from ._options import MAX_IMGSZ, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -35,11 +36,11 @@ def segment(
     source: SourceArg,
     out: OutDir,
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")] = None,
-    conf: Annotated[float, typer.Option("--conf", help="Keep apples scoring at least this.")] = 0.5,
-    iou: Annotated[float, typer.Option("--iou", help="NMS IoU threshold.")] = 0.45,
-    imgsz: Annotated[Optional[int], typer.Option("--imgsz", help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
-    batch: Annotated[int, typer.Option("--batch", min=1, help="Frames per forward pass.")] = 4,
-    max_det: Annotated[int, typer.Option("--max-det", min=1, help="At most this many apples per frame.")] = 300,
+    conf: Annotated[float, typer.Option("--conf", min=0.0, max=1.0, callback=finite, help="Keep apples scoring at least this.")] = 0.5,
+    iou: Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="NMS IoU threshold.")] = 0.45,
+    imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
+    batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Frames per forward pass.")] = 4,
+    max_det: Annotated[int, typer.Option("--max-det", min=1, max=100000, help="At most this many apples per frame.")] = 300,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw masks into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + masks as foxglove.ImageAnnotations.")] = None,
     device: Device = "auto",

@@ -9,6 +9,7 @@ import typer
 
 from ._console import print_json_line, progress, stdout_console
 from ._options import JsonFlag, NoProgress, OutDir, Resume
+from ._options import MAX_SEED, MAX_WORKERS
 
 app = typer.Typer()
 
@@ -16,15 +17,15 @@ app = typer.Typer()
 @app.command("synth")
 def synth(
     out: OutDir,
-    frames: Annotated[int, typer.Option("--frames", "-n", min=1, help="How many frames.")] = 4,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed: the same seed gives the same files.")] = 0,
+    frames: Annotated[int, typer.Option("--frames", "-n", min=1, max=100000, help="How many frames.")] = 4,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Random seed: the same seed gives the same files.")] = 0,
     fmt: Annotated[str, typer.Option("--format", help="folder, ros1 (.bag), ros2 (bag folder, mcap storage) or mcap.")] = "folder",
     size: Annotated[str, typer.Option("--size", help="Image size WIDTHxHEIGHT (D435-like intrinsics scaled to it).")] = "640x480",
     distance: Annotated[str, typer.Option("--distance", help="Canopy distance range in metres, LOW-HIGH.")] = "0.3-1.5",
     occlusion: Annotated[str, typer.Option("--occlusion", help="Leaf density in front of the fruit: low, medium or high.")] = "medium",
     look: Annotated[str, typer.Option("--look", help="default, or bright (experimental: sparser, brighter, pinker, "
                                                      "more sky; closer to the real orchard tiles).")] = "default",
-    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, show_default=False,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, max=MAX_WORKERS, show_default=False,
                                                    help="Processes rendering frames [default: min(2, CPUs)]; "
                                                         "the files do not depend on it.")] = None,
     resume: Resume = False,

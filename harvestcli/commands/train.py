@@ -11,6 +11,7 @@ import typer
 
 from ._console import print_json_line, stderr_console, stdout_console
 from ._options import Device, JsonFlag, NoProgress, OutDir
+from ._options import MAX_IMGSZ, MAX_SEED, MAX_WORKERS, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -99,16 +100,16 @@ def train(
                                          "only, C nothing.")] = "B",
     schedule: Annotated[str, typer.Option("--schedule", help="dasnet-v1: M1 joint; M2 detection first, then "
                                           "segmentation with backbone and detection frozen.")] = "M1",
-    freeze_epochs: Annotated[Optional[int], typer.Option("--freeze-epochs", min=0, help="dasnet-v2: backbone frozen "
+    freeze_epochs: Annotated[Optional[int], typer.Option("--freeze-epochs", min=0, max=10000, help="dasnet-v2: backbone frozen "
                                                          "for the first N epochs (default 2/3 of --epochs with "
                                                          "--pretrained, else 0); dasnet-v1 M2: detection-only epochs "
                                                          "(default 2/3).")] = None,
     mask_only: Annotated[bool, typer.Option("--mask-only", help="dasnet-v2, with --init: train the mask path alone "
                                             "(embeddings, decoder) on the frames with masks; boxes, scores and "
                                             "branch logits stay --init's, bit for bit; best epoch by mask IoU.")] = False,
-    mask_lovasz: Annotated[float, typer.Option("--mask-lovasz", min=0.0, help="dasnet-v2: add this weight times "
+    mask_lovasz: Annotated[float, typer.Option("--mask-lovasz", min=0.0, max=1000.0, callback=finite, help="dasnet-v2: add this weight times "
                                                "each mask's Lovasz hinge (the IoU's surrogate) to its BCE.")] = 0.0,
-    min_visible: Annotated[float, typer.Option("--min-visible", min=0.0, max=1.0, help="Augmentation: a box-only "
+    min_visible: Annotated[float, typer.Option("--min-visible", min=0.0, max=1.0, callback=finite, help="Augmentation: a box-only "
                                                "object cut by the random crop stays a target while this share of "
                                                "its box remains (masked objects: while any pixel does). Lower it "
                                                "when the labels box the visible part of fruit cut by the image "
@@ -123,16 +124,16 @@ def train(
                                                  "tensor whose name and shape the new model shares (e.g. the "
                                                  "default detector into a DaSNet-v2's backbone, neck and detection "
                                                  "head), and its anchors.")] = None,
-    epochs: Annotated[int, typer.Option("--epochs", min=1, help="Epochs.")] = 30,
-    batch: Annotated[int, typer.Option("--batch", min=1, help="Images per step (per process).")] = 8,
-    imgsz: Annotated[int, typer.Option("--imgsz", min=32, help="Training size in pixels (square).")] = 320,
-    val_imgsz: Annotated[Optional[int], typer.Option("--val-imgsz", min=32, help="Validation size (default: --imgsz).")] = None,
-    lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (x0.9 per epoch).")] = 1e-3,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed: the same seed gives the same run.")] = 0,
-    workers: Annotated[int, typer.Option("--workers", min=0, help="DataLoader worker processes.")] = 0,
-    threads: Annotated[Optional[int], typer.Option("--threads", min=1, help="torch CPU threads.")] = None,
+    epochs: Annotated[int, typer.Option("--epochs", min=1, max=10000, help="Epochs.")] = 30,
+    batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Images per step (per process).")] = 8,
+    imgsz: Annotated[int, typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Training size in pixels (square).")] = 320,
+    val_imgsz: Annotated[Optional[int], typer.Option("--val-imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Validation size (default: --imgsz).")] = None,
+    lr: Annotated[float, typer.Option("--lr", max=1.0, callback=positive, help="Adam learning rate (x0.9 per epoch).")] = 1e-3,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Random seed: the same seed gives the same run.")] = 0,
+    workers: Annotated[int, typer.Option("--workers", min=0, max=MAX_WORKERS, help="DataLoader worker processes.")] = 0,
+    threads: Annotated[Optional[int], typer.Option("--threads", min=1, max=MAX_WORKERS, help="torch CPU threads.")] = None,
     amp: Annotated[Optional[str], typer.Option("--amp", help="bf16 autocast (faster on CPUs with bf16); default fp32.")] = None,
-    width: Annotated[float, typer.Option("--width", help="LW-net channel multiplier.")] = 1.0,
+    width: Annotated[float, typer.Option("--width", max=4.0, callback=positive, help="LW-net channel multiplier.")] = 1.0,
     resume: Annotated[bool, typer.Option("--resume", help="Continue RUN from weights/last.pt, bit-for-bit.")] = False,
     device: Device = "auto",
     no_progress: NoProgress = False,

@@ -64,3 +64,50 @@ def test_a_sane_value_still_passes(run_cli, tmp_path):
     code, _, err = run_cli("synth", "--out", tmp_path / "s", "--frames", "1", "--seed", str(2**32 - 1),
                            "--no-progress")
     assert code == 0, err
+
+
+# -- COCO boxes: finite, w, h >= 0, on their image (the one reader behind convert, train, evaluate, label --fit)
+
+def _coco(tmp_path, name, box):
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(tmp_path / "a.png")
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({
+        "images": [{"id": 1, "file_name": "a.png", "width": 64, "height": 48}],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": box, "score": 0.9}],
+        "categories": [{"id": 1, "name": "apple"}, {"id": 2, "name": "branch"}]}))
+    return path
+
+
+BAD_BOXES = {"far": [1e20, 1e20, 5, 5], "huge": [0, 0, 1e308, 1e308], "left": [-30, 0, 20, 10],
+             "tall": [0, -100, 5, 200]}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_BOXES))
+@pytest.mark.parametrize("command", ["convert", "train", "evaluate-gt", "evaluate-pred"])
+def test_a_coco_box_off_its_image_is_refused_naming_the_annotation(run_cli, tmp_path, command, name):
+    bad = _coco(tmp_path, name, BAD_BOXES[name])
+    if command == "convert":
+        args = ["convert", bad, "--to", "yolo", "--out", tmp_path / "out"]
+    elif command == "train":
+        args = ["train", bad, "--out", tmp_path / "run", "--epochs", "1", "--no-progress"]
+    else:
+        good = _coco(tmp_path, "good", [10, 10, 20, 20])
+        gt, pred = (bad, good) if command == "evaluate-gt" else (good, bad)
+        args = ["evaluate", pred, "--gt", gt, "--out", tmp_path / "eval", "--no-progress"]
+    code, out, err = run_cli(*args)
+    assert code == 3, (out, err)
+    assert err.count("\n") == 1 and f"{name}.json: annotations[0]: box" in err, err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "run" / "weights").exists()
+
+
+def test_a_box_cut_by_the_image_edge_still_converts(run_cli, tmp_path):
+    path = _coco(tmp_path, "edge", [60, 40, 10, 10])
+    code, _, err = run_cli("convert", path, "--to", "yolo", "--out", tmp_path / "out", "--no-progress")
+    assert code == 0, err
+    assert (tmp_path / "out" / "labels" / "a.txt").read_text().split()[1:] == ["0.96875", "0.91666667", "0.0625",
+                                                                              "0.16666667"]

@@ -153,6 +153,19 @@ def rle_from_counts(counts: list[int], *, height: int, width: int) -> dict[str, 
     return {"size": [height, width], "counts": rle["counts"].decode("ascii")}
 
 
+def _check_box_on_image(box: list[float], image: ImageEntry, *, where: str, path: Path) -> None:
+    """A box must meet its image, and may stick out past an edge by at most the image's own size (a fruit cut by
+    the border, a detector's box past it): a box far off the image, or one of absurd size ([0, 0, 1e308, 1e308]),
+    would otherwise be clipped into an empty or a whole-image box by the writers, or reach training as inf."""
+    x, y, w, h = (float(v) for v in box)
+    W, H = image.width, image.height
+    if x > W or y > H or x + w < 0 or y + h < 0:
+        raise InputError(path, f"{where}: box {box!r} lies outside its image {image.file_name!r} ({W}x{H})")
+    if x < -W or y < -H or x + w > 2 * W or y + h > 2 * H:
+        raise InputError(path, f"{where}: box {box!r} reaches more than the image's size past the edge of "
+                         f"{image.file_name!r} ({W}x{H})")
+
+
 def _parse_annotation(i: int, ann: Any, *, path: Path, images: dict[int, ImageEntry], category_ids: set[int],
                       auto_id: int, need_image: bool = True) -> Annotation:
     where = f"annotations[{i}]"
@@ -175,6 +188,8 @@ def _parse_annotation(i: int, ann: Any, *, path: Path, images: dict[int, ImageEn
         raise InputError(path, f"{where}: 'bbox' holds a non-finite value {box!r}")
     if box[2] < 0 or box[3] < 0:
         raise InputError(path, f"{where}: box has negative size {box[2]}x{box[3]}")
+    if image is not None:
+        _check_box_on_image(box, image, where=where, path=path)
     score = ann.get("score")
     if score is not None and (not _num(score) or not math.isfinite(score)):
         raise InputError(path, f"{where}: 'score' must be a finite number, got {score!r}")

@@ -51,6 +51,7 @@ InfoTopic = Annotated[Optional[str], typer.Option("--info-topic", help="CameraIn
 MaxDt = Annotated[float, typer.Option("--max-dt", min=0.0, callback=finite, help="Pair depth with colour within this many seconds.", rich_help_panel=SOURCE_PANEL)]
 DepthDir = Annotated[Optional[Path], typer.Option("--depth-dir", help="Folder of depth images named like the colour images (uint16 mm PNG or .npy metres).", rich_help_panel=SOURCE_PANEL)]
 IntrinsicsFile = Annotated[Optional[Path], typer.Option("--intrinsics", help="ROS camera_info YAML or JSON {fx, fy, cx, cy, width, height}.", rich_help_panel=SOURCE_PANEL)]
+ExtrinsicsFile = Annotated[Optional[Path], typer.Option("--extrinsics", help="YAML/JSON with T_color_depth (4x4, or {xyz, quat_xyzw}): registers a recording's depth camera into its colour camera when the recording holds no extrinsics (RealSense tf topics, /tf_static).", rich_help_panel=SOURCE_PANEL)]
 DepthScale = Annotated[float, typer.Option("--depth-scale", callback=positive, help="Metres per unit of a uint16 depth PNG.", rich_help_panel=SOURCE_PANEL)]
 Recursive = Annotated[bool, typer.Option("--recursive", help="Search image folders recursively (leaving out --depth-dir, and the depth/ and semantic/ folders beside a color/ folder).", rich_help_panel=SOURCE_PANEL)]
 Every = Annotated[int, typer.Option("--every", min=1, help="Take every N-th frame.", rich_help_panel=SOURCE_PANEL)]
@@ -73,6 +74,7 @@ def source_options(
     max_dt: float = 0.02,
     depth_dir: Path | None = None,
     intrinsics: Path | None = None,
+    extrinsics: Path | None = None,
     depth_scale: float = 0.001,
     recursive: bool = False,
     every: int = 1,
@@ -86,6 +88,6 @@ def source_options(
 
     return SourceOptions(
         color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt_s=max_dt,
-        depth_dir=depth_dir, intrinsics_path=intrinsics, depth_scale=depth_scale, recursive=recursive,
+        depth_dir=depth_dir, intrinsics_path=intrinsics, extrinsics_path=extrinsics, depth_scale=depth_scale, recursive=recursive,
         every=every, start_s=start, end_s=end, limit=limit, require_depth=require_depth,
     )

@@ -12,6 +12,7 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
     NoProgress, OutDir, Recursive, SourceArg, Start, source_options,
 )
+from ._options import ExtrinsicsFile
 from ._options import finite, positive
 
 app = typer.Typer()
@@ -39,6 +40,7 @@ def build_octree(
     max_dt: MaxDt = 0.02,
     depth_dir: DepthDir = None,
     intrinsics: IntrinsicsFile = None,
+    extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
     every: Every = 1,
@@ -65,7 +67,8 @@ def build_octree(
     config = WorkspaceConfig(voxel_m=voxel, min_points=min_points, clearance_m=clearance, mode=mode,
                              max_range_m=max_range, canopy_band_m=canopy_band if canopy_band > 0 else None)
     opts = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-                          depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+                          depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
+                          depth_scale=depth_scale, recursive=recursive,
                           every=every, start=start, end=end, limit=limit, require_depth=True)
     args = {"source": str(source), "predictions": str(predictions), "fruits": str(fruits) if fruits else None,
             "out": str(out), **config.to_dict(), "poses": poses, "base_frame": base_frame, "per_frame": per_frame,

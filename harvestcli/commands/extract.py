@@ -19,6 +19,7 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
     NoProgress, OutDir, Recursive, Resume, SourceArg, Start, source_options,
 )
+from ._options import ExtrinsicsFile
 
 app = typer.Typer()
 
@@ -44,6 +45,7 @@ def extract(
     require_depth: bool = typer.Option(False, "--require-depth", help="Fail when a colour frame has no depth."),
     depth_dir: DepthDir = None,
     intrinsics: IntrinsicsFile = None,
+    extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
     every: Every = 1,
@@ -77,7 +79,7 @@ def extract(
         _clear(out)
     opts = source_options(
         color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-        depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+        depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics, depth_scale=depth_scale, recursive=recursive,
         every=every, start=start, end=end, limit=limit, require_depth=require_depth,
     )
     src = open_source(source, opts)

@@ -10,6 +10,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag,
                        Limit, MaxDt, NoProgress, Recursive, Resume, SourceArg, Start, source_options)
+from ._options import ExtrinsicsFile
 from ._options import finite, positive
 
 app = typer.Typer()
@@ -51,6 +52,7 @@ def model_fruits(
     max_dt: MaxDt = 0.02,
     depth_dir: DepthDir = None,
     intrinsics: IntrinsicsFile = None,
+    extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
     every: Every = 1,
@@ -83,7 +85,8 @@ def model_fruits(
                          clamp=clamp, silhouette=silhouette, orient_map=orient_map, orient_surface=orient_surface,
                          dedupe=dedupe, **px)
     options = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-                             depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+                             depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
+                             depth_scale=depth_scale, recursive=recursive,
                              every=every, start=start, end=end, limit=limit, require_depth=True)
 
     def wrap(it, total):

@@ -11,6 +11,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile,
                        JsonFlag, Limit, MaxDt, NoProgress, OutDir, Recursive, Resume, SourceArg, Start, source_options)
+from ._options import ExtrinsicsFile
 from ._options import MAX_IMGSZ, finite, positive, stride32
 
 app = typer.Typer()
@@ -39,6 +40,7 @@ def run(
     max_dt: MaxDt = 0.02,
     depth_dir: DepthDir = None,
     intrinsics: IntrinsicsFile = None,
+    extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
     every: Every = 1,
@@ -63,7 +65,7 @@ def run(
                           method=method, voxel=voxel, clearance=clearance, fuse=fuse, device=device, half=half,
                           resume=resume, no_progress=no_progress,
                           options=dict(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic,
-                                       max_dt=max_dt, depth_dir=depth_dir, intrinsics=intrinsics,
+                                       max_dt=max_dt, depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
                                        depth_scale=depth_scale, recursive=recursive, every=every, start=start,
                                        end=end, limit=limit))
     if json_out:

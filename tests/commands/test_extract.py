@@ -110,7 +110,7 @@ def test_realsense_rgbd(run_cli, shared_data, tmp_path):
     (depth_file,) = (tmp_path / "rs" / "depth").iterdir()
     mm = cv2.imread(str(depth_file), cv2.IMREAD_UNCHANGED)
     assert mm.shape == (480, 640) and mm.dtype == np.uint16 and mm.max() > 1000
-    assert "390.43" in (tmp_path / "rs" / "camera.yaml").read_text()
+    assert "613.20" in (tmp_path / "rs" / "camera.yaml").read_text()  # Color_0's (depth is registered into it)
 
 
 @pytest.mark.parametrize("rel", ["bags/ros2_db3/rosbag2_talker", "bags/ros1/rosbagjs_empty-file.bag"])

@@ -8,6 +8,11 @@ Intrinsics: `info_topic` when given; otherwise, when a depth topic is read, the 
 describes the depth pixels that get deprojected; for depth registered to colour it equals the colour one),
 falling back to the colour topic's; without depth, the CameraInfo next to the colour topic. The latest
 CameraInfo at or before the frame is used (the first one when none came yet).
+
+Depth from another camera (its own CameraInfo, differing from the colour one in size or intrinsics, e.g.
+RealSense's raw Depth_0 beside Color_0) is registered into the colour camera (`geometry.registration`) with the
+extrinsics of `extrinsics.py` (--extrinsics, RealSense's tf topics, /tf_static), and the frames then carry the
+colour camera's intrinsics; without extrinsics, frames() refuses.
 """
 
 from __future__ import annotations
@@ -247,6 +252,68 @@ class RecordingSource(Source):
             raise self._plan_error
         return self._plan
 
+    # -- depth from another camera ------------------------------------------------------------------------
+
+    def _registration(self, plan: TopicPlan) -> tuple[CameraIntrinsics, Any] | None:
+        """(depth intrinsics, Extrinsics or None when none are known) when depth comes from a camera other than
+        the colour one (its own CameraInfo differs in size or intrinsics); None when depth is used as it is."""
+        cached = self.__dict__.get("_registration_cache", False)
+        if cached is not False:
+            return cached
+        from harvestcli.core.geometry.registration import same_camera
+
+        result = None
+        color_info = plan.info or plan.color_info
+        if plan.depth and plan.depth_info and color_info and color_info != plan.depth_info:
+            color_intr, depth_intr = self._first_intrinsics(color_info), self._first_intrinsics(plan.depth_info)
+            if color_intr is not None and depth_intr is not None and not same_camera(color_intr, depth_intr):
+                result = (depth_intr, self._find_extrinsics(plan, color_info))
+        self.__dict__["_registration_cache"] = result
+        return result
+
+    def _find_extrinsics(self, plan: TopicPlan, color_info: str) -> Any:
+        from .extrinsics import find_extrinsics, frame_id_of, load_extrinsics
+
+        if self.options.extrinsics_path is not None:
+            return load_extrinsics(self.options.extrinsics_path)
+        reader = self._open_reader  # still unused by frames(): peek with it rather than opening the file again
+        own = reader is None
+        if own:
+            reader = self._open().__enter__()
+        try:
+            def frames() -> tuple[str, str]:  # the CameraInfo frame_ids, else the images'
+                ids = []
+                for info, image in ((color_info, plan.color), (plan.depth_info, plan.depth)):
+                    view = self._first_view.get(image)
+                    ids.append(frame_id_of(self._first_message(reader, info)) or (view.frame_id if view else ""))
+                return ids[0], ids[1]
+
+            return find_extrinsics(reader, self._types, color=plan.color, depth=plan.depth, frames=frames)
+        finally:
+            if own:
+                reader.__exit__(None, None, None)
+
+    def _register(self, plan: TopicPlan, item: _Pending, depth: Any, info_order: list[str], *,
+                  size_wh: tuple[int, int]) -> Any:
+        """Depth from the depth camera → depth in the colour camera's pixels."""
+        from harvestcli.core.errors import GeometryError
+        from harvestcli.core.geometry.registration import register_depth
+
+        depth_intr, extrinsics = self._registration(plan)
+        h, w = depth.shape
+        if (depth_intr.width, depth_intr.height) != (w, h):
+            if depth_intr.width * h != depth_intr.height * w:
+                raise InputError(self.path, f"CameraInfo on {plan.depth_info} is for {depth_intr.width}x"
+                                            f"{depth_intr.height} but depth on {plan.depth} is {w}x{h}")
+            depth_intr = depth_intr.scaled(width=w, height=h)
+        color_intr = self._intrinsics(plan, item, info_order, size_wh=size_wh)
+        if color_intr is None:
+            raise InputError(self.path, f"no colour CameraInfo for {plan.color}@{item.stamp_ns} to register depth into")
+        try:
+            return register_depth(depth, depth_intr, color_intr, extrinsics.T_color_depth)
+        except GeometryError as err:
+            raise InputError(self.path, f"registering depth ({plan.depth}) into colour ({plan.color}): {err}") from None
+
     # -- Source -------------------------------------------------------------------------------------------
 
     def count_hint(self) -> int | None:
@@ -263,7 +330,9 @@ class RecordingSource(Source):
 
     def _info_order(self, plan: TopicPlan) -> list[str]:
         """CameraInfo topics to take intrinsics from, best first: one rule per source, so all its frames agree."""
-        if plan.info:
+        if self._registration(plan) is not None:  # depth is moved into the colour camera's pixels
+            order = [plan.info or plan.color_info]
+        elif plan.info:
             order = [plan.info]
         elif plan.depth:
             order = [plan.depth_info, plan.color_info]
@@ -276,6 +345,10 @@ class RecordingSource(Source):
 
         plan = self.plan()
         opts = self.options
+        registration = self._registration(plan)
+        if registration is not None and registration[1] is None:
+            raise InputError(self.path, f"depth ({plan.depth}) and colour ({plan.color}) are different cameras and "
+                                        "the recording holds no extrinsics between them; pass --extrinsics FILE")
         every, limit = opts.every, opts.limit
         max_dt_ns = int(round(opts.max_dt_s * 1e9))
         info_order = self._info_order(plan)
@@ -412,6 +485,8 @@ class RecordingSource(Source):
                     )
             else:
                 depth = decode_depth(dview, source=self.path, topic=plan.depth)
+                if self._registration(plan) is not None:
+                    depth = self._register(plan, item, depth, info_order, size_wh=(color.shape[1], color.shape[0]))
                 if depth.shape != color.shape[:2]:
                     raise InputError(
                         self.path,
@@ -519,6 +594,11 @@ class RecordingSource(Source):
                     "first_stamp_dt_s": None if gap is None else round(gap, 6),
                 }
                 out["info_topic"] = plan.info or plan.depth_info or plan.color_info
+                registration = self._registration(plan)
+                if registration is not None:  # colour intrinsics; depth moved into the colour camera
+                    out["info_topic"] = out["rgbd"]["info_topic"] = plan.info or plan.color_info
+                    out["rgbd"]["registration"] = {"depth_info_topic": plan.depth_info, "extrinsics": (
+                        None if registration[1] is None else registration[1].origin)}
             else:
                 out["info_topic"] = plan.info or plan.color_info
         return out

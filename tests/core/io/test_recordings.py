@@ -483,9 +483,21 @@ def test_realsense_rgbd_frame(shared_data):
         conn = next(c for c in reader.connections if c.topic == "/device_0/sensor_0/Depth_0/image/data")
         first = reader.deserialize(next(reader.messages([conn]))[2], conn.msgtype)
     mm = np.frombuffer(first.data, "<u2").reshape(480, 640)
-    assert np.array_equal(frame.depth, mm.astype(np.float32) * np.float32(0.001))
+    # Depth_0 is another camera than Color_0: its depth is registered into the colour camera with the recording's
+    # extrinsics (Depth_0/tf/0, Color_0/tf/0), and the frame carries Color_0's intrinsics
+    from harvestcli.core.geometry.registration import register_depth
+    from harvestcli.core.geometry.transforms import transform_from_pq_xyzw
+    from harvestcli.core.io.image_msgs import intrinsics_from_info
+
+    with AnyReader([path]) as reader:
+        conn = next(c for c in reader.connections if c.topic == "/device_0/sensor_0/Depth_0/info/camera_info")
+        depth_intr = intrinsics_from_info(reader.deserialize(next(reader.messages([conn]))[2], conn.msgtype))
+    T = transform_from_pq_xyzw([0.01431131362915039, 0.000602306448854506, 0.000610804301686585],  # noqa: N806
+                               [-5.319880231421298e-05, 0.0064634308469817235, 0.005154853722821664, 0.9999658465385437])
+    expected = register_depth(mm.astype(np.float32) * np.float32(0.001), depth_intr, frame.intrinsics, T)
+    assert np.allclose(frame.depth, expected, atol=1e-6)
     assert 0.2 < float(np.median(frame.depth[frame.depth > 0])) < 5.0
-    assert frame.intrinsics.fx == pytest.approx(390.4, abs=0.1) and frame.intrinsics.width == 640
+    assert frame.intrinsics.fx == pytest.approx(613.2, abs=0.1) and frame.intrinsics.width == 640
     assert frame.intrinsics.distortion_model == "Brown Conrady"
     meta = src.info()
     assert meta["rgbd"]["depth_topic"] == "/device_0/sensor_0/Depth_0/image/data"

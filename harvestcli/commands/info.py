@@ -11,7 +11,6 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, NoProgress, Recursive,
     SourceArg, source_options,
 )
-from ._options import ExtrinsicsFile
 
 app = typer.Typer()
 
@@ -25,7 +24,6 @@ def info(
     max_dt: MaxDt = 0.02,
     depth_dir: DepthDir = None,
     intrinsics: IntrinsicsFile = None,
-    extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
     no_progress: NoProgress = False,
@@ -40,7 +38,7 @@ def info(
 
     opts = source_options(
         color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-        depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics, depth_scale=depth_scale, recursive=recursive,
+        depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
     )
 
     def wrap(items, total, stage):  # image sources decode a sample of their images for the sizes
@@ -49,11 +47,16 @@ def info(
     data = open_source(source, opts).info(progress=wrap)
     if json_out:
         print_json_line(data)
-        return
-    if "topics" in data:
+    elif "topics" in data:
         _render_recording(data)
     else:
         _render_images(data)
+    bad = data.get("unreadable") or []
+    if bad:  # shown above with the good images' sizes; the exit code says the source holds bad input
+        from harvestcli.core.errors import InputError
+
+        first = "; ".join(f"{b['file']}: {b['problem']}" for b in bad[:3]) + ("; ..." if len(bad) > 3 else "")
+        raise InputError(data["path"], f"{len(bad)} of {data['sample_size']} images unreadable: {first}")
 
 
 def _size(row: dict[str, Any]) -> str:
@@ -96,12 +99,6 @@ def _render_recording(data: dict[str, Any]) -> None:
     if rgbd:
         con.print(f"[bold]RGB-D:[/bold] colour {rgbd['color_topic']} + depth {rgbd['depth_topic']} "
                   f"(nearest stamp within {rgbd['max_dt_s'] * 1000:g} ms), intrinsics from {info_topic}")
-        reg = rgbd.get("registration")
-        if reg:  # depth from another camera: moved into the colour camera's pixels, or refused without extrinsics
-            con.print(f"[bold]depth:[/bold] registered into the colour camera (depth intrinsics from "
-                      f"{reg['depth_info_topic']}, extrinsics from {reg['extrinsics']})" if reg["extrinsics"] else
-                      f"[yellow]depth:[/yellow] another camera (intrinsics from {reg['depth_info_topic']}) and no "
-                      "extrinsics in the recording: frames are refused unless --extrinsics FILE is given")
         gap = rgbd.get("first_stamp_dt_s")
         if gap is not None and gap > rgbd["max_dt_s"]:
             con.print(f"[yellow]note:[/yellow] the first colour and depth stamps are {gap * 1000:.1f} ms apart, "
@@ -122,7 +119,12 @@ def _render_images(data: dict[str, Any]) -> None:
     table.add_column("images", justify="right")
     for size, n in sorted(data.get("image_sizes", {}).items(), key=lambda kv: -kv[1]):
         table.add_row(size, str(n))
+    bad = data.get("unreadable") or []
+    if bad:
+        table.add_row("[red]unreadable[/red]", str(len(bad)))
     con.print(table)
+    for b in bad:
+        con.print(f"[red]unreadable:[/red] {b['file']}: {b['problem']}", markup=True, highlight=False)
     if data.get("sample_size") and data["sample_size"] < data["images"]:
         con.print(f"(sizes from the first {data['sample_size']} images)")
     if data.get("depth_dir"):

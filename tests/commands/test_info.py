@@ -20,8 +20,7 @@ def test_realsense_table_and_json(run_cli, shared_data):
     code, out, _ = run_cli("info", shared_data / REALSENSE, "--json")
     data = json.loads(out.strip().splitlines()[-1])
     assert code == 0 and data["format"] == "ros1" and data["frames"] == 1
-    assert data["rgbd"]["info_topic"] == "/device_0/sensor_1/Color_0/info/camera_info"  # depth is registered
-    assert data["rgbd"]["registration"]["depth_info_topic"] == "/device_0/sensor_0/Depth_0/info/camera_info"
+    assert data["rgbd"]["info_topic"] == "/device_0/sensor_0/Depth_0/info/camera_info"
     by_topic = {t["topic"]: t for t in data["topics"]}
     assert by_topic["/device_0/sensor_1/Color_0/image/data"]["encoding"] == "rgb8"
     assert by_topic["/device_0/sensor_0/Depth_0/info/camera_info"]["fx"] == pytest.approx(390.43, abs=0.01)
@@ -68,10 +67,10 @@ def test_image_folder(run_cli, tmp_path):
     assert json.loads(out.strip().splitlines()[-1])["images"] == 3
 
 
-def test_truncated_jpeg_sized_from_its_header_without_libjpeg_noise(tmp_path):
-    """info reads sizes from headers: a truncated JPEG is listed with its size and libjpeg's "Premature end of
-    JPEG file" (printed by the C library straight to the stderr descriptor when pixels are decoded, so the
-    command runs in a subprocess here) stays out."""
+def test_truncated_jpeg_listed_unreadable_without_libjpeg_noise(tmp_path):
+    """info reads sizes from headers and checks the files' ends as decoding does: a truncated JPEG is named as
+    unreadable (exit 3) and libjpeg's "Premature end of JPEG file" (printed by the C library straight to the
+    stderr descriptor when pixels are decoded, so the command runs in a subprocess here) stays out."""
     import subprocess
     import sys
 
@@ -83,8 +82,9 @@ def test_truncated_jpeg_sized_from_its_header_without_libjpeg_noise(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "harvestcli", "info", str(tmp_path), "--json", "--no-progress"],
                           capture_output=True, text=True, timeout=120)
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert proc.returncode == 0 and summary["image_sizes"] == {"60x40": 1} and summary["unreadable_in_sample"] == 1
-    assert "Premature" not in proc.stderr
+    assert proc.returncode == 3 and summary["image_sizes"] == {} and summary["unreadable_in_sample"] == 2
+    assert [u["file"] for u in summary["unreadable"]] == ["cut.jpg", "junk.png"]
+    assert "Premature" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_missing_path(run_cli, tmp_path):

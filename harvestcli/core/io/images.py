@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import os
+import threading
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +16,8 @@ from harvestcli.core.atomic import atomic_path
 from harvestcli.core.errors import InputError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+
+_TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
 
 
 def _cv2():
@@ -22,6 +29,114 @@ def _cv2():
     except AttributeError:  # pragma: no cover - very old OpenCV
         pass
     return cv2
+
+
+# -- headers ------------------------------------------------------------------------------------------------------
+
+_PIL_LIMIT_LOCK = threading.Lock()
+
+
+@contextmanager
+def _pil_without_bomb_limit():
+    """PIL's decompression-bomb limit (a warning past 89 Mpx, an error past 179 Mpx, raised by Image.open itself)
+    guards decoding; a header read decodes nothing, so it is lifted around header reads only. PIL's warnings
+    about a header (a corrupt EXIF block, ...) are silenced there too: the caller judges the header itself."""
+    from PIL import Image
+
+    with _PIL_LIMIT_LOCK, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        saved = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None
+        try:
+            yield Image
+        finally:
+            Image.MAX_IMAGE_PIXELS = saved
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an image's header says: its size as stored and its EXIF orientation (1-8, None when absent)."""
+
+    width: int
+    height: int
+    orientation: int | None = None
+
+    @property
+    def sizes_wh(self) -> list[tuple[int, int]]:
+        """(width, height) as stored, then, when the orientation turns it by 90 degrees, as displayed."""
+        wh = (self.width, self.height)
+        return [wh, (self.height, self.width)] if self.orientation in (5, 6, 7, 8) else [wh]
+
+    @property
+    def displayed_wh(self) -> tuple[int, int]:
+        """(width, height) as displayed (EXIF orientation applied), as OpenCV decodes it."""
+        return self.sizes_wh[-1]
+
+
+def _tiff_header(fp) -> ImageHeader | None:
+    """The size of a TIFF whose samples PIL cannot represent (e.g. 3 x 32-bit float), from its first IFD."""
+    from PIL import TiffImagePlugin
+
+    try:
+        fp.seek(0)
+        ifd = TiffImagePlugin.ImageFileDirectory_v2(fp.read(8))
+        fp.seek(ifd.next)
+        ifd.load(fp)
+        return ImageHeader(int(ifd[256]), int(ifd[257]), ifd.get(274))
+    except Exception:  # noqa: BLE001 - any failure here means the header is unreadable
+        return None
+
+
+def read_header(src: str | os.PathLike[str] | bytes, *, source: object = None) -> ImageHeader:
+    """An image's header (size, EXIF orientation) from a file or encoded bytes, decoding no pixels, however big
+    the image. InputError naming `source` (default: the path) when it is empty or not a readable image."""
+    from PIL import UnidentifiedImageError
+
+    is_bytes = isinstance(src, (bytes, bytearray, memoryview))
+    source = ("image data" if is_bytes else src) if source is None else source
+    try:
+        fp = io.BytesIO(src) if is_bytes else open(src, "rb")  # noqa: SIM115 - closed below
+    except FileNotFoundError:
+        raise InputError(source, "image file not found") from None
+    except OSError as err:
+        raise InputError(source, f"cannot read: {err.strerror or err}") from None
+    with fp:
+        head = fp.read(8)
+        if not head:
+            raise InputError(source, "empty file (0 bytes)" if not is_bytes else "empty image data")
+        fp.seek(0)
+        try:
+            with _pil_without_bomb_limit() as Image, Image.open(fp) as img:
+                w, h = int(img.size[0]), int(img.size[1])
+                try:
+                    orientation = img.getexif().get(0x0112)
+                except Exception:  # noqa: BLE001 - a broken EXIF block does not make the size unknown
+                    orientation = None
+                return ImageHeader(w, h, orientation)
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
+            hdr = _tiff_header(fp) if head[:4] in _TIFF_MAGIC else None
+            if hdr is not None:
+                return hdr
+            unknown = isinstance(err, UnidentifiedImageError)
+            raise InputError(source, "not an image (unknown format)" if unknown else "corrupt image header") from None
+
+
+def probe_image(path: str | os.PathLike[str]) -> tuple[int, int]:
+    """(width, height) as displayed, from the header, for a file harvest can decode as far as can be told without
+    decoding it; InputError naming the file when it is empty, not an image, or visibly cut short."""
+    hdr = read_header(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+        f.seek(0, os.SEEK_END)
+        f.seek(max(0, f.tell() - 64))
+        tail = f.read()
+    reason = _looks_truncated(head + tail)
+    if reason:
+        raise InputError(path, reason)
+    return hdr.displayed_wh
+
+
+# -- decoding -----------------------------------------------------------------------------------------------------
 
 
 def _looks_truncated(data: bytes) -> str | None:
@@ -136,11 +251,14 @@ def encode_image(image: np.ndarray, *, fmt: str = ".png", jpeg_quality: int = 95
 
 __all__ = [
     "IMAGE_SUFFIXES",
+    "ImageHeader",
     "atomic_path",
     "decode_image_bytes",
     "depth_to_mm_u16",
     "encode_image",
+    "probe_image",
     "read_color",
+    "read_header",
     "read_depth",
     "write_image",
 ]

@@ -35,7 +35,6 @@ class SourceOptions:
     require_depth: bool = False
     depth_dir: Path | None = None
     intrinsics_path: Path | None = None
-    extrinsics_path: Path | None = None  # T_color_depth for a recording whose depth is another camera's
     depth_scale: float = 0.001  # metres per unit of a uint16 depth PNG (0.001: millimetres)
     recursive: bool = False
     every: int = 1
@@ -185,9 +184,6 @@ class _ImageListSource(Source):
         self.path = path
         self.options = options
         _require_untimed(options, path)
-        if options.extrinsics_path is not None:
-            raise UsageError(f"{path}: --extrinsics registers a recording's depth camera into its colour camera; "
-                             "depth from --depth-dir must already be aligned to the colour images")
         self.intrinsics: CameraIntrinsics | None = (
             load_intrinsics(options.intrinsics_path) if options.intrinsics_path else None
         )
@@ -242,18 +238,18 @@ class _ImageListSource(Source):
             yield self._frame(key, image_path)
 
     def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
-        from .formats._common import image_size_wh
+        from .images import probe_image
 
         sizes: dict[str, int] = {}
-        unreadable = 0
+        unreadable: list[dict[str, str]] = []
         # a sample: info must stay fast on big folders. Sizes from the headers, as the frames are decoded (EXIF
-        # orientation applied), without decoding the pixels: faster, and a truncated JPEG's libjpeg warning does
-        # not reach stderr
-        for _, p in tracked(self._items[:50], progress=progress, stage="image sizes"):
+        # orientation applied), without decoding the pixels: faster, any size, and no decoder warnings; files
+        # that are empty, not images or cut short are listed by key with the problem
+        for key, p in tracked(self._items[:50], progress=progress, stage="image sizes"):
             try:
-                w, h = image_size_wh(p)
-            except InputError:
-                unreadable += 1
+                w, h = probe_image(p)
+            except InputError as err:
+                unreadable.append({"file": key, "problem": err.problem})
             else:
                 sizes[f"{w}x{h}"] = sizes.get(f"{w}x{h}", 0) + 1
         return {
@@ -262,7 +258,8 @@ class _ImageListSource(Source):
             "images": len(self._items),
             "image_sizes": sizes,
             "sample_size": min(50, len(self._items)),
-            "unreadable_in_sample": unreadable,
+            "unreadable_in_sample": len(unreadable),
+            "unreadable": unreadable,
             "depth_dir": str(self.options.depth_dir) if self.options.depth_dir else None,
             "intrinsics": self.intrinsics.to_dict() if self.intrinsics else None,
             "rgbd": self.options.depth_dir is not None,

@@ -275,21 +275,11 @@ def mask_from_png_bytes(data: bytes, *, source: object) -> np.ndarray:
 
 def image_sizes_wh(path: Path) -> list[tuple[int, int]]:
     """The (width, height) an image may be taken to have, from its header: as stored, then (for a JPEG whose
-    EXIF orientation turns it by 90 degrees) as displayed, which is what decoders that apply EXIF give."""
-    from PIL import Image, UnidentifiedImageError
+    EXIF orientation turns it by 90 degrees) as displayed, which is what decoders that apply EXIF give. No pixels
+    are decoded, so an image of any size has one (see `images.read_header`)."""
+    from harvestcli.core.io.images import read_header
 
-    try:
-        with Image.open(path) as img:
-            w, h = int(img.size[0]), int(img.size[1])
-            try:
-                orientation = img.getexif().get(0x0112)
-            except Exception:  # a broken EXIF block does not make the size unknown
-                orientation = None
-    except FileNotFoundError:
-        raise InputError(path, "image file not found") from None
-    except (UnidentifiedImageError, OSError) as err:
-        raise InputError(path, f"cannot read image size (corrupt or not an image: {err})") from None
-    return [(w, h), (h, w)] if orientation in (5, 6, 7, 8) else [(w, h)]
+    return read_header(path).sizes_wh
 
 
 def image_size_wh(path: Path) -> tuple[int, int]:

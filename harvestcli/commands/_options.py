@@ -63,6 +63,7 @@ JsonFlag = Annotated[bool, typer.Option("--json", help="Print a one-line JSON su
 NoProgress = Annotated[bool, typer.Option("--no-progress", help="No progress display.")]
 OutDir = Annotated[Path, typer.Option("--out", "-o", help="Output folder.", show_default=False)]
 Resume = Annotated[bool, typer.Option("--resume", help="Skip frames already in the output.")]
+Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace the results already in the output (without it, the command refuses to).")]
 Device = Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")]
 
 

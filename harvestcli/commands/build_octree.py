@@ -10,7 +10,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
-    NoProgress, OutDir, Recursive, SourceArg, Start, source_options,
+    NoProgress, OutDir, Overwrite, Recursive, SourceArg, Start, source_options,
 )
 from ._options import ExtrinsicsFile
 from ._options import finite, positive
@@ -34,6 +34,7 @@ def build_octree(
     canopy_band: Annotated[float, typer.Option("--canopy-band", min=0.0, callback=finite, help="Leaf points must lie within this many metres of the canopy's median depth (0: off).")] = 0.5,
     per_frame: Annotated[bool, typer.Option("--per-frame", help="One model per frame in DIR/frames/KEY/ (independent views, no poses).")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate cubes (obstacles, voxels, fruit) to this MCAP file.")] = None,
+    overwrite: Overwrite = False,
     color_topic: ColorTopic = None,
     depth_topic: DepthTopic = None,
     info_topic: InfoTopic = None,
@@ -57,13 +58,13 @@ def build_octree(
     Example: harvest build-octree samples/synth/annotations.json --predictions samples/synth/annotations.json
     --depth-dir samples/synth/depth --intrinsics samples/synth/camera.yaml --limit 1 --out ws
     """
-    from harvestcli.core.paths import check_output_dir, check_output_file
+    from harvestcli.core.paths import claim_output_dir, claim_output_file
     from harvestcli.core.workspace import run_build_octree
     from harvestcli.core.workspace import WorkspaceConfig
 
-    check_output_dir(out)  # a wrong-kind output fails now, not after fusing every frame
+    claim_output_dir(out, "build-octree", overwrite=overwrite)  # a wrong-kind or used output fails now, not later
     if mcap_out is not None:
-        check_output_file(mcap_out)
+        claim_output_file(mcap_out, overwrite=overwrite, option="--mcap-out")
     config = WorkspaceConfig(voxel_m=voxel, min_points=min_points, clearance_m=clearance, mode=mode,
                              max_range_m=max_range, canopy_band_m=canopy_band if canopy_band > 0 else None)
     opts = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import JsonFlag, NoProgress, OutDir
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite
 
 app = typer.Typer()
 
@@ -27,6 +27,7 @@ def convert(
                                         "none (labels only; the output is then not self-contained).")] = "link",
     no_masks: Annotated[bool, typer.Option("--no-masks", help="Drop instance masks (YOLO: boxes, not polygons).")]
     = False,
+    overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -42,13 +43,14 @@ def convert(
         raise UsageError(f"--to must be one of {', '.join(FORMAT_CHOICES)}, got {to!r}")
     if images not in IMAGE_MODES:
         raise UsageError(f"--images must be one of {', '.join(IMAGE_MODES)}, got {images!r}")
-    from harvestcli.core.paths import check_output_dir
+    from harvestcli.core.paths import check_output_dir, claim_output_dir
 
     check_output_dir(out)  # a wrong-kind output fails now, not after loading the input
     in_fmt = detect_format(input_path)
     in_dir = input_path if input_path.is_dir() else input_path.parent
     if out.exists() and out.resolve() == in_dir.resolve():
         raise UsageError(f"--out {out} is the input's own folder; choose another folder")
+    claim_output_dir(out, "convert", overwrite=overwrite)  # after the check above: never removes the input
     notes: list[str] = []
 
     def wrap(items, total, stage):  # one display per per-image loop of the reader and the writer

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from ._console import print_json_line, stdout_console
-from ._options import Device, JsonFlag, NoProgress
+from ._options import Device, JsonFlag, NoProgress, Overwrite
 
 app = typer.Typer()
 
@@ -39,6 +39,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("runs/demo"),
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint instead of the bundled one.")] = None,
     device: Device = "auto",
+    overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -63,6 +64,7 @@ def demo(
         con.print(f"harvest demo: harvest run {p['source']} --depth-dir {p['depth_dir']} --intrinsics "
                   f"{p['intrinsics']} --robot {p['robot']} --weights {weights} --out {out}")
     summary = run_command(source=p["source"], robot=p["robot"], out=out, weights=weights, device=device,
+                          overwrite=overwrite, resumable=False,
                           no_progress=no_progress, options={"depth_dir": p["depth_dir"], "intrinsics": p["intrinsics"]})
     if json_out:
         print_json_line(json_summary(summary))

@@ -15,8 +15,8 @@ import typer
 from ._console import print_json_line, stdout_console
 from ._predict_loop import predict_frames, prefer_passive_openmp
 from ._options import (
-    ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Recursive, Resume, SourceArg, Start,
-    source_options,
+    ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
+    Start, source_options,
 )
 from ._options import MAX_IMGSZ, finite, positive, stride32
 
@@ -49,6 +49,7 @@ def detect(
     device: Device = "auto",
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA): faster, slightly different scores.")] = False,
     resume: Resume = False,
+    overwrite: Overwrite = False,
     color_topic: ColorTopic = None,
     recursive: Recursive = False,
     every: Every = 1,
@@ -72,7 +73,7 @@ def detect(
     from harvestcli.core.errors import InputError, UsageError
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
-    from harvestcli.core.paths import check_output_dir, check_output_file
+    from harvestcli.core.paths import check_output_dir, claim_output_dir, claim_output_file
     from harvestcli.core.predict import Detector, PredictConfig, PredictionsWriter, model_summary
 
     if mcap_images not in MCAP_IMAGE_FORMATS:
@@ -80,8 +81,9 @@ def detect(
     check_output_dir(out)  # a wrong-kind output fails now, not after the whole run
     if overlays:
         check_output_dir(out / "overlays")
+    out = claim_output_dir(out, "detect", resume=resume, overwrite=overwrite, resumable=True)
     if mcap_out is not None:
-        check_output_file(mcap_out)
+        claim_output_file(mcap_out, resume=resume, overwrite=overwrite, resumable=True, option="--mcap-out")
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det, tile=tile, tile_overlap=tile_overlap)
     if weights is None:

@@ -15,7 +15,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from ._console import print_json_line, progress, stdout_console
-from ._options import JsonFlag, NoProgress, OutDir
+from ._options import JsonFlag, NoProgress, OutDir, Overwrite
 from ._options import finite, positive
 
 app = typer.Typer()
@@ -156,6 +156,7 @@ def evaluate(
                                               "(COCO box area small/medium/large).")] = None,
     ignore_extra: Annotated[bool, typer.Option("--ignore-extra", help="Skip prediction images (frames) that are not "
                                                "in the ground truth instead of failing.")] = False,
+    overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -166,9 +167,9 @@ def evaluate(
     """
     from harvestcli.core.atomic import write_json, write_text, write_yaml
     from harvestcli.core.metrics.evaluate import evaluate as run_evaluate
-    from harvestcli.core.paths import check_output_dir
+    from harvestcli.core.paths import claim_output_dir
 
-    check_output_dir(out)  # a wrong-kind output fails now, not after scoring
+    claim_output_dir(out, "evaluate", overwrite=overwrite)  # a wrong-kind or used output fails now, not after scoring
     task_name = task.value
     by_name = by.value if by is not None else None
     unit = "frames" if task_name == "fruits" else "images"

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from ._console import print_json_line, stdout_console
-from ._options import JsonFlag
+from ._options import JsonFlag, Overwrite
 from ._options import MAX_IMGSZ, stride32
 
 app = typer.Typer()
@@ -22,6 +22,7 @@ def export(
     imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Example input size (square; height and width stay dynamic).")] = None,
     opset: Annotated[int, typer.Option("--opset", min=7, max=23, help="ONNX opset.")] = 17,
     no_check: Annotated[bool, typer.Option("--no-check", help="Skip the onnxruntime parity check.")] = False,
+    overwrite: Overwrite = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Export a detector to ONNX (raw head outputs; decode + NMS stay outside) and check that onnxruntime gives
@@ -45,9 +46,9 @@ def export(
             raise InputError(weights, "the bundled default detector is not installed; pass --weights W")
     if out is None:
         out = Path(weights).with_suffix(".onnx")
-    from harvestcli.core.paths import check_output_file
+    from harvestcli.core.paths import claim_output_file
 
-    check_output_file(out)  # a wrong-kind output fails now, not after the export and its parity check
+    claim_output_file(out, overwrite=overwrite)  # a wrong-kind or used output fails now, not after the export
     report = export_onnx(weights, out, imgsz=imgsz, opset=opset, check=not no_check)
     summary = {"command": "export", "format": fmt, "weights": str(weights), **report}
     if json_out:

@@ -17,7 +17,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
-    NoProgress, OutDir, Recursive, Resume, SourceArg, Start, source_options,
+    NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options,
 )
 from ._options import ExtrinsicsFile
 
@@ -53,7 +53,7 @@ def extract(
     end: End = None,
     limit: Limit = None,
     resume: Resume = False,
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier extraction in DIR."),
+    overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -62,21 +62,12 @@ def extract(
 
     Example: harvest extract recording.bag --out frames/ --every 5
     """
-    from harvestcli.core.errors import UsageError
     from harvestcli.core.io.sources import open_source
+    from harvestcli.core.paths import check_output_dir, claim_output_dir
 
-    if resume and overwrite:
-        raise UsageError("--resume and --overwrite contradict each other")
-    from harvestcli.core.paths import check_output_dir
-
-    out = check_output_dir(out)  # a wrong-kind output fails now, not after reading the source
-    check_output_dir(out / "color")
-    index_path = out / "images.json"
-    if index_path.exists() and not (resume or overwrite):
-        raise UsageError(f"{out} already holds an extraction (images.json): pass --resume to continue it, "
-                         "--overwrite to replace it, or choose another --out")
-    if overwrite:
-        _clear(out)
+    check_output_dir(out)  # a wrong-kind output fails now, not after reading the source
+    check_output_dir(Path(out) / "color")
+    out = claim_output_dir(out, "extract", resume=resume, overwrite=overwrite, resumable=True)
     opts = source_options(
         color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
         depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics, depth_scale=depth_scale, recursive=recursive,
@@ -95,16 +86,6 @@ def extract(
     if summary["unpaired"]:
         con.print(f"[yellow]note:[/yellow] {summary['unpaired']} frames had no depth within {max_dt * 1000:g} ms "
                   "(raise --max-dt, or --require-depth to fail instead)")
-
-
-def _clear(out: Path) -> None:
-    import shutil
-
-    for sub in ("color", "depth"):
-        if (out / sub).is_dir():
-            shutil.rmtree(out / sub)
-    for name in ("images.json", "camera.yaml"):
-        (out / name).unlink(missing_ok=True)
 
 
 def _extract(src: Any, *, out: Path, resume: bool, show_progress: bool) -> dict[str, Any]:

@@ -34,6 +34,7 @@ def label(
     json_out: opt.JsonFlag = False,
     no_progress: opt.NoProgress = False,
     resume: opt.Resume = False,
+    overwrite: opt.Overwrite = False,
     color_topic: opt.ColorTopic = None,
     recursive: opt.Recursive = False,
     every: opt.Every = 1,
@@ -61,11 +62,14 @@ def label(
         raise UsageError("give either --fit SEED.json (learn a new model) or --model M (reuse one), not both")
     if fit_seed is not None and not fit_seed.is_file():
         raise InputError(fit_seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
-    from harvestcli.core.paths import check_output_dir
+    from harvestcli.core.paths import check_output_dir, claim_output_dir
 
     check_output_dir(out)  # a wrong-kind output fails now, not after labelling every frame
     if fmt != "coco":
         check_output_dir(out / fmt)
+    if overwrite and model is not None and Path(out).resolve() in (m := Path(model).resolve(), *m.parents):
+        raise UsageError(f"--overwrite would remove --model {model} (it is in {out}); choose another --out")
+    claim_output_dir(out, "label", resume=resume, overwrite=overwrite, resumable=True)
 
     from harvestcli.core.atomic import write_yaml
     from harvestcli.core.io.formats.coco import load_coco, save_coco

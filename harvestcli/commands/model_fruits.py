@@ -9,7 +9,7 @@ import typer
 
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag,
-                       Limit, MaxDt, NoProgress, Recursive, Resume, SourceArg, Start, source_options)
+                       Limit, MaxDt, NoProgress, Overwrite, Recursive, Resume, SourceArg, Start, source_options)
 from ._options import ExtrinsicsFile
 from ._options import finite, positive
 
@@ -46,6 +46,7 @@ def model_fruits(
     ply: Annotated[Optional[Path], typer.Option("--ply", help="Write each frame's fruit points and fitted spheres as PLY into this folder.")] = None,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
     resume: Resume = False,
+    overwrite: Overwrite = False,
     color_topic: ColorTopic = None,
     depth_topic: DepthTopic = None,
     info_topic: InfoTopic = None,
@@ -71,13 +72,14 @@ def model_fruits(
     from harvestcli.core.errors import UsageError
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.fruits.run import run_model_fruits
-    from harvestcli.core.paths import check_output_dir, check_output_file
+    from harvestcli.core.paths import claim_output_dir, claim_output_file
 
-    check_output_file(out)  # a wrong-kind output fails now, not after the whole fit
+    # a wrong-kind output, or one holding results, fails now, not after the whole fit
+    claim_output_file(out, resume=resume, overwrite=overwrite, resumable=True)
     if ply is not None:
-        check_output_dir(ply)
+        claim_output_dir(ply, "ply", resume=resume, overwrite=overwrite, resumable=True, option="--ply")
     if mcap_out is not None:
-        check_output_file(mcap_out)
+        claim_output_file(mcap_out, resume=resume, overwrite=overwrite, resumable=True, option="--mcap-out")
     if clamp not in ("angles", "cone", "none"):
         raise UsageError(f"--clamp must be angles, cone or none, got {clamp!r}")
     px = {} if silhouette_px is None else {"silhouette_px": silhouette_px, "silhouette_px_scored": silhouette_px}

@@ -8,7 +8,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from ._console import print_json_line, progress, stdout_console
-from ._options import JsonFlag, NoProgress
+from ._options import JsonFlag, NoProgress, Overwrite
 
 app = typer.Typer()
 
@@ -27,6 +27,7 @@ def plan(
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Also write the plan as a Foxglove "
                                                      "SceneUpdate MCAP (fruits, approaches, obstacles, "
                                                      "observation poses).")] = None,
+    overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -38,12 +39,12 @@ def plan(
     Example: harvest plan --fruits fruits.json --obstacles octree/octree.json --robot robot.yaml --out plan.json
     """
     from harvestcli.core.atomic import write_json
-    from harvestcli.core.paths import check_output_file
+    from harvestcli.core.paths import claim_output_file
     from harvestcli.core.planning import plan_files
 
-    check_output_file(out)  # a wrong-kind output fails now, not after planning
+    claim_output_file(out, overwrite=overwrite)  # a wrong-kind or used output fails now, not after planning
     if mcap_out is not None:
-        check_output_file(mcap_out)
+        claim_output_file(mcap_out, overwrite=overwrite, option="--mcap-out")
     def wrap(it, total):
         return progress(it, total=total, description="plan", enabled=not no_progress)
 

@@ -10,7 +10,8 @@ import typer
 
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile,
-                       JsonFlag, Limit, MaxDt, NoProgress, OutDir, Recursive, Resume, SourceArg, Start, source_options)
+                       JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start,
+                       source_options)
 from ._options import ExtrinsicsFile
 from ._options import MAX_IMGSZ, finite, positive, stride32
 
@@ -34,6 +35,7 @@ def run(
     device: Device = "auto",
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,
     resume: Resume = False,
+    overwrite: Overwrite = False,
     color_topic: ColorTopic = None,
     depth_topic: DepthTopic = None,
     info_topic: InfoTopic = None,
@@ -63,7 +65,7 @@ def run(
     """
     summary = run_command(source=source, robot=robot, out=out, weights=weights, conf=conf, iou=iou, imgsz=imgsz,
                           method=method, voxel=voxel, clearance=clearance, fuse=fuse, device=device, half=half,
-                          resume=resume, no_progress=no_progress,
+                          resume=resume, overwrite=overwrite, no_progress=no_progress,
                           options=dict(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic,
                                        max_dt=max_dt, depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
                                        depth_scale=depth_scale, recursive=recursive, every=every, start=start,
@@ -77,11 +79,13 @@ def run(
 def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, conf: float = 0.5, iou: float = 0.45,
                 imgsz: int | None = None, method: str = "hough", voxel: float = 0.05, clearance: float = 0.10,
                 fuse: bool = False, device: str = "auto", half: bool = False, resume: bool = False,
-                no_progress: bool = False, options: dict[str, Any] | None = None) -> dict[str, Any]:
+                overwrite: bool = False, resumable: bool = True, no_progress: bool = False,
+                options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Parse the settings into the core's configs and run the pipeline (shared with `harvest demo`)."""
-    from harvestcli.core.paths import check_output_dir
+    from harvestcli.core.paths import claim_output_dir
 
-    check_output_dir(out)  # a wrong-kind output fails now, not after the first stage
+    # a wrong-kind output, or one holding an earlier run, fails now, not after the first stage
+    claim_output_dir(out, "run", resume=resume, overwrite=overwrite, resumable=resumable)
     from ._predict_loop import prefer_passive_openmp
 
     prefer_passive_openmp()  # before torch loads: a shared CPU's cores are not spun away

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from ._console import print_json_line, progress, stdout_console
-from ._options import JsonFlag, NoProgress, OutDir, Resume
+from ._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume
 from ._options import MAX_SEED, MAX_WORKERS
 
 app = typer.Typer()
@@ -29,6 +29,7 @@ def synth(
                                                    help="Processes rendering frames [default: min(2, CPUs)]; "
                                                         "the files do not depend on it.")] = None,
     resume: Resume = False,
+    overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -38,10 +39,10 @@ def synth(
 
     Example: harvest synth --out synth --frames 20 --seed 1 --format ros2 --occlusion high --workers 2
     """
-    from harvestcli.core.paths import check_output_dir
+    from harvestcli.core.paths import claim_output_dir
     from harvestcli.core.synth import SynthConfig, default_workers, parse_range, parse_size, run_synth
 
-    check_output_dir(out)  # a file, or a path under a file, fails now
+    out = claim_output_dir(out, "synth", resume=resume, overwrite=overwrite, resumable=True)
     width, height = parse_size(size)
     config = SynthConfig(frames=frames, seed=seed, format=fmt, width=width, height=height,
                          distance_m=parse_range(distance), occlusion=occlusion, look=look)

@@ -10,7 +10,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from ._console import print_json_line, stderr_console, stdout_console
-from ._options import Device, JsonFlag, NoProgress, OutDir
+from ._options import Device, JsonFlag, NoProgress, OutDir, Overwrite
 from ._options import MAX_IMGSZ, MAX_SEED, MAX_WORKERS, finite, positive, stride32
 
 app = typer.Typer()
@@ -135,6 +135,7 @@ def train(
     amp: Annotated[Optional[str], typer.Option("--amp", help="bf16 autocast (faster on CPUs with bf16); default fp32.")] = None,
     width: Annotated[float, typer.Option("--width", max=4.0, callback=positive, help="LW-net channel multiplier.")] = 1.0,
     resume: Annotated[bool, typer.Option("--resume", help="Continue RUN from weights/last.pt, bit-for-bit.")] = False,
+    overwrite: Overwrite = False,
     device: Device = "auto",
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
@@ -156,9 +157,10 @@ def train(
 
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
-    from harvestcli.core.paths import check_output_dir
+    from harvestcli.core.paths import claim_output_dir
 
-    check_output_dir(out)  # a wrong-kind output fails now, not after loading the data and training
+    # a wrong-kind output, or one holding an earlier run, fails now, not after loading the data and training
+    claim_output_dir(out, "train", resume=resume, overwrite=overwrite, resumable=True)
     config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
                          model=model, backbone=backbone, width=width,
                          pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,

@@ -2,15 +2,45 @@
 
 `check_output_dir` for outputs that are folders, `check_output_file` for outputs that are single files. A path
 that does not exist yet is fine when the nearest existing ancestor is a folder (outputs create their parents).
+
+`claim_output_dir` / `claim_output_file` add the one rule every writing command follows (SPEC §3): an output that
+already holds results is never replaced silently. `--resume` continues it, `--overwrite` replaces it (a folder's
+earlier outputs, and only those, are removed first, so none goes stale), and otherwise the command refuses
+(UsageError, exit 2). An empty folder or an empty file holds no results.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import stat
 from pathlib import Path
+from typing import Iterable
 
-from harvestcli.core.errors import InputError
+from harvestcli.core.errors import InputError, UsageError
+
+# What each command writes into its output folder (names or glob patterns relative to it): their presence is
+# "results", and --overwrite removes exactly these. args.yaml alone is no result (a folder may hold another
+# command's: evaluate beside detect), but --overwrite removes it with the rest, so that an old args.yaml never
+# describes outputs it did not make.
+ARGS_NAME = "args.yaml"
+OUTPUT_NAMES: dict[str, tuple[str, ...]] = {
+    "extract": ("images.json", "camera.yaml", "color", "depth"),
+    "convert": ("labels.json", "data.yaml", "annotations.xml", "images", "labels", "Annotations", "JPEGImages",
+                "ImageSets", "SegmentationObject", "SegmentationClass"),
+    "synth": (ARGS_NAME, "annotations.json", "fruits_gt.json", "occupancy_gt.json", "camera.yaml", "robot.yaml",
+              "color", "depth", "semantic", ".parts", "recording.bag", "recording", "recording.mcap"),
+    "label": (ARGS_NAME, "labels.json", "review.csv", "labeller.npz", "labeller.json", "labeller_filter.pt",
+              "labeller.pt", "yolo", "voc", "labelme", "cvat"),
+    "train": (ARGS_NAME, "weights", "metrics.csv", "metrics.json"),
+    "detect": (ARGS_NAME, "predictions.json", "predictions.part.jsonl", "overlays"),
+    "segment": (ARGS_NAME, "predictions.json", "predictions.part.jsonl", "semantic", "overlays"),
+    "evaluate": (ARGS_NAME, "metrics.json", "per_image.csv", "pr_curve.png", "f1_conf.png"),
+    "build-octree": (ARGS_NAME, "octree.json", "octree.ply", "cloud.ply", "octree.bt", "frames", "frames.json"),
+    "run": (ARGS_NAME, "predictions.json", "predictions.part.jsonl", "semantic", "overlays", "octree", "fruits.json",
+            "plan.json", "summary.json", "report.html", "run.part.jsonl"),
+    "ply": ("*.ply",),  # model-fruits --ply DIR
+}
 
 
 def _check_parents(path: Path) -> None:
@@ -49,4 +79,53 @@ def check_output_file(path: str | os.PathLike[str]) -> Path:
             raise InputError(p, "is not a regular file, expected a file path")
         return p
     _check_parents(p)
+    return p
+
+
+def _contradict(resume: bool, overwrite: bool) -> None:
+    if resume and overwrite:
+        raise UsageError("--resume and --overwrite contradict each other")
+
+
+def _refusal(what: str, *, resumable: bool, option: str) -> UsageError:
+    how = "pass --resume to continue it, --overwrite to replace it" if resumable else "pass --overwrite to replace it"
+    return UsageError(f"{what}: {how}, or choose another {option}")
+
+
+def claim_output_dir(path: str | os.PathLike[str], command: str, *, resume: bool = False, overwrite: bool = False,
+                     resumable: bool = False, option: str = "--out",
+                     names: Iterable[str] | None = None) -> Path:
+    """`path` as an output folder of `command` (see OUTPUT_NAMES, or `names`): refused (UsageError) when it holds
+    that command's results and neither `resume` nor `overwrite` is set; with `overwrite` those results are removed
+    (nothing else in the folder is touched). Wrong-kind paths are InputErrors as in `check_output_dir`."""
+    _contradict(resume, overwrite)
+    p = check_output_dir(path)
+    if not p.is_dir():
+        return p
+    patterns = tuple(OUTPUT_NAMES[command] if names is None else names)
+    found = sorted({hit for pat in patterns for hit in p.glob(pat)})
+    if resume or not any(f.name != ARGS_NAME for f in found):
+        return p
+    if not overwrite:
+        results = [f for f in found if f.name != ARGS_NAME]
+        shown = ", ".join(f.name + ("/" if f.is_dir() and not f.is_symlink() else "") for f in results[:3])
+        more = f" and {len(results) - 3} more" if len(results) > 3 else ""
+        raise _refusal(f"{p} already holds the results of an earlier run ({shown}{more})",
+                       resumable=resumable, option=option)
+    for f in found:
+        if f.is_dir() and not f.is_symlink():
+            shutil.rmtree(f)
+        else:
+            f.unlink(missing_ok=True)
+    return p
+
+
+def claim_output_file(path: str | os.PathLike[str], *, resume: bool = False, overwrite: bool = False,
+                      resumable: bool = False, option: str = "--out") -> Path:
+    """`path` as an output file: refused (UsageError) when it already holds something (a non-empty file) and
+    neither `resume` nor `overwrite` is set. It is not removed here: the atomic write replaces it when done."""
+    _contradict(resume, overwrite)
+    p = check_output_file(path)
+    if not (resume or overwrite) and p.is_file() and p.stat().st_size > 0:
+        raise _refusal(f"{p} already exists", resumable=resumable, option=option)
     return p

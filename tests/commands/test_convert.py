@@ -113,7 +113,7 @@ def test_progress_on_stderr_and_no_progress(run_cli, tmp_path, fmt, stages):
     # run_cli's stderr is not a terminal: plain lines, one per stage at least (the final 'done' line)
     for stage in stages:
         assert f"convert ({stage}): 3 images done in" in err
-    code, quiet, err = run_cli("convert", gt, "--to", fmt, "--out", out, "--json", "--no-progress")
+    code, quiet, err = run_cli("convert", gt, "--to", fmt, "--out", out, "--json", "--no-progress", "--overwrite")
     assert code == 0 and err == ""
     assert quiet == shown  # stdout, --json summary last, is the same either way
     assert json.loads(quiet.strip().splitlines()[-1])["images"] == 3

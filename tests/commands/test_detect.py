@@ -180,19 +180,17 @@ def test_bad_weights_and_missing_source_exit_3(run_cli, weights, folder, tmp_pat
 
 
 def test_a_run_failing_on_a_corrupt_frame_keeps_the_earlier_runs_args(run_cli, weights, folder, tmp_path):
-    """args.yaml is written with the outputs: a rerun into the same folder that stops on bad input leaves the
-    earlier run's args.yaml beside the earlier run's predictions.json."""
+    """args.yaml is written with the outputs: a rerun into the same folder (--resume: a plain rerun is refused)
+    that stops on bad input leaves the earlier run's args.yaml beside the earlier run's predictions.json."""
     import yaml
 
     out = tmp_path / "det"
     code, _, err = _run(run_cli, folder, "--weights", weights, "--out", out)
     assert code == 0, err
     before = (out / "args.yaml").read_text(), (out / "predictions.json").read_text()
-    bad = tmp_path / "bad"
-    bad.mkdir()
-    (bad / "a.jpg").write_bytes(b"not a jpeg")
-    code, _, err = _run(run_cli, bad, "--weights", weights, "--out", out, "--conf", "0.3")
-    assert code == 3 and "a.jpg" in err
+    (folder / "zz.jpg").write_bytes(b"not a jpeg")
+    code, _, err = _run(run_cli, folder, "--weights", weights, "--out", out, "--resume")
+    assert code == 3 and "zz.jpg" in err
     assert ((out / "args.yaml").read_text(), (out / "predictions.json").read_text()) == before
     assert yaml.safe_load(before[0])["source"] == str(folder)
 

@@ -124,9 +124,11 @@ def test_by_distance_and_size(run_cli, files):
     m = json.loads((out / "metrics.json").read_text())
     assert m["recall_0.5-0.7m"] == 1.0 and m["recall_>0.7m"] == 0.5
     assert "by distance" in stdout
-    code, stdout, _ = run_cli("evaluate", files["pred"], "--gt", files["gt"], "--by", "size", "--out", out)
+    code, stdout, _ = run_cli("evaluate", files["pred"], "--gt", files["gt"], "--by", "size", "--out", out,
+                              "--overwrite")
     assert code == 0 and "small" in stdout
-    code, _, err = run_cli("evaluate", files["pred"], "--gt", files["gt"], "--by", "colour", "--out", out)
+    code, _, err = run_cli("evaluate", files["pred"], "--gt", files["gt"], "--by", "colour", "--out", out,
+                           "--overwrite")
     assert code == 2
 
 
@@ -144,16 +146,16 @@ def test_missing_gt_image_counts_as_missed_and_extra_image_is_an_error(run_cli, 
     extra["annotations"] = extra["annotations"] + [{"id": 9, "image_id": 9, "category_id": 1, "bbox": [0, 0, 5, 5],
                                                     "score": 0.9}]
     p = _write(files["dir"] / "p3.json", extra)
-    code, _, err = run_cli("evaluate", p, "--gt", files["gt"], "--out", out)
+    code, _, err = run_cli("evaluate", p, "--gt", files["gt"], "--out", out, "--overwrite")
     assert code == 3 and "p3.json" in err and "images[3]" in err and "other.png" in err and "--ignore-extra" in err
-    code, _, err = run_cli("evaluate", p, "--gt", files["gt"], "--out", out, "--ignore-extra")
+    code, _, err = run_cli("evaluate", p, "--gt", files["gt"], "--out", out, "--ignore-extra", "--overwrite")
     assert code == 0, err
     assert json.loads((out / "metrics.json").read_text())["n_images_extra_ignored"] == 1
     res = files["results_data"] + [{"image_id": 77, "category_id": 1, "bbox": [0, 0, 5, 5], "score": 0.5}]
     p = _write(files["dir"] / "r3.json", res)
-    code, _, err = run_cli("evaluate", p, "--gt", files["gt"], "--out", out)
+    code, _, err = run_cli("evaluate", p, "--gt", files["gt"], "--out", out, "--overwrite")
     assert code == 3 and "r3.json" in err and "[4]" in err and "image_id 77" in err
-    assert run_cli("evaluate", p, "--gt", files["gt"], "--out", out, "--ignore-extra")[0] == 0
+    assert run_cli("evaluate", p, "--gt", files["gt"], "--out", out, "--ignore-extra", "--overwrite")[0] == 0
 
 
 def _bad_pred(files, mutate):
@@ -261,11 +263,12 @@ def test_fruits_task(run_cli, tmp_path):
     assert m["centre_acc_5cm"] == pytest.approx(1 / 3) and m["orient_acc_10deg"] == pytest.approx(1 / 3)
     assert m["centre_acc_5cm_0.3-0.5m"] == 1.0 and m["centre_acc_5cm_0.5-0.7m"] == 0.0
     assert m["centre_acc_5cm_>0.7m"] == 0.0
-    code, _, err = run_cli("evaluate", pred, "--gt", gt, "--task", "fruits", "--by", "size", "--out", out)
+    code, _, err = run_cli("evaluate", pred, "--gt", gt, "--task", "fruits", "--by", "size", "--out", out,
+                           "--overwrite")
     assert code == 2
     bad = _write(tmp_path / "bad.json", {"frames": [{"key": "k", "fruits": [{"id": 1, "status": "ok",
                                                                               "center_m": [0, 0, 1]}]}]})
-    code, _, err = run_cli("evaluate", bad, "--gt", gt, "--task", "fruits", "--out", out)
+    code, _, err = run_cli("evaluate", bad, "--gt", gt, "--task", "fruits", "--out", out, "--overwrite")
     assert code == 3 and "bad.json" in err and "frames[0].fruits[0]: missing key 'radius_m'" in err
 
 
@@ -279,7 +282,7 @@ def test_progress_on_stderr_and_no_progress(run_cli, files, task, stages):
     for stage in stages:
         assert f"evaluate ({stage}): 3 images done in" in err
     metrics = (out / "metrics.json").read_text()
-    code, quiet, err = run_cli(*args, "--no-progress")
+    code, quiet, err = run_cli(*args, "--no-progress", "--overwrite")
     assert code == 0 and err == ""
     assert quiet == shown and (out / "metrics.json").read_text() == metrics
     assert json.loads(quiet.strip().splitlines()[-1])["n_images"] == 3

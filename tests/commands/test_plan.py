@@ -147,8 +147,8 @@ def test_frames_missing_from_robot_yaml_are_counted_and_noted(run_cli, synth_dir
     code, stdout, stderr = run_cli(*args, "--json")
     assert code == 0, stderr
     assert json.loads(stdout.strip().splitlines()[-1])["frames_posed_by_fallback"] == len(fruits["frames"])
-    code, stdout, stderr = run_cli(*args)
+    code, stdout, stderr = run_cli(*args, "--overwrite")  # the same plan.json again, on purpose
     assert code == 0 and "not listed under robot.yaml's frames:" in stdout
     code, stdout, _ = run_cli("plan", "--fruits", synth_dir / "fruits_gt.json", "--robot", synth_dir / "robot.yaml",
-                              "--out", out, "--no-progress", "--json")
+                              "--out", out, "--no-progress", "--json", "--overwrite")
     assert json.loads(stdout.strip().splitlines()[-1])["frames_posed_by_fallback"] == 0

@@ -19,6 +19,17 @@ CATEGORIES: tuple[dict[str, Any], ...] = (
 )
 CATEGORY_IDS = {c["name"]: c["id"] for c in CATEGORIES}
 
+# The largest magnitude a length (metres) or a pixel quantity read from an input file may have: no orchard, robot
+# or camera frame comes near a thousand kilometres, and below it squares and products stay far from float overflow
+# (1e300 would give numpy's RuntimeWarnings and infinities instead of a message naming the entry).
+MAX_MAGNITUDE = 1e6
+
+
+def sane_number(value: Any) -> bool:
+    """A real number (not a bool), finite and within ±MAX_MAGNITUDE."""
+    return (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+            and math.isfinite(value) and abs(value) <= MAX_MAGNITUDE)
+
 
 @dataclass(frozen=True, kw_only=True)
 class CameraIntrinsics:
@@ -38,10 +49,14 @@ class CameraIntrinsics:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"CameraIntrinsics.{name} must be a finite number, got {value!r}")
+            if abs(value) > MAX_MAGNITUDE:
+                raise ValueError(f"CameraIntrinsics.{name} is beyond ±{MAX_MAGNITUDE:g} pixels, got {value!r}")
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"CameraIntrinsics focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if int(self.width) != self.width or int(self.height) != self.height or self.width <= 0 or self.height <= 0:
             raise ValueError(f"CameraIntrinsics size must be positive integers, got {self.width}x{self.height}")
+        if self.width > MAX_MAGNITUDE or self.height > MAX_MAGNITUDE:
+            raise ValueError(f"CameraIntrinsics size is beyond {MAX_MAGNITUDE:g} pixels, got {self.width}x{self.height}")
         object.__setattr__(self, "fx", float(self.fx))
         object.__setattr__(self, "fy", float(self.fy))
         object.__setattr__(self, "cx", float(self.cx))

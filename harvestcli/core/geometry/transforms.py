@@ -13,6 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from harvestcli.core.errors import GeometryError
+from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 
 def check_transform(T: Any, *, name: str = "transform") -> np.ndarray:  # noqa: N803
@@ -24,6 +25,8 @@ def check_transform(T: Any, *, name: str = "transform") -> np.ndarray:  # noqa: 
         raise GeometryError(f"{name} must be a 4x4 matrix, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise GeometryError(f"{name} holds non-finite values")
+    if np.any(np.abs(arr) > MAX_MAGNITUDE):  # before any product: 1e300 would overflow into warnings
+        raise GeometryError(f"{name} holds a value beyond ±{MAX_MAGNITUDE:g} (metres, or a rotation's entries)")
     if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise GeometryError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
     R = arr[:3, :3]  # noqa: N806
@@ -115,7 +118,11 @@ def transform_from_any(value: Any, *, name: str = "transform") -> np.ndarray:
     if isinstance(value, dict):
         if "xyz" not in value or "quat_xyzw" not in value:
             raise GeometryError(f"{name} must be a 4x4 matrix or {{xyz: [x, y, z], quat_xyzw: [x, y, z, w]}}")
-        return check_transform(transform_from_pq_xyzw(value["xyz"], value["quat_xyzw"]), name=name)
+        xyz, quat = value["xyz"], value["quat_xyzw"]
+        if not (isinstance(xyz, (list, tuple)) and len(xyz) == 3 and isinstance(quat, (list, tuple)) and len(quat) == 4
+                and all(sane_number(v) for v in [*xyz, *quat])):
+            raise GeometryError(f"{name}: xyz must be 3 and quat_xyzw 4 finite numbers within ±{MAX_MAGNITUDE:g}")
+        return check_transform(transform_from_pq_xyzw(xyz, quat), name=name)
     return check_transform(value, name=name)
 
 

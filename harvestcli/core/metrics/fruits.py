@@ -31,6 +31,7 @@ import numpy as np
 from harvestcli.core.errors import InputError
 from harvestcli.core.metrics.bins import DISTANCE_BINS, OCCLUSION_BINS, THESIS_DISTANCE_BINS, bin_of
 from harvestcli.core.progress import ProgressFn, tracked
+from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 CENTRE_TOL_M = 0.05
 ORIENT_TOL_DEG = 10.0
@@ -57,7 +58,7 @@ class FruitFrame:
 
 def _finite_list(value: Any, n: int) -> bool:
     return (isinstance(value, (list, tuple)) and len(value) == n
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
+            and all(sane_number(v) for v in value))
 
 
 def approach_axis_from_angles(theta_rad: float, phi_rad: float) -> np.ndarray:
@@ -84,10 +85,11 @@ def _parse_fruit(f: Any, *, where: str, path: Path) -> FruitRecord:
         if key not in f:
             raise InputError(path, f"{where}: missing key '{key}'")
     if not _finite_list(f["center_m"], 3):
-        raise InputError(path, f"{where}: 'center_m' must be [x, y, z] finite numbers in metres, got {f['center_m']!r}")
+        raise InputError(path, f"{where}: 'center_m' must be [x, y, z] finite numbers in metres (within "
+                         f"±{MAX_MAGNITUDE:g}), got {f['center_m']!r}")
     r = f["radius_m"]
-    if not (isinstance(r, (int, float)) and not isinstance(r, bool) and math.isfinite(r) and r > 0):
-        raise InputError(path, f"{where}: 'radius_m' must be a positive number, got {r!r}")
+    if not (sane_number(r) and r > 0):
+        raise InputError(path, f"{where}: 'radius_m' must be a positive number up to {MAX_MAGNITUDE:g}, got {r!r}")
     axis = None
     T = f.get("T_camera_fruit")
     if T is not None:

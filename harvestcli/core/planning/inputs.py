@@ -20,6 +20,7 @@ import numpy as np
 
 from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import rotation_from_angles, transform_from_any
+from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 from .collision import Obstacles, transform_boxes
 from .planner import FruitTarget, camera_pose
@@ -59,7 +60,7 @@ def _finite(value: Any, n: int | None = None) -> np.ndarray | None:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         return None
-    if not np.all(np.isfinite(arr)) or (n is not None and arr.shape != (n,)):
+    if not np.all(np.isfinite(arr)) or (n is not None and arr.shape != (n,)) or np.any(np.abs(arr) > MAX_MAGNITUDE):
         return None
     return arr
 
@@ -88,10 +89,10 @@ def fruits_from_doc(doc: Any, *, path: Path | None = None) -> list[FruitFrame]:
             if status not in ("ok", "rejected"):
                 raise InputError(path, f"{fw}: status must be ok or rejected, got {status!r}")
             radius = f.get("radius_m")
-            if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not math.isfinite(radius) \
-                    or (radius <= 0 and status == "ok"):
+            if not sane_number(radius) or (radius <= 0 and status == "ok"):
                 if status == "ok":
-                    raise InputError(path, f"{fw}: radius_m must be a positive number, got {radius!r}")
+                    raise InputError(path, f"{fw}: radius_m must be a positive number up to {MAX_MAGNITUDE:g}, "
+                                           f"got {radius!r}")
                 radius = 0.0
             T = None  # noqa: N806
             if f.get("T_camera_fruit") is not None:
@@ -105,7 +106,7 @@ def fruits_from_doc(doc: Any, *, path: Path | None = None) -> list[FruitFrame]:
                 if centre is None or _finite([theta, phi], 2) is None:
                     if status == "ok":
                         raise InputError(path, f"{fw}: needs T_camera_fruit, or center_m [x, y, z] with theta_rad "
-                                               "and phi_rad")
+                                               f"and phi_rad (finite numbers within ±{MAX_MAGNITUDE:g})")
                     centre, theta, phi = np.zeros(3), 0.0, 0.0
                 T = np.eye(4)  # noqa: N806
                 T[:3, :3] = rotation_from_angles(float(theta), float(phi))
@@ -139,7 +140,8 @@ def obstacles_from_doc(doc: Any, *, path: Path | None = None) -> ObstacleFile:
             raise InputError(path, f"{where}: must be an object")
         a, b = _finite(ob.get("min_m"), 3), _finite(ob.get("max_m"), 3)
         if a is None or b is None:
-            raise InputError(path, f"{where}: min_m and max_m must be 3 finite numbers each")
+            raise InputError(path, f"{where}: min_m and max_m must be 3 finite numbers within ±{MAX_MAGNITUDE:g} m "
+                                   "each")
         if np.any(a > b):
             raise InputError(path, f"{where}: min_m {a.tolist()} exceeds max_m {b.tolist()}")
         ids.append(ob.get("id", i))

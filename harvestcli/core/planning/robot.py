@@ -43,6 +43,7 @@ import numpy as np
 
 from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import transform_from_any
+from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 from .ur5 import DEFAULT_JOINT_LIMITS_RAD
 
@@ -105,8 +106,8 @@ class _Reader:
         value = self.data.get(key, default)
         if value is None:
             return None
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise self.fail(key, f"must be a finite number, got {value!r}")
+        if not sane_number(value):
+            raise self.fail(key, f"must be a finite number within ±{MAX_MAGNITUDE:g}, got {value!r}")
         value = float(value)
         if positive and value <= 0:
             raise self.fail(key, f"must be > 0, got {value}")
@@ -139,8 +140,8 @@ class _Reader:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
             raise self.fail(key, f"must be {n} numbers, got {value!r}") from None
-        if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-            raise self.fail(key, f"must be {n} finite numbers, got {value!r}")
+        if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > MAX_MAGNITUDE):
+            raise self.fail(key, f"must be {n} finite numbers within ±{MAX_MAGNITUDE:g}, got {value!r}")
         return arr
 
 

@@ -11,6 +11,7 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, NoProgress, Recursive,
     SourceArg, source_options,
 )
+from ._options import ExtrinsicsFile
 
 app = typer.Typer()
 
@@ -24,6 +25,7 @@ def info(
     max_dt: MaxDt = 0.02,
     depth_dir: DepthDir = None,
     intrinsics: IntrinsicsFile = None,
+    extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
     no_progress: NoProgress = False,
@@ -38,7 +40,7 @@ def info(
 
     opts = source_options(
         color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-        depth_dir=depth_dir, intrinsics=intrinsics, depth_scale=depth_scale, recursive=recursive,
+        depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics, depth_scale=depth_scale, recursive=recursive,
     )
 
     def wrap(items, total, stage):  # image sources decode a sample of their images for the sizes
@@ -99,6 +101,12 @@ def _render_recording(data: dict[str, Any]) -> None:
     if rgbd:
         con.print(f"[bold]RGB-D:[/bold] colour {rgbd['color_topic']} + depth {rgbd['depth_topic']} "
                   f"(nearest stamp within {rgbd['max_dt_s'] * 1000:g} ms), intrinsics from {info_topic}")
+        reg = rgbd.get("registration")
+        if reg:  # depth from another camera: moved into the colour camera's pixels, or refused without extrinsics
+            con.print(f"[bold]depth:[/bold] registered into the colour camera (depth intrinsics from "
+                      f"{reg['depth_info_topic']}, extrinsics from {reg['extrinsics']})" if reg["extrinsics"] else
+                      f"[yellow]depth:[/yellow] another camera (intrinsics from {reg['depth_info_topic']}) and no "
+                      "extrinsics in the recording: frames are refused unless --extrinsics FILE is given")
         gap = rgbd.get("first_stamp_dt_s")
         if gap is not None and gap > rgbd["max_dt_s"]:
             con.print(f"[yellow]note:[/yellow] the first colour and depth stamps are {gap * 1000:.1f} ms apart, "

@@ -20,7 +20,8 @@ def test_realsense_table_and_json(run_cli, shared_data):
     code, out, _ = run_cli("info", shared_data / REALSENSE, "--json")
     data = json.loads(out.strip().splitlines()[-1])
     assert code == 0 and data["format"] == "ros1" and data["frames"] == 1
-    assert data["rgbd"]["info_topic"] == "/device_0/sensor_0/Depth_0/info/camera_info"
+    assert data["rgbd"]["info_topic"] == "/device_0/sensor_1/Color_0/info/camera_info"  # depth is registered
+    assert data["rgbd"]["registration"]["depth_info_topic"] == "/device_0/sensor_0/Depth_0/info/camera_info"
     by_topic = {t["topic"]: t for t in data["topics"]}
     assert by_topic["/device_0/sensor_1/Color_0/image/data"]["encoding"] == "rgb8"
     assert by_topic["/device_0/sensor_0/Depth_0/info/camera_info"]["fx"] == pytest.approx(390.43, abs=0.01)

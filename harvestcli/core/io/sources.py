@@ -35,6 +35,7 @@ class SourceOptions:
     require_depth: bool = False
     depth_dir: Path | None = None
     intrinsics_path: Path | None = None
+    extrinsics_path: Path | None = None  # T_color_depth for a recording whose depth is another camera's
     depth_scale: float = 0.001  # metres per unit of a uint16 depth PNG (0.001: millimetres)
     recursive: bool = False
     every: int = 1
@@ -184,6 +185,9 @@ class _ImageListSource(Source):
         self.path = path
         self.options = options
         _require_untimed(options, path)
+        if options.extrinsics_path is not None:
+            raise UsageError(f"{path}: --extrinsics registers a recording's depth camera into its colour camera; "
+                             "depth from --depth-dir must already be aligned to the colour images")
         self.intrinsics: CameraIntrinsics | None = (
             load_intrinsics(options.intrinsics_path) if options.intrinsics_path else None
         )

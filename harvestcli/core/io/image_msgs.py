@@ -207,9 +207,9 @@ def _raw_array(view: ImageView, *, source: object, topic: str) -> tuple[np.ndarr
 
 
 def _cv2():
-    import cv2
+    from .images import _cv2 as quiet_cv2  # cv2 with its log silenced, set in one place
 
-    return cv2
+    return quiet_cv2()
 
 
 def _to_u8(arr: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import threading
@@ -17,17 +18,23 @@ from harvestcli.core.errors import InputError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 
+# The most pixels harvest decodes in one image (16384 x 16384; a frame beyond it takes gigabytes). Checked on the
+# header before decoding, so a huge file is refused by name and size instead of filling the memory.
+MAX_DECODE_PIXELS = 1 << 28
+
 _TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
 
 
+@functools.cache
 def _cv2():
+    """cv2, with its log silenced once for the process: OpenCV's decoders log warnings (libtiff's "can not handle
+    images with 32-bit samples", ...) straight to stderr; harvest checks and reports what is wrong itself."""
     import cv2
 
-    # OpenCV prints libjpeg/libpng warnings to stderr for damaged files; we report those ourselves.
     try:
-        cv2.setLogLevel(0)
-    except AttributeError:  # pragma: no cover - very old OpenCV
-        pass
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except AttributeError:  # pragma: no cover - OpenCV without cv2.utils.logging
+        getattr(cv2, "setLogLevel", lambda level: None)(0)
     return cv2
 
 
@@ -150,10 +157,46 @@ def _looks_truncated(data: bytes) -> str | None:
     return None
 
 
+def _check_decodable_size(data: bytes, *, source: object) -> None:
+    """InputError naming `source` and the size when the header says the image is beyond MAX_DECODE_PIXELS (a
+    header PIL cannot read is left to OpenCV, which has its own limit)."""
+    try:
+        hdr = read_header(data, source=source)
+    except InputError:
+        return
+    if hdr.width * hdr.height > MAX_DECODE_PIXELS:
+        raise InputError(source, f"{hdr.width}x{hdr.height} image ({hdr.width * hdr.height / 1e6:.0f} megapixels) "
+                                 f"is too large to decode (the limit is {MAX_DECODE_PIXELS / 1e6:.0f} megapixels)")
+
+
+def _rgb8_from_stored(img: np.ndarray, *, source: object) -> np.ndarray:
+    """An image decoded as stored (OpenCV's BGR order) → (H, W, 3) uint8 RGB: 16-bit samples keep their high byte
+    (as OpenCV's colour decoding does), float samples in 0..1 are scaled by 255; anything else is refused."""
+    cv2 = _cv2()
+    channels = 1 if img.ndim == 2 else img.shape[2]
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype.kind == "f":
+        finite = img[np.isfinite(img)]
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 0.0)
+        if lo < 0.0 or hi > 1.0:
+            hint = " (a float depth image in metres goes with --depth-dir)" if channels == 1 else ""
+            raise InputError(source, f"{img.dtype} samples range {lo:g}..{hi:g}, not 0..1: not a colour image "
+                                     f"harvest can read{hint}")
+        img = np.rint(np.nan_to_num(img, nan=0.0) * 255.0).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise InputError(source, f"unsupported sample type {img.dtype} for a colour image")
+    if channels not in (1, 3, 4):
+        raise InputError(source, f"unsupported colour image with {channels} channels")
+    code = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}[channels]
+    return cv2.cvtColor(np.ascontiguousarray(img), code)
+
+
 def decode_image_bytes(data: bytes | np.ndarray, *, source: object, unchanged: bool = False) -> np.ndarray:
     """Decode JPEG/PNG/... bytes. Colour images come back (H, W, 3) uint8 RGB; with `unchanged`, as stored.
 
-    Raises InputError naming `source` when the data is empty, truncated or not an image.
+    Raises InputError naming `source` when the data is empty, truncated, not an image, or more than
+    MAX_DECODE_PIXELS pixels.
     """
     cv2 = _cv2()
     buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
@@ -162,8 +205,14 @@ def decode_image_bytes(data: bytes | np.ndarray, *, source: object, unchanged: b
     reason = _looks_truncated(buf.tobytes() if buf.size < 80 else bytes(buf[:8]) + bytes(buf[-64:]))
     if reason:
         raise InputError(source, reason)
+    _check_decodable_size(data if isinstance(data, bytes) else buf.tobytes(), source=source)
     flags = cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_COLOR
     img = cv2.imdecode(buf, flags)
+    if img is None and not unchanged and bytes(buf[:4]) in _TIFF_MAGIC:
+        # OpenCV reads float (and other unusual) TIFF samples only as stored
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            return _rgb8_from_stored(img, source=source)
     if img is None:
         raise InputError(source, "cannot decode image (corrupt, truncated or not an image)")
     if unchanged:
@@ -188,7 +237,8 @@ def read_color(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 def read_depth(path: str | os.PathLike[str], *, depth_scale: float = 0.001) -> np.ndarray:
-    """Read a depth image as (H, W) float32 metres: uint16 PNG times `depth_scale`, or `.npy` float metres."""
+    """Read a depth image as (H, W) float32 metres: uint16 PNG times `depth_scale`, or float metres (`.npy`, a
+    32-bit float TIFF)."""
     p = Path(path)
     if p.suffix.lower() == ".npy":
         try:
@@ -205,8 +255,11 @@ def read_depth(path: str | os.PathLike[str], *, depth_scale: float = 0.001) -> n
     except FileNotFoundError:
         raise InputError(p, "no such file") from None
     raw = decode_image_bytes(data, source=p, unchanged=True)
+    if raw.ndim == 2 and raw.dtype.kind == "f":  # a float TIFF: metres, as a .npy
+        return np.ascontiguousarray(raw, dtype=np.float32)
     if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
-        raise InputError(p, f"depth image must be single-channel 16-bit (millimetres), got shape {raw.shape} {raw.dtype}")
+        raise InputError(p, f"depth image must be single-channel 16-bit (millimetres) or 32-bit float (metres), "
+                            f"got shape {raw.shape} {raw.dtype}")
     return raw.astype(np.float32) * np.float32(depth_scale)
 
 
@@ -251,6 +304,7 @@ def encode_image(image: np.ndarray, *, fmt: str = ".png", jpeg_quality: int = 95
 
 __all__ = [
     "IMAGE_SUFFIXES",
+    "MAX_DECODE_PIXELS",
     "ImageHeader",
     "atomic_path",
     "decode_image_bytes",

@@ -93,6 +93,11 @@ def _render_recording(data: dict[str, Any]) -> None:
                                 ("encoding", "encoding"), ("size", "width"))) + 12
         wide = Console(file=sys.stdout, highlight=False, soft_wrap=True, width=max(con.width, need))
         wide.print(table)
+    undecodable = data.get("undecodable") or {}
+    if undecodable:
+        reasons = sorted(set(undecodable.values()))
+        con.print(f"[yellow]note:[/yellow] {_counted(list(undecodable))} skipped: cannot be decoded "
+                  f"({'; '.join(reasons[:3])}{'; ...' if len(reasons) > 3 else ''})", markup=True, highlight=False)
     if data.get("problem"):
         con.print(f"[yellow]frames:[/yellow] {data['problem']}")
         return
@@ -117,6 +122,13 @@ def _render_recording(data: dict[str, Any]) -> None:
     con.print(f"{data['frames']} frames")
 
 
+def _counted(names: list[str], limit: int = 20) -> str:
+    """'3 topics (a, b, c)', naming the first `limit`."""
+    more = len(names) - limit
+    listed = ", ".join(names[:limit]) + (f", and {more} more" if more > 0 else "")
+    return f"{len(names)} topic{'' if len(names) == 1 else 's'} ({listed})"
+
+
 def _render_images(data: dict[str, Any]) -> None:
     from rich.table import Table
 
@@ -133,6 +145,10 @@ def _render_images(data: dict[str, Any]) -> None:
     con.print(table)
     for b in bad:
         con.print(f"[red]unreadable:[/red] {b['file']}: {b['problem']}", markup=True, highlight=False)
+    for entry in (data.get("skipped") or [])[:20]:
+        con.print(f"[yellow]skipped:[/yellow] {entry['file']}: {entry['problem']}", highlight=False)
+    if len(data.get("skipped") or []) > 20:
+        con.print(f"[yellow]skipped:[/yellow] and {len(data['skipped']) - 20} more")
     if data.get("sample_size") and data["sample_size"] < data["images"]:
         con.print(f"(sizes from the first {data['sample_size']} images)")
     if data.get("depth_dir"):

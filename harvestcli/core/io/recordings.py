@@ -64,11 +64,47 @@ def open_recording(path: str | os.PathLike[str], options: SourceOptions | None =
         logs = sorted(p.glob("*.mcap"))
         if len(logs) == 1:  # a folder holding one MCAP file: read it as a log, whatever its profile
             p, kind = logs[0], "mcap"
+    if not p.is_dir():
+        _check_container(p)
     return RecordingSource(p, options or SourceOptions(), kind=kind)
+
+
+# what a recording file's first bytes say it is, and the suffix it reads under
+_MAGICS = ((b"SQLite format 3\0", "a ROS2 SQLite bag file", ".db3"), (b"\x89MCAP", "an MCAP file", ".mcap"),
+           (b"#ROSBAG V2.0", "a ROS1 bag", ".bag"))
+_SUFFIX_MEANS = {".bag": "a ROS1 bag", ".db3": "a ROS2 SQLite bag file", ".mcap": "an MCAP file"}
+
+
+def _check_container(path: Path) -> None:
+    """Refuse a file whose first bytes say it is another kind of recording than its suffix (a .db3 or an MCAP file
+    named .bag, a ROS1 bag named .mcap), saying how to read it; and a FIFO or device, without opening it."""
+    from .sources import regular_file_problem
+
+    if (problem := regular_file_problem(path)) is not None:
+        raise InputError(path, problem)
+    expected = _SUFFIX_MEANS.get(path.suffix.lower())
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except OSError:
+        return  # the reader reports it
+    for magic, what, suffix in _MAGICS:
+        if head.startswith(magic) and expected is not None and what != expected:
+            how = f"rename it to {suffix}" + (" (or pass the bag folder that holds it)" if suffix == ".db3" else "")
+            raise InputError(path, f"this is {what}, not {expected}: {how}")
 
 
 def _strip(topic: str) -> str:
     return topic.lstrip("/")
+
+
+MAX_LISTED = 20  # topics named in one message; the rest are counted
+
+
+def _names(items: list[str]) -> str:
+    """`items` joined for a message: the first MAX_LISTED, then how many more."""
+    more = len(items) - MAX_LISTED
+    return ", ".join(items[:MAX_LISTED]) + (f", and {more} more" if more > 0 else "")
 
 
 class _Pending(NamedTuple):
@@ -96,10 +132,14 @@ class RecordingSource(Source):
             self.start_ns, self.end_ns, self.message_count = reader.start_ns, reader.end_ns, reader.message_count
             self.topics = reader.topics()
             self._types = {t.name: t.msgtype for t in self.topics}
+            # topic -> why its messages cannot be decoded (e.g. a service event whose definition does not parse):
+            # listed by info(), never chosen or peeked at
+            self.undecodable: dict[str, str] = dict(getattr(reader, "undecodable", {}))
             self._first_view: dict[str, Any] = {}  # topic -> ImageView of its first message (peeked lazily)
             self._first_info: dict[str, CameraIntrinsics | None] = {}
             if not (options.color_topic and options.depth_topic):  # choosing topics needs their encodings
-                self._peek(reader, [t.name for t in self.topics if t.msgtype in IMAGE_TYPES and t.count > 0])
+                self._peek(reader, [t.name for t in self.topics if t.msgtype in IMAGE_TYPES and t.count > 0
+                                    and t.name not in self.undecodable])
         except BaseException:
             reader.__exit__(None, None, None)
             raise
@@ -160,7 +200,7 @@ class RecordingSource(Source):
     # -- topic choice -------------------------------------------------------------------------------------
 
     def _listing(self) -> str:
-        return ", ".join(f"{t.name} ({t.msgtype or 'no schema'}, {t.count})" for t in self.topics) or "(none)"
+        return _names([f"{t.name} ({t.msgtype or 'no schema'}, {t.count})" for t in self.topics]) or "(none)"
 
     def _find(self, name: str, *, what: str, types: frozenset[str]) -> str:
         hits = [t.name for t in self.topics if t.name == name] or \
@@ -207,7 +247,8 @@ class RecordingSource(Source):
         if not images:
             raise InputError(self.path, f"no image topic (sensor_msgs/Image, sensor_msgs/CompressedImage, "
                                         f"foxglove.RawImage, foxglove.CompressedImage); topics: {self._listing()}")
-        live = [t for t in images if self._types[t] and any(e.name == t and e.count > 0 for e in self.topics)]
+        live = [t for t in images if self._types[t] and t not in self.undecodable
+                and any(e.name == t and e.count > 0 for e in self.topics)]
         depth_topics = [t for t in live if self._is_depth(t)]
         color_topics = [t for t in live if t not in depth_topics]
         if opts.color_topic:
@@ -216,11 +257,11 @@ class RecordingSource(Source):
             color = color_topics[0]
         elif not color_topics:
             if not live:
-                raise InputError(self.path, f"image topics hold no messages: {', '.join(images)}")
-            raise InputError(self.path, f"no colour image topic, only depth: {', '.join(depth_topics)}; "
+                raise InputError(self.path, f"image topics hold no messages: {_names(images)}")
+            raise InputError(self.path, f"no colour image topic, only depth: {_names(depth_topics)}; "
                                         "give --color-topic to read one as an image")
         else:
-            raise InputError(self.path, f"several colour image topics: {', '.join(color_topics)}; "
+            raise InputError(self.path, f"several colour image topics: {_names(color_topics)}; "
                                         "choose one with --color-topic")
         depth: str | None
         if opts.depth_topic is not None and opts.depth_topic.strip().lower() in ("", "none"):
@@ -232,12 +273,12 @@ class RecordingSource(Source):
         else:
             candidates = [t for t in depth_topics if t != color]
             if len(candidates) > 1:
-                raise InputError(self.path, f"several depth image topics: {', '.join(candidates)}; choose one "
+                raise InputError(self.path, f"several depth image topics: {_names(candidates)}; choose one "
                                             "with --depth-topic (or --depth-topic none)")
             depth = candidates[0] if candidates else None
         if depth is None and opts.require_depth:
             raise InputError(self.path, f"depth was asked for but the recording has no depth image topic; "
-                                        f"image topics: {', '.join(images)}")
+                                        f"image topics: {_names(images)}")
         info = self._find(opts.info_topic, what="a camera info", types=INFO_TYPES) if opts.info_topic else None
         return TopicPlan(
             color=color, color_type=self._types[color], depth=depth,
@@ -540,11 +581,14 @@ class RecordingSource(Source):
         from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
 
         plan = self._plan
-        self._peek_separately([t.name for t in self.topics if t.count > 0 and t.msgtype in IMAGE_TYPES | INFO_TYPES])
+        self._peek_separately([t.name for t in self.topics if t.count > 0 and t.msgtype in IMAGE_TYPES | INFO_TYPES
+                               and t.name not in self.undecodable])
         rows = []
         for t in self.topics:
             row: dict[str, Any] = {"topic": t.name, "type": t.msgtype, "count": t.count}
-            if t.msgtype in IMAGE_TYPES:
+            if t.name in self.undecodable:
+                row["role"], row["problem"] = "undecodable", self.undecodable[t.name]
+            elif t.msgtype in IMAGE_TYPES:
                 view = self._first_view.get(t.name)
                 row["role"] = "depth" if self._is_depth(t.name) else "color"
                 if view is not None:
@@ -574,6 +618,7 @@ class RecordingSource(Source):
             "end_ns": self.end_ns,
             "duration_s": round(duration_ns / 1e9, 6),
             "topics": rows,
+            "undecodable": dict(self.undecodable),
             "rgbd": None,
             "frames": None,
             "problem": self._plan_error.problem if self._plan_error else None,

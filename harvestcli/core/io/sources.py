@@ -93,10 +93,29 @@ def selected_count(total: int, options: SourceOptions) -> int:
     return n if options.limit is None else min(n, options.limit)
 
 
+def regular_file_problem(path: Path) -> str | None:
+    """Why `path` (not a folder) is no file to read: a FIFO, socket or device would block or never end. None for
+    a regular file (or a link to one); checked by name (stat), never by opening it."""
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None  # missing: whoever opens it says so
+    if stat.S_ISREG(mode):
+        return None
+    what = ("a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
+            else "a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
+            else "a folder" if stat.S_ISDIR(mode) else "not a file")
+    return f"not a regular file ({what})"
+
+
 def detect_kind(path: Path) -> str:
     """'image', 'folder', 'coco', 'ros1', 'ros2' or 'mcap'; InputError for anything else."""
     if not path.exists():
         raise InputError(path, "no such file or folder")
+    if not path.is_dir() and (problem := regular_file_problem(path)):
+        raise InputError(path, problem)
     if path.is_dir():
         if (path / "metadata.yaml").is_file() or any(path.glob("*.db3")) or any(path.glob("*.mcap")):
             return "ros2"
@@ -300,14 +319,31 @@ class ImageFolderSource(_ImageListSource):
         if self.path.is_file():
             return [(self.path.name, self.path)]
         pattern = "**/*" if self.options.recursive else "*"
-        files = [p for p in self.path.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+        files, odd = [], []  # odd: image-named FIFOs, sockets, devices: never opened (a FIFO blocks), but named
+        for p in self.path.glob(pattern):
+            if p.suffix.lower() in IMAGE_SUFFIXES and not p.is_dir():
+                problem = regular_file_problem(p)
+                if problem is not None:
+                    odd.append((p.relative_to(self.path).as_posix(), problem))
+                elif p.is_file():
+                    files.append(p)
         if self.options.recursive:
             files = _colour_files(self.path, files, depth_dir=self.options.depth_dir)
         files.sort(key=lambda p: p.relative_to(self.path).as_posix())
+        odd.sort()
+        self.skipped = odd  # (key, problem): left out of the frames, listed by info()
         if not files:
             hint = "" if self.options.recursive else " (use --recursive to search sub-folders)"
-            raise InputError(self.path, f"folder holds no images ({', '.join(IMAGE_SUFFIXES)}){hint}")
+            also = f"; skipped {odd[0][0]}: {odd[0][1]}" + (f" and {len(odd) - 1} more" if len(odd) > 1 else "") \
+                if odd else ""
+            raise InputError(self.path, f"folder holds no images ({', '.join(IMAGE_SUFFIXES)}){hint}{also}")
         return [(p.relative_to(self.path).as_posix(), p) for p in files]
+
+    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+        out = super().info(progress=progress)
+        if getattr(self, "skipped", None):
+            out["skipped"] = [{"file": key, "problem": problem} for key, problem in self.skipped]
+        return out
 
 
 class CocoImagesSource(_ImageListSource):

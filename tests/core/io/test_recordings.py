@@ -445,7 +445,7 @@ def test_not_a_bag_and_damaged_mcap(tmp_path):
     mcap_as_bag = write(tmp_path / "log.mcap", "mcap-ros1", rgbd_messages(TS1, n=1)[0])
     fake = tmp_path / "fake.bag"
     fake.write_bytes(mcap_as_bag.read_bytes())
-    with pytest.raises(InputError, match=r"fake\.bag: cannot read as a ROS1 bag"):
+    with pytest.raises(InputError, match=r"fake\.bag: this is an MCAP file, not a ROS1 bag: rename it to \.mcap"):
         open_source(fake)
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"\x89MCAP0\n\x01" + b"\0" * 64)

@@ -92,7 +92,7 @@ def detect(
             raise InputError(weights, "the bundled default detector is not installed; pass --weights W "
                              "(a checkpoint from `harvest train`)")
     src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
-                                             end=end, limit=limit))
+                                             end=end, limit=limit, depth_topic="none"))
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     detector = Detector.load(weights, config=config)
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,

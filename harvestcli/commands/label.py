@@ -79,7 +79,8 @@ def label(
     from harvestcli.core.records import CATEGORIES, Annotation, Dataset, ImageEntry
 
     src = open_source(source, opt.source_options(color_topic=color_topic, recursive=recursive, every=every,
-                                                  start=start, end=end, limit=limit))
+                                                  start=start, end=end, limit=limit,
+                                                  depth_topic="none"))
     out.mkdir(parents=True, exist_ok=True)
     console = stdout_console()
     t_fit = 0.0

@@ -89,7 +89,7 @@ def segment(
             raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
                              "(a checkpoint from `harvest train --model dasnet-v2`)")
     src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
-                                             end=end, limit=limit))
+                                             end=end, limit=limit, depth_topic="none"))
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     segmenter = Segmenter.load(weights, config=config)
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,

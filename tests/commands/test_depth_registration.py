@@ -173,3 +173,14 @@ def test_realsense_raw_depth_is_registered_into_colour(run_cli, shared_data, tmp
     code, out, _ = run_cli("info", bag)
     assert code == 0 and "intrinsics from /device_0/sensor_1/Color_0/info/camera_info" in out
     assert "registered into the colour camera" in out and "/device_0/sensor_1/Color_0/tf/0" in out
+
+
+@pytest.mark.parametrize("command", ["detect", "segment", "label"])
+def test_colour_only_commands_ignore_another_cameras_depth(run_cli, tmp_path, command):
+    """detect, segment and label read no depth, so a depth camera without extrinsics does not stop them."""
+    bag = write_two_camera_bag(tmp_path / "rec.bag")
+    code, _, err = run_cli(command, bag, "--out", tmp_path / "o", "--no-progress")
+    assert code == 0, err
+    out = tmp_path / "o" / ("labels.json" if command == "label" else "predictions.json")
+    images = json.loads(out.read_text())["images"]
+    assert [im["topic"] for im in images] == [COLOR]

@@ -4,8 +4,9 @@ Each object is a `<box label xtl ytl xbr ybr occluded z_order>` and, when it has
 left top width height>` in the same `group_id`. CVAT's mask RLE counts alternating runs of 0s and 1s over the
 mask's tight box, row-major, starting with 0s; `width`/`height` are the box's size in pixels. Masks are
 therefore bit-exact and boxes exact to 1e-6 px (CVAT itself writes 2 decimals). A score is a `score`
-attribute, declared as a text attribute of each label in `<meta>` so CVAT accepts it; `occluded="1"`
-round-trips through the annotation's `extra`.
+attribute, declared as a text attribute of each label in `<meta>` so CVAT accepts it; `occluded="1"` and
+CVAT's `source` (`auto` for `harvest label`'s labels, whose COCO annotations carry `"source": "auto"`; `manual`
+when none is recorded, and not recorded on reading) round-trip through the annotation's `extra`.
 
 Reading also takes `<polygon points="x,y;x,y;...">` (filled by the even-odd rule at pixel centres) and
 rotated boxes (their axis-aligned envelope, counted in the notes); shapes sharing a label and a `group_id`
@@ -48,6 +49,7 @@ from .coco import rle_from_mask
 
 _COLOURS = ("#ff2000", "#8c5a2b", "#33ddff", "#fa7dbb", "#3df53d", "#ffcc33")
 _SKIPPED = ("points", "polyline", "ellipse", "cuboid", "skeleton", "tag")
+SOURCES = ("manual", "auto", "semi-auto", "file", "consensus")  # the values CVAT gives a shape's `source`
 
 
 # -- CVAT's mask RLE ----------------------------------------------------------------------------------------------
@@ -144,6 +146,8 @@ def cvat_xml_to_dataset(text: str | bytes, *, source: object, notes: list[str] |
                         raise InputError(source, f"{swhere}: score {attr.text!r} is not a number") from None
             if sh.get("occluded", "0") not in ("0", ""):
                 g["extra"]["occluded"] = 1
+            if sh.get("source") in SOURCES[1:]:
+                g["extra"]["source"] = sh.get("source")
             if sh.tag == "box":
                 x0, y0 = (_float_attr(sh, k, where=swhere, source=source) for k in ("xtl", "ytl"))
                 x1, y1 = (_float_attr(sh, k, where=swhere, source=source) for k in ("xbr", "ybr"))
@@ -244,8 +248,9 @@ def dataset_to_cvat_xml(ds: Dataset, *, names_by_image: Mapping[int, str] | None
             m = mask_of(ann) if masks else None
             b = bbox_of_mask(m) if m is not None else None
             occluded = "1" if ann.extra.get("occluded") else "0"
+            source = ann.extra.get("source") if ann.extra.get("source") in SOURCES else "manual"
             x0, y0, x1, y1 = ann.box_xyxy
-            attrs = {"label": names[ann.category_id], "source": "manual", "occluded": occluded,
+            attrs = {"label": names[ann.category_id], "source": source, "occluded": occluded,
                      "xtl": fmt_num(x0), "ytl": fmt_num(y0), "xbr": fmt_num(x1), "ybr": fmt_num(y1), "z_order": "0"}
             if b is not None:
                 group += 1
@@ -257,7 +262,7 @@ def dataset_to_cvat_xml(ds: Dataset, *, names_by_image: Mapping[int, str] | None
                 bx0, by0, bx1, by1 = b
                 counts = cvat_rle_from_mask(m[by0:by1 + 1, bx0:bx1 + 1])
                 ET.SubElement(el, "mask", {
-                    "label": names[ann.category_id], "source": "manual", "occluded": occluded,
+                    "label": names[ann.category_id], "source": source, "occluded": occluded,
                     "rle": ", ".join(str(c) for c in counts), "left": str(bx0), "top": str(by0),
                     "width": str(bx1 - bx0 + 1), "height": str(by1 - by0 + 1), "z_order": "0",
                     "group_id": str(group)})
@@ -318,5 +323,5 @@ def save_cvat(ds: Dataset, out_dir: str | os.PathLike[str], *, images: str = "li
     place_images(ds, out_dir=out / "images", names=rel, mode=images, result=result, progress=progress)
     write_text(out / "annotations.xml", dataset_to_cvat_xml(ds, names_by_image=rel, masks=masks, progress=progress))
     result.files += 1
-    result.notes += lost_notes(ds, fmt="CVAT", scores=True, masks=masks, carried=("occluded",))
+    result.notes += lost_notes(ds, fmt="CVAT", scores=True, masks=masks, carried=("occluded", "source"))
     return result

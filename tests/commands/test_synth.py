@@ -166,4 +166,26 @@ def test_committed_sample_is_reproducible(run_cli, tmp_path):
     code, _, err = run_cli("synth", "--out", out, "--frames", "4", "--seed", "0", "--size", "320x240",
                            "--distance", "0.4-1.0", "--no-progress")
     assert code == 0, err
-    assert _files(out) == _files(SAMPLES / "synth")
+    _assert_same_sample(out, SAMPLES / "synth")
+
+
+def _assert_same_sample(got_root: Path, want_root: Path) -> None:
+    """The same files; JSON and YAML byte for byte, images decoded and compared with a tolerance: OpenCV's drawing
+    and resampling kernels differ by a level here and there between CPUs (AVX2, SSE) without changing the scene."""
+    import cv2
+    import numpy as np
+
+    got, want = _files(got_root), _files(want_root)
+    assert sorted(got) == sorted(want)
+    for name in want:
+        if not name.endswith(".png"):
+            assert got[name] == want[name], name
+            continue
+        a = cv2.imdecode(np.frombuffer(got[name], np.uint8), cv2.IMREAD_UNCHANGED)
+        b = cv2.imdecode(np.frombuffer(want[name], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        diff = np.abs(a.astype(np.int64) - b.astype(np.int64))
+        if name.startswith("color/"):  # 8-bit colour: a few levels on a few pixels
+            assert diff.max() <= 16 and (diff > 0).mean() <= 0.01, (name, int(diff.max()), float((diff > 0).mean()))
+        else:  # depth (mm) and class masks: the geometry itself, at most a stray pixel
+            assert (diff > 0).mean() <= 0.001, (name, float((diff > 0).mean()))

@@ -543,10 +543,16 @@ def test_v2_mask_covers_the_scaled_box():
 
 # -- learning -------------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("box_channels,box_scale", [(0, 1.0), (8, 1.0), (8, 1.15)])
-def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale):
-    """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames to mask IoU >= 0.8 (embedding-only
-    decoder, the box-reading one, and that one decoding in the scaled box)."""
+# The floors are set against the worst kernel choice, measured after these 100 steps on an AVX2 EPYC under the default
+# kernels, ATEN_CPU_CAPABILITY=default and oneDNN at SSE4.1 (and as the issue that set them reports for an AVX-512
+# machine): untrained F1 0, mask IoU 0, branch IoU 0.07; trained F1 1.0 (0.89 on one machine: with 3 frames one missed
+# apple costs 0.11), mask IoU 0.796-0.851 for the embedding-only decoder, which 64-px frames cap near there, and
+# 0.955-0.970 for the box-reading one, branch IoU 0.56-0.64. Each floor sits a wide step under the worst of these and
+# far above the untrained model.
+@pytest.mark.parametrize("box_channels,box_scale,min_iou_mask", [(0, 1.0, 0.7), (8, 1.0, 0.88), (8, 1.15, 0.88)])
+def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale, min_iou_mask):
+    """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames (embedding-only decoder, the
+    box-reading one, and that one decoding in the scaled box)."""
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
     from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
@@ -570,8 +576,8 @@ def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale):
         loss.backward()
         opt.step()
     m = validate_segmentation(net, gt=ds, model_config=cfg, imgsz=64, batch=3)
-    assert m["f1"] >= 0.85 and m["iou_mask"] >= 0.8, m
-    assert m["iou_branch"] > 0.5, m
+    assert m["f1"] >= 0.75 and m["iou_mask"] >= min_iou_mask, m
+    assert m["iou_branch"] > 0.4, m
 
 
 def test_train_loop_on_mixed_labels(tmp_path):

@@ -34,3 +34,32 @@ def test_cvat_writes_and_reads_auto_source():
     assert xml.count('source="auto"') == 3 and xml.count('source="manual"') == 1  # box, box + mask, manual box
     back = cvat_xml_to_dataset(xml, source="annotations.xml")
     assert [a.extra.get("source") for a in back.annotations] == ["auto", "auto", None]
+
+
+# -- c. export's install hint names the extra -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("missing", [("onnx", "onnxruntime"), ("onnxruntime",)])
+def test_export_hint_names_the_extra(run_cli, tmp_path, monkeypatch, missing):
+    pytest.importorskip("torch")
+    import sys
+
+    from tests.commands.test_detect import tiny_checkpoint
+
+    weights = tiny_checkpoint(tmp_path / "tiny.pt")
+    for name in missing:
+        monkeypatch.setitem(sys.modules, name, None)  # importlib.util.find_spec then reports it absent
+    code, out, err = run_cli("export", "--weights", weights, "--out", tmp_path / "tiny.onnx", "--imgsz", "64")
+    hint = "pip install 'harvestcli[export]'"
+    if "onnx" in missing:
+        assert code == 4 and out == "" and len(err.strip().splitlines()) == 1
+        assert "needs the onnx package" in err and hint in err and "pip install -e '.[export]'" in err
+        assert not (tmp_path / "tiny.onnx").exists()
+    else:
+        assert code == 0, err
+        assert "parity check skipped: onnxruntime is not installed" in out and hint in out
+
+
+def test_export_help_keeps_the_extra(run_cli):
+    code, out, _ = run_cli("export", "--help")
+    text = " ".join(out.replace("│", " ").split())
+    assert code == 0 and "pip install 'harvestcli[export]'" in text

@@ -27,7 +27,7 @@ def export(
 ) -> None:
     """Export a detector to ONNX (raw head outputs; decode + NMS stay outside) and check that onnxruntime gives
     the same outputs as PyTorch on random inputs (max abs difference printed). The check needs the optional
-    onnxruntime package: pip install 'harvestcli[export]'.
+    onnxruntime package: pip install 'harvestcli\\[export]' (from a clone: pip install -e '.\\[export]').
 
     Example:
 
@@ -63,4 +63,4 @@ def export(
             con.print(f"parity {p['input']}: max abs diff {diffs} (outputs up to {p['max_abs_output']:.1f})")
         con.print(f"parity: max abs diff {report['max_abs_diff']:.2e} (onnxruntime {report['onnxruntime']})")
     elif not no_check:
-        con.print(f"parity check skipped: {report.get('parity_skipped')}")
+        con.print(f"parity check skipped: {report.get('parity_skipped')}", markup=False)  # keeps '[export]'

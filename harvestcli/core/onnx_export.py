@@ -4,7 +4,7 @@ The graph is the model alone: input `images` (B, 3, H, W) float RGB in 0..255 (n
 the raw head maps `p3`, `p4`, `p5` (B, A*(5+C), H/s, W/s) for strides 8, 16, 32, with batch, height and width
 dynamic. Decoding and NMS stay outside (`nn.postprocess` documents the box parameterisation); the model config
 (anchors, strides, category ids, ...) is stored in the file's metadata as `harvestcli_model_config` when the
-`onnx` package is installed. The parity check runs onnxruntime (`pip install harvestcli[export]`) on random
+`onnx` package is installed. The parity check runs onnxruntime (`pip install 'harvestcli[export]'`) on random
 inputs and reports the largest absolute difference of the raw outputs.
 """
 
@@ -17,11 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from harvestcli.core.errors import ModelError, UsageError
+from harvestcli.core.errors import HarvestError, ModelError, UsageError
 
 FORMATS = ("onnx",)
 OPSET = 17
 OUTPUT_NAMES = ("p3", "p4", "p5")
+INSTALL_HINT = "pip install 'harvestcli[export]' (from a clone: pip install -e '.[export]')"
 
 
 def _have(module: str) -> bool:
@@ -46,6 +47,8 @@ def export_onnx(weights: str | Path, out: str | Path, *, imgsz: int | None = Non
     if ckpt["model_config"].model != "lednet":
         raise UsageError(f"{weights}: ONNX export covers LedNet detectors; {ckpt['model_config'].model} "
                          "(masks, semantic head) is not exportable yet")
+    if not _have("onnx"):  # torch's exporter needs it, and says only "Module onnx is not installed!"
+        raise HarvestError(f"ONNX export needs the onnx package: {INSTALL_HINT}")
     model = model_from_checkpoint(ckpt, path=weights).eval()
     size = int(imgsz or checkpoint_imgsz(ckpt) or DEFAULT_IMGSZ)
     gen = torch.Generator().manual_seed(seed)
@@ -88,7 +91,7 @@ def parity(model, onnx_path: str | Path, *, sizes_hw: list[tuple[int, int]], bat
            seed: int = 0) -> dict[str, Any]:
     """Max abs difference between PyTorch and onnxruntime raw outputs on random 0..255 inputs of each size."""
     if not _have("onnxruntime"):
-        return {"max_abs_diff": None, "parity_skipped": "onnxruntime is not installed (pip install harvestcli[export])"}
+        return {"max_abs_diff": None, "parity_skipped": f"onnxruntime is not installed ({INSTALL_HINT})"}
     import onnxruntime as ort
     import torch
 

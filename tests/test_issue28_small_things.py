@@ -4,6 +4,7 @@ install hint, report frame titles, a depth topic read as colour, info's option t
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,3 +64,36 @@ def test_export_help_keeps_the_extra(run_cli):
     code, out, _ = run_cli("export", "--help")
     text = " ".join(out.replace("│", " ").split())
     assert code == 0 and "pip install 'harvestcli[export]'" in text
+
+
+# -- d. report frame titles: seconds from the recording's start and the key ---------------------------------------
+
+def _report_page(frames, **summary_extra):
+    from harvestcli.core.report import render_report
+
+    summary = {"source": "rec.bag", "weights": "w.pt", "octree_mode": "per_frame", "model": {},
+               "counts": {"frames": len(frames), "resumed": 0, "apples": 0, "fruits_ok": 0, "fruits_rejected": 0,
+                          "obstacles": 0, "occupied_voxels": 0, "picks_planned": 0, "picks_skipped": 0},
+               "timings": {"stages": {}, "per_frame_s": 0.1, "plan_finish_s": 0.0}, "files": {}, **summary_extra}
+    plan = {"summary": {"fruits": 0, "planned": 0, "skipped": 0, "arm": "ur5"}, "picks": []}
+    return render_report(summary=summary, plan=plan, frames=frames, out_dir=Path("."), max_images=0)
+
+
+def _report_frame(key, stamp_ns):
+    return {"key": key, "stamp_ns": stamp_ns, "overlay": "overlays/x.jpg", "apples": 0, "octree": {}, "planned": 0,
+            "timings_s": {}, "fruits": []}
+
+
+def test_report_frame_titles_show_seconds_and_key():
+    import re
+
+    t0 = 1_700_000_000_000_000_000
+    frames = [_report_frame(f"/cam/color@{t0 + k * 625_000_000}", t0 + k * 625_000_000) for k in range(3)]
+    titles = re.findall(r"<h3>(.*?)</h3>", _report_page(frames, source_start_ns=t0))
+    assert titles == ["frame 1 · t = 0.000 s · /cam/color@1700000000000000000",
+                      "frame 2 · t = 0.625 s · /cam/color@1700000000625000000",
+                      "frame 3 · t = 1.250 s · /cam/color@1700000001250000000"]
+    # without the recording's start (an older summary): from the first frame; image folders have no stamps
+    assert re.findall(r"<h3>(.*?)</h3>", _report_page(frames[1:]))[1] == \
+        "frame 2 · t = 0.625 s · /cam/color@1700000001250000000"
+    assert re.findall(r"<h3>(.*?)</h3>", _report_page([_report_frame("a.png", 0)])) == ["frame 1 · a.png"]

@@ -453,6 +453,7 @@ def run_pipeline(
                        source_path=source_path, n_new=n_new, n_resumed=n_resumed, segmenter=segmenter,
                        settings=settings, fuse_s=fuse_s, finish_s=finish_s)
     summary["wall_s"] = round(time.perf_counter() - t_start, 3)
+    summary["source_start_ns"] = getattr(src, "start_ns", None)  # a recording's start: the report's frame times
     write_json(out / SUMMARY_NAME, summary, indent=1)
     write_text(out / REPORT_NAME, rp.render_report(summary=summary, plan=doc, frames=_report_frames(records, doc),
                                                    out_dir=out, max_images=config.report_images))

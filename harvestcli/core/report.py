@@ -203,6 +203,15 @@ def _plan_table(plan: dict[str, Any]) -> str:
     return f'<table class="plan">{body}</table>'
 
 
+def frame_title(fr: dict[str, Any], *, number: int, start_ns: int | None) -> str:
+    """'frame 3 · t = 1.250 s · /cam/color@1700000001250000000': the frame's place in the run, its time from
+    `start_ns` (the recording's start) and its key; no time for frames without a stamp (image folders)."""
+    stamp = fr.get("stamp_ns") or 0
+    if not stamp or start_ns is None:
+        return f"frame {number} · {fr['key']}"
+    return f"frame {number} · t = {(int(stamp) - int(start_ns)) / 1e9:.3f} s · {fr['key']}"
+
+
 def _fruit_table(fr: dict[str, Any]) -> str:
     if not fr["fruits"]:
         return '<p class="small">No apple above the score threshold in this frame.</p>'
@@ -243,7 +252,7 @@ def _frame_row(fr: dict[str, Any], *, out_dir: Path, with_image: bool) -> str:
     octree = (f", {oc['obstacles']} obstacle boxes ({oc['occupied']} voxels)" if "obstacles" in oc else "")
     counts = (f"{fr['apples']} apples · {ok} modelled · {len(fr['fruits']) - ok} rejected · {fr['planned']} planned"
               f"{octree}")
-    return (f'<div class="frame">{img}<div class="info"><h3>{_e(fr["key"])}</h3>'
+    return (f'<div class="frame">{img}<div class="info"><h3>{_e(fr.get("title", fr["key"]))}</h3>'
             f'<div class="counts">{_e(counts)}<br>ms: {_e(ms)}</div>{_fruit_table(fr)}</div></div>')
 
 
@@ -257,6 +266,10 @@ def render_report(*, summary: dict[str, Any], plan: dict[str, Any], frames: list
             f"({_e(model.get('model', ''))}, {_e(model.get('backbone', ''))}, {_e(model.get('device', ''))}) · "
             f"octree {_e(summary['octree_mode'].replace('_', ' '))} · {_e(when)}")
     with_img = _image_indices(len(frames), max_images)
+    # frame times count from the recording's start (summary's source_start_ns), else from the earliest frame
+    start_ns = summary.get("source_start_ns") or min((int(f["stamp_ns"]) for f in frames if f.get("stamp_ns")),
+                                                      default=None)
+    frames = [{**fr, "title": frame_title(fr, number=i + 1, start_ns=start_ns)} for i, fr in enumerate(frames)]
     note = "" if len(with_img) == len(frames) else (
         f'<p class="small">Overlays embedded for {len(with_img)} of {len(frames)} frames (evenly spread); all are in '
         f"the overlays folder.</p>")

@@ -97,3 +97,39 @@ def test_report_frame_titles_show_seconds_and_key():
     assert re.findall(r"<h3>(.*?)</h3>", _report_page(frames[1:]))[1] == \
         "frame 2 · t = 0.625 s · /cam/color@1700000001250000000"
     assert re.findall(r"<h3>(.*?)</h3>", _report_page([_report_frame("a.png", 0)])) == ["frame 1 · a.png"]
+
+
+# -- b. label --overlays ---------------------------------------------------------------------------------------------
+
+def test_label_overlays_drawn_and_named_as_detect(run_cli, tmp_path):
+    import cv2
+
+    from harvestcli.core.names import FrameNames
+    from tests.commands.test_label import DISCS, _write_disc_folder
+
+    _write_disc_folder(tmp_path / "imgs", DISCS)
+    out = tmp_path / "out"
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--no-filter", "--overlays", "--json",
+                                "--no-progress", "--workers", "1")
+    assert code == 0, err
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["overlays"] == str(out / "overlays")
+    labels = json.loads((out / "labels.json").read_text())
+    names = FrameNames()
+    expected = {f"{names.stem(im['file_name'])}.jpg": im for im in labels["images"]}
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == sorted(expected) == ["img_0.jpg", "img_1.jpg"]
+    for name, im in expected.items():
+        drawn = cv2.imread(str(out / "overlays" / name))[..., ::-1].astype(int)
+        plain = cv2.imread(str(tmp_path / "imgs" / im["file_name"]))[..., ::-1].astype(int)
+        boxes = [a["bbox"] for a in labels["annotations"] if a["image_id"] == im["id"]]
+        assert boxes
+        for x, y, w, h in boxes:  # each label's outline is drawn: the box's left edge differs from the photo
+            col = int(round(x))
+            rows = slice(int(y + h * 0.3), int(y + h * 0.7))
+            assert np.abs(drawn[rows, col] - plain[rows, col]).mean() > 40
+    # --resume redraws a missing overlay of a frame the earlier run labelled
+    (out / "overlays" / "img_1.jpg").unlink()
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--no-filter", "--overlays", "--resume",
+                                "--no-progress", "--workers", "1")
+    assert code == 0, err
+    assert "overlays → " in stdout and (out / "overlays" / "img_1.jpg").is_file()

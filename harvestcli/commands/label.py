@@ -31,6 +31,8 @@ def label(
                                      "linked beside it): " + ", ".join(FORMATS) + ".")] = "coco",
     workers: Annotated[int, typer.Option("--workers", min=1, max=opt.MAX_WORKERS, help="Label frames on this many processes "
                                          "(one thread each); the labels are the same as with 1.")] = 1,
+    overlays: Annotated[bool, typer.Option("--overlays", help="Draw the labels (boxes and scores) into "
+                                           "DIR/overlays/*.jpg, named as detect names its overlays.")] = False,
     json_out: opt.JsonFlag = False,
     no_progress: opt.NoProgress = False,
     resume: opt.Resume = False,
@@ -67,6 +69,8 @@ def label(
     check_output_dir(out)  # a wrong-kind output fails now, not after labelling every frame
     if fmt != "coco":
         check_output_dir(out / fmt)
+    if overlays:
+        check_output_dir(out / "overlays")
     if overwrite and model is not None and Path(out).resolve() in (m := Path(model).resolve(), *m.parents):
         raise UsageError(f"--overwrite would remove --model {model} (it is in {out}); choose another --out")
     claim_output_dir(out, "label", resume=resume, overwrite=overwrite, resumable=True)
@@ -110,6 +114,7 @@ def label(
         prev = load_coco(labels_path)
         images, annotations = list(prev.images), list(prev.annotations)
         done = {im.file_name for im in images}
+    done_ids = {im.file_name: im.id for im in images}
     next_image = max((im.id for im in images), default=0) + 1
     next_ann = max((a.id for a in annotations), default=0) + 1
 
@@ -117,8 +122,29 @@ def label(
         "command": "label", "source": str(source), "out": str(out), "fit": str(fit_seed) if fit_seed else None,
         "model": str(model_path), "filter": labeller.use_filter, "conf": threshold, "format": fmt,
         "resume": resume, "every": every, "start": start, "end": end, "limit": limit, "color_topic": color_topic,
-        "workers": workers,
+        "workers": workers, "overlays": overlays,
     }
+    overlay_dir = out / "overlays" if overlays else None
+    overlay_names = None
+    if overlay_dir is not None:
+        from harvestcli.core.names import FrameNames
+
+        overlay_names = FrameNames()
+
+    def draw(frame, boxes_xyxy, scores) -> None:
+        """DIR/overlays/NAME.jpg of `frame` with its labels, as `detect --overlays` draws and names them; every
+        frame claims its name in source order, done or not, so a resumed run names them as a fresh one would."""
+        import numpy as np
+
+        from harvestcli.core.render import draw_detections, write_overlay
+
+        path = overlay_dir / f"{overlay_names.stem(frame.key)}.jpg"
+        if boxes_xyxy is not None or not path.is_file():
+            if boxes_xyxy is None:  # a frame labelled by the earlier run: its labels from labels.json
+                anns = [a for a in annotations if a.image_id == done_ids[frame.key]]
+                boxes_xyxy, scores = [a.box_xyxy for a in anns], [a.score or 0.0 for a in anns]
+            write_overlay(path, draw_detections(frame.color, np.reshape(np.asarray(boxes_xyxy, float), (-1, 4)),
+                                                np.asarray(scores, float)))
 
     def dataset() -> Dataset:
         return Dataset(images=images, annotations=annotations, categories=[dict(CATEGORIES[0])],
@@ -134,8 +160,12 @@ def label(
     def todo():
         nonlocal skipped
         for frame in src.frames():
+            if overlay_names is not None:
+                overlay_names.stem(frame.key)  # claimed in source order (frames are labelled ahead with --workers)
             if frame.key in done:
                 skipped += 1
+                if overlay_dir is not None:
+                    draw(frame, None, None)
             else:
                 yield frame
 
@@ -160,6 +190,8 @@ def label(
                                           score=round(lab.score, 4), extra=ann_extra))
             next_ann += 1
             n_labels += 1
+        if overlay_dir is not None:
+            draw(frame, [lab.box_xyxy for lab in labels], [lab.score for lab in labels])
         n_new += 1
         if n_new % CHECKPOINT_EVERY == 0:
             save(dataset())
@@ -180,9 +212,11 @@ def label(
         "skipped": skipped, "annotations": n_labels, "total_images": len(images), "total_annotations": len(annotations),
         "filter": labeller.use_filter, "conf": threshold, "format": fmt, "fit_s": round(t_fit, 2),
         "seconds": round(elapsed, 2), "s_per_image": round(elapsed / n_new, 4) if n_new else None,
-        "workers": workers,
+        "workers": workers, "overlays": str(overlay_dir) if overlay_dir else None,
     }
     if json_out:
         print_json_line(summary)
     else:
         console.print(f"labelled {n_new} images ({skipped} already done): {n_labels} apples → {labels_path}")
+        if overlay_dir is not None:
+            console.print(f"overlays → {overlay_dir}")

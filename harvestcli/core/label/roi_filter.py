@@ -202,10 +202,18 @@ class RoiFilter:
     @classmethod
     def load(cls, path: Path, *, threads: int = 1) -> "RoiFilter":
         try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
+            import warnings
+
+            with warnings.catch_warnings():  # torch's pickle-protocol warning: the message below says what matters
+                warnings.simplefilter("ignore")
+                state = torch.load(path, map_location="cpu", weights_only=True)
         except FileNotFoundError:
             raise InputError(path, "no such file (the labeller's ROI filter)") from None
         except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file
+            from harvestcli.core.nn.checkpoint import would_run_code
+
+            if would_run_code(path, err):  # torch's own message advises weights_only=False: never
+                raise InputError(path, "not a labeller ROI-filter state dict (refused: it would run code)") from None
             raise InputError(path, f"not a labeller ROI-filter state dict: {type(err).__name__}: {err}") from None
         try:
             return cls(state, threads=threads)

@@ -235,8 +235,16 @@ def load_pretrained(backbone: nn.Module, path: str | Path) -> list[str]:
     if not p.is_file():
         raise InputError(p, "no such pretrained weights file")
     try:
-        sd = torch.load(p, map_location="cpu", weights_only=True)
+        import warnings
+
+        with warnings.catch_warnings():  # torch's pickle-protocol warning: the message below says what matters
+            warnings.simplefilter("ignore")
+            sd = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a state dict"
+        from harvestcli.core.nn.checkpoint import would_run_code
+
+        if would_run_code(p, err):  # torch's own message advises weights_only=False: never
+            raise InputError(p, "not a PyTorch state dict (refused: it would run code)") from None
         raise InputError(p, f"not a PyTorch state dict ({type(err).__name__}: {err})") from err
     if isinstance(sd, dict) and not any(isinstance(v, torch.Tensor) for v in sd.values()):
         for key in ("state_dict", "model"):

@@ -10,6 +10,7 @@ cast back to float32 on loading.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -32,14 +33,36 @@ def save_checkpoint(path: str | Path, *, model_config: ModelConfig, model_state:
         torch.save(ckpt, tmp)
 
 
+def would_run_code(path: str | Path, err: BaseException) -> bool:
+    """Whether torch's weights-only loader refused `path` (the UnpicklingError `err`) as a pickle: one holding more
+    than tensors and plain values, which only the unsafe loader (running its code) reads. It is never loaded so."""
+    import pickle
+    import zipfile
+
+    if not isinstance(err, pickle.UnpicklingError):
+        return False
+    try:
+        if zipfile.is_zipfile(path):  # torch.save's format: a zip holding data.pkl
+            with zipfile.ZipFile(path) as z:
+                return any(n.endswith(".pkl") for n in z.namelist())
+        with open(path, "rb") as fh:
+            return fh.read(1) == b"\x80"  # a raw pickle (protocol 2 and later open with PROTO)
+    except OSError:
+        return False
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """The checkpoint dict; InputError naming the file when it is missing or not one of ours."""
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "no such weights file")
     try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns of pickle protocols it was not written with: a bad file's
+            warnings.simplefilter("ignore")  # message says what matters
+            ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means "not our checkpoint"
+        if would_run_code(p, err):  # torch's own message advises weights_only=False: never
+            raise InputError(p, "not a harvest checkpoint (refused: it would run code)") from None
         raise InputError(p, f"not a harvestcli checkpoint (cannot be read as PyTorch weights: "
                          f"{type(err).__name__})") from err
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:

@@ -133,3 +133,35 @@ def test_label_overlays_drawn_and_named_as_detect(run_cli, tmp_path):
                                 "--no-progress", "--workers", "1")
     assert code == 0, err
     assert "overlays → " in stdout and (out / "overlays" / "img_1.jpg").is_file()
+
+
+# -- e. a depth topic read as colour: one warning, from the command -------------------------------------------------
+
+SYNTH_BAG = SAMPLES / "synth_ros1" / "recording.bag"
+DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
+
+
+def test_depth_topic_as_colour_is_noted_by_the_source_not_printed(capsys):
+    from harvestcli.core.io.sources import SourceOptions, open_source
+
+    src = open_source(SYNTH_BAG, SourceOptions(color_topic=DEPTH_TOPIC, depth_topic="none"))
+    assert src.notes == [f"{DEPTH_TOPIC} holds depth (16UC1), not colour; detections on it are unlikely to mean "
+                         "anything"]
+    assert next(iter(src.frames())).color.shape == (240, 320, 3)  # and it still reads
+    assert open_source(SYNTH_BAG, SourceOptions(color_topic="/camera/color/image_raw", depth_topic="none")).notes == []
+    assert open_source(SYNTH_BAG, SourceOptions()).notes == []
+    assert capsys.readouterr() == ("", "")  # core prints nothing
+
+
+def test_detect_on_a_depth_topic_warns_once_and_goes_on(run_cli, tmp_path):
+    pytest.importorskip("torch")
+    from tests.commands.test_detect import tiny_checkpoint
+
+    weights = tiny_checkpoint(tmp_path / "tiny.pt")
+    code, out, err = run_cli("detect", SYNTH_BAG, "--out", tmp_path / "det", "--weights", weights, "--color-topic",
+                             DEPTH_TOPIC, "--limit", "1", "--imgsz", "64", "--no-progress")
+    assert code == 0, err
+    warnings = [line for line in err.splitlines() if "warning" in line]
+    assert warnings == [f"warning: {DEPTH_TOPIC} holds depth (16UC1), not colour; detections on it are unlikely to "
+                        "mean anything"]
+    assert (tmp_path / "det" / "predictions.json").is_file()

@@ -12,7 +12,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, stdout_console
+from ._console import print_json_line, stderr_console, stdout_console
 from ._predict_loop import predict_frames, prefer_passive_openmp
 from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
@@ -93,6 +93,8 @@ def detect(
                              "(a checkpoint from `harvest train`)")
     src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
                                              end=end, limit=limit, depth_topic="none"))
+    for note in src.notes:  # e.g. --color-topic naming a depth topic
+        stderr_console().print(f"warning: {note}", markup=False)
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     detector = Detector.load(weights, config=config)
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,

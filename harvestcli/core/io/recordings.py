@@ -122,6 +122,7 @@ class RecordingSource(Source):
         self.options = options
         self.kind = kind
         self.unpaired = 0  # colour frames of the last frames() pass that found no depth within max_dt
+        self.notes: list[str] = []  # for the user (the command prints them): e.g. a depth topic read as colour
         from .image_msgs import IMAGE_TYPES
 
         self._open_reader: Any = None
@@ -140,6 +141,10 @@ class RecordingSource(Source):
             if not (options.color_topic and options.depth_topic):  # choosing topics needs their encodings
                 self._peek(reader, [t.name for t in self.topics if t.msgtype in IMAGE_TYPES and t.count > 0
                                     and t.name not in self.undecodable])
+            else:  # the colour topic's encoding: is it depth?
+                self._peek(reader, [t.name for t in self.topics if t.msgtype in IMAGE_TYPES and t.count > 0
+                                    and t.name not in self.undecodable
+                                    and _strip(t.name) == _strip(options.color_topic)][:1])
         except BaseException:
             reader.__exit__(None, None, None)
             raise
@@ -253,6 +258,11 @@ class RecordingSource(Source):
         color_topics = [t for t in live if t not in depth_topics]
         if opts.color_topic:
             color = self._find(opts.color_topic, what="an image", types=IMAGE_TYPES)
+            if color in depth_topics:
+                view = self._first_view.get(color)
+                what = f"depth ({view.encoding})" if view is not None else "depth (by its name)"
+                self.notes.append(f"{color} holds {what}, not colour; detections on it are unlikely to mean "
+                                  "anything")
         elif len(color_topics) == 1:
             color = color_topics[0]
         elif not color_topics:

@@ -61,6 +61,7 @@ class Source(abc.ABC):
 
     kind: str
     path: Path
+    notes: list[str] | tuple[str, ...] = ()  # one line each for the user (the command prints them on stderr)
 
     @abc.abstractmethod
     def frames(self) -> Iterator[Frame]:

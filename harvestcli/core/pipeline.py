@@ -57,6 +57,8 @@ SUMMARY_NAME = "summary.json"
 REPORT_NAME = "report.html"
 OVERLAY_DIR = "overlays"
 OCTREE_DIR = "octree"
+VIEW_DIR = "workspace"  # the report's workspace views (PNG), one per frame shown and one for the fused octree
+SCENE_NAME = "scene.mcap"  # the plan as a Foxglove scene (what `harvest plan --mcap-out` writes)
 STAGES = ("read", "segment", "fruits", "octree", "plan", "report")
 FUSED_CLOUD_POINTS_PER_FRAME = 50_000
 
@@ -448,15 +450,19 @@ def run_pipeline(
                                          else "camera of each frame (per-frame octrees)")
     write_json(out / "plan.json", doc, indent=1)
     finish_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    views = _workspace_views(st, records, doc, all_obs=all_obs, fused=ws if config.fuse else None,
+                             max_images=config.report_images)
+    views_s = time.perf_counter() - t0
 
     summary = _summary(records, doc=doc, counts=counts, octree_info=octree_info, st=st, weights=weights,
                        source_path=source_path, n_new=n_new, n_resumed=n_resumed, segmenter=segmenter,
-                       settings=settings, fuse_s=fuse_s, finish_s=finish_s)
+                       settings=settings, fuse_s=fuse_s, finish_s=finish_s, views_s=views_s)
     summary["wall_s"] = round(time.perf_counter() - t_start, 3)
     summary["source_start_ns"] = getattr(src, "start_ns", None)  # a recording's start: the report's frame times
     write_json(out / SUMMARY_NAME, summary, indent=1)
     write_text(out / REPORT_NAME, rp.render_report(summary=summary, plan=doc, frames=_report_frames(records, doc),
-                                                   out_dir=out, max_images=config.report_images))
+                                                   out_dir=out, max_images=config.report_images, views=views))
     part.unlink(missing_ok=True)
     return summary
 
@@ -507,7 +513,7 @@ def _stage_totals(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 def _summary(records: list[dict[str, Any]], *, doc: dict[str, Any], counts: dict[str, Any], octree_info: dict[str, Any],
              st: _Stages, weights: Path, source_path: Path, n_new: int, n_resumed: int, segmenter: Any,
-             settings: dict[str, Any], fuse_s: float, finish_s: float) -> dict[str, Any]:
+             settings: dict[str, Any], fuse_s: float, finish_s: float, views_s: float = 0.0) -> dict[str, Any]:
     from harvestcli.core.predict import model_summary
 
     fr = [f for r in records for f in r["fruits"]["fruits"]]
@@ -530,13 +536,61 @@ def _summary(records: list[dict[str, Any]], *, doc: dict[str, Any], counts: dict
         "timings": {"stages": stages, "per_frame_s": round(per_frame_s, 4),
                     "frames_per_s": round(1.0 / per_frame_s, 3) if per_frame_s > 0 else None,
                     "octree_fuse_s": round(fuse_s, 4), "plan_finish_s": round(finish_s, 4),
+                    "views_s": round(views_s, 4),
                     "segment_breakdown_s": segmenter.timings.as_dict()},
         "plan": ps, "octree": octree_info, "settings": settings,
         "files": {"predictions": "predictions.json", "semantic": "semantic/", "fruits": "fruits.json",
                   "octree": f"{OCTREE_DIR}/", "plan": "plan.json", "summary": SUMMARY_NAME, "report": REPORT_NAME,
-                  "overlays": f"{OVERLAY_DIR}/"},
+                  "overlays": f"{OVERLAY_DIR}/", "workspace_views": f"{VIEW_DIR}/", "scene": SCENE_NAME},
         "frames": frames,
     }
+
+
+def _workspace_views(st: _Stages, records: list[dict[str, Any]], doc: dict[str, Any], *, all_obs: Any, fused: Any,
+                     max_images: int) -> dict[str, Any]:
+    """The report's pictures of where things are: DIR/scene.mcap (the plan as a Foxglove scene, as `harvest plan
+    --mcap-out` writes it) and, for the frames whose overlay the report shows, DIR/workspace/frames/STEM.png (top and side
+    view in the frame's camera frame, with its octree's boxes and voxels, or the fused ones), plus
+    DIR/workspace/fused.png for a fused octree (base frame, every frame). Sets each record's `workspace`."""
+    from harvestcli.core.planning.scene import write_scene_mcap
+
+    from . import report as rp
+
+    out = st.out
+    write_scene_mcap(out / SCENE_NAME, doc, all_obs, stamp_ns=int(records[0]["stamp_ns"]) if records else 0)
+    T_bc = {f["key"]: np.asarray(f["T_base_camera"], np.float64) for f in doc["frames"]}  # noqa: N806
+    picks: dict[str, list[dict[str, Any]]] = {}
+    for p in doc["picks"]:
+        picks.setdefault(p["key"], []).append(p)
+    if fused is not None:
+        f_obs, f_vox, f_size = fused.obstacles, fused.occupied.centers_m, fused.config.voxel_m
+    shown = rp._image_indices(len(records), max_images)
+    for i, rec in enumerate(records):
+        rec.pop("workspace", None)
+        key = rec["key"]
+        if i not in shown or key not in T_bc:
+            continue
+        T_cb = np.linalg.inv(T_bc[key])  # noqa: N806
+        if fused is None:
+            oc = json.loads((out / OCTREE_DIR / rec["octree"]["dir"] / "octree.json").read_text(encoding="utf-8"))
+            obs, vox, size, T_vo = oc["obstacles"], [v["center_m"] for v in oc["voxels"]], oc["voxel_size_m"], None  # noqa: N806
+        else:
+            obs, vox, size, T_vo = f_obs, f_vox, f_size, T_cb  # noqa: N806
+        scene = rp.workspace_scene(frame="camera", frame_name=rec["fruits"].get("frame_id") or "", title=f"{key}: camera frame",
+                                   T_view_base=T_cb, frames=[(rec["fruits"], T_bc[key])], picks=picks.get(key, []),
+                                   obstacles=obs, voxels_m=np.asarray(vox, np.float64), voxel_size_m=size, T_view_octree=T_vo)
+        rel = f"{VIEW_DIR}/frames/{Path(rec['overlay']).stem}.png"
+        rp.write_workspace_view(out / rel, scene)
+        rec["workspace"] = rel
+    views: dict[str, Any] = {"mcap": str((out / SCENE_NAME).resolve()), "fused": None}
+    if fused is not None:
+        scene = rp.workspace_scene(frame="base", frame_name=st.robot.base_frame, title="fused octree: base frame",
+                                   T_view_base=np.eye(4), frames=[(r["fruits"], T_bc[r["key"]]) for r in records
+                                                                  if r["key"] in T_bc],
+                                   picks=doc["picks"], obstacles=f_obs, voxels_m=f_vox, voxel_size_m=f_size)
+        views["fused"] = f"{VIEW_DIR}/fused.png"
+        rp.write_workspace_view(out / views["fused"], scene)
+    return views
 
 
 def _report_frames(records: list[dict[str, Any]], doc: dict[str, Any]) -> list[dict[str, Any]]:
@@ -557,6 +611,7 @@ def _report_frames(records: list[dict[str, Any]], doc: dict[str, Any]) -> list[d
                          "blocked_by": p.get("blocked_by") or p.get("own_blocked_by") or []})
         planned = sum(1 for x in rows if x["plan_status"] == "planned")
         out.append({"key": r["key"], "stamp_ns": r["stamp_ns"], "overlay": r["overlay"], "apples": r["apples"],
+                    "workspace": r.get("workspace"),
                     "octree": r["octree"], "timings_s": r["timings_s"], "fruits": rows, "planned": planned})
     return out
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import datetime as _dt
 import html
+import shlex
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -70,6 +71,73 @@ def write_overlay_jpeg(path: str | Path, image_rgb: np.ndarray, *, quality: int 
     write_overlay(path, image_rgb, quality=quality)
 
 
+# -- workspace views -----------------------------------------------------------------------------------------------
+
+MAX_VIEW_CAMERAS = 24  # frustums drawn in the fused view (evenly spread over the frames beyond that)
+
+
+def _xyz(T: Any) -> np.ndarray:
+    return np.asarray(T, np.float64)[:3, 3]
+
+
+def _move(T: np.ndarray, p: Sequence[float]) -> np.ndarray:
+    return T[:3, :3] @ np.asarray(p, np.float64) + T[:3, 3]
+
+
+def workspace_scene(*, frame: str, frame_name: str, title: str, T_view_base: np.ndarray,
+                    frames: Sequence[tuple[dict[str, Any], np.ndarray]], picks: Sequence[dict[str, Any]],
+                    obstacles: Sequence[dict[str, Any]], voxels_m: np.ndarray, voxel_size_m: float,
+                    T_view_octree: np.ndarray | None = None) -> Any:
+    """The scene of a workspace view (core.render.workspace_view) from a run's records, in the view's frame:
+    `frames` = (fruits.json frame record, T_base_camera) for each frame shown (its fruits and camera frustum),
+    `picks` plan.json's picks (base frame; those of the frames shown are drawn: planned ones as arrows from
+    pre-grasp to grasp, blocked ones in red with the boxes in their `blocked_by`), `obstacles` and `voxels_m` an
+    octree's boxes and voxel centres in the octree's frame (`T_view_octree` moves them into the view; default
+    identity). Fruit status: rejected (by model-fruits), else its pick's status."""
+    from harvestcli.core.render import workspace_view as wv
+
+    T_vb = np.asarray(T_view_base, np.float64)  # noqa: N806
+    T_vo = np.eye(4) if T_view_octree is None else np.asarray(T_view_octree, np.float64)  # noqa: N806
+    keys = {fr["key"] for fr, _ in frames}
+    by_fruit = {(p["key"], p["fruit_id"]): p for p in picks if p.get("key") in keys}
+    fruits, cameras = [], []
+    for fr, T_bc in frames:  # noqa: N806
+        T_vc = T_vb @ np.asarray(T_bc, np.float64)  # noqa: N806
+        if fr.get("intrinsics"):
+            cameras.append(wv.Camera(T=T_vc, intrinsics=fr["intrinsics"]))
+        for f in fr.get("fruits", []):
+            if not f.get("center_m") or f.get("radius_m") is None:
+                continue
+            p = by_fruit.get((fr["key"], f["id"]), {})
+            status = "rejected" if f.get("status") != "ok" else (p.get("status") or "skipped")
+            fruits.append(wv.Fruit(center=_move(T_vc, f["center_m"]), radius=float(f["radius_m"]), status=status,
+                                   id=f["id"]))
+    approaches, blocking = [], set()
+    for p in by_fruit.values():
+        blocked = p.get("status") != "planned" and bool(p.get("blocked_by"))
+        if (p.get("status") == "planned" or blocked) and p.get("T_base_approach") and p.get("T_base_grasp"):
+            approaches.append(wv.Approach(start=_move(T_vb, _xyz(p["T_base_approach"])),
+                                          end=_move(T_vb, _xyz(p["T_base_grasp"])), blocked=blocked))
+        if blocked:
+            blocking.update(str(b) for b in p["blocked_by"])
+    boxes = [wv.Box.from_min_max(o["min_m"], o["max_m"], T=T_vo, cls=o.get("class", "other"), id=o.get("id"),
+                                 blocking=str(o.get("id")) in blocking) for o in obstacles]
+    vox = np.asarray(voxels_m, np.float64).reshape(-1, 3)
+    if len(vox):
+        vox = vox @ T_vo[:3, :3].T + T_vo[:3, 3]
+    if len(cameras) > MAX_VIEW_CAMERAS:
+        cameras = [cameras[i] for i in sorted(_image_indices(len(cameras), MAX_VIEW_CAMERAS))]
+    return wv.WorkspaceScene(frame=frame, frame_name=frame_name, title=title, boxes=boxes, voxels=vox,
+                             voxel_size=float(voxel_size_m), fruits=fruits, approaches=approaches, cameras=cameras)
+
+
+def write_workspace_view(path: str | Path, scene: Any) -> None:
+    """Draw `scene` (top and side view, legend) and write it as PNG atomically."""
+    from harvestcli.core.render.workspace_view import draw_workspace, write_png
+
+    write_png(path, draw_workspace(scene).image)
+
+
 # -- the page ------------------------------------------------------------------------------------------------------
 
 CSS = """
@@ -109,6 +177,9 @@ margin-right:5px}
 .ok{color:#1d7a35}.rej{color:#a0452a}.planned{color:#1d7a35;font-weight:600}.skipped{color:#9a6a00}
 .legend{font-size:12px;color:#5b6470;margin:6px 0}
 .small{font-size:12px;color:#5b6470}
+.ws{grid-column:1/-1;background:#fff}
+.ws img{width:100%;max-width:1160px;border:1px solid #e6e8eb;border-radius:3px;display:block}
+.ws p{margin:6px 0 0}
 """
 
 
@@ -131,7 +202,8 @@ def _data_uri(path: Path) -> str | None:
         data = path.read_bytes()
     except OSError:
         return None
-    return "data:image/jpeg;base64," + base64.b64encode(data).decode("ascii")
+    mime = "image/png" if path.suffix.lower() == ".png" else "image/jpeg"
+    return f"data:{mime};base64," + base64.b64encode(data).decode("ascii")
 
 
 def _image_indices(n: int, limit: int) -> set[int]:
@@ -171,6 +243,8 @@ def _timings_table(summary: dict[str, Any]) -> str:
     if t.get("octree_fuse_s"):
         extra.append(f"fusing the octree: {t['octree_fuse_s']:.3f} s")
     extra.append(f"ordering the picks and writing plan.json: {t['plan_finish_s']:.3f} s")
+    if t.get("views_s"):
+        extra.append(f"drawing the workspace views and scene.mcap: {t['views_s']:.3f} s")
     seg = t.get("segment_breakdown_s") or {}
     if seg:
         extra.append("segment's own split: " + ", ".join(f"{k} {seg[k]:.3f} s" for k in ("read", "pre", "forward", "post")
@@ -241,7 +315,26 @@ def _fruit_table(fr: dict[str, Any]) -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
-def _frame_row(fr: dict[str, Any], *, out_dir: Path, with_image: bool) -> str:
+def _mcap_line(mcap: str | None) -> str:
+    if not mcap:
+        return ""
+    return (f'<p class="small">Interactive 3D view (the plan: fruits, approaches, obstacle boxes and observation poses '
+            f"in the base frame): open <code>{_e(mcap)}</code> in Foxglove (File → Open local file), or run "
+            f"<code>foxglove-studio {_e(shlex.quote(mcap))}</code>. It is what <code>harvest plan --mcap-out</code> "
+            "writes.</p>")
+
+
+def _workspace_block(rel: str | None, *, out_dir: Path, what: str, mcap: str | None) -> str:
+    """A workspace view (embedded PNG) with the line that opens the run's MCAP beside it; '' without a view."""
+    uri = _data_uri(out_dir / rel) if rel else None
+    if uri is None:
+        return ""
+    return (f'<div class="ws"><img alt="workspace of {_e(what)}: top and side view" src="{uri}">'
+            f'<p class="small">Workspace of {_e(what)} (<code>{_e(rel)}</code> in the run folder).</p>'
+            f"{_mcap_line(mcap)}</div>")
+
+
+def _frame_row(fr: dict[str, Any], *, out_dir: Path, with_image: bool, mcap: str | None = None) -> str:
     uri = _data_uri(out_dir / fr["overlay"]) if with_image else None
     img = (f'<img alt="overlay of {_e(fr["key"])}" src="{uri}">' if uri else
            '<div class="noimg">overlay not embedded (see the overlays folder)</div>')
@@ -253,12 +346,18 @@ def _frame_row(fr: dict[str, Any], *, out_dir: Path, with_image: bool) -> str:
     counts = (f"{fr['apples']} apples · {ok} modelled · {len(fr['fruits']) - ok} rejected · {fr['planned']} planned"
               f"{octree}")
     return (f'<div class="frame">{img}<div class="info"><h3>{_e(fr.get("title", fr["key"]))}</h3>'
-            f'<div class="counts">{_e(counts)}<br>ms: {_e(ms)}</div>{_fruit_table(fr)}</div></div>')
+            f'<div class="counts">{_e(counts)}<br>ms: {_e(ms)}</div>{_fruit_table(fr)}</div>'
+            f'{_workspace_block(fr.get("workspace") if with_image else None, out_dir=out_dir, what=fr["key"], mcap=mcap)}'
+            "</div>")
 
 
 def render_report(*, summary: dict[str, Any], plan: dict[str, Any], frames: list[dict[str, Any]], out_dir: Path,
-                  max_images: int = 200) -> str:
-    """The report page as one HTML string (see the module docstring)."""
+                  max_images: int = 200, views: dict[str, Any] | None = None) -> str:
+    """The report page as one HTML string (see the module docstring). `views`: {"fused": the fused octree's
+    workspace view (a PNG relative to `out_dir`), "mcap": the run's Foxglove scene file}; each frame's own view is
+    its `workspace` entry."""
+    views = views or {}
+    mcap = views.get("mcap")
     out_dir = Path(out_dir)
     model = summary.get("model") or {}
     when = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
@@ -275,8 +374,15 @@ def render_report(*, summary: dict[str, Any], plan: dict[str, Any], frames: list
         f"the overlays folder.</p>")
     legend = (f'<p class="legend">{_swatch(BRANCH_RGB)}branch · each apple has its own colour, its tag shows the '
               f'fruit id · {_swatch(REJECTED_RGB)}grey tag: rejected by model-fruits (see its reason) · centres in the '
-              "camera frame (x right, y down, z forward) · pick = position in the plan's order</p>")
-    rows = "".join(_frame_row(fr, out_dir=out_dir, with_image=i in with_img) for i, fr in enumerate(frames))
+              "camera frame (x right, y down, z forward) · pick = position in the plan's order · under each frame: its "
+              "workspace from above and from the side in its camera frame (obstacle boxes by class, voxels, fruits by "
+              "plan status, approaches from pre-grasp to grasp, blocked ones and their boxes in red, the camera's "
+              "frustum)</p>")
+    rows = "".join(_frame_row(fr, out_dir=out_dir, with_image=i in with_img, mcap=mcap) for i, fr in enumerate(frames))
+    fused = _workspace_block(views.get("fused"), out_dir=out_dir, what="the fused octree", mcap=mcap)
+    if fused:
+        fused = (f'<h2>Workspace: the fused octree</h2><p class="legend">Every frame\'s fruits, approaches and '
+                 f"camera frustum with the fused obstacles, in the base frame.</p>{fused}")
     files = summary.get("files") or {}
     files_line = " · ".join(f"<code>{_e(v)}</code>" for v in files.values())
     return (
@@ -286,7 +392,7 @@ def render_report(*, summary: dict[str, Any], plan: dict[str, Any], frames: list
         f"<h1>harvest run report</h1><div class=meta>{meta}</div>{_cards(summary, plan)}"
         f'<div class="two"><div><h2>Time per stage</h2>{_timings_table(summary)}</div>'
         f"<div><h2>Plan</h2>{_plan_table(plan)}</div></div>"
-        f"<h2>Frames</h2>{legend}{note}{rows}"
+        f"{fused}<h2>Frames</h2>{legend}{note}{rows}"
         f'<h2>Files</h2><p class="small">In the run folder: {files_line}</p>'
         "</main></body></html>\n")
 

@@ -51,8 +51,9 @@ def test_run_writes_every_stage_and_a_self_contained_report(run_cli, synth, weig
         assert (out / name).is_file(), name
     page = (out / "report.html").read_text(encoding="utf-8")
     assert "http://" not in page and "https://" not in page
-    assert all(v.startswith("data:image/jpeg;base64,") for v in re.findall(r'src="([^"]*)"', page))
-    assert len(re.findall(r'src="data:', page)) == 2
+    assert all(v.startswith(("data:image/jpeg;base64,", "data:image/png;base64,"))
+               for v in re.findall(r'src="([^"]*)"', page))
+    assert len(re.findall(r'src="data:', page)) == 4  # per frame: its overlay and its workspace view
     assert set(s["timings"]["stages"]) == {"read", "segment", "fruits", "octree", "plan", "report"}
     plan = json.loads((out / "plan.json").read_text())
     assert s["plan"] == plan["summary"] and plan["frame_id"] == "base"

@@ -157,9 +157,47 @@ def test_report_is_self_contained(run_dir):
     assert page.startswith("<!DOCTYPE html>")
     assert "http://" not in page and "https://" not in page
     srcs = re.findall(r'src="([^"]*)"', page)
-    assert len(srcs) == 2 and all(s.startswith("data:image/jpeg;base64,") for s in srcs)
+    assert len(srcs) == 4  # per frame: its overlay (JPEG) and its workspace view (PNG)
+    assert sum(s.startswith("data:image/jpeg;base64,") for s in srcs) == 2
+    assert sum(s.startswith("data:image/png;base64,") for s in srcs) == 2
     assert "<link" not in page and "<script" not in page and "url(" not in page
     assert "000000.png" in page and "000001.png" in page and "Time per stage" in page and "Plan" in page
+
+
+def _check_views(out: Path, page: str, rels: list[str]) -> None:
+    """Each workspace view is named in the page, exists, is a sane PNG and is what the page embeds."""
+    import base64
+
+    import cv2
+
+    embedded = {base64.b64decode(u) for u in re.findall(r'src="data:image/png;base64,([^"]*)"', page)}
+    assert rels and len(embedded) == len(rels)
+    for rel in rels:
+        assert f"<code>{rel}</code>" in page
+        data = (out / rel).read_bytes()
+        assert data.startswith(b"\x89PNG") and data in embedded
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and 800 <= img.shape[1] <= 2000 and 300 <= img.shape[0] <= 1200
+        packed = img[..., 0].astype(np.int32) << 16 | img[..., 1].astype(np.int32) << 8 | img[..., 2]
+        assert len(np.unique(packed)) > 20  # drawn, not blank
+
+
+def test_report_shows_workspace_views(run_dir):
+    s = json.loads((run_dir / "summary.json").read_text())
+    page = (run_dir / "report.html").read_text(encoding="utf-8")
+    rels = [f["workspace"] for f in s["frames"]]
+    assert rels == ["workspace/frames/000000.png", "workspace/frames/000001.png"]
+    _check_views(run_dir, page, rels)
+    assert "Workspace: the fused octree" not in page and not (run_dir / "workspace" / "fused.png").exists()
+    # beside each view: the command that opens the run's Foxglove scene, which exists and holds the plan
+    mcap = (run_dir / "scene.mcap").resolve()
+    assert page.count(f"<code>foxglove-studio {mcap}</code>") == 2 and s["files"]["scene"] == "scene.mcap"
+    from mcap.reader import make_reader
+
+    with open(mcap, "rb") as fh:
+        msgs = list(make_reader(fh).iter_messages())
+    assert [ch.topic for _, ch, _ in msgs] == ["/plan/scene"]
+    assert s["timings"]["views_s"] > 0
 
 
 def test_same_files_as_the_stage_commands(run_dir, synth, tmp_path):
@@ -275,6 +313,9 @@ def test_fused_octree_equals_build_octree_with_poses(synth, weights, tmp_path):
     assert json.loads((tmp_path / "oct" / "octree.json").read_text()) == doc
     plan = json.loads((out / "plan.json").read_text())
     assert plan["summary"]["obstacles"] == len(doc["obstacles"])
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert "Workspace: the fused octree" in page
+    _check_views(out, page, [f["workspace"] for f in s["frames"]] + ["workspace/fused.png"])
 
 
 def test_source_without_depth_is_an_input_error(synth, weights, tmp_path):

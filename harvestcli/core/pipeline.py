@@ -11,7 +11,9 @@ stage's time per frame is measured exactly. Each stage is its module's own core 
                   annotation ids, hence the same fits as `harvest model-fruits` on that file) → DIR/fruits.json
     build-octree  `workspace.frame_points` + `WorkspaceBuilder` → DIR/octree/ (see "octree" below)
     plan          `planning.plan_frame` per frame, `planning.finish_plan` at the end → DIR/plan.json
-    report        an overlay per frame (DIR/overlays/*.jpg) → DIR/report.html (core.report), DIR/summary.json
+    report        an overlay per frame (DIR/overlays/*.jpg), workspace views (DIR/workspace/, drawn at the end from
+                  the final plan), the plan as a Foxglove scene (DIR/scene.mcap) → DIR/report.html (core.report),
+                  DIR/summary.json
 
 Octree, two modes:
 - per frame (default): every frame gets its own model in its camera frame, DIR/octree/frames/KEY/ (+

@@ -1,9 +1,11 @@
 """`harvest run`'s report: per-frame overlays and one self-contained HTML page.
 
-The page has no external resources: inline CSS, every image embedded as a base64 JPEG `data:` URI, no scripts,
-no links to fetch; it opens the same from a mail attachment as from the run folder. Sections: the run's counts,
-the pipeline's time per stage, the plan summary, then one row per frame (its overlay: each apple in its own
-colour with its fruit id, branches in one colour; its fruit table: centre, radius, distance, status, pick order).
+The page has no external resources: inline CSS, every image embedded as a base64 `data:` URI (overlays JPEG,
+workspace views PNG), no scripts, no links to fetch; it opens the same from a mail attachment as from the run
+folder. Sections: the run's counts, the pipeline's time per stage, the plan summary, the fused octree's workspace
+view (fused runs), then one row per frame (its overlay: each apple in its own colour with its fruit id, branches in
+one colour; its fruit table: centre, radius, distance, status, pick order; its workspace from above and from the
+side, `core.render.workspace_view`, with the command that opens the run's Foxglove scene for a 3D view).
 """
 
 from __future__ import annotations

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import importlib
 import os
+import signal
 import sys
 
 import typer
@@ -15,6 +17,10 @@ except ImportError:  # pragma: no cover
 
 from harvestcli import __version__
 from harvestcli.core.errors import HarvestError, InputError
+
+# A write the system refused for want of room (full disk, `ulimit -f`, quota): a known failure (exit 4), not bad
+# input.
+NO_ROOM = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
 
 # Each module owns a Typer app with one working command. Heavy libraries (torch, open3d) are imported
 # inside the command bodies so `harvest --help` stays fast.
@@ -71,17 +77,73 @@ def _error_line(message: str) -> str:
 
 def _os_error_line(err: BaseException) -> str | None:
     """`PATH: reason` for an OSError that names a path (a late write into a folder, no permission, a full disk);
-    None for anything else, which stays an internal error."""
-    if not isinstance(err, OSError) or err.filename is None:
+    the reason alone for a write refused for want of room that names none; None for anything else, which stays an
+    internal error."""
+    if not isinstance(err, OSError):
         return None
     reason = err.strerror or str(err)
+    if err.filename is None:
+        return f"a write failed: {reason}" if err.errno in NO_ROOM else None
     if err.filename2 is not None:
         return f"{err.filename} → {err.filename2}: {reason}"  # rename, link: both paths
     return f"{err.filename}: {reason}"
 
 
+class _Signals:
+    """For one run of main: Ctrl-C is noted (typer turns KeyboardInterrupt into a silent exit 130) and still raises
+    KeyboardInterrupt, so every `finally` and atomic write cleans up; SIGXFSZ is ignored, so a write past
+    `ulimit -f` fails with EFBIG (named, exit 4) instead of the signal killing the process."""
+
+    def __init__(self) -> None:
+        self.interrupted = False
+        self._saved: dict[int, object] = {}
+
+    def _on_sigint(self, signum: int, frame: object) -> None:
+        self.interrupted = True
+        signal.default_int_handler(signum, frame)
+
+    def __enter__(self) -> "_Signals":
+        try:
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                self._saved[signal.SIGINT] = signal.signal(signal.SIGINT, self._on_sigint)
+            if hasattr(signal, "SIGXFSZ"):
+                self._saved[signal.SIGXFSZ] = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        except ValueError:  # not the main thread: leave the signals alone
+            pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+
+
+def _interrupted_line(argv: list[str] | None) -> str:
+    """What an interrupted command says: how to go on where it has --resume."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    name = next((a for a in args if not a.startswith("-")), None)
+    try:
+        command = typer.main.get_command(app).commands.get(name)  # type: ignore[attr-defined]
+        resumable = command is not None and any("--resume" in p.opts for p in command.params)
+    except Exception:  # noqa: BLE001 - the message only loses its hint
+        resumable = False
+    return "harvest: interrupted; rerun with --resume to continue" if resumable else "harvest: interrupted"
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (0 ok, 2 usage, 3 bad input, 4 known failure, 1 bug)."""
+    """Run the CLI; returns the exit code (0 ok, 2 usage, 3 bad input, 4 known failure, 1 bug, 130 interrupted)."""
+    with _Signals() as signals:
+        try:
+            code = _main(argv)
+        except KeyboardInterrupt:  # one that got past typer
+            signals.interrupted = True
+            code = 130
+        if signals.interrupted:
+            print(_interrupted_line(argv), file=sys.stderr)
+            return 130
+        return code
+
+
+def _main(argv: list[str] | None) -> int:
     debug = os.environ.get("HARVEST_DEBUG", "") not in ("", "0")
     try:
         result = app(args=argv, prog_name="harvest", standalone_mode=False)
@@ -99,9 +161,6 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(_error_line(str(err)), file=sys.stderr)
         return err.exit_code
-    except KeyboardInterrupt:
-        print("harvest: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:
         return 0
     except Exception as err:  # noqa: BLE001 - the one place that catches everything
@@ -109,8 +168,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         line = _os_error_line(err)
         if line is not None:  # the system refused a named path (permissions, a folder for a file, ...): bad input
-            print(_error_line(line), file=sys.stderr)
-            return InputError.exit_code
+            print(_error_line(line), file=sys.stderr)  # ... or it had no room for a write: a known failure
+            return HarvestError.exit_code if err.errno in NO_ROOM else InputError.exit_code
         print(
             _error_line(f"internal error: {type(err).__name__}: {err} (set HARVEST_DEBUG=1 for the traceback; "
                         "please report it)"),

@@ -32,6 +32,12 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, target)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.filename2 is None and err.filename in (None, str(tmp), tmp):
+            # a failed write (a full disk, `ulimit -f`) names the file being written, not its temporary name
+            raise OSError(err.errno, err.strerror or str(err), str(target)) from err
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

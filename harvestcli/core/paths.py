@@ -31,14 +31,15 @@ OUTPUT_NAMES: dict[str, tuple[str, ...]] = {
     "synth": (ARGS_NAME, "annotations.json", "fruits_gt.json", "occupancy_gt.json", "camera.yaml", "robot.yaml",
               "color", "depth", "semantic", ".parts", "recording.bag", "recording", "recording.mcap"),
     "label": (ARGS_NAME, "labels.json", "review.csv", "labeller.npz", "labeller.json", "labeller_filter.pt",
-              "labeller.pt", "yolo", "voc", "labelme", "cvat"),
-    "train": (ARGS_NAME, "weights", "metrics.csv", "metrics.json"),
+              "labeller.pt", "yolo", "voc", "labelme", "cvat", "overlays"),
+    "train": (ARGS_NAME, "weights", "metrics.csv", "metrics.json", "results.csv", "results.png", "pr_curve.png",
+              "f1_conf.png", "val_batch.jpg"),
     "detect": (ARGS_NAME, "predictions.json", "predictions.part.jsonl", "overlays"),
     "segment": (ARGS_NAME, "predictions.json", "predictions.part.jsonl", "semantic", "overlays"),
     "evaluate": (ARGS_NAME, "metrics.json", "per_image.csv", "pr_curve.png", "f1_conf.png"),
     "build-octree": (ARGS_NAME, "octree.json", "octree.ply", "cloud.ply", "octree.bt", "frames", "frames.json"),
     "run": (ARGS_NAME, "predictions.json", "predictions.part.jsonl", "semantic", "overlays", "octree", "fruits.json",
-            "plan.json", "summary.json", "report.html", "run.part.jsonl"),
+            "plan.json", "summary.json", "report.html", "run.part.jsonl", "workspace", "scene.mcap"),
     "ply": ("*.ply",),  # model-fruits --ply DIR
 }
 

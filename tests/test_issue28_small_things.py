@@ -66,39 +66,6 @@ def test_export_help_keeps_the_extra(run_cli):
     assert code == 0 and "pip install 'harvestcli[export]'" in text
 
 
-# -- d. report frame titles: seconds from the recording's start and the key ---------------------------------------
-
-def _report_page(frames, **summary_extra):
-    from harvestcli.core.report import render_report
-
-    summary = {"source": "rec.bag", "weights": "w.pt", "octree_mode": "per_frame", "model": {},
-               "counts": {"frames": len(frames), "resumed": 0, "apples": 0, "fruits_ok": 0, "fruits_rejected": 0,
-                          "obstacles": 0, "occupied_voxels": 0, "picks_planned": 0, "picks_skipped": 0},
-               "timings": {"stages": {}, "per_frame_s": 0.1, "plan_finish_s": 0.0}, "files": {}, **summary_extra}
-    plan = {"summary": {"fruits": 0, "planned": 0, "skipped": 0, "arm": "ur5"}, "picks": []}
-    return render_report(summary=summary, plan=plan, frames=frames, out_dir=Path("."), max_images=0)
-
-
-def _report_frame(key, stamp_ns):
-    return {"key": key, "stamp_ns": stamp_ns, "overlay": "overlays/x.jpg", "apples": 0, "octree": {}, "planned": 0,
-            "timings_s": {}, "fruits": []}
-
-
-def test_report_frame_titles_show_seconds_and_key():
-    import re
-
-    t0 = 1_700_000_000_000_000_000
-    frames = [_report_frame(f"/cam/color@{t0 + k * 625_000_000}", t0 + k * 625_000_000) for k in range(3)]
-    titles = re.findall(r"<h3>(.*?)</h3>", _report_page(frames, source_start_ns=t0))
-    assert titles == ["frame 1 · t = 0.000 s · /cam/color@1700000000000000000",
-                      "frame 2 · t = 0.625 s · /cam/color@1700000000625000000",
-                      "frame 3 · t = 1.250 s · /cam/color@1700000001250000000"]
-    # without the recording's start (an older summary): from the first frame; image folders have no stamps
-    assert re.findall(r"<h3>(.*?)</h3>", _report_page(frames[1:]))[1] == \
-        "frame 2 · t = 0.625 s · /cam/color@1700000001250000000"
-    assert re.findall(r"<h3>(.*?)</h3>", _report_page([_report_frame("a.png", 0)])) == ["frame 1 · a.png"]
-
-
 # -- b. label --overlays ---------------------------------------------------------------------------------------------
 
 def test_label_overlays_drawn_and_named_as_detect(run_cli, tmp_path):
@@ -135,6 +102,39 @@ def test_label_overlays_drawn_and_named_as_detect(run_cli, tmp_path):
     assert "overlays → " in stdout and (out / "overlays" / "img_1.jpg").is_file()
 
 
+# -- d. report frame titles: seconds from the recording's start and the key ---------------------------------------
+
+def _report_page(frames, **summary_extra):
+    from harvestcli.core.report import render_report
+
+    summary = {"source": "rec.bag", "weights": "w.pt", "octree_mode": "per_frame", "model": {},
+               "counts": {"frames": len(frames), "resumed": 0, "apples": 0, "fruits_ok": 0, "fruits_rejected": 0,
+                          "obstacles": 0, "occupied_voxels": 0, "picks_planned": 0, "picks_skipped": 0},
+               "timings": {"stages": {}, "per_frame_s": 0.1, "plan_finish_s": 0.0}, "files": {}, **summary_extra}
+    plan = {"summary": {"fruits": 0, "planned": 0, "skipped": 0, "arm": "ur5"}, "picks": []}
+    return render_report(summary=summary, plan=plan, frames=frames, out_dir=Path("."), max_images=0)
+
+
+def _report_frame(key, stamp_ns):
+    return {"key": key, "stamp_ns": stamp_ns, "overlay": "overlays/x.jpg", "apples": 0, "octree": {}, "planned": 0,
+            "timings_s": {}, "fruits": []}
+
+
+def test_report_frame_titles_show_seconds_and_key():
+    import re
+
+    t0 = 1_700_000_000_000_000_000
+    frames = [_report_frame(f"/cam/color@{t0 + k * 625_000_000}", t0 + k * 625_000_000) for k in range(3)]
+    titles = re.findall(r"<h3>(.*?)</h3>", _report_page(frames, source_start_ns=t0))
+    assert titles == ["frame 1 · t = 0.000 s · /cam/color@1700000000000000000",
+                      "frame 2 · t = 0.625 s · /cam/color@1700000000625000000",
+                      "frame 3 · t = 1.250 s · /cam/color@1700000001250000000"]
+    # without the recording's start (an older summary): from the first frame; image folders have no stamps
+    assert re.findall(r"<h3>(.*?)</h3>", _report_page(frames[1:]))[1] == \
+        "frame 2 · t = 0.625 s · /cam/color@1700000001250000000"
+    assert re.findall(r"<h3>(.*?)</h3>", _report_page([_report_frame("a.png", 0)])) == ["frame 1 · a.png"]
+
+
 # -- e. a depth topic read as colour: one warning, from the command -------------------------------------------------
 
 SYNTH_BAG = SAMPLES / "synth_ros1" / "recording.bag"
@@ -165,3 +165,47 @@ def test_detect_on_a_depth_topic_warns_once_and_goes_on(run_cli, tmp_path):
     assert warnings == [f"warning: {DEPTH_TOPIC} holds depth (16UC1), not colour; detections on it are unlikely to "
                         "mean anything"]
     assert (tmp_path / "det" / "predictions.json").is_file()
+
+
+# -- f. info: option topics grouped, --all-topics, --images-only ----------------------------------------------------
+
+def _table_topics(out: str) -> list[str]:
+    return [line.split("│")[0].strip() for line in out.splitlines() if "│" in line]
+
+
+def test_info_groups_option_topics(run_cli, shared_data):
+    bag = shared_data / REALSENSE
+    code, out, err = run_cli("info", bag)
+    assert code == 0, err
+    rows = _table_topics(out)
+    assert len(rows) == 16 and "70 topics" in out
+    assert "/device_0/sensor_0/option/* (26 topics)" in rows and "/device_0/sensor_1/option/* (30 topics)" in rows
+    assert "std_msgs/Float32|String" in out and "(56 topics in 2 rows ending in /*; --all-topics lists each)" in out
+    assert "/device_0/sensor_0/Depth_0/image/metadata" in rows and "/file_version" in rows  # next to images: kept
+    code, out, _ = run_cli("info", bag, "--all-topics")
+    assert code == 0 and len(_table_topics(out)) == 70 and "/*" not in out
+    code, out, _ = run_cli("info", bag, "--images-only")
+    assert code == 0 and _table_topics(out) == [
+        "/device_0/sensor_0/Depth_0/image/data", "/device_0/sensor_0/Depth_0/info/camera_info",
+        "/device_0/sensor_1/Color_0/image/data", "/device_0/sensor_1/Color_0/info/camera_info"]
+    assert "66 other topics not listed" in out and "RGB-D: colour" in out
+    code, out, _ = run_cli("info", bag, "--json")
+    assert code == 0 and len(json.loads(out.strip().splitlines()[-1])["topics"]) == 70
+
+
+def test_group_topics_rule():
+    from harvestcli.commands.info import group_topics
+
+    def row(topic, role="other", type_="std_msgs/String", count=1):
+        return {"topic": topic, "type": type_, "count": count, "role": role}
+
+    rows = ([row(f"/dev/opt/o{i}/value", type_="std_msgs/Float32", count=2) for i in range(5)]
+            + [row(f"/dev/opt/o{i}/description") for i in range(5)]
+            + [row("/dev/cam/image", "color", "sensor_msgs/Image")] + [row(f"/dev/cam/meta{i}") for i in range(9)]
+            + [row(f"/few/t{i}") for i in range(7)] + [row("/tf"), row("/rosout")])
+    out = group_topics(rows)
+    grouped = [r for r in out if "group" in r]
+    assert [(r["topic"], r["type"], r["count"]) for r in grouped] == [
+        ("/dev/opt/* (10 topics)", "std_msgs/Float32|String", 15)]
+    # beside an image topic nothing is grouped, and fewer than 8 under a prefix stay rows of their own
+    assert len(out) == 1 + 10 + 7 + 2

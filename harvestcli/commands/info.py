@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
@@ -14,6 +14,8 @@ from ._options import (
 from ._options import ExtrinsicsFile
 
 app = typer.Typer()
+
+GROUP_MIN = 8  # at least this many other topics under one prefix (and no image there) share one table row
 
 
 @app.command("info")
@@ -28,11 +30,15 @@ def info(
     extrinsics: ExtrinsicsFile = None,
     depth_scale: DepthScale = 0.001,
     recursive: Recursive = False,
+    all_topics: Annotated[bool, typer.Option("--all-topics", help="List every topic in the table (by default "
+                                             f"{GROUP_MIN} or more non-image topics under one prefix with no image "
+                                             "topic share a row, e.g. a RealSense bag's option topics).")] = False,
+    images_only: Annotated[bool, typer.Option("--images-only", help="List only the image and CameraInfo topics.")] = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Show what SOURCE holds: format, duration, topics with types and message counts, image encodings and
-    sizes, and which topics pair as RGB-D (colour + depth + CameraInfo).
+    sizes, and which topics pair as RGB-D (colour + depth + CameraInfo). --json lists every topic.
 
     Example: harvest info recording.bag --json
     """
@@ -50,7 +56,7 @@ def info(
     if json_out:
         print_json_line(data)
     elif "topics" in data:
-        _render_recording(data)
+        _render_recording(data, all_topics=all_topics, images_only=images_only)
     else:
         _render_images(data)
     bad = data.get("unreadable") or []
@@ -65,7 +71,39 @@ def _size(row: dict[str, Any]) -> str:
     return f"{row['width']}x{row['height']}" if "width" in row else ""
 
 
-def _render_recording(data: dict[str, Any]) -> None:
+def group_topics(rows: list[dict[str, Any]], *, min_size: int = GROUP_MIN) -> list[dict[str, Any]]:
+    """The table's rows: other topics (not image, CameraInfo or undecodable) under one prefix with at least
+    `min_size` of them and no image or CameraInfo topic become one row 'PREFIX/* (N topics)', deepest prefix first;
+    its type lists the types ('std_msgs/String|Float32'), its count the messages. Sorted by topic."""
+    def parts(name: str) -> tuple[str, ...]:
+        return tuple(p for p in name.split("/") if p)
+
+    other = [r for r in rows if r.get("role") == "other"]
+    camera = [parts(r["topic"]) for r in rows if r.get("role") in ("color", "depth", "camera_info")]
+    prefixes = {parts(r["topic"])[:k] for r in other for k in range(1, len(parts(r["topic"])))}
+    grouped: dict[str, tuple[str, ...]] = {}  # topic -> the prefix of its row
+    for prefix in sorted(prefixes, key=lambda p: (-len(p), p)):
+        if any(c[:len(prefix)] == prefix for c in camera):
+            continue
+        members = [r["topic"] for r in other if r["topic"] not in grouped and parts(r["topic"])[:len(prefix)] == prefix]
+        if len(members) >= min_size:
+            grouped.update((m, prefix) for m in members)
+    out = [r for r in rows if r["topic"] not in grouped]
+    for prefix in sorted(set(grouped.values())):
+        members = [r for r in other if grouped.get(r["topic"]) == prefix]
+        types = sorted({r["type"] or "-" for r in members})
+        pkgs = {t.split("/")[0] for t in types if "/" in t}
+        if len(pkgs) == 1 and all("/" in t for t in types):  # 'std_msgs/String|Float32'
+            type_text = f"{pkgs.pop()}/" + "|".join(t.split("/", 1)[1] for t in types)
+        else:
+            type_text = "|".join(types)
+        lead = "/" if members[0]["topic"].startswith("/") else ""
+        out.append({"topic": f"{lead}{'/'.join(prefix)}/* ({len(members)} topics)", "type": type_text,
+                    "count": sum(int(r["count"]) for r in members), "role": "other", "group": len(members)})
+    return sorted(out, key=lambda r: r["topic"].lstrip("/"))
+
+
+def _render_recording(data: dict[str, Any], *, all_topics: bool = False, images_only: bool = False) -> None:
     import sys
 
     from rich.console import Console
@@ -80,6 +118,10 @@ def _render_recording(data: dict[str, Any]) -> None:
         table.add_column(col, justify="right" if col == "count" else "left", no_wrap=not con.is_terminal)
     role_style = {"color": "green", "depth": "cyan", "camera_info": "magenta"}
     rows = sorted(data["topics"], key=lambda r: r["topic"].lstrip("/"))
+    if images_only:
+        rows = [r for r in rows if r.get("role") in ("color", "depth", "camera_info")]
+    elif not all_topics:
+        rows = group_topics(rows)
     for row in rows:
         role = row.get("role", "")
         style = role_style.get(role)
@@ -93,6 +135,11 @@ def _render_recording(data: dict[str, Any]) -> None:
                                 ("encoding", "encoding"), ("size", "width"))) + 12
         wide = Console(file=sys.stdout, highlight=False, soft_wrap=True, width=max(con.width, need))
         wide.print(table)
+    groups = [r["group"] for r in rows if "group" in r]
+    if images_only and len(rows) < len(data["topics"]):
+        con.print(f"({len(data['topics']) - len(rows)} other topics not listed: --images-only)")
+    elif groups:
+        con.print(f"({sum(groups)} topics in {len(groups)} rows ending in /*; --all-topics lists each)")
     undecodable = data.get("undecodable") or {}
     if undecodable:
         reasons = sorted(set(undecodable.values()))

@@ -24,7 +24,9 @@ def convert(
                                     show_default=False)],
     out: OutDir,
     images: Annotated[str, typer.Option("--images", help="link (hard-link when possible, else copy), copy, or "
-                                        "none (labels only; the output is then not self-contained).")] = "link",
+                                        "none (labels only; the output is then not self-contained); or the "
+                                        "folder holding the input's image files (they are then linked from "
+                                        "there).")] = "link",
     no_masks: Annotated[bool, typer.Option("--no-masks", help="Drop instance masks (YOLO: boxes, not polygons).")]
     = False,
     overwrite: Overwrite = False,
@@ -34,6 +36,8 @@ def convert(
     """Convert a label set to another format, with its images, into a self-contained folder.
 
     Example: harvest convert samples/orchard/annotations.json --to yolo --out out/yolo
+
+    Example: harvest convert runs/labels/labels.json --to cvat --out out/cvat --images photos/
     """
     from harvestcli.core.errors import UsageError
     from harvestcli.core.io.formats import IMAGE_MODES, detect_format, load_dataset, save_dataset
@@ -41,8 +45,11 @@ def convert(
     fmt = to.strip().lower()
     if fmt not in FORMAT_CHOICES:
         raise UsageError(f"--to must be one of {', '.join(FORMAT_CHOICES)}, got {to!r}")
+    images_dir = None
     if images not in IMAGE_MODES:
-        raise UsageError(f"--images must be one of {', '.join(IMAGE_MODES)}, got {images!r}")
+        if not Path(images).is_dir():
+            raise UsageError(f"--images must be one of {', '.join(IMAGE_MODES)} or a folder of images, got {images!r}")
+        images_dir, images = Path(images), "link"
     from harvestcli.core.paths import check_output_dir, claim_output_dir
 
     check_output_dir(out)  # a wrong-kind output fails now, not after loading the input
@@ -57,7 +64,8 @@ def convert(
         return progress(items, total=total, description=f"convert ({stage})", enabled=not no_progress,
                         unit="images")
 
-    ds = load_dataset(input_path, fmt=in_fmt, check_images=images != "none", notes=notes, progress=wrap)
+    ds = load_dataset(input_path, fmt=in_fmt, check_images=images != "none", notes=notes, progress=wrap,
+                      images_dir=images_dir)
     result = save_dataset(ds, out, fmt=fmt, images=images, masks=not no_masks, progress=wrap)
     console = stdout_console()
     console.print(f"{input_path} ({in_fmt}: {len(ds.images)} images, {len(ds.annotations)} objects, "

@@ -100,7 +100,7 @@ def detect(
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
                 "iou": iou, "imgsz": detector.imgsz, "half": half, "max_det": max_det, "tile": tile,
                 "tile_overlap": tile_overlap if tile else None}
-    writer = PredictionsWriter(out, settings=settings, resume=resume)
+    writer = PredictionsWriter(out, settings=settings, resume=resume, image_dir=src.image_dir)
 
 
     overlay_dir = out / "overlays" if overlays else None

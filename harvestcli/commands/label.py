@@ -149,7 +149,8 @@ def label(
     def dataset() -> Dataset:
         return Dataset(images=images, annotations=annotations, categories=[dict(CATEGORIES[0])],
                        info={"description": "harvest label (automatic labels)", "labeller": str(model_path),
-                             "score": "NCC of the template refinement", "conf": threshold})
+                             "score": "NCC of the template refinement", "conf": threshold},
+                       root=src.image_dir)  # save_coco records it as info.image_root: readers find the images
 
     def save(ds: Dataset) -> None:
         save_coco(labels_path, ds)
@@ -202,8 +203,7 @@ def label(
         from harvestcli.core.io.formats import save_dataset
 
         # image folders: the images go beside the labels (hard links when possible) so the tool opens them
-        if src.kind in ("images", "coco"):
-            ds.root = src.path if src.path.is_dir() else src.path.parent
+        if src.image_dir is not None:
             save_dataset(ds, out / fmt, fmt=fmt, images="link")
         else:
             save_dataset(ds, out / fmt, fmt=fmt, images="none")

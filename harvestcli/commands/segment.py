@@ -94,7 +94,7 @@ def segment(
     segmenter = Segmenter.load(weights, config=config)
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
                 "iou": iou, "imgsz": segmenter.imgsz, "half": half, "max_det": max_det}
-    writer = SegmentationWriter(out, settings=settings, resume=resume)
+    writer = SegmentationWriter(out, settings=settings, resume=resume, image_dir=src.image_dir)
     overlay_dir = out / "overlays" if overlays else None
 
     def draw(seg):

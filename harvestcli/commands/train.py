@@ -94,6 +94,8 @@ def train(
     out: OutDir,
     val: Annotated[Optional[list[Path]], typer.Option("--val", help="Validation dataset (repeatable). Default: "
                                                       "15% of the training photos, split by photo.")] = None,
+    images: Annotated[Optional[Path], typer.Option("--images", file_okay=False, help="Folder holding the datasets' "
+                                                   "image files, when their labels do not say where they are.")] = None,
     model: Annotated[str, typer.Option("--model", help="lednet (boxes), dasnet-v1 or dasnet-v2 (boxes, apple masks, "
                                        "branches; trains on synth frames and box-only tiles alike).")] = "lednet",
     variant: Annotated[str, typer.Option("--variant", help="dasnet-v1: A shares GFPN+ASPP between the tasks, B the GFPN "
@@ -162,6 +164,7 @@ def train(
     # a wrong-kind output, or one holding an earlier run, fails now, not after loading the data and training
     claim_output_dir(out, "train", resume=resume, overwrite=overwrite, resumable=True)
     config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
+                         images=str(images) if images else None,
                          model=model, backbone=backbone, width=width,
                          pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,
                          epochs=epochs, batch=batch,

@@ -296,7 +296,7 @@ def run_pipeline(
     seg_settings = {"source": str(source_path.resolve()), "weights": str(weights.resolve()),
                     "conf": config.predict.conf_thr, "iou": config.predict.iou_thr, "imgsz": segmenter.imgsz,
                     "half": config.predict.half, "max_det": config.predict.max_det}
-    writer = SegmentationWriter(out, settings=seg_settings, resume=resume)
+    writer = SegmentationWriter(out, settings=seg_settings, resume=resume, image_dir=src.image_dir)
     if args is not None:
         write_yaml(out / "args.yaml", args)
     with open(part, "w", encoding="utf-8") as fh:

@@ -525,6 +525,7 @@ class PredictionsWriter:
     settings: dict[str, Any]
     resume: bool = False
     records: list[_Done] = field(default_factory=list)
+    image_dir: Path | None = None  # the source's image folder (`Source.image_dir`), recorded as info.image_root
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
@@ -622,8 +623,11 @@ class PredictionsWriter:
                 annotations.append({"id": len(annotations) + 1, "image_id": i, "category_id": int(cat),
                                     "bbox": [x, y, w, h], "area": round(w * h, 4), "iscrowd": 0,
                                     "score": score})
-        return {"info": {**(info or {}), "settings": self.settings}, "images": images, "annotations": annotations,
+        from harvestcli.core.io.formats.coco import with_image_root
+
+        data = {"info": {**(info or {}), "settings": self.settings}, "images": images, "annotations": annotations,
                 "categories": [dict(c) for c in CATEGORIES]}
+        return with_image_root(data, self.image_dir, self.path)  # file_name = the frame key, found from there
 
     def finish(self, *, info: dict[str, Any] | None = None) -> dict[str, Any]:
         """Write predictions.json atomically, remove the part file; returns counts."""

@@ -424,7 +424,7 @@ class SegmentationWriter(PredictionsWriter):
         self._fh.flush()
 
     def dataset_dict(self, *, info: dict[str, Any] | None = None) -> dict[str, Any]:
-        from harvestcli.core.io.formats.coco import rle_area
+        from harvestcli.core.io.formats.coco import rle_area, with_image_root
 
         images, annotations = [], []
         for i, rec in enumerate(self.records, 1):
@@ -437,8 +437,9 @@ class SegmentationWriter(PredictionsWriter):
                     ann["segmentation"] = row[6]
                     ann["area"] = rle_area(row[6])
                 annotations.append(ann)
-        return {"info": {**(info or {}), "settings": self.settings}, "images": images, "annotations": annotations,
+        data = {"info": {**(info or {}), "settings": self.settings}, "images": images, "annotations": annotations,
                 "categories": [dict(c) for c in CATEGORIES]}
+        return with_image_root(data, self.image_dir, self.path)  # file_name = the frame key, found from there
 
 
 __all__ = ["FrameSegmentation", "Segmenter", "SegmentationWriter", "decode_outputs", "rles_from_masks", "semantic_name"]

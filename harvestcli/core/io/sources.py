@@ -15,9 +15,9 @@ from typing import Any, Iterator
 
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.progress import ProgressFn, tracked
-from harvestcli.core.records import CameraIntrinsics, Frame
+from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
 
-from .formats.coco import resolve_image_file
+from .formats.coco import dataset_image_dir, image_search_dirs, resolve_image_file
 from .images import IMAGE_SUFFIXES, read_color, read_depth
 from .intrinsics import load_intrinsics
 
@@ -74,6 +74,12 @@ class Source(abc.ABC):
 
     def count_hint(self) -> int | None:
         """How many frames `frames()` will yield, when known cheaply (for progress bars)."""
+        return None
+
+    @property
+    def image_dir(self) -> Path | None:
+        """The folder the frame keys are image paths relative to (what a COCO file of these frames records as
+        its `info.image_root`); None for a recording, whose frames have no image file."""
         return None
 
 
@@ -316,6 +322,10 @@ class ImageFolderSource(_ImageListSource):
 
     kind = "images"
 
+    @property
+    def image_dir(self) -> Path:
+        return self.path.parent if self.path.is_file() else self.path
+
     def _list(self) -> list[tuple[str, Path]]:
         if self.path.is_file():
             return [(self.path.name, self.path)]
@@ -362,14 +372,26 @@ class CocoImagesSource(_ImageListSource):
         if not isinstance(data, dict) or not isinstance(data.get("images"), list):
             raise InputError(self.path, "not a COCO dataset: expected an object with an 'images' list")
         items = []
+        self._image_dir = dataset_image_dir(Dataset(images=[], annotations=[], info=data, root=self.path.parent))
         for i, im in enumerate(data["images"]):
             if not isinstance(im, dict) or not isinstance(im.get("file_name"), str):
                 raise InputError(self.path, f"images[{i}]: missing 'file_name'")
-            items.append((im["file_name"], resolve_image_file(self.path.parent, im["file_name"])))
+            items.append((im["file_name"], resolve_image_file(self.path.parent, im["file_name"], data)))
         if not items:
             raise InputError(self.path, "COCO dataset lists no images")
         missing = [key for key, p in items if not p.is_file()]
         if missing:
-            raise InputError(self.path, f"{len(missing)} of {len(items)} images not found beside the JSON or in its "
-                             f"images/ folder, e.g. {missing[0]!r}")
+            if all("@" in key for key in missing) and all(isinstance(im, dict) and "topic" in im
+                                                          for im in data["images"] if im.get("file_name") in missing):
+                raise InputError(self.path, f"{len(missing)} of {len(items)} images are frames of a recording (e.g. "
+                                 f"{missing[0]!r}), not image files: read the recording itself, or write its frames "
+                                 "as images with `harvest extract`")
+            dirs = image_search_dirs(self.path.parent, data)
+            first = next(i for i, (key, _) in enumerate(items) if key == missing[0])
+            raise InputError(self.path, f"images[{first}]: image file {missing[0]!r} not found ({len(missing)} of "
+                             f"{len(items)} image files missing; looked in {', '.join(str(d) for d in dirs[:3])})")
         return items
+
+    @property
+    def image_dir(self) -> Path | None:
+        return self._image_dir

@@ -61,13 +61,6 @@ class FitConfig:
     filter_grid: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95)  # ROI-filter thresholds tried on the seed images
 
 
-def _resolve_image(root: Path, file_name: str) -> Path | None:
-    for candidate in (root / file_name, root / "images" / file_name):
-        if candidate.is_file():
-            return candidate
-    return None
-
-
 def load_seed(path: str | os.PathLike[str]) -> list[SeedImage]:
     """Images and boxes of a seed COCO file (file names relative to its folder, or its `images/` folder)."""
     from harvestcli.core.io.formats.coco import load_coco
@@ -91,8 +84,10 @@ def load_seed(path: str | os.PathLike[str]) -> list[SeedImage]:
             if x0 < -1 or y0 < -1 or x1 > im.width + 1 or y1 > im.height + 1 or a.bbox_xywh[2] < 1 or a.bbox_xywh[3] < 1:
                 raise InputError(p, f"annotations[{index[id(a)]}]: box {list(a.bbox_xywh)} is empty or outside image "
                                     f"{im.file_name!r} ({im.width}x{im.height})")
-        image_path = _resolve_image(ds.root or p.parent, im.file_name)
-        if image_path is None:
+        from harvestcli.core.io.formats._common import image_source_path
+
+        image_path = image_source_path(ds, im)  # honours the recorded info.image_root (a labels.json from label)
+        if not image_path.is_file():
             raise InputError(p, f"image {im.file_name!r} not found next to the seed file (nor in its images/ folder)")
         image = read_color(image_path)
         if (image.shape[1], image.shape[0]) != (im.width, im.height):

@@ -49,6 +49,7 @@ class TrainConfig:
     data: list[str]
     out: str
     val: list[str] = field(default_factory=list)
+    images: str | None = None  # --images DIR: the folder the datasets' image files are looked up in first
     model: str = "lednet"
     backbone: str = "lwnet"
     width: float = 1.0
@@ -150,15 +151,17 @@ def resolve_device(name: str, *, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
-def _load(paths: list[str]) -> list[tuple[str, Dataset]]:
+def _load(paths: list[str], images: str | None = None) -> list[tuple[str, Dataset]]:
     from harvestcli.core.io.formats import load_dataset
 
-    return [(p, load_dataset(p)) for p in paths]
+    return [(p, load_dataset(p, images_dir=images)) for p in paths]
 
 
 def merge_datasets(parts: list[Dataset]) -> Dataset:
     """One Dataset with fresh image/annotation ids; file names made absolute (the parts' roots differ)."""
     from dataclasses import replace
+
+    from harvestcli.core.io.formats._common import image_source_path
 
     images, anns = [], []
     for ds in parts:
@@ -169,7 +172,7 @@ def merge_datasets(parts: list[Dataset]) -> Dataset:
             extra = im.extra
             if isinstance(extra.get("semantic_file"), str) and extra["semantic_file"]:  # DaSNet's semantic maps
                 extra = {**extra, "semantic_file": str((root / extra["semantic_file"]).resolve())}
-            images.append(replace(im, id=new_id[im.id], file_name=str(resolve_image_path(root, im.file_name).resolve()),
+            images.append(replace(im, id=new_id[im.id], file_name=str(image_source_path(ds, im).resolve()),
                                   extra=extra))
         for a in ds.annotations:
             if a.image_id in new_id:
@@ -179,19 +182,19 @@ def merge_datasets(parts: list[Dataset]) -> Dataset:
 
 
 def _check_images(ds: Dataset, label: str) -> None:
-    missing = [im.file_name for im in ds.images if not resolve_image_path(ds.root, im.file_name).is_file()]
-    if missing:
-        raise InputError(label, f"{len(missing)} image files not found, e.g. {missing[0]}")
+    from harvestcli.core.io.formats._common import check_images_exist
+
+    check_images_exist(ds, label_file=label)  # names the folders searched; recording frames: use `harvest extract`
 
 
 def prepare_data(config: TrainConfig) -> tuple[Dataset, Dataset | None]:
     """(train, val) datasets, merged over the given paths; without `val`, whole photos of the training data
     (`val_fraction`) are split off (seeded)."""
-    trains = _load(config.data)
+    trains = _load(config.data, config.images)
     for p, ds in trains:
         _check_images(ds, p)
     if config.val:
-        vals = _load(config.val)
+        vals = _load(config.val, config.images)
         for p, ds in vals:
             _check_images(ds, p)
         return merge_datasets([d for _, d in trains]), merge_datasets([d for _, d in vals])

@@ -136,7 +136,7 @@ def test_coco_dataset_images_subfolder_and_missing(tmp_path):
     assert [f.key for f in open_source(tmp_path / "ds.json").frames()] == ["a.png"]
     ds["images"].append({"id": 2, "file_name": "gone.png", "width": 8, "height": 8})
     (tmp_path / "ds.json").write_text(json.dumps(ds))
-    with pytest.raises(InputError, match="1 of 2 images not found.*gone.png"):
+    with pytest.raises(InputError, match="gone.png.* not found .1 of 2 image files missing; looked in"):
         open_source(tmp_path / "ds.json")
 
 

@@ -18,7 +18,8 @@ from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Dataset
 
-from ._common import IMAGE_MODES, SaveResult, check_images_exist, output_names, place_image, place_images, safe_relpath
+from ._common import (IMAGE_MODES, SaveResult, check_images_exist, is_recording_frame, output_names, place_image,
+                      place_images, safe_relpath)
 
 FORMATS = ("coco", "yolo", "voc", "labelme", "cvat")
 COCO_FILE_NAME = "labels.json"
@@ -133,15 +134,31 @@ def _coco_file(p: Path) -> Path:
 
 
 def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_images: bool = False,
-                 notes: list[str] | None = None, progress: ProgressFn | None = None) -> Dataset:
-    """Read a dataset in any supported format (auto-detected unless `fmt` is given). With `check_images`,
-    an image file that is not there is an InputError naming the label file and the entry (for COCO, so is an
-    image whose declared width/height is not its file's). `progress` wraps the per-image loops (see
-    `core.progress`)."""
+                 notes: list[str] | None = None, progress: ProgressFn | None = None,
+                 images_dir: str | os.PathLike[str] | None = None) -> Dataset:
+    """Read a dataset in any supported format (auto-detected unless `fmt` is given). `images_dir` (`--images
+    DIR`) is where the image files are looked up first. With `check_images`, missing image files are an
+    InputError naming the label file, how many are missing and the folders searched (for COCO, so is an image
+    whose declared width/height is not its file's); a recording's frames (no image file) pass. `progress` wraps
+    the per-image loops (see `core.progress`)."""
     p = Path(path)
     if not p.exists():
         raise InputError(p, "no such file or folder")
+    if images_dir is not None and not Path(images_dir).is_dir():
+        raise InputError(images_dir, "no such folder (--images wants the folder holding the image files)")
     kind = fmt or detect_format(p)
+    ds = _load(p, kind, check_images=check_images and images_dir is None, notes=notes, progress=progress)
+    if images_dir is not None:
+        from .coco import set_image_dir
+
+        set_image_dir(ds, images_dir)
+        if check_images:
+            check_images_exist(ds, label_file=p, sizes=kind == "coco", progress=progress, allow_recording_frames=True)
+    return ds
+
+
+def _load(p: Path, kind: str, *, check_images: bool, notes: list[str] | None,
+          progress: ProgressFn | None) -> Dataset:
     if kind == "coco":
         from .coco import load_coco
 
@@ -149,7 +166,7 @@ def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_
         ds = load_coco(f)
         if check_images:
             # the boxes are in the declared sizes' pixels
-            check_images_exist(ds, label_file=f, sizes=True, progress=progress)
+            check_images_exist(ds, label_file=f, sizes=True, progress=progress, allow_recording_frames=True)
         return ds
     if kind == "yolo":
         from .yolo import load_yolo
@@ -179,7 +196,7 @@ def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link",
                      progress: ProgressFn | None = None) -> SaveResult:
     """`out_dir/labels.json` with the images beside it at their `file_name` (renamed only when not file-safe).
     `progress` wraps the per-image loops (see `core.progress`)."""
-    from .coco import save_coco
+    from .coco import save_coco, without_image_root
 
     result = SaveResult(path=out_dir / COCO_FILE_NAME, format="coco", images=len(ds.images),
                         annotations=len(ds.annotations))
@@ -201,12 +218,14 @@ def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link",
                 else:
                     extra.pop("semantic_file")
                     result.notes.append(f"semantic_file {sem!r} of {im.file_name!r} not found; dropped")
+            if is_recording_frame(im) and not (out_dir / rel[im.id]).is_file():
+                rel[im.id] = im.file_name  # no image file to place: keeps its key
             new_images.append(replace(im, file_name=rel[im.id], extra=extra))
         renamed = sum(im.file_name != rel[im.id] for im in ds.images)
         if renamed:
             result.notes.append(f"{renamed} image file names were not file-safe and were renamed")
-        out_ds = Dataset(images=new_images, annotations=ds.annotations, categories=ds.categories, info=ds.info,
-                         root=out_dir)
+        out_ds = Dataset(images=new_images, annotations=ds.annotations, categories=ds.categories,
+                         info=without_image_root(ds.info), root=out_dir)  # the images now lie beside the JSON
     save_coco(out_dir / COCO_FILE_NAME, out_ds)
     result.files += 1
     return result

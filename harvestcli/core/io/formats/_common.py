@@ -103,33 +103,66 @@ def output_names(ds: Dataset, *, strip_dir: str | None = None) -> dict[int, str]
 
 
 def image_source_path(ds: Dataset, im: ImageEntry) -> Path:
-    """Where an image's file is: `file_name` under the dataset's root (or absolute), found the way COCO sources
-    find it (`coco.resolve_image_file`: also in the root's `images/` folder, and with Windows `\\` separators
-    read as `/`); the plain path when it is nowhere."""
-    if ds.root is None:
+    """Where an image's file is: `file_name` looked up the way every COCO reader does (`coco.resolve_image_file`:
+    in the recorded `info.image_root`, then under the dataset's root and its `images/` folder, Windows `\\`
+    separators also read as `/`), or absolute; the plain path when it is nowhere."""
+    if ds.root is None and not ds.info:
         return Path(im.file_name)
     from .coco import resolve_image_file
 
-    return resolve_image_file(ds.root, im.file_name)
+    return resolve_image_file(ds.root, im.file_name, ds.info)
 
 
-def check_images_exist(ds: Dataset, *, where: Mapping[int, str] | None = None, label_file: object = None,
-                       sizes: bool = False, progress: ProgressFn | None = None) -> None:
-    """InputError naming the label file and entry for the first image whose file is missing; with `sizes`, also
-    for the first whose declared width x height is not the file's (read from the header). `progress` wraps the
-    per-image loop (see `core.progress`)."""
+def is_recording_frame(im: ImageEntry) -> bool:
+    """A frame of a recording (file_name = `TOPIC@STAMP_NS`, with its topic and stamp): it has no image file."""
+    return "topic" in im.extra and "stamp_ns" in im.extra and "@" in im.file_name
+
+
+def _missing_problem(ds: Dataset, missing: list[ImageEntry], total: int) -> str:
+    """"images[i]: image file 'x.jpg' not found (N of M image files missing; looked in A, B, C)", or, for a
+    recording's frames, how to get image files."""
+    from .coco import image_search_dirs
+
+    frames = [im for im in missing if is_recording_frame(im)]
+    if frames:
+        src = frames[0].extra.get("source")
+        where = f" {src}" if isinstance(src, str) and src else " RECORDING"
+        return (f"{len(frames)} of {total} images are frames of a recording (e.g. {frames[0].file_name!r}), not "
+                f"image files: write them as images with `harvest extract{where} --out DIR` and use its images.json")
+    dirs = image_search_dirs(ds.root, ds.info) if ds.root is not None or ds.info else [Path(".")]
+    shown = ", ".join(str(d) for d in dirs[:3]) + (f" and {len(dirs) - 3} more" if len(dirs) > 3 else "")
+    entry = next(f"images[{i}]" for i, im in enumerate(ds.images) if im is missing[0])
+    return (f"{entry}: image file {missing[0].file_name!r} not found ({len(missing)} of {total} image files missing; "
+            f"looked in {shown}); --images DIR says where they are")
+
+
+def check_images_exist(ds: Dataset, *, label_file: object = None, sizes: bool = False,
+                       progress: ProgressFn | None = None, allow_recording_frames: bool = False) -> list[ImageEntry]:
+    """InputError naming the label file, how many image files are missing, the folders searched and an example;
+    with `sizes`, also for the first image whose declared width x height is not the file's (read from the header).
+    A recording's frames have no image file: with `allow_recording_frames` they are returned (for a writer that
+    needs no pixels), otherwise the error says how to get image files. `progress` wraps the per-image loop (see
+    `core.progress`)."""
+    missing: list[ImageEntry] = []
+    frames: list[ImageEntry] = []
     for i, im in enumerate(tracked(ds.images, progress=progress, stage="checking images")):
         src = image_source_path(ds, im)
-        entry = (where or {}).get(im.id, f"images[{i}]")
         if not src.is_file():
-            raise InputError(label_file if label_file is not None else ds.root,
-                             f"{entry}: image file {im.file_name!r} not found (looked for {src})")
-        if sizes:
+            if allow_recording_frames and is_recording_frame(im):
+                frames.append(im)
+            else:
+                missing.append(im)
+            continue
+        if sizes and not missing:
             real = image_sizes_wh(src)
             if (im.width, im.height) not in real:
                 raise InputError(label_file if label_file is not None else ds.root,
-                                 f"{entry} {im.file_name!r}: declared {im.width}x{im.height} but the file is "
+                                 f"images[{i}] {im.file_name!r}: declared {im.width}x{im.height} but the file is "
                                  f"{real[0][0]}x{real[0][1]}")
+    if missing:
+        raise InputError(label_file if label_file is not None else ds.root,
+                         _missing_problem(ds, missing, len(ds.images)))
+    return frames
 
 
 @dataclass
@@ -193,10 +226,14 @@ def place_images(ds: Dataset, *, out_dir: Path, names: Mapping[int, str], mode: 
     `progress` wraps the per-image loop (see `core.progress`)."""
     if mode == "none":
         return
-    check_images_exist(ds)
+    frames = {im.id for im in check_images_exist(ds, allow_recording_frames=True)}
+    if frames:
+        result.notes.append(f"{len(frames)} images are frames of a recording, with no image file: labels written "
+                            "without them (`harvest extract` writes the frames as images)")
     stage = "linking images" if mode == "link" else "copying images"
     for im in tracked(ds.images, progress=progress, stage=stage):
-        place_image(image_source_path(ds, im), out_dir / names[im.id], mode=mode, result=result)
+        if im.id not in frames:
+            place_image(image_source_path(ds, im), out_dir / names[im.id], mode=mode, result=result)
 
 
 def lost_notes(ds: Dataset, *, fmt: str, scores: bool, masks: bool, image_extra: bool = False,

@@ -64,17 +64,88 @@ def rle_area(rle: dict[str, Any]) -> float:
     return float(mask_utils.area(_compressed(rle)))
 
 
-def resolve_image_file(root: Path, file_name: str) -> Path:
-    """Where a COCO `file_name` lives: relative to the JSON's folder, or in its `images/` sub-folder (the common
-    COCO layout, e.g. `annotations.json` beside `images/`); a name with Windows `\\` separators is also looked up
-    with `/`. Returns the first that exists, else the first form."""
-    direct = root / file_name
+IMAGE_ROOT_KEY = "image_root"  # in the top-level "info" object: where file_names are relative to
+
+
+def recorded_image_root(info: Any) -> str | None:
+    """A COCO file's recorded image folder (`info.image_root`, relative to the JSON's folder or absolute), from
+    its top-level keys (`Dataset.info`), or None."""
+    inner = info.get("info") if isinstance(info, dict) else None
+    value = inner.get(IMAGE_ROOT_KEY) if isinstance(inner, dict) else None
+    return value if isinstance(value, str) and value else None
+
+
+def image_search_dirs(root: Path | None, info: Any = None) -> list[Path]:
+    """The folders a COCO file's `file_name`s are looked up in, in order: the recorded `info.image_root` (and its
+    `images/`), then the JSON's folder and its `images/` sub-folder (the common layout of `annotations.json`
+    beside `images/`). The same rule for every reader (SPEC §1, §2)."""
+    base = Path(root) if root is not None else Path(".")
+    dirs: list[Path] = []
+    recorded = recorded_image_root(info)
+    if recorded is not None:
+        dirs += [base / recorded, base / recorded / "images"]
+    dirs += [base, base / "images"]
+    out: list[Path] = []
+    for d in dirs:
+        if d not in out:
+            out.append(d)
+    return out
+
+
+def resolve_image_file(root: Path | None, file_name: str, info: Any = None) -> Path:
+    """Where a COCO `file_name` lives: in the first of `image_search_dirs(root, info)` that holds it; a name with
+    Windows `\\` separators is also looked up with `/`. Returns the first that exists, else the first form."""
+    dirs = image_search_dirs(root, info)
     names = [file_name] + ([file_name.replace("\\", "/")] if "\\" in file_name else [])
     for name in names:
-        for cand in (root / name, root / "images" / name):
+        for d in dirs:
+            cand = d / name
             if cand.exists():
                 return cand
-    return direct
+    return dirs[0] / file_name
+
+
+def dataset_image_dir(ds: Dataset) -> Path | None:
+    """The folder `ds`'s file_names are relative to: its recorded `info.image_root`, else its root."""
+    recorded = recorded_image_root(ds.info)
+    if recorded is not None:
+        return (ds.root if ds.root is not None else Path(".")) / recorded
+    return ds.root
+
+
+def set_image_dir(ds: Dataset, image_dir: str | os.PathLike[str]) -> None:
+    """Make `image_dir` the folder `ds`'s file_names are looked up in first (`--images DIR`)."""
+    inner = ds.info.get("info")
+    ds.info = {**ds.info, "info": {**(inner if isinstance(inner, dict) else {}),
+                                   IMAGE_ROOT_KEY: str(Path(image_dir).resolve())}}
+
+
+def without_image_root(info: dict[str, Any]) -> dict[str, Any]:
+    """Top-level keys with no recorded image root (for a copy whose images lie beside its JSON)."""
+    inner = info.get("info")
+    if not isinstance(inner, dict) or IMAGE_ROOT_KEY not in inner:
+        return info
+    rest = {k: v for k, v in inner.items() if k != IMAGE_ROOT_KEY}
+    return {**{k: v for k, v in info.items() if k != "info"}, **({"info": rest} if rest else {})}
+
+
+def with_image_root(data: dict[str, Any], image_dir: Path | None, json_path: Path) -> dict[str, Any]:
+    """`data` (a COCO dict to be written at `json_path`) with `info.image_root` = `image_dir` relative to the
+    JSON's folder (absolute when no relative path leads there, e.g. another drive); none when the images lie
+    beside the JSON, or `image_dir` is None (a recording's frames: no image files)."""
+    data = without_image_root(data)
+    if image_dir is None:
+        return data
+    try:
+        rel = os.path.relpath(Path(image_dir).resolve(), Path(json_path).parent.resolve())
+    except ValueError:  # another drive
+        rel = str(Path(image_dir).resolve())
+    if rel == ".":
+        return data
+    inner = data.get("info")
+    out = dict(data)
+    out["info"] = {**(inner if isinstance(inner, dict) else {}), IMAGE_ROOT_KEY: Path(rel).as_posix()}
+    return out
 
 
 # -- reading ------------------------------------------------------------------------------------------------------
@@ -309,5 +380,10 @@ def dataset_to_dict(ds: Dataset) -> dict[str, Any]:
 
 
 def save_coco(path: str | os.PathLike[str], ds: Dataset) -> None:
-    """Write a dataset-form COCO JSON atomically."""
-    write_json(path, dataset_to_dict(ds))
+    """Write a dataset-form COCO JSON atomically, recording where its images are (`info.image_root`, relative to
+    `path`'s folder) when that is not `path`'s folder, so every reader finds them (see `image_search_dirs`)."""
+    image_dir = dataset_image_dir(ds)
+    data = dataset_to_dict(ds)
+    if image_dir is not None or recorded_image_root(ds.info) is not None:
+        data = with_image_root(data, image_dir, Path(path))
+    write_json(path, data)

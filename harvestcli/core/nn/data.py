@@ -177,7 +177,8 @@ def _crop_window(h: int, w: int, *, rng: np.random.Generator, aug: AugmentConfig
     if rng.random() < aug.crop_repeat_p:
         # again, on the crop resized to the training size: a 160-480 px patch of that image
         lo, hi = min(aug.crop_min, imgsz), min(aug.crop_max, imgsz)
-        s2 = rng.uniform(lo, hi) * s / imgsz
+        # at most s: where imgsz is the crop minimum, lo == hi == imgsz and the product may round past s
+        s2 = min(s, rng.uniform(lo, hi) * s / imgsz)
         x0 += rng.uniform(0, s - s2)
         y0 += rng.uniform(0, s - s2)
         s = s2

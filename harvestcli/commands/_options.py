@@ -66,6 +66,21 @@ Resume = Annotated[bool, typer.Option("--resume", help="Skip frames already in t
 Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace the results already in the output (without it, the command refuses to).")]
 Device = Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")]
 
+CONF_DEFAULT, MAX_DET_DEFAULT = 0.5, 300  # detect/segment
+VAL_CONF, VAL_MAX_DET = 0.001, 300  # --val: what Ultralytics' `val` keeps, so evaluate sees the whole PR curve
+ValFlag = Annotated[bool, typer.Option("--val", help=f"Keep low-scoring predictions too, for `harvest evaluate` "
+                                       f"(AP, PR curve): --conf {VAL_CONF:g} --max-det {VAL_MAX_DET}, as Ultralytics' "
+                                       "val does; an explicit --conf or --max-det still wins.")]
+
+
+def conf_and_max_det(conf: float | None, max_det: int | None, *, val: bool) -> tuple[float, int]:
+    """detect/segment's --conf and --max-det: as given, else the --val values with --val, else the defaults."""
+    if conf is None:
+        conf = VAL_CONF if val else CONF_DEFAULT
+    if max_det is None:
+        max_det = VAL_MAX_DET if val else MAX_DET_DEFAULT
+    return conf, max_det
+
 
 def source_options(
     *,

@@ -156,6 +156,10 @@ def evaluate(
                                               "(COCO box area small/medium/large).")] = None,
     ignore_extra: Annotated[bool, typer.Option("--ignore-extra", help="Skip prediction images (frames) that are not "
                                                "in the ground truth instead of failing.")] = False,
+    only_predicted: Annotated[bool, typer.Option("--only-predicted", help="Score only the ground-truth images the "
+                                                 "predictions hold (a results list: those with a result), e.g. a "
+                                                 "few labelled photos against a larger GT; by default a GT image "
+                                                 "without predictions counts as all missed.")] = False,
     overwrite: Overwrite = False,
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
@@ -178,12 +182,13 @@ def evaluate(
         return progress(items, total=total, description=f"evaluate ({stage})", enabled=not no_progress, unit=unit)
 
     ev = run_evaluate(pred, gt_path=gt, task=task_name, iou_thr=iou, conf_thr=conf, max_dets=max_dets, by=by_name,
-                      ignore_extra=ignore_extra, progress=wrap)
+                      ignore_extra=ignore_extra, only_predicted=only_predicted, progress=wrap)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_yaml(out / "args.yaml", {"command": "evaluate", "pred": str(pred), "gt": str(gt), "task": task_name,
                                    "iou": iou, "conf": conf, "max_dets": max_dets, "by": by_name,
-                                   "ignore_extra": ignore_extra, "out": str(out)})
+                                   "ignore_extra": ignore_extra, "only_predicted": only_predicted,
+                                   "out": str(out)})
     write_json(out / "metrics.json", ev.metrics, indent=2)
     write_text(out / "per_image.csv", _csv_text(ev.per_image))
     if ev.curves is not None:
@@ -194,6 +199,14 @@ def evaluate(
             ev.curves, category_names=ev.category_names, iou_thr=iou, ap50=ev.metrics.get("ap50"), conf_thr=conf,
             operating_points=ev.operating_points))
         write_image(out / "f1_conf.png", f1_conf_image(ev.curves, conf_thr=conf))
+    if ev.notes:
+        from rich.markup import escape
+
+        from ._console import stderr_console
+
+        err = stderr_console()
+        for note in ev.notes:  # one line each: what makes the figures differ from a plain reading
+            err.print(f"[yellow]note:[/yellow] {escape(note)}")
     if json_out:
         print_json_line({"out": str(out), **ev.metrics})
     else:

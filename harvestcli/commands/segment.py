@@ -19,7 +19,7 @@ from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
     Start, source_options,
 )
-from ._options import MAX_IMGSZ, finite, positive, stride32
+from ._options import MAX_IMGSZ, ValFlag, conf_and_max_det, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -36,11 +36,12 @@ def segment(
     source: SourceArg,
     out: OutDir,
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")] = None,
-    conf: Annotated[float, typer.Option("--conf", min=0.0, max=1.0, callback=finite, help="Keep apples scoring at least this.")] = 0.5,
+    conf: Annotated[Optional[float], typer.Option("--conf", min=0.0, max=1.0, callback=finite, show_default=False, help="Keep apples scoring at least this [default: 0.5; 0.001 with --val].")] = None,
     iou: Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="NMS IoU threshold.")] = 0.45,
     imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
     batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Frames per forward pass.")] = 4,
-    max_det: Annotated[int, typer.Option("--max-det", min=1, max=100000, help="At most this many apples per frame.")] = 300,
+    max_det: Annotated[Optional[int], typer.Option("--max-det", min=1, max=100000, show_default=False, help="At most this many apples per frame [default: 300].")] = None,
+    val: ValFlag = False,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw masks into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + masks as foxglove.ImageAnnotations.")] = None,
     device: Device = "auto",
@@ -81,6 +82,7 @@ def segment(
     out = claim_output_dir(out, "segment", resume=resume, overwrite=overwrite, resumable=True)
     if mcap_out is not None:
         claim_output_file(mcap_out, resume=resume, overwrite=overwrite, resumable=True, option="--mcap-out")
+    conf, max_det = conf_and_max_det(conf, max_det, val=val)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det)
     if weights is None:

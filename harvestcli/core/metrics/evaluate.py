@@ -2,8 +2,10 @@
 
 Images are matched by `file_name` for dataset-form predictions (exactly, else by unique path suffix:
 `000000.png` ↔ `color/000000.png`, see `keys.align_keys`) and by `image_id` for a COCO results list. A GT
-image missing from the predictions counts as all missed; a prediction image missing from the GT is an
-InputError unless `ignore_extra`.
+image missing from the predictions counts as all missed (the count is noted, `n_gt_images_unpredicted`) unless
+`only_predicted` scores just the GT images the predictions hold; a prediction image missing from the GT is an
+InputError unless `ignore_extra`. Predictions that hold no score below the evaluation conf (cut at detect's
+default) are noted too: their AP and PR curve are those of the cut.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ class Evaluation:
     curves: det.ConfCurves | None = None
     category_names: dict[int, str] = field(default_factory=dict)
     operating_points: dict[int, tuple[float, float]] = field(default_factory=dict)  # category → (recall, precision)
+    notes: list[str] = field(default_factory=list)  # what makes the figures differ from a plain reading
 
 
 @dataclass
@@ -254,18 +257,74 @@ def _evaluate_detection(gt: Dataset, pred: Dataset, *, task: str, iou_thr: float
 # -- the entry point ----------------------------------------------------------------------------------------------
 
 def evaluate(pred_path: Path, *, gt_path: Path, task: str = "detect", iou_thr: float = 0.5, conf_thr: float = 0.5,
-             max_dets: int = 300, by: str | None = None, ignore_extra: bool = False,
+             max_dets: int = 300, by: str | None = None, ignore_extra: bool = False, only_predicted: bool = False,
              progress: ProgressFn | None = None) -> Evaluation:
     """Load both files, check them, and compute `task`'s metrics; settings are added to the metrics.
     `progress(items, total, stage)` wraps the per-image (fruits: per-frame) loops so that a caller can show
     progress (see `core.progress`); COCO AP is one pycocotools call and is not tracked."""
     with det.gc_paused():
         return _evaluate(Path(pred_path), gt_path=Path(gt_path), task=task, iou_thr=iou_thr, conf_thr=conf_thr,
-                         max_dets=max_dets, by=by, ignore_extra=ignore_extra, progress=progress)
+                         max_dets=max_dets, by=by, ignore_extra=ignore_extra, only_predicted=only_predicted,
+                         progress=progress)
+
+
+def _predicted_only(gt: Dataset, aligned: AlignedPredictions) -> Dataset:
+    """`gt` cut to the images the predictions hold (dataset form: their image entries; a results list: the images
+    with at least one result)."""
+    keep = {im.id for im in aligned.dataset.images} if aligned.form == "dataset" else \
+        {a.image_id for a in aligned.dataset.annotations}
+    return Dataset(images=[im for im in gt.images if im.id in keep],
+                   annotations=[a for a in gt.annotations if a.image_id in keep], categories=list(gt.categories),
+                   info=gt.info, root=gt.root)
+
+
+def _coverage(gt: Dataset, aligned: AlignedPredictions, *, only_predicted: bool) -> tuple[Dataset, dict[str, Any],
+                                                                                          list[str]]:
+    """(the GT to score, counts for metrics.json, notes): GT images without an entry in dataset-form predictions
+    count as all missed unless `only_predicted` leaves them out (a results list lists no images, so without
+    `only_predicted` nothing can be said)."""
+    counts: dict[str, Any] = {}
+    notes: list[str] = []
+    if aligned.form == "dataset":
+        predicted = {im.id for im in aligned.dataset.images}
+        n = sum(im.id not in predicted for im in gt.images)
+        counts["n_gt_images_unpredicted"] = n
+        if n and not only_predicted:
+            notes.append(f"{n} GT images have no predictions and count as all missed "
+                         "(--only-predicted scores only the predicted ones)")
+    if only_predicted:
+        scored = _predicted_only(gt, aligned)
+        if aligned.form == "results":  # its images are GT's: keep the scored ones
+            kept = {im.id for im in scored.images}
+            d = aligned.dataset
+            aligned.dataset = Dataset(images=[im for im in d.images if im.id in kept], annotations=d.annotations,
+                                      categories=d.categories, info=d.info, root=d.root)
+        counts["n_gt_images_left_out"] = len(gt.images) - len(scored.images)
+        if counts["n_gt_images_left_out"]:
+            notes.append(f"--only-predicted: scored {len(scored.images)} of {len(gt.images)} GT images (those with "
+                         "predictions)")
+        gt = scored
+    counts["only_predicted"] = only_predicted
+    return gt, counts, notes
+
+
+def _cut_note(pred: Dataset, *, conf_thr: float) -> tuple[dict[str, Any], list[str]]:
+    """When no prediction scores below the evaluation conf, AP and the PR curve see only the predictions above a
+    cut (detect's default --conf 0.5), not the whole curve: say so, with the lowest score."""
+    scores = [float(a.score) for a in pred.annotations if a.score is not None]
+    if not scores:
+        return {}, []
+    low = min(scores)
+    cut = conf_thr > 0 and low >= conf_thr
+    out: dict[str, Any] = {"pred_min_score": round(low, 5), "pred_cut_at_conf": cut}
+    if not cut:
+        return out, []
+    return out, [f"no prediction scores below --conf {conf_thr:g}: AP and the PR curve are computed from predictions "
+                 f"cut at {low:.3g}; re-run detect/segment with --val (conf 0.001) for the full curve"]
 
 
 def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf_thr: float, max_dets: int,
-              by: str | None, ignore_extra: bool, progress: ProgressFn | None) -> Evaluation:
+              by: str | None, ignore_extra: bool, only_predicted: bool, progress: ProgressFn | None) -> Evaluation:
     if task not in TASKS:
         raise UsageError(f"--task must be one of {', '.join(TASKS)}, got {task!r}")
     if by is not None and by not in BY_CHOICES:
@@ -278,6 +337,8 @@ def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf
         raise UsageError(f"--max-dets must be >= 1, got {max_dets}")
     settings = {"task": task, "iou_thr": iou_thr, "conf_thr": conf_thr, "max_dets": max_dets, "by": by,
                 "pred": str(pred_path), "gt": str(gt_path)}
+    if task == "fruits" and only_predicted:
+        raise UsageError("--only-predicted applies to images (detect, segment, semantic), not to fruits")
 
     if task == "fruits":
         from harvestcli.core.metrics.fruits import evaluate_fruits, parse_fruits
@@ -297,7 +358,8 @@ def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf
         _require_masks(gt, gt_path)
     aligned = load_predictions(pred_path, gt=gt, gt_path=gt_path, ignore_extra=ignore_extra,
                                need_masks=task == "segment")
-    counts = {"n_images_extra_ignored": aligned.n_extra_ignored}
+    gt, coverage, notes = _coverage(gt, aligned, only_predicted=only_predicted)
+    counts = {"n_images_extra_ignored": aligned.n_extra_ignored, **coverage}
 
     if task == "semantic":
         from harvestcli.core.metrics.semantic import evaluate_semantic
@@ -310,10 +372,13 @@ def _evaluate(pred_path: Path, *, gt_path: Path, task: str, iou_thr: float, conf
         res = evaluate_semantic(gt, aligned.dataset, gt_path=gt_path, pred_path=pred_path, pred_index=aligned.index,
                                 progress=progress)
         return Evaluation(task=task, metrics={**res.metrics, "n_images": len(gt.images), **counts, **settings},
-                          per_image=res.per_image)
+                          per_image=res.per_image, notes=notes)
 
     ev = evaluate_detection(gt, aligned.dataset, task=task, iou_thr=iou_thr, conf_thr=conf_thr, max_dets=max_dets,
                             by=by, gt_path=gt_path, progress=progress)
+    cut, cut_notes = _cut_note(aligned.dataset, conf_thr=conf_thr)
     ev.metrics.update(counts)
+    ev.metrics.update(cut)
     ev.metrics.update(settings)
+    ev.notes = notes + cut_notes
     return ev

@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from harvestcli.commands import _options as opt
+from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()
 
@@ -29,8 +30,9 @@ def label(
                                                  "(default: the threshold chosen when the model was fitted).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Also write this format into DIR/FORMAT/ (with the images "
                                      "linked beside it): " + ", ".join(FORMATS) + ".")] = "coco",
-    workers: Annotated[int, typer.Option("--workers", min=1, max=opt.MAX_WORKERS, help="Label frames on this many processes "
-                                         "(one thread each); the labels are the same as with 1.")] = 1,
+    workers: Annotated[Optional[int], typer.Option("--workers", min=1, max=opt.MAX_WORKERS, show_default=DEFAULT_WORKERS,
+                                                   help="Label frames on this many processes (one thread each); "
+                                                        "the labels are the same as with 1.")] = None,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw the labels (boxes and scores) into "
                                            "DIR/overlays/*.jpg, named as detect names its overlays.")] = False,
     json_out: opt.JsonFlag = False,
@@ -55,8 +57,10 @@ def label(
     Example: harvest label recording.bag --out runs/labels --workers 2 --every 10
     """
     from harvestcli.commands._console import print_json_line, progress, stdout_console
+    from harvestcli.core.cores import usable_cores
     from harvestcli.core.errors import InputError, UsageError
 
+    workers = usable_cores() if workers is None else workers
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise UsageError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")

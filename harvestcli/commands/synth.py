@@ -10,6 +10,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume
 from ._options import MAX_SEED, MAX_WORKERS
+from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()
 
@@ -25,9 +26,9 @@ def synth(
     occlusion: Annotated[str, typer.Option("--occlusion", help="Leaf density in front of the fruit: low, medium or high.")] = "medium",
     look: Annotated[str, typer.Option("--look", help="default, or bright (experimental: sparser, brighter, pinker, "
                                                      "more sky; closer to the real orchard tiles).")] = "default",
-    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, max=MAX_WORKERS, show_default=False,
-                                                   help="Processes rendering frames [default: min(2, CPUs)]; "
-                                                        "the files do not depend on it.")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, max=MAX_WORKERS, show_default=DEFAULT_WORKERS,
+                                                   help="Processes rendering frames; the files do not depend "
+                                                        "on it.")] = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
     no_progress: NoProgress = False,
@@ -40,7 +41,8 @@ def synth(
     Example: harvest synth --out synth --frames 20 --seed 1 --format ros2 --occlusion high --workers 2
     """
     from harvestcli.core.paths import claim_output_dir
-    from harvestcli.core.synth import SynthConfig, default_workers, parse_range, parse_size, run_synth
+    from harvestcli.core.cores import usable_cores
+    from harvestcli.core.synth import SynthConfig, parse_range, parse_size, run_synth
 
     out = claim_output_dir(out, "synth", resume=resume, overwrite=overwrite, resumable=True)
     width, height = parse_size(size)
@@ -50,7 +52,7 @@ def synth(
     def wrap(it, total):
         return progress(it, total=total, description="synth", enabled=not no_progress)
 
-    summary = run_synth(config, Path(out), resume=resume, workers=workers or default_workers(), progress=wrap)
+    summary = run_synth(config, Path(out), resume=resume, workers=workers or usable_cores(), progress=wrap)
     if json_out:
         print_json_line(summary)
         return

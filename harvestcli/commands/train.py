@@ -12,6 +12,7 @@ import typer
 from ._console import print_json_line, stderr_console, stdout_console
 from ._options import Device, JsonFlag, NoProgress, OutDir, Overwrite
 from ._options import MAX_IMGSZ, MAX_SEED, MAX_WORKERS, finite, positive, stride32
+from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()
 
@@ -132,7 +133,10 @@ def train(
     val_imgsz: Annotated[Optional[int], typer.Option("--val-imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Validation size (default: --imgsz).")] = None,
     lr: Annotated[float, typer.Option("--lr", max=1.0, callback=positive, help="Adam learning rate (x0.9 per epoch).")] = 1e-3,
     seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Random seed: the same seed gives the same run.")] = 0,
-    workers: Annotated[int, typer.Option("--workers", min=0, max=MAX_WORKERS, help="DataLoader worker processes.")] = 0,
+    workers: Annotated[Optional[int], typer.Option("--workers", min=0, max=MAX_WORKERS, show_default=DEFAULT_WORKERS,
+                                                   help="DataLoader worker processes (0: load in the training "
+                                                        "process; by default torchrun's processes share the "
+                                                        "cores); the run does not depend on it.")] = None,
     threads: Annotated[Optional[int], typer.Option("--threads", min=1, max=MAX_WORKERS, help="torch CPU threads.")] = None,
     amp: Annotated[Optional[str], typer.Option("--amp", help="bf16 autocast (faster on CPUs with bf16); default fp32.")] = None,
     width: Annotated[float, typer.Option("--width", max=4.0, callback=positive, help="LW-net channel multiplier.")] = 1.0,
@@ -159,8 +163,11 @@ def train(
 
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
+    from harvestcli.core.cores import usable_cores
     from harvestcli.core.paths import claim_output_dir
 
+    if workers is None:  # each of torchrun's processes on this machine gets its share of the cores
+        workers = max(1, usable_cores() // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", 1))))
     # a wrong-kind output, or one holding an earlier run, fails now, not after loading the data and training
     claim_output_dir(out, "train", resume=resume, overwrite=overwrite, resumable=True)
     config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),

@@ -14,7 +14,7 @@ byte-identical files, and frames can be made in any order (resume, `workers` pro
 """
 
 from .config import FORMATS, OCCLUSION_LEVELS, SynthConfig, parse_range, parse_size
-from .generate import SynthFrame, default_workers, file_safe, frame_key, make_frame, run_synth
+from .generate import SynthFrame, file_safe, frame_key, make_frame, run_synth
 
-__all__ = ["FORMATS", "OCCLUSION_LEVELS", "SynthConfig", "SynthFrame", "default_workers", "file_safe", "frame_key", "make_frame",
+__all__ = ["FORMATS", "OCCLUSION_LEVELS", "SynthConfig", "SynthFrame", "file_safe", "frame_key", "make_frame",
            "parse_range", "parse_size", "run_synth"]

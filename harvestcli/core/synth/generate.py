@@ -252,17 +252,6 @@ def _worker_init() -> None:
     _WORKER_LIMITS.append(_one_blas_thread())  # kept for the worker's life
 
 
-def default_workers() -> int:
-    """min(2, the CPUs this process may use)."""
-    import os
-
-    try:
-        n = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        n = os.cpu_count() or 1
-    return max(1, min(2, n))
-
-
 def _made_in_order(config: SynthConfig, out: Path, indices: list[int], workers: int) -> Iterator[_Made]:
     """Frames `indices` made by `workers` processes, yielded in order, at most 2 per worker in flight."""
     if workers <= 1 or len(indices) <= 1:
@@ -436,4 +425,4 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: 
     return summary
 
 
-__all__ = ["SynthFrame", "default_workers", "file_safe", "frame_key", "make_frame", "run_synth"]
+__all__ = ["SynthFrame", "file_safe", "frame_key", "make_frame", "run_synth"]

@@ -146,8 +146,10 @@ def train(
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
-    """Train a detector; writes RUN/weights/{best,last}.pt, metrics.csv (one row per epoch), metrics.json and
-    args.yaml. Under `torchrun --nproc-per-node N` the same command trains with DistributedDataParallel.
+    """Train a detector; writes RUN/weights/{best,last}.pt, metrics.csv (one row per epoch), metrics.json,
+    args.yaml and pictures: results.png (losses and validation metrics by epoch, with results.csv) each epoch,
+    and at the end pr_curve.png, f1_conf.png and val_batch.jpg on the validation set with the best weights.
+    Under `torchrun --nproc-per-node N` the same command trains with DistributedDataParallel.
 
     Example: harvest train synth/labels.json --out runs/apples --epochs 30 --imgsz 320
 
@@ -193,3 +195,5 @@ def train(
     f1 = summary.get("best_f1")
     stdout_console().print(f"trained {summary['epochs']} epochs → {summary['out']} (best epoch "
                            f"{summary['best_epoch']}, val F1 {'-' if f1 is None else f'{f1:.3f}'})")
+    if summary.get("plots"):
+        stdout_console().print("pictures: " + ", ".join(summary["plots"]), soft_wrap=True)

@@ -179,12 +179,12 @@ class SegTask:
 
     # -- validation ---------------------------------------------------------------------------------------------
 
-    def validate(self, model: torch.nn.Module, *, gt: Dataset, model_config, callback: Callback | None = None
-                 ) -> dict[str, Any]:
+    def validate(self, model: torch.nn.Module, *, gt: Dataset, model_config, callback: Callback | None = None,
+                 keep: dict | None = None) -> dict[str, Any]:
         c = self.config
         return validate_segmentation(model, gt=gt, model_config=model_config, imgsz=c.val_imgsz or c.imgsz,
                                      batch=c.batch, conf_thr=c.conf_thr, iou_thr=c.iou_thr, nms_iou=c.nms_iou,
-                                     val_conf=c.val_conf, max_dets=c.max_dets, amp=c.amp, callback=callback)
+                                     val_conf=c.val_conf, max_dets=c.max_dets, amp=c.amp, callback=callback, keep=keep)
 
 
 def mask_only_frozen_modules(model: torch.nn.Module) -> list[torch.nn.Module]:
@@ -198,8 +198,9 @@ def mask_only_frozen_modules(model: torch.nn.Module) -> list[torch.nn.Module]:
 def validate_segmentation(model: torch.nn.Module, *, gt: Dataset, model_config, imgsz: int, batch: int = 8,
                           conf_thr: float = 0.5, iou_thr: float = 0.5, nms_iou: float = 0.45, val_conf: float = 0.01,
                           max_dets: int = 300, amp: str | None = None,
-                          callback: Callback | None = None) -> dict[str, Any]:
-    """Box, mask and semantic metrics of `model` on `gt` (see the module docstring)."""
+                          callback: Callback | None = None, keep: dict | None = None) -> dict[str, Any]:
+    """Box, mask and semantic metrics of `model` on `gt` (see the module docstring); `keep` gets the
+    predictions ("pred")."""
     from harvestcli.core.io.formats.coco import rle_from_mask
     from harvestcli.core.metrics import evaluate_detection
     from harvestcli.core.metrics.semantic import confusion, iou_from_confusion
@@ -243,6 +244,8 @@ def validate_segmentation(model: torch.nn.Module, *, gt: Dataset, model_config, 
     finally:
         model.train(was_training)
     pred = Dataset(images=list(gt.images), annotations=anns, categories=list(gt.categories), root=gt.root)
+    if keep is not None:
+        keep["pred"] = pred
     metrics = dict(evaluate_detection(gt, pred, iou_thr=iou_thr, conf_thr=conf_thr, max_dets=max_dets).metrics)
     masked = {im.id for im in gt.images}
     for a in gt.annotations:

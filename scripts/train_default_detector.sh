@@ -51,7 +51,7 @@ S="$RUN/splits"
 ${HARVEST:-harvest} train "$S/applebbch81-dev-train.json" "$S/applebbch76-dev-train.json" \
   --val "$S/applebbch81-dev-val.json" --val "$S/applebbch76-dev-val.json" \
   --out "$RUN" --model lednet --backbone lwnet --epochs "$EPOCHS" --batch 8 --imgsz 320 --val-imgsz 384 \
-  --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16
+  --lr 1e-3 --seed "$SEED" --workers 1 --threads 1 --device cpu --amp bf16 --init none
 
 # 3. score calibration on the validation photos (one objectness-logit offset moving the validation-best
 #    threshold to 0.5; a monotonic map: ranking and AP unchanged), figures on the held-out test photos (never

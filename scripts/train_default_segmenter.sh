@@ -160,7 +160,7 @@ train() {
     --out "$RUN" --model dasnet-v2 --backbone lwnet --init "$DETECTOR" --epochs "$EPOCHS" \
     --batch 8 --imgsz 320 --val-imgsz 640 --lr 1e-3 --seed "$SEED" --workers 1 --threads "$THREADS" --device cpu --amp bf16
   if [ -n "${MORE_EPOCHS:-}" ]; then  # then continue to MORE_EPOCHS (same schedule: backbone frozen 2/3 of EPOCHS)
-    $HARVEST train "$RUN/synth/train/annotations.json" --out "$RUN" --resume --epochs "$MORE_EPOCHS" --workers 1 --threads "$THREADS" --device cpu
+    $HARVEST train --out "$RUN" --resume --epochs "$MORE_EPOCHS" --workers 1 --threads "$THREADS" --device cpu
   fi
 }
 

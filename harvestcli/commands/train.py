@@ -87,11 +87,13 @@ class _Reporter:
             self.bar.stop()
 
 
+def _show(value: Any) -> str:
+    return ", ".join(map(str, value)) if isinstance(value, list) else str(value)
+
+
 @app.command("train")
 def train(
-    datasets: Annotated[list[Path], typer.Argument(help="Training datasets: COCO .json, YOLO/VOC/LabelMe/CVAT folders, "
-                                                   "or folders written by `harvest synth`/`harvest label`.",
-                                                   show_default=False)],
+    ctx: typer.Context,
     out: OutDir,
     val: Annotated[Optional[list[Path]], typer.Option("--val", help="Validation dataset (repeatable). Default: "
                                                       "15% of the training photos, split by photo.")] = None,
@@ -123,10 +125,14 @@ def train(
     backbone: Annotated[str, typer.Option("--backbone", help="lwnet, resnet18, resnet50, resnet101 or darknet53.")] = "lwnet",
     pretrained: Annotated[Optional[Path], typer.Option("--pretrained", help="Local backbone weights (a torchvision "
                                                        "ResNet state dict); never downloaded.")] = None,
-    init: Annotated[Optional[Path], typer.Option("--init", help="Warm start from a harvestcli checkpoint: every "
-                                                 "tensor whose name and shape the new model shares (e.g. the "
-                                                 "default detector into a DaSNet-v2's backbone, neck and detection "
-                                                 "head), and its anchors.")] = None,
+    init: Annotated[Optional[str], typer.Option("--init", show_default=False, help="Start: a harvestcli checkpoint "
+                                                "PATH (every tensor whose name and shape the new model shares, e.g. "
+                                                "the default detector into a DaSNet-v2's backbone, neck and "
+                                                "detection head, and its anchors), 'bundled' (the bundled detector, "
+                                                "or segmenter for dasnet-v2) or 'none' (from scratch). Default: "
+                                                "bundled for lednet and dasnet-v2 with --backbone lwnet at --width "
+                                                "1 (without --pretrained or --mask-only), else from scratch. "
+                                                "args.yaml records the resolved start.")] = None,
     epochs: Annotated[int, typer.Option("--epochs", min=1, max=10000, help="Epochs.")] = 30,
     batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Images per step (per process).")] = 8,
     imgsz: Annotated[int, typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Training size in pixels (square).")] = 320,
@@ -140,11 +146,18 @@ def train(
     threads: Annotated[Optional[int], typer.Option("--threads", min=1, max=MAX_WORKERS, help="torch CPU threads.")] = None,
     amp: Annotated[Optional[str], typer.Option("--amp", help="bf16 autocast (faster on CPUs with bf16); default fp32.")] = None,
     width: Annotated[float, typer.Option("--width", max=4.0, callback=positive, help="LW-net channel multiplier.")] = 1.0,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue RUN from weights/last.pt, bit-for-bit.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue RUN from weights/last.pt, bit-for-bit, with "
+                                         "the run's settings; an option given again replaces the saved one "
+                                         "(printed as 'resume: NAME OLD -> NEW').")] = False,
     overwrite: Overwrite = False,
     device: Device = "auto",
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
+    # last, as it has a default (with --resume the run's); the only argument, so still the first on the command line
+    datasets: Annotated[Optional[list[Path]], typer.Argument(help="Training datasets: COCO .json, YOLO/VOC/LabelMe/CVAT "
+                                                             "folders, or folders written by `harvest synth`/`harvest "
+                                                             "label` (with --resume: the run's unless given).",
+                                                             metavar="DATASETS", show_default=False)] = None,
 ) -> None:
     """Train a detector; writes RUN/weights/{best,last}.pt, metrics.csv (one row per epoch), metrics.json,
     args.yaml and pictures: results.png (losses and validation metrics by epoch, with results.csv) each epoch,
@@ -172,16 +185,27 @@ def train(
         workers = max(1, usable_cores() // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", 1))))
     # a wrong-kind output, or one holding an earlier run, fails now, not after loading the data and training
     claim_output_dir(out, "train", resume=resume, overwrite=overwrite, resumable=True)
-    config = TrainConfig(data=[str(d) for d in datasets], val=[str(v) for v in (val or [])], out=str(out),
-                         images=str(images) if images else None,
-                         model=model, backbone=backbone, width=width,
-                         pretrained=str(pretrained) if pretrained else None, init=str(init) if init else None,
-                         epochs=epochs, batch=batch,
-                         imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
-                         amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
-                         mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible,
-                         keep_epochs=keep_epochs)
+    settings = dict(data=[str(d) for d in datasets or []], val=[str(v) for v in (val or [])], out=str(out),
+                    images=str(images) if images else None,
+                    model=model, backbone=backbone, width=width,
+                    pretrained=str(pretrained) if pretrained else None, init=init,
+                    epochs=epochs, batch=batch,
+                    imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
+                    amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
+                    mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible,
+                    keep_epochs=keep_epochs)
     rank = int(os.environ.get("RANK", 0))
+    if resume:  # the run's saved settings, but for those given again on the command line
+        from harvestcli.core.nn.train import resume_config
+
+        # by name: typer's ParameterSource need not be the installed click's
+        given = {{"datasets": "data"}.get(n, n) for n in ctx.params
+                 if getattr(ctx.get_parameter_source(n), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")}
+        config, changes = resume_config(out, {k: v for k, v in settings.items() if k in given})
+        for name, old, new in changes if rank == 0 else ():
+            print(f"resume: {name.replace('_', '-')} {_show(old)} -> {_show(new)}", file=sys.stderr, flush=True)
+    else:
+        config = TrainConfig(**settings)
     reporter = _Reporter(enabled=not no_progress and rank == 0)
     try:
         summary = run_train(config, resume=resume, callback=reporter)

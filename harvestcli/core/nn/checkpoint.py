@@ -106,6 +106,16 @@ def warm_start(model: torch.nn.Module, ckpt: dict[str, Any], *, path: str | Path
     return len(fit)
 
 
+# the bundled weights `harvest train` starts from by default (`--init bundled`), by --model: the default detector
+# (also into a DaSNet-v1's backbone, neck and detection head) and the default segmenter
+BUNDLED_INIT = {"lednet": "lednet_lwnet.pt", "dasnet-v1": "lednet_lwnet.pt", "dasnet-v2": "dasnet_v2_lwnet.pt"}
+
+
+def bundled_weights(name: str) -> Path:
+    """The path of a weights file shipped in harvestcli/data (it may be absent from a stripped install)."""
+    return Path(__file__).resolve().parents[2] / "data" / name
+
+
 def load_model(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[LedNet, ModelConfig]:
     """(model in eval mode, float32, channels_last, on `device`; its ModelConfig) from a checkpoint file."""
     ckpt = load_checkpoint(path)

@@ -42,7 +42,7 @@ def check_options(config) -> None:
         raise UsageError(f"--schedule must be one of {', '.join(SCHEDULES)}, got {config.schedule!r}")
     if config.model == "dasnet-v2" and config.schedule != "M1":
         raise UsageError("--schedule M2 applies to dasnet-v1; dasnet-v2 trains jointly with --freeze-epochs")
-    if config.mask_only and not config.init:
+    if config.mask_only and config.init in (None, "none"):
         raise UsageError("--mask-only trains the mask path of a trained network: give it with --init")
     if config.mask_lovasz < 0:
         raise UsageError(f"--mask-lovasz must be at least 0, got {config.mask_lovasz}")
@@ -77,7 +77,7 @@ class SegTask:
         """v2: backbone-frozen epochs (default 2/3 of the epochs with --pretrained or --init, else 0: a random
         backbone is not worth freezing); v1 M2: the detection-only epochs (default 2/3)."""
         c = self.config
-        if self.v2 and (c.mask_only or not (c.pretrained or c.init)):
+        if self.v2 and (c.mask_only or not (c.pretrained or c.init not in (None, "none"))):
             return 0
         return int(round(c.epochs * 2 / 3))
 

@@ -2,8 +2,13 @@
 metrics.json and args.yaml. Resumes bit-for-bit; runs under torchrun as DistributedDataParallel.
 
 Schedule (the thesis): Adam, lr `lr` multiplied by `lr_decay` after every epoch, with a linear warm-up over
-the first `warmup_iters` steps. The learning rate is a pure function of (epoch, step), so resuming needs only
-the epoch and step counters besides the optimiser's moments.
+the first `warmup_steps` steps (`warmup_iters` at most, scaled down to a small run). The learning rate is a pure
+function of (epoch, step, warm-up length), so resuming needs only the counters and the warm-up length besides
+the optimiser's moments.
+
+Start (`init`): None (the default) warm-starts LedNet and DaSNet-v2 with the LW-net backbone at width 1 from the
+bundled detector or segmenter, and trains anything else from scratch; "none" trains from scratch; "bundled" or a
+checkpoint path starts from those weights. The resolved value is what the run saves.
 
 Every epoch: the training losses and, on the validation images, the metrics of `harvestcli.core.metrics`
 (thesis per-image F1, pooled F1, precision, recall at `conf_thr`; AP50/AP; best F1 over thresholds). The
@@ -55,7 +60,8 @@ class TrainConfig:
     backbone: str = "lwnet"
     width: float = 1.0
     pretrained: str | None = None
-    init: str | None = None  # warm start: a harvestcli checkpoint's matching tensors (and its anchors)
+    init: str | None = None  # warm start: a harvestcli checkpoint's matching tensors (and its anchors); None:
+    # the bundled weights where they fit (resolve_init), "none": from scratch, "bundled", or a checkpoint path
     epochs: int = 30
     batch: int = 8  # per process
     imgsz: int = 320
@@ -122,7 +128,7 @@ class TrainConfig:
             raise UsageError(f"--imgsz must be a multiple of 32, got {self.imgsz}")
         if not self.data:
             raise UsageError("give at least one training DATASET")
-        if self.init and self.pretrained:
+        if self.init not in (None, "none") and self.pretrained:
             raise UsageError("give --init (a whole harvestcli checkpoint) or --pretrained (backbone weights), not both")
 
     @classmethod
@@ -215,9 +221,93 @@ def prepare_data(config: TrainConfig) -> tuple[Dataset, Dataset | None]:
     return train, val
 
 
-def lr_at(config: TrainConfig, *, epoch: int, step: int) -> float:
-    warm = min(1.0, 0.1 + 0.9 * (step + 1) / config.warmup_iters) if config.warmup_iters > 0 else 1.0
+WARMUP_EPOCHS = 3  # the warm-up spans at most this many epochs' steps (Ultralytics' warmup_epochs) ...
+WARMUP_SHARE = 0.1  # ... and at most this share of the run's steps
+
+
+def warmup_steps(config: TrainConfig, *, batches: int) -> int:
+    """The linear warm-up's length in optimiser steps: `warmup_iters`, but no more than WARMUP_EPOCHS epochs nor
+    WARMUP_SHARE of the run (a fixed 100 steps is 50 epochs of a 20-image set at 2 batches each, whose learning
+    rate then peaks at a fraction of `lr` while the decay has already begun)."""
+    return max(0, min(config.warmup_iters, WARMUP_EPOCHS * batches, int(WARMUP_SHARE * config.epochs * batches)))
+
+
+def lr_at(config: TrainConfig, *, epoch: int, step: int, warmup: int | None = None) -> float:
+    """The learning rate of step `step` (0-based, counted over the run) in epoch `epoch`; `warmup` steps of
+    linear warm-up (default `warmup_iters`)."""
+    warmup = config.warmup_iters if warmup is None else warmup
+    warm = min(1.0, 0.1 + 0.9 * (step + 1) / warmup) if warmup > 0 else 1.0
     return config.lr * config.lr_decay ** epoch * warm
+
+
+def resolve_init(config: TrainConfig) -> str:
+    """The start `config.init` asks for: a checkpoint path, or "none" (from scratch). The default (None) is the
+    bundled weights for LedNet and DaSNet-v2 with the LW-net backbone at width 1 (the bundle's design) without
+    --pretrained or --mask-only, where the bundle is installed; else from scratch."""
+    from harvestcli.core.nn.checkpoint import BUNDLED_INIT, bundled_weights
+
+    if config.init == "none":
+        return "none"
+    if config.init == "bundled":
+        if config.model not in BUNDLED_INIT:
+            raise UsageError(f"--init bundled: no bundled weights for --model {config.model}")
+        path = bundled_weights(BUNDLED_INIT[config.model])
+        if not path.is_file():
+            raise InputError(path, "the bundled weights are not installed; give --init PATH or --init none")
+        return str(path)
+    if config.init is not None:
+        return config.init
+    if (config.model in ("lednet", "dasnet-v2") and config.backbone == "lwnet" and config.width == 1.0
+            and not config.pretrained and not config.mask_only and list(config.category_ids) == [1]):
+        path = bundled_weights(BUNDLED_INIT[config.model])
+        if path.is_file():
+            return str(path)
+    return "none"
+
+
+# settings that shape the network or its start: fixed for the life of a run
+RESUME_FIXED = ("model", "backbone", "width", "variant", "neck_channels", "anchors", "category_ids", "pretrained",
+                "init", "mask_only")
+
+
+def resume_config(out: str | Path, given: dict[str, Any]) -> tuple[TrainConfig, list[tuple[str, Any, Any]]]:
+    """The settings to resume run `out` with: those it saved, except `given` (TrainConfig field -> value, what
+    the user gave again); with the list of (field, saved value, new value) that `given` changes. UsageError for
+    a change to a RESUME_FIXED setting or --epochs below the epochs done; InputError naming last.pt when there is
+    nothing to resume."""
+    from dataclasses import replace
+
+    ckpt = _resume_checkpoint(Path(out) / "weights" / "last.pt")
+    saved = TrainConfig.from_dict(json.loads(ckpt["train_config"]))
+    given = dict(given)
+    if "init" in given and given["init"] is not None:
+        given["init"] = resolve_init(replace(saved, init=given["init"]))
+    changes = []
+    for name, value in given.items():
+        old = getattr(saved, name)
+        if value is None and name in ("init", "val_imgsz", "freeze_epochs", "threads", "amp", "pretrained"):
+            continue  # "the default": the run's own
+        if value != old:
+            if name in RESUME_FIXED:
+                raise UsageError(f"--{name.replace('_', '-')} cannot change on --resume (the run has {old!r})")
+            changes.append((name, old, value))
+    config = replace(saved, **{k: v for k, _, v in changes}, out=str(out))
+    _check_resume_epochs(config, ckpt)
+    return config, changes
+
+
+def _resume_checkpoint(last_path: Path) -> dict[str, Any]:
+    if not last_path.is_file():
+        raise InputError(last_path, "nothing to resume: no last.pt in the run folder")
+    ckpt = load_checkpoint(last_path)
+    if "train_config" not in ckpt or "optimizer" not in ckpt:
+        raise InputError(last_path, "holds no training state (exported weights?); cannot resume from it")
+    return ckpt
+
+
+def _check_resume_epochs(config: TrainConfig, ckpt: dict[str, Any]) -> None:
+    if config.epochs < int(ckpt["epoch"]):
+        raise UsageError(f"--epochs {config.epochs}: the run already has {int(ckpt['epoch'])} epochs")
 
 
 def _rng_state() -> dict[str, Any]:
@@ -291,19 +381,21 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     out = Path(config.out)
     last_path, best_path = out / "weights" / "last.pt", out / "weights" / "best.pt"
     ckpt = None
-    if resume:
-        if not last_path.is_file():
-            raise InputError(last_path, "nothing to resume: no last.pt in the run folder")
-        ckpt = load_checkpoint(last_path)
-        if "train_config" not in ckpt or "optimizer" not in ckpt:
-            raise InputError(last_path, "holds no training state (exported weights?); cannot resume from it")
+    if resume:  # `config` as given (resume_config: the saved one with the user's changes); its defaults the run's
+        ckpt = _resume_checkpoint(last_path)
         saved = TrainConfig.from_dict(json.loads(ckpt["train_config"]))
-        saved.epochs = max(saved.epochs, config.epochs) if config.epochs else saved.epochs
-        # settings that do not change the training trajectory may change on resume
-        saved.out, saved.workers, saved.device, saved.threads = config.out, config.workers, config.device, config.threads
-        if config.val_imgsz:
-            saved.val_imgsz = config.val_imgsz
-        config = saved
+        for name in ("init", "val_imgsz", "freeze_epochs", "anchors"):
+            if getattr(config, name) is None:
+                setattr(config, name, getattr(saved, name))
+        if config.init is not None:  # "bundled" is the path the run saved
+            config.init = resolve_init(config)
+        for name in RESUME_FIXED:
+            if getattr(config, name) != getattr(saved, name):
+                raise UsageError(f"--{name.replace('_', '-')} cannot change on --resume (the run has "
+                                 f"{getattr(saved, name)!r})")
+        _check_resume_epochs(config, ckpt)
+    else:
+        config.init = resolve_init(config)
     if config.val_imgsz is None:
         config.val_imgsz = config.imgsz
     if config.threads:
@@ -341,7 +433,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     else:
         anchors = config.anchors
         anchor_fit = None
-        init_ckpt = load_checkpoint(config.init) if config.init else None
+        init_ckpt = load_checkpoint(config.init) if config.init != "none" else None
         if init_ckpt is not None:
             ic = init_ckpt["model_config"]
             if (ic.backbone, ic.width) != (config.backbone, config.width):
@@ -402,6 +494,9 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
         dataset = TrainDataset(train_samples, imgsz=config.imgsz, seed=config.seed, aug=aug)
     per_rank = len(dataset) // world
     n_batches = max(1, per_rank // config.batch) if per_rank >= config.batch else 1
+    # a run saved before the warm-up scaled to the run resumes with its fixed `warmup_iters`
+    warmup = (int(ckpt.get("warmup_steps", config.warmup_iters)) if ckpt is not None else
+              warmup_steps(config, batches=n_batches))
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         _write_yaml(out / "args.yaml", {**asdict(config), "resume": resume, "world_size": world,
@@ -423,7 +518,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
                                              pin_memory=device.type == "cuda")
         sums = {"loss": 0.0, **{k: 0.0 for k in (task.loss_keys if task else ("box", "obj", "cls"))}}
         for bi, (imgs, targets) in enumerate(loader):
-            lr = lr_at(config, epoch=epoch, step=step)
+            lr = lr_at(config, epoch=epoch, step=step, warmup=warmup)
             for g in opt.param_groups:
                 g["lr"] = lr
             x = imgs.to(device, non_blocking=True).float().contiguous(memory_format=torch.channels_last)
@@ -460,7 +555,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             tdist.all_reduce(t)
             means = dict(zip(("loss", "box", "obj", "cls"), (t / world).tolist()))
         train_s = time.monotonic() - t0
-        row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr_at(config, epoch=epoch, step=step - 1),
+        row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr_at(config, epoch=epoch, step=step - 1, warmup=warmup),
                                "loss": means["loss"], "loss_box": means["box"], "loss_obj": means["obj"],
                                "loss_cls": means["cls"], "train_s": round(train_s, 2)}
         if task:
@@ -487,6 +582,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
                 best_pred = keep.get("pred")
             state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             extra = {"optimizer": opt.state_dict(), "epoch": epoch + 1, "step": step, "rng": _rng_state(),
+                     "warmup_steps": warmup,
                      "train_config": json.dumps(asdict(config), sort_keys=True),
                      "metrics": json.dumps({"rows": rows, "best_f1": best_f1, "best_epoch": best_epoch})}
             save_checkpoint(last_path, model_config=model_config, model_state=state, extra=extra)

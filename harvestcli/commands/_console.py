@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from contextlib import contextmanager
 from typing import Any, Iterable, Iterator, TypeVar
 
 from rich.console import Console
@@ -21,8 +22,14 @@ def stderr_console() -> Console:
     return Console(file=sys.stderr, highlight=False, soft_wrap=True)
 
 
+_json_sink: list[dict[str, Any]] | None = None  # set by capture_json: summaries are kept, not printed
+
+
 def print_json_line(summary: dict[str, Any]) -> None:
     """The machine-readable summary: one line of JSON, the last line on stdout."""
+    if _json_sink is not None:
+        _json_sink.append(summary)
+        return
     sys.stdout.write(json.dumps(summary, separators=(",", ":"), default=str) + "\n")
     sys.stdout.flush()
 
@@ -73,3 +80,15 @@ def progress(
             print(f"{description}: {done}{of} {unit} ({rate:.1f}/s)", file=sys.stderr, flush=True)
     elapsed = time.monotonic() - start
     print(f"{description}: {done} {unit} done in {elapsed:.1f} s", file=sys.stderr, flush=True)
+
+
+@contextmanager
+def capture_json() -> Iterator[list[dict[str, Any]]]:
+    """Inside: print_json_line keeps each summary in the yielded list instead of printing it (a many-source run
+    collects each source's summary for its manifest)."""
+    global _json_sink
+    saved, _json_sink = _json_sink, []
+    try:
+        yield _json_sink
+    finally:
+        _json_sink = saved

@@ -107,3 +107,142 @@ def source_options(
         depth_dir=depth_dir, intrinsics_path=intrinsics, extrinsics_path=extrinsics, depth_scale=depth_scale, recursive=recursive,
         every=every, start_s=start, end_s=end, limit=limit, require_depth=require_depth,
     )
+
+
+# ---------------------------------------------------------------- several SOURCEs (SPEC §3 "Many recordings")
+MANY_PANEL = "Many recordings"
+SourcesArg = Annotated[
+    list[Path],
+    typer.Argument(
+        help="Image file or folder, COCO .json, ROS1 .bag, ROS2 bag (folder/.db3/.mcap) or MCAP log; several, a "
+             "glob, or @list.txt (one per line): each source's outputs then go to DIR/<source name>/, with "
+             "DIR/manifest.json.",
+        show_default=False, metavar="SOURCE",
+    ),
+]
+EngineOpt = Annotated[str, typer.Option("--engine", help="Several sources: local (one after another, here) or ray "
+                                        "(over a Ray cluster: pip install 'harvestcli[cluster]').",
+                                        rich_help_panel=MANY_PANEL)]
+RayAddress = Annotated[Optional[str], typer.Option("--ray-address", help="--engine ray: a cluster to join (auto, "
+                                                   "ray://HOST:10001); default: a local Ray on this machine's cores.",
+                                                   rich_help_panel=MANY_PANEL)]
+RayWorkers = Annotated[Optional[int], typer.Option("--ray-workers", min=1, max=MAX_WORKERS, help="--engine ray: "
+                                                   "worker actors (default: the cluster's CPUs / threads per worker).",
+                                                   rich_help_panel=MANY_PANEL)]
+ThreadsPerWorker = Annotated[int, typer.Option("--threads-per-worker", min=1, max=MAX_WORKERS, help="--engine ray: "
+                                               "CPU threads (and Ray CPUs) per worker.", rich_help_panel=MANY_PANEL)]
+FailFast = Annotated[bool, typer.Option("--fail-fast", help="Several sources: stop at the first that fails (the rest "
+                                        "are marked skipped).", rich_help_panel=MANY_PANEL)]
+
+
+def many_sources(command: str, *, out_param: str = "out", per_source_files: tuple[str, ...] = (),
+                 per_source_inputs: dict[str, str] | None = None, out_file: str | None = None):
+    """Turn a one-SOURCE command into one taking several (see core/many.py). One source runs the command exactly
+    as before; two or more run it once per source into DIR/<name>/ (file options in `per_source_files`, e.g.
+    --mcap-out, go into that folder under their own file name), with the manifest, --engine and --fail-fast.
+    `per_source_inputs` {option: file name}: an input option naming an earlier many-source run's DIR (it holds
+    manifest.json) reads DIR/<name>/<file name> for each source (model-fruits --predictions runs/detect).
+    `out_file`: the command's --out is a file; with several sources --out is the folder and each source writes
+    DIR/<name>/<out_file>."""
+    import inspect
+    import typing
+
+    def deco(fn):
+        from harvestcli.core import many
+
+        hints = typing.get_type_hints(fn, include_extras=True)
+        sig = inspect.signature(fn)
+        params = []
+        for p in sig.parameters.values():
+            ann = hints.get(p.name, p.annotation)
+            params.append(p.replace(name="sources", annotation=SourcesArg) if p.name == "source"
+                          else p.replace(annotation=ann))
+        for name, ann, default in (("engine", EngineOpt, "local"), ("ray_address", RayAddress, None),
+                                   ("ray_workers", RayWorkers, None), ("threads_per_worker", ThreadsPerWorker, 1),
+                                   ("fail_fast", FailFast, False)):
+            params.append(inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=default,
+                                            annotation=ann))
+        resumable = "resume" in sig.parameters
+
+        def unit(*, source: Path, out: Path, resume: bool, overwrite: bool, options: dict):
+            from ._console import capture_json
+
+            from harvestcli.core.many import MANIFEST_NAME
+
+            kw = dict(options, source=source, json_out=True)
+            kw[out_param] = out / out_file if out_file else out
+            for name, file_name in (per_source_inputs or {}).items():
+                given = kw.get(name)
+                if given is not None and (Path(given) / MANIFEST_NAME).is_file():
+                    kw[name] = Path(given) / out.name / file_name
+            for name in per_source_files:
+                if kw.get(name) is not None:
+                    kw[name] = out / Path(kw[name]).name
+            if resumable:
+                kw["resume"], kw["overwrite"] = resume, overwrite and not resume
+            else:
+                kw["overwrite"] = overwrite or resume
+            with capture_json() as got:
+                fn(**kw)
+            return got[-1] if got else {}
+
+        many.register(command, unit)
+
+        def wrapper(**kwargs):
+            sources = kwargs.pop("sources")
+            engine = kwargs.pop("engine")
+            ray_opts = many.RayOptions(address=kwargs.pop("ray_address"), workers=kwargs.pop("ray_workers"),
+                                       threads_per_worker=kwargs.pop("threads_per_worker"))
+            fail_fast = kwargs.pop("fail_fast")
+            from harvestcli.core.errors import InputError, UsageError
+
+            if engine not in many.ENGINES:
+                raise UsageError(f"--engine must be one of {', '.join(many.ENGINES)}, got {engine!r}")
+            if engine == "ray":
+                many.import_ray()  # exit 2 with the install hint, before any work
+            paths = many.expand_sources(sources)
+            if len(paths) == 1:
+                return fn(source=paths[0], **kwargs)
+            return _run_many(command, fn.__module__, paths, kwargs, engine=engine, ray_opts=ray_opts,
+                             fail_fast=fail_fast, out_param=out_param, InputError=InputError)
+
+        wrapper.__signature__ = sig.replace(parameters=params)
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        wrapper.__doc__, wrapper.__name__, wrapper.__module__ = fn.__doc__, fn.__name__, fn.__module__
+        return wrapper
+
+    return deco
+
+
+def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, out_param, InputError):
+    from harvestcli.core import many
+    from harvestcli.core.paths import check_output_dir
+
+    from ._console import print_json_line, stdout_console
+
+    out = check_output_dir(kwargs[out_param])
+    resume, overwrite, json_out = kwargs.get("resume", False), kwargs.get("overwrite", False), kwargs["json_out"]
+    units = many.plan_units(paths, out, command=command, resume=resume, overwrite=overwrite)
+    options = {k: v for k, v in kwargs.items() if k not in (out_param, "resume", "overwrite", "json_out")}
+    job = many.Job(command=command, module=module, out=str(out), options=options, overwrite=overwrite)
+
+    def on_unit(u):
+        if json_out:
+            return
+        what = ", ".join(f"{v} {k}" for k, v in list(u.counts.items())[:3])
+        line = f"{u.source}: {u.status}" + (f" ({what})" if what else "") + (f": {u.reason}" if u.reason else "")
+        stdout_console().print(f"{line} → {out / u.name}", markup=False)
+
+    totals = many.run_many(job, units, engine=engine, fail_fast=fail_fast, ray_options=ray_opts, on_unit=on_unit)
+    if json_out:
+        print_json_line({"command": command, "engine": engine, **totals})
+    else:
+        stdout_console().print(f"{totals['done']} of {totals['sources']} sources done"
+                               + (f", {totals['failed']} failed" if totals["failed"] else "")
+                               + (f", {totals['skipped']} skipped" if totals["skipped"] else "")
+                               + f" → {totals['manifest']}", markup=False)
+    if totals["failed"]:
+        first = next(u for u in units if u.status == "failed")
+        raise InputError(Path(totals["manifest"]), f"{totals['failed']} of {totals['sources']} sources failed "
+                         f"(first: {first.source}: {first.reason})")
+    return 0

@@ -12,13 +12,15 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
     NoProgress, OutDir, Overwrite, Recursive, SourceArg, Start, source_options,
 )
-from ._options import ExtrinsicsFile
+from ._options import ExtrinsicsFile, many_sources
 from ._options import finite, positive
 
 app = typer.Typer()
 
 
 @app.command("build-octree")
+@many_sources("build-octree", per_source_files=("mcap_out",),
+              per_source_inputs={"predictions": "predictions.json", "fruits": "fruits.json"})
 def build_octree(
     source: SourceArg,
     predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (or ground truth) with apple masks and semantic_file entries.", show_default=False)],

@@ -18,7 +18,7 @@ from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
     Start, source_options,
 )
-from ._options import MAX_IMGSZ, ValFlag, conf_and_max_det, finite, positive, stride32
+from ._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -32,6 +32,7 @@ def default_weights() -> Path:
 
 
 @app.command("detect")
+@many_sources("detect", per_source_files=("mcap_out",))
 def detect(
     source: SourceArg,
     out: OutDir,
@@ -98,7 +99,9 @@ def detect(
     for note in src.notes:  # e.g. --color-topic naming a depth topic
         stderr_console().print(f"warning: {note}", markup=False)
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
-    detector = Detector.load(weights, config=config)
+    from harvestcli.core.many import shared
+
+    detector = shared(("detect", str(weights), repr(config)), lambda: Detector.load(weights, config=config))
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
                 "iou": iou, "imgsz": detector.imgsz, "half": half, "max_det": max_det, "tile": tile,
                 "tile_overlap": tile_overlap if tile else None}

@@ -19,7 +19,7 @@ from ._options import (
     ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
     NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options,
 )
-from ._options import ExtrinsicsFile
+from ._options import ExtrinsicsFile, many_sources
 
 app = typer.Typer()
 
@@ -35,6 +35,7 @@ def frame_file_stem(key: str) -> str:
 
 
 @app.command("extract")
+@many_sources("extract")
 def extract(
     source: SourceArg,
     out: OutDir,

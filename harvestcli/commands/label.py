@@ -18,6 +18,7 @@ CHECKPOINT_EVERY = 50  # frames between intermediate writes of labels.json (what
 
 
 @app.command("label")
+@opt.many_sources("label")
 def label(
     source: opt.SourceArg,
     out: opt.OutDir,
@@ -105,7 +106,9 @@ def label(
                           f"score threshold {lab_model.score_threshold:.2f}")
     else:
         model_path = Path(model) if model is not None else default_model_path()
-        lab_model = load_model(model_path)
+        from harvestcli.core.many import shared
+
+        lab_model = shared(("label", str(model_path)), lambda: load_model(model_path))
         model_path = lab_model.path or model_path
     labeller = Labeller(lab_model, use_filter=not no_filter, threads=2)
     threshold = lab_model.score_threshold if conf is None else conf

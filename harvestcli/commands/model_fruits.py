@@ -10,7 +10,7 @@ import typer
 from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag,
                        Limit, MaxDt, NoProgress, Overwrite, Recursive, Resume, SourceArg, Start, source_options)
-from ._options import ExtrinsicsFile
+from ._options import ExtrinsicsFile, many_sources
 from ._options import finite, positive
 
 app = typer.Typer()
@@ -29,6 +29,8 @@ def _parse_radius_range(text: str) -> tuple[float, float]:
 
 
 @app.command("model-fruits")
+@many_sources("model-fruits", per_source_files=("ply", "mcap_out"), per_source_inputs={"predictions": "predictions.json"},
+              out_file="fruits.json")
 def model_fruits(
     source: SourceArg,
     predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (segment's output or synth's annotations.json); file_name = frame key.", show_default=False, exists=True, dir_okay=False)],

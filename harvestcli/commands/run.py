@@ -12,13 +12,14 @@ from ._console import print_json_line, progress, stdout_console
 from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile,
                        JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start,
                        source_options)
-from ._options import ExtrinsicsFile
+from ._options import ExtrinsicsFile, many_sources
 from ._options import MAX_IMGSZ, finite, positive, stride32
 
 app = typer.Typer()
 
 
 @app.command("run")
+@many_sources("run")
 def run(
     source: SourceArg,
     robot: Annotated[Path, typer.Option("--robot", help="robot.yaml: camera mounting, flange pose per frame (or "

@@ -19,7 +19,7 @@ from ._options import (
     ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
     Start, source_options,
 )
-from ._options import MAX_IMGSZ, ValFlag, conf_and_max_det, finite, positive, stride32
+from ._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -32,6 +32,7 @@ def default_weights() -> Path:
 
 
 @app.command("segment")
+@many_sources("segment", per_source_files=("mcap_out",))
 def segment(
     source: SourceArg,
     out: OutDir,
@@ -93,7 +94,9 @@ def segment(
     src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
                                              end=end, limit=limit, depth_topic="none"))
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
-    segmenter = Segmenter.load(weights, config=config)
+    from harvestcli.core.many import shared
+
+    segmenter = shared(("segment", str(weights), repr(config)), lambda: Segmenter.load(weights, config=config))
     settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
                 "iou": iou, "imgsz": segmenter.imgsz, "half": half, "max_det": max_det}
     writer = SegmentationWriter(out, settings=settings, resume=resume, image_dir=src.image_dir)

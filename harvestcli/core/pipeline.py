@@ -282,7 +282,10 @@ def run_pipeline(
     read_s: dict[str, float] = {}
     first, frames = _first_frame(src, source_path, read_s)
     robot = prepare_robot(robot, poses, stamp_ns=first.stamp_ns, frame_id=first.frame_id or None)
-    segmenter = Segmenter.load(weights, config=config.predict)
+    from harvestcli.core.many import shared  # one load for every source of a many-source run
+
+    segmenter = shared(("segment", str(weights), repr(config.predict)),
+                       lambda: Segmenter.load(weights, config=config.predict))
 
     # resume state: the part file of an interrupted run, else the records of a finished one
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,411 @@
+"""Many recordings at once (SPEC §3 "Many recordings"): several SOURCEs for one command, each source's outputs in
+DIR/<source name>/, DIR/manifest.json listing every source with its status, counts and seconds.
+
+The work unit is one source. `run_many` runs the units with an engine:
+
+- `local` (the default): one after another in this process. Models are loaded once for all of them: a command
+  loads its network through `shared(key, factory)`, which keeps it for the rest of the run.
+- `ray`: the units are spread over Ray actors (a local Ray, or a cluster with `address`), each actor loading the
+  model once and running the same unit function, so each source's folder holds the same bytes as with `local`.
+  An actor that dies is restarted and its unit retried by Ray; the retry resumes the unit's folder (the
+  commands' own frame-level --resume), so no frame is lost or written twice. Ray is imported only here, only
+  for this engine.
+
+The manifest is written by the driver alone, atomically, each time a unit finishes. Statuses: `done`, `failed`
+(with the one-line reason), `skipped` (not run: --fail-fast stopped the run first), `pending` (not yet run; an
+interrupted run's manifest shows which to resume).
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib
+import json
+import os
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from harvestcli.core.errors import HarvestError, InputError, UsageError
+
+MANIFEST_NAME = "manifest.json"
+MARKS_DIR = ".many"  # DIR/.many/<name>.started: a unit that began in this run (a Ray retry resumes it)
+ENGINES = ("local", "ray")
+RAY_INSTALL_HINT = "--engine ray needs Ray: pip install 'harvestcli[cluster]' (or pip install ray)"
+# test hook: a path; the first Ray unit to start while it does not exist creates it and kills its worker
+DIE_ONCE_ENV = "HARVEST_TEST_RAY_DIE_ONCE"
+_GLOB_CHARS = set("*?[")
+_SETTINGS = frozenset({"parameters", "imgsz", "batch", "workers", "seed", "every", "limit", "max_det", "tile"})
+
+# ---------------------------------------------------------------- sources and names
+
+
+def expand_sources(args: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """The sources the arguments name: paths as given, globs expanded (sorted), `@list.txt` read (one source per
+    line, `#` comments and blank lines left out, relative paths from the list's folder). A source named twice
+    runs once. InputError for a list that cannot be read or a glob that matches nothing."""
+    out: list[Path] = []
+    seen: set[str] = set()
+
+    def add(p: Path) -> None:
+        key = os.path.normcase(os.path.abspath(p))
+        if key not in seen:
+            seen.add(key)
+            out.append(p)
+
+    def one(text: str, base: Path | None) -> None:
+        p = Path(text)
+        if base is not None and not p.is_absolute():
+            p = base / p
+        if not os.path.lexists(p) and _GLOB_CHARS & set(str(p)):
+            hits = sorted(glob.glob(str(p)))
+            if not hits:
+                raise InputError(p, "matches no file")
+            for h in hits:
+                add(Path(h))
+        else:
+            add(p)
+
+    for arg in args:
+        text = os.fspath(arg)
+        if text.startswith("@") and len(text) > 1:
+            listing = Path(text[1:])
+            try:
+                lines = listing.read_text(encoding="utf-8").splitlines()
+            except (OSError, UnicodeDecodeError) as err:
+                raise InputError(listing, f"cannot read the source list ({getattr(err, 'strerror', None) or err})")
+            entries = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
+            if not entries:
+                raise InputError(listing, "lists no source")
+            for entry in entries:
+                one(entry, listing.parent)
+        else:
+            one(text, None)
+    return out
+
+
+def source_name(path: Path) -> str:
+    """A source's folder name before it is made unique: its file or folder name without the suffix."""
+    p = Path(os.path.abspath(path))
+    name = p.name
+    if p.suffix and not p.is_dir():
+        name = p.stem
+    return name or "source"
+
+
+def unique_names(sources: Sequence[Path]) -> list[str]:
+    """File-safe folder names, unique (case-insensitively) in the order given, by the frame-stem rule of
+    core/names.py: the first keeps the plain name, later ones get `_2`, `_3`, ..."""
+    from harvestcli.core.synth.generate import file_safe
+
+    taken: set[str] = set()
+    names = []
+    for source in sources:
+        base = file_safe(source_name(source))
+        stem, n = base, 1
+        while stem.lower() in taken or stem.lower() == MARKS_DIR:
+            n += 1
+            stem = f"{base}_{n}"
+        taken.add(stem.lower())
+        names.append(stem)
+    return names
+
+
+# ---------------------------------------------------------------- models shared across units
+
+_SHARED: dict[Any, Any] | None = None
+
+
+def shared(key: Any, factory: Callable[[], Any]) -> Any:
+    """`factory()`, kept for the rest of a many-source run (or of a Ray worker's life) under `key`, so every
+    source uses the network loaded for the first. Outside such a run: `factory()` each time."""
+    if _SHARED is None:
+        return factory()
+    if key not in _SHARED:
+        _SHARED[key] = factory()
+    return _SHARED[key]
+
+
+# ---------------------------------------------------------------- units and the manifest
+
+
+@dataclass
+class Unit:
+    name: str  # the folder under DIR
+    source: str
+    resume: bool = False  # continue a partial folder (manifest --resume)
+    status: str = "pending"
+    reason: str | None = None
+    counts: dict[str, Any] = field(default_factory=dict)
+    seconds: float | None = None
+
+
+@dataclass
+class Job:
+    """What a worker needs to run units: the command's module (imported, it registers its unit function) and the
+    options every unit shares."""
+
+    command: str
+    module: str
+    out: str
+    options: dict[str, Any]
+    overwrite: bool = False
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    die_once: str | None = None
+
+
+_UNIT_FUNCTIONS: dict[str, Callable[..., dict[str, Any]]] = {}
+
+
+def register(command: str, fn: Callable[..., dict[str, Any]]) -> None:
+    """`fn(source=Path, out=Path, resume=bool, overwrite=bool, options=dict) -> summary dict`: one source of
+    `command` into its own folder (registered by the command's module when it is imported)."""
+    _UNIT_FUNCTIONS[command] = fn
+
+
+def run_unit(job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
+    """Run one unit; returns {"status", "reason", "counts", "seconds"}. A bad source is a `failed` result, not an
+    exception (Ctrl-C and exits still propagate)."""
+    importlib.import_module(job.module)
+    fn = _UNIT_FUNCTIONS[job.command]
+    out = Path(job.out) / name
+    mark = Path(job.out) / MARKS_DIR / f"{name}.started"
+    retry = mark.is_file() and mark.read_text(encoding="utf-8").strip() == job.run_id
+    if not retry:
+        mark.parent.mkdir(parents=True, exist_ok=True)
+        mark.write_text(job.run_id + "\n", encoding="utf-8")
+    if job.die_once and not os.path.exists(job.die_once):
+        Path(job.die_once).write_text(name + "\n", encoding="utf-8")
+        os._exit(1)  # the test hook: a worker dies on its first unit, once
+    t0 = time.perf_counter()
+    try:
+        summary = fn(source=Path(source), out=out, resume=resume or retry, overwrite=job.overwrite and not retry,
+                     options=dict(job.options))
+    except HarvestError as err:
+        return {"status": "failed", "reason": _one_line(err), "counts": {}, "seconds": _secs(t0)}
+    except OSError as err:
+        where = f"{err.filename}: " if getattr(err, "filename", None) else ""
+        return {"status": "failed", "reason": _one_line(f"{where}{err.strerror or err}"), "counts": {},
+                "seconds": _secs(t0)}
+    except Exception as err:  # noqa: BLE001 - one bad source must not stop the others; named in the manifest
+        return {"status": "failed", "reason": _one_line(f"{type(err).__name__}: {err}"), "counts": {},
+                "seconds": _secs(t0)}
+    mark.unlink(missing_ok=True)
+    counts = {k: v for k, v in (summary or {}).items()
+              if isinstance(v, int) and not isinstance(v, bool) and k not in _SETTINGS
+              and not k.endswith("_ns")}
+    return {"status": "done", "reason": None, "counts": counts, "seconds": _secs(t0)}
+
+
+def _secs(t0: float) -> float:
+    return round(time.perf_counter() - t0, 3)
+
+
+def _one_line(msg: Any) -> str:
+    return " ".join(str(msg).split())
+
+
+def read_manifest(out: Path) -> dict[str, Any] | None:
+    path = out / MANIFEST_NAME
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise InputError(path, f"is not a readable manifest ({err})")
+    return data if isinstance(data, dict) else None
+
+
+def _write_manifest(out: Path, job: Job, units: list[Unit], engine: str) -> None:
+    from harvestcli.core.atomic import write_json
+
+    by = {s: sum(u.status == s for u in units) for s in ("done", "failed", "skipped", "pending")}
+    write_json(out / MANIFEST_NAME, {
+        "command": job.command, "engine": engine, "sources": len(units), **by,
+        "units": [{"name": u.name, "source": u.source, "out": u.name, "status": u.status, "reason": u.reason,
+                   "counts": u.counts, "seconds": u.seconds} for u in units],
+    }, indent=2)
+
+
+def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool, overwrite: bool) -> list[Unit]:
+    """One unit per source, named; with `resume`, the units an earlier manifest lists as done stay done and the
+    others resume their folders. An earlier manifest without --resume or --overwrite is refused (UsageError);
+    with --overwrite its units' folders are removed first."""
+    import shutil
+
+    if resume and overwrite:
+        raise UsageError("--resume and --overwrite contradict each other")
+    names = unique_names(sources)
+    units = [Unit(name=n, source=str(s)) for n, s in zip(names, sources)]
+    old = read_manifest(out)
+    if old is not None and not (resume or overwrite):
+        raise UsageError(f"{out} already holds the results of an earlier run ({MANIFEST_NAME}): pass --resume to "
+                         "continue it, --overwrite to replace it, or choose another --out")
+    if old is not None and overwrite:
+        for entry in old.get("units", []):
+            d = out / str(entry.get("out", ""))
+            if entry.get("out") and d.is_dir() and d.parent == out:
+                shutil.rmtree(d)
+        (out / MANIFEST_NAME).unlink(missing_ok=True)
+    if old is not None and resume:
+        before = {(e.get("name"), e.get("source")): e for e in old.get("units", [])}
+        for u in units:
+            e = before.get((u.name, u.source))
+            if e is not None and e.get("status") == "done":
+                u.status, u.counts, u.seconds = "done", dict(e.get("counts") or {}), e.get("seconds")
+            else:
+                u.resume = (out / u.name).is_dir()
+    shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
+    return units
+
+
+# ---------------------------------------------------------------- engines
+
+
+@dataclass
+class RayOptions:
+    address: str | None = None
+    workers: int | None = None
+    threads_per_worker: int = 1
+
+
+def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: bool = False,
+             ray_options: RayOptions | None = None,
+             on_unit: Callable[[Unit], None] | None = None) -> dict[str, Any]:
+    """Run every unit not yet done with `engine`, writing DIR/manifest.json as each finishes; returns the
+    manifest's totals. `on_unit(unit)` is told each finished unit (the command prints a line)."""
+    if engine not in ENGINES:
+        raise UsageError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    out = Path(job.out)
+    out.mkdir(parents=True, exist_ok=True)
+    job.die_once = os.environ.get(DIE_ONCE_ENV) or None
+    todo = [u for u in units if u.status != "done"]
+    for u in todo:
+        u.status, u.reason = "pending", None
+    _write_manifest(out, job, units, engine)
+
+    def finished(u: Unit, result: dict[str, Any]) -> bool:
+        u.status, u.reason, u.counts, u.seconds = (result["status"], result["reason"], result["counts"],
+                                                   result["seconds"])
+        _write_manifest(out, job, units, engine)
+        if on_unit is not None:
+            on_unit(u)
+        return fail_fast and u.status == "failed"
+
+    try:
+        if engine == "local":
+            _run_local(job, todo, finished)
+        else:
+            _run_ray(job, todo, finished, ray_options or RayOptions())
+    finally:
+        if fail_fast and any(u.status == "failed" for u in units):
+            for u in units:
+                if u.status == "pending":
+                    u.status = "skipped"
+        _write_manifest(out, job, units, engine)
+    if not any(u.status == "pending" for u in units):
+        import shutil
+
+        shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
+    return {s: sum(u.status == s for u in units) for s in ("done", "failed", "skipped", "pending")} | {
+        "sources": len(units), "manifest": str(out / MANIFEST_NAME)}
+
+
+def _run_local(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any]], bool]) -> None:
+    global _SHARED
+    saved, _SHARED = _SHARED, ({} if _SHARED is None else _SHARED)
+    try:
+        for u in todo:
+            if finished(u, run_unit(job, u.name, u.source, u.resume)):
+                return
+    finally:
+        _SHARED = saved
+
+
+def import_ray():
+    """The `ray` module, or UsageError (exit 2) saying how to install it."""
+    try:
+        import ray  # noqa: PLC0415 - the optional extra, only for --engine ray
+    except ImportError:
+        raise UsageError(RAY_INSTALL_HINT) from None
+    return ray
+
+
+class _Worker:
+    """A Ray actor: holds the models its units load (`shared`) for its whole life."""
+
+    def __init__(self, threads: int) -> None:
+        global _SHARED
+        _SHARED = {}
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        import torch  # noqa: PLC0415
+
+        torch.set_num_threads(threads)
+
+    def run(self, job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
+        return run_unit(job, name, source, resume)
+
+
+def _run_ray(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any]], bool],
+             opts: RayOptions) -> None:
+    import logging
+
+    ray = import_ray()
+    from harvestcli.core.cores import usable_cores
+
+    threads = max(1, opts.threads_per_worker)
+    started = False
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                  "logging_level": logging.ERROR, "configure_logging": True}
+        if opts.address:
+            kwargs["address"] = opts.address
+        else:
+            kwargs["num_cpus"] = max(usable_cores(), (opts.workers or 1) * threads)
+        try:
+            ray.init(**kwargs)
+        except Exception as err:  # noqa: BLE001 - a cluster that cannot be reached: one line
+            raise HarvestError(f"cannot start or join Ray{' at ' + opts.address if opts.address else ''}: "
+                               f"{_one_line(err)}") from None
+        started = True
+    try:
+        n_cpus = int(ray.cluster_resources().get("CPU", 1))
+        n_workers = opts.workers or max(1, n_cpus // threads)
+        n_workers = max(1, min(n_workers, len(todo)))
+        if not todo:
+            return
+        Worker = ray.remote(num_cpus=threads, max_restarts=3, max_task_retries=3)(_Worker)
+        actors = [Worker.remote(threads) for _ in range(n_workers)]
+        queue = list(todo)
+        running: dict[Any, tuple[Unit, Any]] = {}
+
+        def submit(actor: Any) -> None:
+            u = queue.pop(0)
+            running[actor.run.remote(job, u.name, u.source, u.resume)] = (u, actor)
+
+        for actor in actors:
+            if queue:
+                submit(actor)
+        stop = False
+        while running:
+            ready, _ = ray.wait(list(running), num_returns=1)
+            ref = ready[0]
+            u, actor = running.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception as err:  # noqa: BLE001 - a worker lost for good: the unit failed
+                result = {"status": "failed", "reason": _one_line(f"Ray worker lost: {err}")[:300], "counts": {},
+                          "seconds": None}
+            if finished(u, result):
+                stop = True
+            if queue and not stop:
+                submit(actor)
+        for actor in actors:
+            ray.kill(actor)
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,146 @@
+"""Several SOURCEs per command (issue #26, SPEC §3 "Many recordings"): DIR/<source name>/ per source,
+DIR/manifest.json, a bad source not stopping the others (exit 3), --resume, --fail-fast, name collisions, and
+--engine ray giving the same bytes as --engine local (tests/commands/test_many_ray.py)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+SAMPLES = Path(__file__).resolve().parents[2] / "samples"
+FOLDER = SAMPLES / "synth"
+ROS1 = SAMPLES / "synth_ros1" / "recording.bag"
+ROS2 = SAMPLES / "synth_ros2" / "recording"
+
+
+def manifest(out: Path) -> dict:
+    return json.loads((out / "manifest.json").read_text())
+
+
+def tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_extract_several_sources_of_every_kind_each_get_a_folder_and_the_manifest(run_cli, tmp_path):
+    out = tmp_path / "many"
+    code, stdout, err = run_cli("extract", FOLDER, ROS1, ROS2, "--out", out, "--no-progress", "--limit", "2")
+    assert code == 0, err
+    m = manifest(out)
+    assert [u["name"] for u in m["units"]] == ["synth", "recording", "recording_2"]  # the collision: distinct
+    assert [u["status"] for u in m["units"]] == ["done"] * 3
+    assert all(u["counts"]["frames"] == 2 and u["seconds"] >= 0 for u in m["units"])
+    assert (m["done"], m["failed"], m["skipped"]) == (3, 0, 0)
+    # each folder holds what a one-source run writes (the layout of today's single run, in DIR itself)
+    for src, name in ((FOLDER, "synth"), (ROS1, "recording"), (ROS2, "recording_2")):
+        single = tmp_path / f"single_{name}"
+        assert run_cli("extract", src, "--out", single, "--no-progress", "--limit", "2")[0] == 0
+        assert tree(out / name) == tree(single)
+    assert not (out / ".many").exists()
+
+
+def test_globs_and_a_source_list_with_comments(run_cli, tmp_path):
+    listing = tmp_path / "list.txt"
+    listing.write_text(f"# this week's bags\n{ROS1}\n\n  {SAMPLES}/synth_ros2/recordin?  \n# end\n")
+    code, _, err = run_cli("extract", f"@{listing}", str(FOLDER), "--out", tmp_path / "o", "--no-progress",
+                           "--limit", "1", "--json")
+    assert code == 0, err
+    assert [u["source"] for u in manifest(tmp_path / "o")["units"]] == [str(ROS1), str(ROS2), str(FOLDER)]
+    code, _, err = run_cli("extract", f"{tmp_path}/nothing*.bag", str(FOLDER), "--out", tmp_path / "p")
+    assert code == 3 and "matches no file" in err
+
+
+def test_a_corrupt_source_fails_alone_and_is_named(run_cli, tmp_path):
+    bad = tmp_path / "broken.bag"
+    bad.write_bytes(b"#ROSBAG V2.0\n" + b"\x00garbage" * 20)
+    out = tmp_path / "o"
+    code, stdout, err = run_cli("extract", FOLDER, bad, ROS1, "--out", out, "--no-progress", "--limit", "1")
+    assert code == 3
+    assert len(err.strip().splitlines()) == 1 and "1 of 3 sources failed" in err and "broken.bag" in err
+    m = manifest(out)
+    assert [u["status"] for u in m["units"]] == ["done", "failed", "done"]
+    assert m["units"][1]["reason"] and "\n" not in m["units"][1]["reason"]
+    assert (out / "recording" / "images.json").is_file()
+
+
+def test_fail_fast_skips_the_rest(run_cli, tmp_path):
+    bad = tmp_path / "broken.bag"
+    bad.write_bytes(b"not a bag")
+    code, _, _ = run_cli("extract", bad, FOLDER, ROS1, "--out", tmp_path / "o", "--no-progress", "--fail-fast")
+    assert code == 3
+    assert [u["status"] for u in manifest(tmp_path / "o")["units"]] == ["failed", "skipped", "skipped"]
+
+
+def test_resume_runs_only_what_is_missing_and_a_rerun_without_it_is_refused(run_cli, tmp_path):
+    bag = tmp_path / "late.bag"
+    bag.write_bytes(b"not yet copied")
+    out = tmp_path / "o"
+    assert run_cli("extract", FOLDER, bag, "--out", out, "--no-progress", "--limit", "2")[0] == 3
+    first = (out / "synth" / "images.json").stat().st_mtime_ns
+    code, _, err = run_cli("extract", FOLDER, bag, "--out", out, "--no-progress", "--limit", "2")
+    assert code == 2 and "--resume" in err  # an existing output is never replaced silently
+    bag.write_bytes(ROS1.read_bytes())  # the copy finished
+    code, _, err = run_cli("extract", FOLDER, bag, "--out", out, "--no-progress", "--limit", "2", "--resume")
+    assert code == 0, err
+    assert (out / "synth" / "images.json").stat().st_mtime_ns == first  # done before: not run again
+    assert [u["status"] for u in manifest(out)["units"]] == ["done", "done"]
+    same = tree(_single(run_cli, ROS1, tmp_path / "single"))
+    got = tree(out / "late")
+    assert got.pop("images.json") and same.pop("images.json")  # these name the source's own path
+    assert got == same
+    code, _, err = run_cli("extract", FOLDER, bag, "--out", out, "--no-progress", "--limit", "1", "--overwrite")
+    assert code == 0, err
+    assert [u["counts"]["frames"] for u in manifest(out)["units"]] == [1, 1]
+
+
+def test_resume_continues_the_partial_source(run_cli, tmp_path):
+    out = tmp_path / "o"
+    assert run_cli("extract", FOLDER, ROS1, "--out", out, "--no-progress")[0] == 0
+    m = manifest(out)  # as an interrupted run leaves it: the second source pending, half its frames written
+    m["units"][1]["status"] = "pending"
+    (out / "manifest.json").write_text(json.dumps(m))
+    pngs = sorted((out / "recording" / "color").glob("*.png"))
+    for p in pngs[2:]:
+        p.unlink()
+    (out / "recording" / "images.json").unlink()
+    code, stdout, err = run_cli("extract", FOLDER, ROS1, "--out", out, "--no-progress", "--resume", "--json")
+    assert code == 0, err
+    unit = manifest(out)["units"][1]
+    assert unit["status"] == "done" and unit["counts"]["written"] == len(pngs) - 2
+    assert unit["counts"]["skipped"] == 2
+    assert json.loads(stdout.strip().splitlines()[-1])["done"] == 2
+
+
+def test_detect_several_sources_load_the_model_once(run_cli, tmp_path, monkeypatch):
+    from harvestcli.core.predict import Detector
+
+    loads = []
+    real = Detector.load.__func__
+
+    def counting(cls, *a, **k):
+        loads.append(1)
+        return real(cls, *a, **k)
+
+    monkeypatch.setattr(Detector, "load", classmethod(counting))
+    out = tmp_path / "d"
+    code, _, err = run_cli("detect", FOLDER, ROS1, ROS2, "--out", out, "--no-progress", "--limit", "1",
+                           "--mcap-out", "det.mcap")
+    assert code == 0, err
+    assert len(loads) == 1
+    assert all((out / n / "predictions.json").is_file() and (out / n / "det.mcap").is_file()
+               for n in ("synth", "recording", "recording_2"))
+
+
+def test_engine_ray_without_ray_says_how_to_install_it(run_cli, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray → ImportError
+    code, _, err = run_cli("extract", FOLDER, ROS1, "--out", tmp_path / "o", "--engine", "ray")
+    assert code == 2 and "pip install" in err and "cluster" in err
+    code, _, err = run_cli("extract", FOLDER, ROS1, "--out", tmp_path / "o", "--engine", "spark")
+    assert code == 2 and "--engine" in err
+
+
+def _single(run_cli, src, out):
+    assert run_cli("extract", src, "--out", out, "--no-progress", "--limit", "2")[0] == 0
+    return out

@@ -1,4 +1,6 @@
-"""`harvest label`: automatic apple labels (the thesis's C-RCNN labeller) → DIR/labels.json."""
+"""`harvest label`: automatic apple labels → DIR/labels.json and DIR/review.csv. `--method model` (default): boxes
+and masks from a harvest network (core/label/model_labeller.py; `--fit` fine-tunes it, core/label/fit_model.py);
+`--method crcnn`: the thesis's C-RCNN labeller (core/label/pipeline.py)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from harvestcli.core.cores import DEFAULT_WORKERS
 app = typer.Typer()
 
 FORMATS = ("coco", "yolo", "voc", "labelme", "cvat")
+METHODS = ("model", "crcnn")
 CHECKPOINT_EVERY = 50  # frames between intermediate writes of labels.json (what --resume picks up)
 
 
@@ -22,13 +25,26 @@ CHECKPOINT_EVERY = 50  # frames between intermediate writes of labels.json (what
 def label(
     source: opt.SourceArg,
     out: opt.OutDir,
-    fit_seed: Annotated[Optional[Path], typer.Option("--fit", help="Learn the labeller from this COCO file of a few "
-                                                    "images with their apples boxed; saves DIR/labeller.npz.")] = None,
-    model: Annotated[Optional[Path], typer.Option("--model", help="A labeller.npz (or its folder) from an earlier "
-                                                 "--fit. Default: the built-in model.")] = None,
-    no_filter: Annotated[bool, typer.Option("--no-filter", help="Skip the CNN ROI head: no fruit check, no box regression (no torch).")] = False,
-    conf: Annotated[Optional[float], typer.Option("--conf", min=-1.0, max=1.0, callback=opt.finite, help="Keep labels with NCC score >= this "
-                                                 "(default: the threshold chosen when the model was fitted).")] = None,
+    method: Annotated[Optional[str], typer.Option("--method", show_default="model", help="model: boxes and masks "
+                                                  "from a network (the bundled DaSNet-v2, or --model); crcnn: the "
+                                                  "thesis's classical labeller (chosen by itself for --no-filter or "
+                                                  "a labeller.npz --model).")] = None,
+    fit_seed: Annotated[Optional[Path], typer.Option("--fit", help="Adapt the labeller to this COCO file of a few "
+                                                    "images with their apples boxed (masks optional); saves "
+                                                    "DIR/labeller.pt (crcnn: DIR/labeller.npz).")] = None,
+    model: Annotated[Optional[Path], typer.Option("--model", help="A harvest checkpoint, or the folder of an "
+                                                 "earlier --fit (labeller.pt; crcnn: labeller.npz). Default: the "
+                                                 "bundled model.")] = None,
+    no_filter: Annotated[bool, typer.Option("--no-filter", help="crcnn: skip the CNN ROI head: no fruit check, no box regression (no torch).")] = False,
+    conf: Annotated[Optional[float], typer.Option("--conf", min=-1.0, max=1.0, callback=opt.finite, help="Keep labels scoring >= this "
+                                                 "(model: a probability in [0, 1]; crcnn: an NCC value in [-1, 1]; "
+                                                 "default: the threshold chosen when the model was fitted).")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, max=1000, show_default=False,
+                                                  help="--fit --method model: training epochs (default: chosen "
+                                                       "for the number of seed images).")] = None,
+    fit_imgsz: Annotated[Optional[int], typer.Option("--fit-imgsz", min=32, max=2048, callback=opt.stride32,
+                                                     show_default=False, help="--fit --method model: training "
+                                                     "crop size, a multiple of 32 (default 320).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Also write this format into DIR/FORMAT/ (with the images "
                                      "linked beside it): " + ", ".join(FORMATS) + ".")] = "coco",
     workers: Annotated[Optional[int], typer.Option("--workers", min=1, max=opt.MAX_WORKERS, show_default=DEFAULT_WORKERS,
@@ -47,9 +63,11 @@ def label(
     end: opt.End = None,
     limit: opt.Limit = None,
 ) -> None:
-    """Label apples automatically: pixel classes (CCV + HOG, Gaussian mixtures) → patches + circle Hough →
-    NCC box refinement → CNN ROI head (drops non-fruit ROIs, regresses the box onto the fruit). Writes
-    DIR/labels.json (COCO, `score` = NCC per label).
+    """Label apples automatically. --method model (default): boxes and instance masks from the bundled
+    DaSNet-v2 (or --model), `--fit SEED.json` fine-tunes it on a few labelled images of your orchard first.
+    --method crcnn: the thesis's labeller (pixel classes → patches + circle Hough → NCC refinement → CNN ROI
+    head). Writes DIR/labels.json (COCO, `score` per label, masks as RLE where the method has them) and
+    DIR/review.csv (one row per image, the ones most worth correcting first, with the reason).
 
     Example: harvest label samples/images --out runs/labels
 
@@ -62,10 +80,15 @@ def label(
     from harvestcli.core.errors import InputError, UsageError
 
     workers = usable_cores() if workers is None else workers
+    method = _resolve_method(method, no_filter=no_filter, model=model)
+    if method == "model" and conf is not None and not 0.0 <= conf <= 1.0:
+        raise UsageError(f"--conf must be within [0, 1] for --method model (a score), got {conf}")
+    if method == "crcnn" and (epochs is not None or fit_imgsz is not None):
+        raise UsageError("--epochs and --fit-imgsz apply to --method model")
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise UsageError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    if fit_seed is not None and model is not None:
+    if fit_seed is not None and model is not None and method == "crcnn":
         raise UsageError("give either --fit SEED.json (learn a new model) or --model M (reuse one), not both")
     if fit_seed is not None and not fit_seed.is_file():
         raise InputError(fit_seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
@@ -85,6 +108,7 @@ def label(
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.label import Labeller, default_model_path, fit, load_model, save_model
     from harvestcli.core.label.parallel import label_frames
+    from harvestcli.core.label.review import REVIEW_NAME, write_review
     from harvestcli.core.records import CATEGORIES, Annotation, Dataset, ImageEntry
 
     src = open_source(source, opt.source_options(color_topic=color_topic, recursive=recursive, every=every,
@@ -93,7 +117,29 @@ def label(
     out.mkdir(parents=True, exist_ok=True)
     console = stdout_console()
     t_fit = 0.0
-    if fit_seed is not None:
+    fit_info = None
+    if method == "model":
+        from harvestcli.core.label.model_labeller import ModelLabeller
+
+        if fit_seed is not None:
+            from harvestcli.core.label.fit_model import ModelFitConfig, fit_labeller
+
+            t0 = time.perf_counter()
+            fit_info = fit_labeller(fit_seed, out, init=model, config=ModelFitConfig(
+                epochs=epochs, imgsz=fit_imgsz or 320, threads=workers),
+                progress=_FitBar() if not no_progress and not json_out else False)
+            t_fit = time.perf_counter() - t0
+            if not json_out:
+                console.print(f"fitted the labeller on {fit_info['seed_images']} images ({fit_info['seed_boxes']} "
+                              f"boxes) in {t_fit:.1f} s → {fit_info['weights']}; score threshold "
+                              f"{fit_info['threshold']:.2f} (cross-validated F1 {fit_info['cv_f1']:.3f})")
+            model = out
+        _set_threads(workers)
+        mlab = ModelLabeller.load(model, threshold=conf)
+        model_path = mlab.weights
+        threshold = mlab.threshold
+        labeller = None
+    elif fit_seed is not None:
         t0 = time.perf_counter()
         from harvestcli.core.label.fit import FitConfig
 
@@ -110,8 +156,9 @@ def label(
 
         lab_model = shared(("label", str(model_path)), lambda: load_model(model_path))
         model_path = lab_model.path or model_path
-    labeller = Labeller(lab_model, use_filter=not no_filter, threads=2)
-    threshold = lab_model.score_threshold if conf is None else conf
+    if method == "crcnn":
+        labeller = Labeller(lab_model, use_filter=not no_filter, threads=2)
+        threshold = lab_model.score_threshold if conf is None else conf
 
     labels_path = out / "labels.json"
     images: list[ImageEntry] = []
@@ -127,7 +174,8 @@ def label(
 
     args = {  # written with labels.json, so it describes the run that made them (see save)
         "command": "label", "source": str(source), "out": str(out), "fit": str(fit_seed) if fit_seed else None,
-        "model": str(model_path), "filter": labeller.use_filter, "conf": threshold, "format": fmt,
+        "method": method, "model": str(model_path), "filter": labeller is not None and labeller.use_filter,
+        "conf": threshold, "format": fmt,
         "resume": resume, "every": every, "start": start, "end": end, "limit": limit, "color_topic": color_topic,
         "workers": workers, "overlays": overlays,
     }
@@ -155,12 +203,15 @@ def label(
 
     def dataset() -> Dataset:
         return Dataset(images=images, annotations=annotations, categories=[dict(CATEGORIES[0])],
-                       info={"description": "harvest label (automatic labels)", "labeller": str(model_path),
-                             "score": "NCC of the template refinement", "conf": threshold},
+                       info={"description": "harvest label (automatic labels)", "method": method,
+                             "labeller": str(model_path), "conf": threshold,
+                             "score": "NCC of the template refinement" if method == "crcnn" else
+                             "the network's apple confidence"},
                        root=src.image_dir)  # save_coco records it as info.image_root: readers find the images
 
     def save(ds: Dataset) -> None:
         save_coco(labels_path, ds)
+        write_review(out / REVIEW_NAME, review_rows(ds))
         write_yaml(out / "args.yaml", args)
 
     n_new = n_labels = skipped = 0
@@ -177,25 +228,32 @@ def label(
             else:
                 yield frame
 
-    stream = label_frames(todo(), labeller=labeller, model_path=Path(model_path), min_score=threshold, workers=workers)
+    if method == "model":
+        stream = ((frame, r.labels, r.review) for frame, r in mlab.stream(todo()))
+    else:
+        stream = _crcnn_stream(label_frames(todo(), labeller=labeller, model_path=Path(model_path),
+                                            min_score=threshold - CRCNN_MARGIN, workers=workers),
+                               threshold=threshold)
     total = src.count_hint()
     if total is not None:
         total = max(0, total - len(done))
-    for frame, labels in progress(stream, total=total, description="label", enabled=not no_progress):
+    for frame, labels, review in progress(stream, total=total, description="label", enabled=not no_progress):
         extra = {}
         if frame.topic:
             extra = {"source": frame.source, "topic": frame.topic, "stamp_ns": frame.stamp_ns}
+        extra["review"] = review.to_dict()  # what review.csv ranks by (kept here, so --resume ranks every image)
         entry = ImageEntry(id=next_image, file_name=frame.key, width=frame.width, height=frame.height, extra=extra)
         next_image += 1
         images.append(entry)
         for lab in labels:
             x0, y0, x1, y1 = lab.box_xyxy
             ann_extra = {"source": "auto"}
-            if lab.fruit_prob is not None:
+            if getattr(lab, "fruit_prob", None) is not None:
                 ann_extra["fruit_prob"] = round(lab.fruit_prob, 4)
             annotations.append(Annotation(id=next_ann, image_id=entry.id, category_id=1,
                                           bbox_xywh=(round(x0, 2), round(y0, 2), round(x1 - x0, 2), round(y1 - y0, 2)),
-                                          score=round(lab.score, 4), extra=ann_extra))
+                                          score=round(lab.score, 4), rle=getattr(lab, "rle", None),
+                                          extra=ann_extra))
             next_ann += 1
             n_labels += 1
         if overlay_dir is not None:
@@ -217,13 +275,109 @@ def label(
     summary = {
         "command": "label", "labels": str(labels_path), "model": str(model_path), "images": n_new,
         "skipped": skipped, "annotations": n_labels, "total_images": len(images), "total_annotations": len(annotations),
-        "filter": labeller.use_filter, "conf": threshold, "format": fmt, "fit_s": round(t_fit, 2),
+        "method": method, "review": str(out / REVIEW_NAME), "threshold_from": (
+            "--conf" if conf is not None else "fit" if (fit_info or (method == "model" and mlab.sidecar)
+                                                        or (method == "crcnn" and fit_seed)) else "default"),
+        "filter": labeller is not None and labeller.use_filter, "conf": threshold, "format": fmt,
+        "fit_s": round(t_fit, 2),
         "seconds": round(elapsed, 2), "s_per_image": round(elapsed / n_new, 4) if n_new else None,
         "workers": workers, "overlays": str(overlay_dir) if overlay_dir else None,
     }
     if json_out:
         print_json_line(summary)
     else:
-        console.print(f"labelled {n_new} images ({skipped} already done): {n_labels} apples → {labels_path}")
+        console.print(f"labelled {n_new} images ({skipped} already done): {n_labels} apples → {labels_path}; "
+                      f"review list → {out / REVIEW_NAME}")
         if overlay_dir is not None:
             console.print(f"overlays → {overlay_dir}")
+
+
+CRCNN_MARGIN = 0.1  # crcnn: NCC scores within this of the threshold count as near it (review.csv)
+
+
+def _resolve_method(method: str | None, *, no_filter: bool, model: Path | None) -> str:
+    """--method as given, else crcnn for crcnn's own options (--no-filter, a labeller.npz --model), else model."""
+    from harvestcli.core.errors import UsageError
+
+    if method is not None:
+        method = method.lower()
+        if method not in METHODS:
+            raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+        if method == "model" and no_filter:
+            raise UsageError("--no-filter applies to --method crcnn (its CNN ROI head)")
+        return method
+    if no_filter:
+        return "crcnn"
+    if model is not None:
+        m = Path(model)
+        if m.suffix == ".npz" or (m.is_dir() and (m / "labeller.npz").is_file() and not (m / "labeller.pt").is_file()):
+            return "crcnn"
+    return "model"
+
+
+def _set_threads(workers: int) -> None:
+    """--method model runs the network in this process on `workers` threads."""
+    import torch
+
+    torch.set_num_threads(max(1, int(workers)))
+
+
+def _crcnn_stream(stream, *, threshold: float):
+    """(frame, labels >= threshold, review) from crcnn's (frame, labels down to threshold - CRCNN_MARGIN)."""
+    import numpy as np
+
+    from harvestcli.core.label.review import review_image
+
+    for frame, labs in stream:
+        kept = [lab for lab in labs if lab.score >= threshold]
+        review = review_image(boxes=np.array([lab.box_xyxy for lab in labs], float).reshape(-1, 4),
+                              scores=np.array([lab.score for lab in labs], float), threshold=threshold,
+                              margin=CRCNN_MARGIN,
+                              probs=np.array([lab.fruit_prob for lab in kept if lab.fruit_prob is not None], float))
+        yield frame, kept, review
+
+
+def review_rows(ds):
+    """(file_name, ImageReview) per image of labels.json, in its order (an entry from a run before review.csv
+    existed gets its label count and no doubts)."""
+    from harvestcli.core.label.review import ImageReview
+
+    counts: dict[int, int] = {}
+    for a in ds.annotations:
+        counts[a.image_id] = counts.get(a.image_id, 0) + 1
+    rows = []
+    for im in ds.images:
+        r = im.extra.get("review")
+        rows.append((im.file_name, ImageReview.from_dict(r) if isinstance(r, dict) else
+                     ImageReview(n_labels=counts.get(im.id, 0), score=None, reasons="labelled without a review")))
+    return rows
+
+
+class _FitBar:
+    """Progress of `label --fit` (method model) on stderr: a rich bar on a terminal, else a line every 10 s."""
+
+    def __init__(self) -> None:
+        from harvestcli.commands._console import stderr_console
+
+        self.err = stderr_console()
+        self.bar = self.task = None
+        self.last = 0.0
+        self.t0 = time.monotonic()
+
+    def __call__(self, fraction: float, stage: str) -> None:
+        now = time.monotonic()
+        if self.err.is_terminal:
+            if self.bar is None:
+                from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+                self.bar = Progress(TextColumn("[bold]fit"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                                    TextColumn("{task.fields[stage]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                                    console=self.err)
+                self.bar.start()
+                self.task = self.bar.add_task("fit", total=1.0, stage=stage)
+            self.bar.update(self.task, completed=fraction, stage=stage)
+            if fraction >= 1.0:
+                self.bar.stop()
+        elif now - self.last >= 10.0 or fraction >= 1.0:
+            self.last = now
+            self.err.print(f"fit: {fraction:.0%} ({stage}, {now - self.t0:.0f} s)")

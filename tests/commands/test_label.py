@@ -44,7 +44,7 @@ DISCS = [[(60, 70, 24), (200, 90, 30), (120, 230, 20), (260, 250, 26)],
 def test_fit_label_reuse_and_resume(run_cli, tmp_path):
     seed = _write_disc_folder(tmp_path / "imgs", DISCS)
     out = tmp_path / "out"
-    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--fit", seed, "--no-filter", "--json",
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--method", "crcnn", "--fit", seed, "--no-filter", "--json",
                                 "--no-progress")
     assert code == 0, err
     summary = json.loads(stdout.strip().splitlines()[-1])
@@ -57,7 +57,7 @@ def test_fit_label_reuse_and_resume(run_cli, tmp_path):
     for a in labels["annotations"]:
         assert a["category_id"] == 1 and len(a["bbox"]) == 4 and -1 <= a["score"] <= 1 and a["source"] == "auto"
     # reuse the fitted model; resume skips what is there
-    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--model", out, "--no-filter", "--resume",
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--method", "crcnn", "--model", out, "--no-filter", "--resume",
                                 "--json", "--no-progress")
     assert code == 0, err
     again = json.loads(stdout.strip().splitlines()[-1])
@@ -66,8 +66,8 @@ def test_fit_label_reuse_and_resume(run_cli, tmp_path):
 
 def test_other_format_written_beside(run_cli, tmp_path):
     seed = _write_disc_folder(tmp_path / "imgs", DISCS[:1])
-    code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--fit", seed, "--no-filter",
-                           "--format", "yolo", "--no-progress")
+    code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--method", "crcnn", "--fit", seed,
+                           "--no-filter", "--format", "yolo", "--no-progress")
     assert code == 0, err
     assert any((tmp_path / "o" / "yolo").rglob("*.txt"))
 
@@ -76,7 +76,7 @@ def test_default_model_on_sample_tiles(run_cli, tmp_path):
     tiles = SAMPLES / "orchard" / "images"
     if not tiles.is_dir():
         pytest.skip("samples/orchard is absent")
-    code, stdout, err = run_cli("label", tiles, "--out", tmp_path / "o", "--limit", "2", "--no-filter", "--json",
+    code, stdout, err = run_cli("label", tiles, "--out", tmp_path / "o", "--method", "crcnn", "--limit", "2", "--no-filter", "--json",
                                 "--no-progress")
     assert code == 0, err
     assert json.loads(stdout.strip().splitlines()[-1])["images"] == 2
@@ -91,13 +91,13 @@ def test_workers_give_the_same_labels(run_cli, tmp_path):
     outs = []
     for workers in ("1", "2"):
         out = tmp_path / f"w{workers}"
-        code, stdout, err = run_cli("label", tiles, "--out", out, "--limit", "4", "--workers", workers, "--json",
+        code, stdout, err = run_cli("label", tiles, "--out", out, "--method", "crcnn", "--limit", "4", "--workers", workers, "--json",
                                     "--no-progress")
         assert code == 0, err
         assert json.loads(stdout.strip().splitlines()[-1])["workers"] == int(workers)
         outs.append((out / "labels.json").read_bytes())
     assert outs[0] == outs[1]
-    code, stdout, err = run_cli("label", tiles, "--out", tmp_path / "w2", "--limit", "6", "--workers", "2",
+    code, stdout, err = run_cli("label", tiles, "--out", tmp_path / "w2", "--method", "crcnn", "--limit", "6", "--workers", "2",
                                 "--resume", "--json", "--no-progress")
     assert code == 0, err
     again = json.loads(stdout.strip().splitlines()[-1])
@@ -113,19 +113,22 @@ def test_bad_seed_is_exit_3(run_cli, tmp_path, case):
         data = json.loads(seed.read_text())
         data["annotations"][0]["bbox"] = [400, 10, 30, 30]
         seed.write_text(json.dumps(data))
-    code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--fit", seed, "--no-progress")
+    code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--method", "crcnn", "--fit", seed,
+                           "--no-progress")
     assert code == 3, err
     assert "harvest: error:" in err and ("nope.json" in err or "seed.json" in err)
 
 
 def test_fit_and_model_together_is_usage_error(run_cli, tmp_path):
     seed = _write_disc_folder(tmp_path / "imgs", DISCS[:1])
-    code, _, _ = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--fit", seed, "--model", tmp_path)
+    code, _, _ = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--method", "crcnn", "--fit", seed, "--model",
+                        tmp_path)
     assert code == 2
 
 
 def test_conf_outside_the_ncc_range_is_usage_error(run_cli, tmp_path):
     """The score is an NCC value: a threshold outside [-1, 1] would silently keep nothing or everything."""
     for conf in ("2", "-1.5"):
-        code, _, err = run_cli("label", SAMPLES / "orchard" / "images", "--out", tmp_path / "o", "--conf", conf)
+        code, _, err = run_cli("label", SAMPLES / "orchard" / "images", "--out", tmp_path / "o", "--method", "crcnn",
+                            "--conf", conf)
         assert code == 2 and "--conf" in err

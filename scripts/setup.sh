@@ -17,11 +17,12 @@ if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
 fi
 
 # torch is pinned to 2.13.0 in pyproject.toml: the CPU build on this machine's disk satisfies it. When everything
-# is already installed this only checks the requirements and refreshes the editable install (seconds).
+# is already installed this only checks the requirements and refreshes the editable install (seconds). The
+# cluster extra (ray, for --engine ray) is installed too, so CI runs the Ray tests.
 log=$(mktemp)
-if ! "$PY" -m pip install -q --disable-pip-version-check -e '.[dev]' >"$log" 2>&1; then
+if ! "$PY" -m pip install -q --disable-pip-version-check -e '.[dev,cluster]' >"$log" 2>&1; then
   cat "$log" >&2
-  echo "setup: pip install -e '.[dev]' failed" >&2
+  echo "setup: pip install -e '.[dev,cluster]' failed" >&2
   exit 1
 fi
 rm -f "$log"

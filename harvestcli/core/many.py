@@ -173,8 +173,10 @@ def run_unit(job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
     fn = _UNIT_FUNCTIONS[job.command]
     out = Path(job.out) / name
     mark = Path(job.out) / MARKS_DIR / f"{name}.started"
-    retry = mark.is_file() and mark.read_text(encoding="utf-8").strip() == job.run_id
-    if not retry:
+    # a retry (Ray restarted a dead worker) resumes what the lost attempt wrote; one that wrote nothing starts fresh
+    retry = (mark.is_file() and mark.read_text(encoding="utf-8").strip() == job.run_id
+             and out.is_dir() and any(out.iterdir()))
+    if not mark.is_file():
         mark.parent.mkdir(parents=True, exist_ok=True)
         mark.write_text(job.run_id + "\n", encoding="utf-8")
     if job.die_once and not os.path.exists(job.die_once):

@@ -144,3 +144,12 @@ def test_engine_ray_without_ray_says_how_to_install_it(run_cli, tmp_path, monkey
 def _single(run_cli, src, out):
     assert run_cli("extract", src, "--out", out, "--no-progress", "--limit", "2")[0] == 0
     return out
+
+
+def test_ray_is_imported_only_for_engine_ray(tmp_path):
+    import subprocess
+
+    code = ("import sys; from harvestcli.cli import main; "
+            f"rc = main(['extract', {str(FOLDER)!r}, {str(ROS1)!r}, '--out', {str(tmp_path / 'o')!r}, "
+            "'--no-progress', '--limit', '1']); assert rc == 0, rc; assert 'ray' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, timeout=120)

@@ -1,0 +1,95 @@
+"""--engine ray (issue #26): the same bytes per source as --engine local, the manifest, and a worker killed on
+its first unit (the HARVEST_TEST_RAY_DIE_ONCE hook) retried by Ray with nothing lost or written twice. One local
+Ray for the whole module (starting one costs seconds); skipped where the `cluster` extra is not installed."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+SAMPLES = Path(__file__).resolve().parents[2] / "samples"
+SOURCES = (SAMPLES / "synth", SAMPLES / "synth_ros1" / "recording.bag", SAMPLES / "synth_ros2" / "recording")
+NAMES = ("synth", "recording", "recording_2")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
+    yield ray
+    ray.shutdown()
+
+
+def tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def units(out: Path) -> list[dict]:
+    return [{k: v for k, v in u.items() if k != "seconds"}
+            for u in json.loads((out / "manifest.json").read_text())["units"]]
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    """--engine local's outputs, at the path the Ray runs then write to (args.yaml names it), on one thread as each
+    Ray worker runs (float sums depend on the thread count: the bytes are the same for the same threads)."""
+    import shutil
+
+    import torch
+
+    from harvestcli.cli import main
+
+    base = tmp_path_factory.mktemp("many")
+    import os
+
+    threads, policy = torch.get_num_threads(), os.environ.get("OMP_WAIT_POLICY")
+    torch.set_num_threads(1)
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # as a fresh `harvest` process (and each Ray worker) sets it
+    try:
+        assert main(["detect", *map(str, SOURCES), "--out", str(base / "o"), "--no-progress", "--limit", "2",
+                     "--json"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+        if policy is None:
+            os.environ.pop("OMP_WAIT_POLICY")
+        else:
+            os.environ["OMP_WAIT_POLICY"] = policy
+    shutil.move(base / "o", base / "local")
+    return base
+
+
+def _detect(run_cli, base, *extra):
+    import shutil
+
+    shutil.rmtree(base / "o", ignore_errors=True)
+    return run_cli("detect", *SOURCES, "--out", base / "o", "--no-progress", "--limit", "2", "--engine", "ray",
+                   "--ray-workers", "2", "--threads-per-worker", "1", *extra)
+
+
+def test_ray_gives_the_bytes_of_local(local_ray, local_run, run_cli, tmp_path):
+    out, local = local_run / "o", local_run / "local"
+    code, stdout, err = _detect(run_cli, local_run, "--json")
+    assert code == 0, err
+    assert json.loads(stdout.strip().splitlines()[-1])["engine"] == "ray"
+    for name in NAMES:
+        assert tree(out / name) == tree(local / name)
+    assert units(out) == units(local)
+    assert json.loads((out / "manifest.json").read_text())["engine"] == "ray"
+
+
+def test_a_worker_killed_mid_run_is_retried_with_the_same_outputs(local_ray, local_run, run_cli, tmp_path,
+                                                                   monkeypatch):
+    marker = tmp_path / "died"
+    monkeypatch.setenv("HARVEST_TEST_RAY_DIE_ONCE", str(marker))
+    out, local = local_run / "o", local_run / "local"
+    code, _, err = _detect(run_cli, local_run)
+    assert code == 0, err
+    assert marker.is_file()  # a worker did die
+    for name in NAMES:
+        assert tree(out / name) == tree(local / name)
+    assert units(out) == units(local)

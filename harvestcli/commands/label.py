@@ -135,7 +135,9 @@ def label(
                               f"{fit_info['threshold']:.2f} (cross-validated F1 {fit_info['cv_f1']:.3f})")
             model = out
         _set_threads(workers)
-        mlab = ModelLabeller.load(model, threshold=conf)
+        from harvestcli.core.many import shared
+
+        mlab = shared(("label-model", str(model), conf), lambda: ModelLabeller.load(model, threshold=conf))
         model_path = mlab.weights
         threshold = mlab.threshold
         labeller = None

@@ -111,3 +111,122 @@ def test_model_conf_outside_0_1_is_usage_error(run_cli, tmp_path):
     _write_disc_folder(tmp_path / "imgs", DISCS[:1])
     code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--conf", "-0.5")
     assert code == 2 and "--conf" in err
+
+
+# -- --fit (method model) -------------------------------------------------------------------------------------------
+
+def _blue_discs(folder, n: int, seed0: int, size: int = 128):
+    """Blue 'apples' on green noise (the bundled segmenter finds none) + their COCO file."""
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    images, anns = [], []
+    yy, xx = np.mgrid[:size, :size]
+    for i in range(n):
+        rng = np.random.default_rng(seed0 + i)
+        img = np.zeros((size, size, 3), np.float32)
+        img[..., 1] = 110 + 50 * rng.random((size, size))
+        img[..., 0] = 40 + 30 * rng.random((size, size))
+        img[..., 2] = 30 + 30 * rng.random((size, size))
+        img = cv2.GaussianBlur(img, (0, 0), 2.0)
+        for _ in range(3):
+            r = int(rng.integers(10, 18))
+            cx, cy = (int(v) for v in rng.integers(r, size - r, 2))
+            d2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / float(r * r)
+            inside = d2 <= 1
+            img[inside] = np.stack([40 * (1 - .3 * d2), 60 * (1 - .3 * d2), 210 * (1 - .3 * d2)], -1)[inside]
+            anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": 1,
+                         "bbox": [cx - r, cy - r, 2 * r, 2 * r]})
+        name = f"img_{i}.png"
+        cv2.imwrite(str(folder / name), cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        images.append({"id": i + 1, "file_name": name, "width": size, "height": size})
+    seed = folder / "seed.json"
+    seed.write_text(json.dumps({"images": images, "annotations": anns, "categories": [{"id": 1, "name": "apple"}]}))
+    return seed
+
+
+def _f1(labeller, gt_json) -> float:
+    import cv2
+
+    from harvestcli.core.io.formats import load_dataset
+    from harvestcli.core.metrics.detection import counts_at, match_images, summarise_counts
+    from harvestcli.core.records import Annotation, Dataset
+
+    gt = load_dataset(gt_json)
+    anns = []
+    for im in gt.images:
+        img = np.ascontiguousarray(cv2.imread(str(gt_json.parent / im.file_name))[..., ::-1])
+        for lab in labeller.label(img).labels:
+            x0, y0, x1, y1 = lab.box_xyxy
+            anns.append(Annotation(id=len(anns) + 1, image_id=im.id, category_id=1,
+                                   bbox_xywh=(x0, y0, x1 - x0, y1 - y0), score=lab.score))
+    matches = match_images(gt, Dataset(images=gt.images, annotations=anns, categories=gt.categories), iou_thr=0.5)
+    return summarise_counts(counts_at(matches, conf_thr=0.0))["f1"]
+
+
+def test_fit_raises_f1_on_held_back_images(tmp_path):
+    """Fine-tuned on 4 seed images, the labeller finds the held-back images' blue apples the bundled one misses;
+    the threshold it saves is the cross-validated one."""
+    from harvestcli.core.label.fit_model import ModelFitConfig, fit_labeller
+    from harvestcli.core.label.model_labeller import ModelLabeller
+
+    seed = _blue_discs(tmp_path / "seed", 4, 0)
+    held = _blue_discs(tmp_path / "held", 3, 100)
+    before = _f1(ModelLabeller.load(None, imgsz=128), held)
+    info = fit_labeller(seed, tmp_path / "out", config=ModelFitConfig(epochs=1, repeat=4, imgsz=96, folds=2,
+                                                                       lr=2e-3))
+    sidecar = json.loads((tmp_path / "out" / "labeller.pt.json").read_text())
+    assert sidecar["threshold"] == info["threshold"] and sidecar["cv"]["folds"] == 2 and sidecar["seed_images"] == 4
+    fitted = ModelLabeller.load(tmp_path / "out", imgsz=128)
+    assert fitted.threshold == sidecar["threshold"]
+    after = _f1(fitted, held)
+    assert after >= before + 0.1, (before, after)
+    assert not (tmp_path / "out" / ".fit").exists()
+
+
+def test_fit_from_the_command_and_reuse_uses_the_sidecar_threshold(run_cli, tmp_path):
+    seed = _blue_discs(tmp_path / "imgs", 2, 0)
+    out = tmp_path / "out"
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--fit", seed, "--epochs", "1",
+                                "--fit-imgsz", "64", "--json", "--no-progress")
+    assert code == 0, err
+    s = _summary(stdout)
+    sidecar = json.loads((out / "labeller.pt.json").read_text())
+    assert s["method"] == "model" and s["threshold_from"] == "fit" and s["conf"] == sidecar["threshold"]
+    assert (out / "labeller.pt").is_file() and sidecar["schedule"]["epochs"] == 1
+    # reuse with --model DIR: the sidecar's threshold decides which labels are kept
+    sidecar["threshold"] = 0.9
+    (out / "labeller.pt.json").write_text(json.dumps(sidecar))
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "again", "--model", out, "--json",
+                                "--no-progress")
+    assert code == 0, err
+    s = _summary(stdout)
+    assert s["conf"] == 0.9 and s["threshold_from"] == "fit"
+    labels = json.loads((tmp_path / "again" / "labels.json").read_text())
+    assert all(a["score"] >= 0.9 for a in labels["annotations"])
+
+
+@pytest.mark.parametrize("case", ["no_boxes", "images_missing", "missing_seed", "evil_model"])
+def test_fit_bad_input_is_exit_3_one_line(run_cli, tmp_path, capsys, case):
+    seed = _blue_discs(tmp_path / "imgs", 1, 0)
+    extra = []
+    name = seed.name
+    if case == "no_boxes":
+        data = json.loads(seed.read_text())
+        data["annotations"] = []
+        seed.write_text(json.dumps(data))
+    elif case == "images_missing":
+        (tmp_path / "imgs" / "img_0.png").rename(tmp_path / "elsewhere.png")
+        (tmp_path / "imgs" / "other.png").write_bytes((tmp_path / "elsewhere.png").read_bytes())
+    elif case == "missing_seed":
+        seed = tmp_path / "nope.json"
+        name = seed.name
+    else:
+        evil = tmp_path / "evil.pt"
+        evil.write_bytes(pickle.dumps({"format": "harvestcli-detector", "x": _Boom()}))
+        extra, name = ["--model", evil], evil.name
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "o", "--fit", seed, *extra,
+                                "--epochs", "1", "--fit-imgsz", "64", "--no-progress")
+    _one_line_exit_3(code, err, name)
+    assert "this pickle ran code" not in stdout + err + capsys.readouterr().out
+    assert not (tmp_path / "o" / "labeller.pt").exists()

@@ -1,0 +1,256 @@
+"""`harvest label --fit SEED.json` for `--method model`: adapt a harvest network to a new orchard from a few images.
+
+    info = fit_labeller("seed.json", "runs/labels")   # -> runs/labels/labeller.pt + labeller.pt.json
+
+1. The seed (COCO or any format harvest reads: apple boxes, masks optional) is checked: it must box at least one
+   apple, and every image file must be found (InputError naming the file otherwise).
+2. The threshold is calibrated by k-fold cross-validation across the seed images: for each fold the network is
+   fine-tuned from the start weights on the other folds, the fold's images are predicted, and the threshold that
+   maximises the mean per-image F1 (IoU 0.5) over all held-out images is the labeller's. The images being
+   labelled are never used.
+3. The network is fine-tuned on every seed image with the same schedule and saved as DIR/labeller.pt (a harvest
+   checkpoint, loaded without pickle code), beside DIR/labeller.pt.json: what it was fitted on, the threshold,
+   the cross-validated figures, the schedule.
+
+Training is harvest's own (`core.nn.train.train`): from the bundled DaSNet-v2 (or the --model checkpoint), the
+training augmentation (crop at 50-150 %, flips, rotation, colour), each seed image repeated within an epoch, a
+small learning rate, the backbone frozen for the first two thirds (DaSNet-v2's default with a warm start), no
+validation split (the last epoch is kept). The schedule is chosen for 5-40 images: about
+`IMAGE_STEPS` image presentations per training, whatever the number of images.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from harvestcli.core.errors import InputError
+
+from .model_labeller import SIDECAR_NAME, WEIGHTS_NAME, resolve_model_path
+
+IMAGE_STEPS = 480  # image presentations per training (each seed image ~IMAGE_STEPS / n times)
+WORK_DIR = ".fit"  # DIR/.fit/: the fold runs, removed when the fit is done
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelFitConfig:
+    epochs: int | None = None  # None: 8 (see schedule)
+    repeat: int | None = None  # each seed image this many times per epoch (None: see schedule)
+    imgsz: int = 320
+    batch: int = 4
+    lr: float = 3e-4
+    folds: int = 3
+    threads: int | None = 2
+    seed: int = 0
+    device: str = "cpu"
+    image_steps: int = IMAGE_STEPS
+
+    def schedule(self, n_images: int) -> tuple[int, int]:
+        """(epochs, repeat) for `n_images` training images: given epochs are passes over the seed (repeat 1
+        unless given); by default 8 epochs, each showing every image about IMAGE_STEPS / n / 8 times."""
+        if self.epochs is not None:
+            return self.epochs, self.repeat or 1
+        epochs = 8
+        repeat = self.repeat or max(1, min(20, math.ceil(self.image_steps / max(1, n_images) / epochs)))
+        return epochs, repeat
+
+
+def load_seed(seed: str | Path):
+    """The seed Dataset with absolute image paths; InputError (naming the seed) for no boxes or missing images."""
+    from harvestcli.core.io.formats import load_dataset
+    from harvestcli.core.nn.train import _check_images, merge_datasets
+
+    seed = Path(seed)
+    if not seed.is_file():
+        raise InputError(seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
+    ds = load_dataset(seed)
+    if not ds.images:
+        raise InputError(seed, "lists no images")
+    apples = [a for a in ds.annotations if a.category_id == 1 and not a.iscrowd]
+    if not apples:
+        raise InputError(seed, "boxes no apples (the seed needs at least one apple box, category 1)")
+    _check_images(ds, str(seed))
+    return merge_datasets([ds])
+
+
+def _subset(ds, image_ids: set[int]):
+    from harvestcli.core.records import Dataset
+
+    return Dataset(images=[im for im in ds.images if im.id in image_ids],
+                   annotations=[a for a in ds.annotations if a.image_id in image_ids],
+                   categories=list(ds.categories), root=ds.root)
+
+
+def _write(ds, path: Path) -> Path:
+    from harvestcli.core.io.formats.coco import save_coco
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_coco(path, ds)
+    return path
+
+
+def folds_of(n: int, k: int, *, seed: int) -> list[np.ndarray]:
+    """k folds (index arrays) of n items, shuffled with `seed`; k is cut to n."""
+    order = np.random.default_rng(seed).permutation(n)
+    return [f for f in np.array_split(order, max(2, min(k, n))) if len(f)]
+
+
+def _train_once(data: Path, out: Path, *, init: Path, config: ModelFitConfig, n_images: int,
+                on_event: Callable[[dict[str, Any]], None] | None) -> Path:
+    """Fine-tune from `init` on `data`; the last epoch's weights."""
+    from harvestcli.core.nn.checkpoint import load_checkpoint
+    from harvestcli.core.nn.train import TrainConfig, train
+
+    mc = load_checkpoint(init)["model_config"]
+    epochs, repeat = config.schedule(n_images)
+    tc = TrainConfig(data=[str(data)] * repeat, out=str(out), model=mc.model, backbone=mc.backbone, width=mc.width,
+                     init=str(init), epochs=epochs, batch=config.batch, imgsz=config.imgsz, val_imgsz=config.imgsz,
+                     lr=config.lr, lr_decay=0.85, seed=config.seed, device=config.device, threads=config.threads,
+                     val_fraction=0.0, neck_channels=mc.neck_channels, category_ids=list(mc.category_ids),
+                     min_visible=0.25)
+    copied: dict[str, int] = {}
+
+    def cb(ev: dict[str, Any]) -> None:
+        if ev["event"] == "init":
+            copied.update(tensors=ev["tensors"], of=ev["of"])
+        if on_event is not None:
+            on_event(ev)
+
+    train(tc, callback=cb)
+    if copied and copied["tensors"] < copied["of"]:
+        raise InputError(init, f"gives only {copied['tensors']} of the {copied['of']} tensors of a "
+                         f"{mc.model} to fine-tune (another design than harvest trains)")
+    return out / "weights" / "last.pt"
+
+
+def _predict(weights: Path, ds, *, imgsz: int, device: str):
+    """Predictions (a Dataset with `ds`'s image ids, scores down to 0.01) of `weights` on `ds`'s images."""
+    import cv2
+
+    from harvestcli.core.io.formats._common import image_source_path
+    from harvestcli.core.records import Annotation, Dataset
+
+    from .model_labeller import ModelLabeller
+
+    lab = ModelLabeller.load(weights, threshold=0.01, imgsz=imgsz, device=device, margin=0.0)
+    anns = []
+    for im in ds.images:
+        bgr = cv2.imread(str(image_source_path(ds, im)), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(image_source_path(ds, im), "cannot be read as an image")
+        batch, params = lab.detector.preprocess([np.ascontiguousarray(bgr[..., ::-1])])
+        raw = lab.detector.forward(batch)
+        from harvestcli.core.predict import Detector
+
+        boxes, scores, _ = Detector.postprocess(lab.detector, getattr(raw, "det", raw), params=params,
+                                                sizes_hw=[bgr.shape[:2]])[0]
+        for b, s in zip(np.asarray(boxes, np.float64), np.asarray(scores, np.float64)):
+            anns.append(Annotation(id=len(anns) + 1, image_id=im.id, category_id=1,
+                                   bbox_xywh=(b[0], b[1], b[2] - b[0], b[3] - b[1]), score=float(s)))
+    return Dataset(images=list(ds.images), annotations=anns, categories=list(ds.categories), root=ds.root)
+
+
+def best_threshold(gt, pred, *, grid: np.ndarray | None = None) -> tuple[float, dict[str, Any]]:
+    """The score threshold maximising mean per-image F1 (IoU 0.5) of `pred` against `gt`, and its figures."""
+    from harvestcli.core.metrics.detection import counts_at, match_images, summarise_counts
+
+    grid = np.round(np.arange(0.05, 0.951, 0.01), 2) if grid is None else grid
+    apples = replace(gt, annotations=[a for a in gt.annotations if a.category_id == 1])
+    matches = match_images(apples, pred, iou_thr=0.5)
+    best_t, best = 0.5, None
+    for t in grid:
+        s = summarise_counts(counts_at(matches, conf_thr=float(t)))
+        if s.get("f1") is not None and (best is None or s["f1"] > best["f1"] + 1e-12):
+            best_t, best = float(t), s
+    best = best or {}
+    return best_t, {k: best.get(k) for k in ("f1", "precision", "recall", "f1_pooled")}
+
+
+def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None = None,
+                 config: ModelFitConfig | None = None, progress: bool | Callable[[float, str], None] = False,
+                 ) -> dict[str, Any]:
+    """Fit DIR/labeller.pt (+ sidecar) from `seed`, starting from `init` (None: the bundled segmenter; a folder
+    or file as --model takes). `progress`: a function (fraction done, stage) or True for none here (the command
+    renders it). Returns the sidecar's content plus `weights`."""
+    from harvestcli.core.atomic import write_json
+    from harvestcli.core.nn.checkpoint import load_checkpoint
+
+    config = config or ModelFitConfig()
+    out = Path(out)
+    init_path, init_sidecar = resolve_model_path(init)
+    load_checkpoint(init_path)  # not a harvest checkpoint (or code in a pickle): refused before any work
+    ds = load_seed(seed)
+    n = len(ds.images)
+    work = out / WORK_DIR
+    if work.exists():
+        shutil.rmtree(work)
+    folds = folds_of(n, config.folds, seed=config.seed) if n >= 2 else []
+    runs = len(folds) + 1
+    epochs, _ = config.schedule(n)
+    report = progress if callable(progress) else None
+    t0 = time.perf_counter()
+
+    def tracker(run: int, stage: str) -> Callable[[dict[str, Any]], None]:
+        def on_event(ev: dict[str, Any]) -> None:
+            if report is not None and ev["event"] == "batch":
+                done = (run + (ev["epoch"] - 1 + ev["batch"] / max(1, ev["batches"])) / epochs) / runs
+                report(min(1.0, done), stage)
+        return on_event
+
+    ids = [im.id for im in ds.images]
+    held_preds, held_ids = [], []
+    for k, fold in enumerate(folds):
+        test_ids = {ids[i] for i in fold}
+        train_ds = _subset(ds, set(ids) - test_ids)
+        data = _write(train_ds, work / f"fold{k + 1}" / "seed.json")
+        w = _train_once(data, work / f"fold{k + 1}" / "run", init=init_path, config=config,
+                        n_images=len(train_ds.images), on_event=tracker(k, f"cross-validation {k + 1}/{len(folds)}"))
+        held_preds.append(_predict(w, _subset(ds, test_ids), imgsz=config.imgsz * 2, device=config.device))
+        held_ids.append(test_ids)
+    if folds:
+        from harvestcli.core.records import Dataset
+
+        anns = [a for p in held_preds for a in p.annotations]
+        pred = Dataset(images=list(ds.images), annotations=[replace(a, id=i + 1) for i, a in enumerate(anns)],
+                       categories=list(ds.categories), root=ds.root)
+        threshold, cv = best_threshold(ds, pred)
+    else:
+        threshold, cv = 0.5, {"f1": None, "precision": None, "recall": None, "f1_pooled": None}
+    data = _write(ds, work / "all" / "seed.json")
+    w = _train_once(data, work / "all" / "run", init=init_path, config=config, n_images=n,
+                    on_event=tracker(len(folds), "fit"))
+    out.mkdir(parents=True, exist_ok=True)
+    weights = out / WEIGHTS_NAME
+    from harvestcli.core.atomic import atomic_path
+
+    with atomic_path(weights) as tmp:
+        shutil.copyfile(w, tmp)
+    schedule_epochs, repeat = config.schedule(n)
+    info = {
+        "format": "harvestcli-labeller", "version": 1, "method": "model",
+        "seed": str(Path(seed).resolve()), "seed_images": n,
+        "seed_boxes": sum(1 for a in ds.annotations if a.category_id == 1 and not a.iscrowd),
+        "seed_masks": sum(1 for a in ds.annotations if a.category_id == 1 and a.rle is not None),
+        "seed_files": [im.file_name for im in ds.images],
+        "init": str(init_path), "init_threshold": (init_sidecar or {}).get("threshold"),
+        "threshold": threshold, "imgsz": config.imgsz * 2,
+        "cv": {"folds": len(folds), "iou": 0.5, **cv},
+        "schedule": {**{k: v for k, v in asdict(config).items() if k not in ("device",)}, "epochs": schedule_epochs,
+                     "repeat": repeat},
+        "fit_s": round(time.perf_counter() - t0, 1),
+    }
+    write_json(out / SIDECAR_NAME, info, indent=2)
+    shutil.rmtree(work, ignore_errors=True)
+    if report is not None:
+        report(1.0, "fit")
+    return {**info, "weights": str(weights)}
+
+
+__all__ = ["ModelFitConfig", "best_threshold", "fit_labeller", "folds_of", "load_seed"]

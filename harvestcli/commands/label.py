@@ -92,6 +92,14 @@ def label(
         raise UsageError("give either --fit SEED.json (learn a new model) or --model M (reuse one), not both")
     if fit_seed is not None and not fit_seed.is_file():
         raise InputError(fit_seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
+    if method == "model":  # a bad seed or --model fails before DIR is claimed
+        from harvestcli.core.label.model_labeller import check_model
+
+        check_model(model)
+        if fit_seed is not None:
+            from harvestcli.core.label.fit_model import load_seed
+
+            load_seed(fit_seed)
     from harvestcli.core.paths import check_output_dir, claim_output_dir
 
     check_output_dir(out)  # a wrong-kind output fails now, not after labelling every frame

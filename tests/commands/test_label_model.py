@@ -105,6 +105,7 @@ def test_model_that_is_not_a_harvest_checkpoint_is_exit_3(run_cli, tmp_path, cap
                                 "--no-progress")
     _one_line_exit_3(code, err, model.name)
     assert "this pickle ran code" not in stdout + err + capsys.readouterr().out
+    assert not (tmp_path / "o").exists()
 
 
 def test_model_conf_outside_0_1_is_usage_error(run_cli, tmp_path):
@@ -229,4 +230,4 @@ def test_fit_bad_input_is_exit_3_one_line(run_cli, tmp_path, capsys, case):
                                 "--epochs", "1", "--fit-imgsz", "64", "--no-progress")
     _one_line_exit_3(code, err, name)
     assert "this pickle ran code" not in stdout + err + capsys.readouterr().out
-    assert not (tmp_path / "o" / "labeller.pt").exists()
+    assert not (tmp_path / "o").exists()

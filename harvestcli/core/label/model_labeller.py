@@ -84,6 +84,14 @@ def resolve_model_path(path: str | Path | None) -> tuple[Path, dict[str, Any] | 
     return weights, sidecar
 
 
+def check_model(path: str | Path | None) -> None:
+    """InputError naming the file when --model `path` is not a harvest checkpoint or labeller folder (read with
+    torch's weights-only loader: a pickle that would run code is refused unread)."""
+    from harvestcli.core.nn.checkpoint import load_checkpoint
+
+    load_checkpoint(resolve_model_path(path)[0])
+
+
 class ModelLabeller:
     """A harvest network as a labeller: `label(image)` for an array, `stream(frames)` for a source's frames."""
 
@@ -183,5 +191,5 @@ class ModelLabeller:
                 "fitted": bool(self.sidecar)}
 
 
-__all__ = ["ModelLabel", "ModelLabeller", "ModelResult", "SIDECAR_NAME", "WEIGHTS_NAME", "default_weights",
+__all__ = ["check_model", "ModelLabel", "ModelLabeller", "ModelResult", "SIDECAR_NAME", "WEIGHTS_NAME", "default_weights",
            "resolve_model_path"]

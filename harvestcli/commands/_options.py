@@ -155,6 +155,8 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
         params = []
         for p in sig.parameters.values():
             ann = hints.get(p.name, p.annotation)
+            if p.name in (per_source_inputs or {}):
+                ann = _dir_ok(ann)  # it may name an earlier many-source run's DIR
             params.append(p.replace(name="sources", annotation=SourcesArg) if p.name == "source"
                           else p.replace(annotation=ann))
         for name, ann, default in (("engine", EngineOpt, "local"), ("ray_address", RayAddress, None),
@@ -212,6 +214,19 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
         return wrapper
 
     return deco
+
+
+def _dir_ok(ann):
+    """`ann` (Annotated[T, typer.Option(...)]) with the option accepting a folder too."""
+    import copy
+    import typing
+
+    base, *extras = typing.get_args(ann)
+    extras = [copy.copy(e) for e in extras]
+    for e in extras:
+        if getattr(e, "dir_okay", None) is False:
+            e.dir_okay = True
+    return Annotated[(base, *extras)] if extras else ann
 
 
 def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, out_param, InputError):

@@ -342,14 +342,31 @@ class _Worker:
     def __init__(self, threads: int) -> None:
         global _SHARED
         _SHARED = {}
-        os.environ["OMP_NUM_THREADS"] = str(threads)
+        self.threads = threads
+        os.environ["OMP_NUM_THREADS"] = str(threads)  # torch, when a unit imports it, starts with these
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-        import torch  # noqa: PLC0415
-
-        torch.set_num_threads(threads)
 
     def run(self, job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
+        import sys
+
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(self.threads)
         return run_unit(job, name, source, resume)
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """HarvestError at once for a HOST:PORT (or ray://HOST:PORT) nothing listens on: Ray itself retries for
+    minutes, printing warnings. `auto` is left to Ray (it fails fast when no cluster runs here)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    if address == "auto" or ":" not in hostport:
+        return
+    host, _, port = hostport.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except (OSError, ValueError) as err:
+        raise HarvestError(f"cannot reach Ray at {address}: {getattr(err, 'strerror', None) or err}") from None
 
 
 def _run_ray(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any]], bool],
@@ -365,6 +382,7 @@ def _run_ray(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                   "logging_level": logging.ERROR, "configure_logging": True}
         if opts.address:
+            _check_reachable(opts.address)
             kwargs["address"] = opts.address
         else:
             kwargs["num_cpus"] = max(usable_cores(), (opts.workers or 1) * threads)

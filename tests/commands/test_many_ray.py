@@ -71,6 +71,19 @@ def _detect(run_cli, base, *extra):
                    "--ray-workers", "2", "--threads-per-worker", "1", *extra)
 
 
+def test_an_address_nothing_listens_on_fails_at_once(run_cli, tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a free port, closed again
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    if ray.is_initialized():
+        pytest.skip("a Ray is already running in this process")
+    code, _, err = run_cli("extract", *SOURCES, "--out", tmp_path / "o", "--engine", "ray", "--ray-address",
+                           f"127.0.0.1:{port}")
+    assert code == 4 and "cannot reach Ray" in err and len(err.strip().splitlines()) == 1
+
+
 def test_ray_gives_the_bytes_of_local(local_ray, local_run, run_cli, tmp_path):
     out, local = local_run / "o", local_run / "local"
     code, stdout, err = _detect(run_cli, local_run, "--json")
@@ -82,14 +95,22 @@ def test_ray_gives_the_bytes_of_local(local_ray, local_run, run_cli, tmp_path):
     assert json.loads((out / "manifest.json").read_text())["engine"] == "ray"
 
 
-def test_a_worker_killed_mid_run_is_retried_with_the_same_outputs(local_ray, local_run, run_cli, tmp_path,
-                                                                   monkeypatch):
-    marker = tmp_path / "died"
+def test_a_worker_killed_mid_run_is_retried_with_the_same_outputs(local_ray, local_run, run_cli, monkeypatch):
+    from harvestcli.cli import main
+
+    args = ["extract", *map(str, SOURCES), "--out", str(local_run / "x"), "--no-progress", "--limit", "2"]
+    assert main(args) == 0
+    local = tree(local_run / "x")
+    marker = local_run / "died"
     monkeypatch.setenv("HARVEST_TEST_RAY_DIE_ONCE", str(marker))
-    out, local = local_run / "o", local_run / "local"
-    code, _, err = _detect(run_cli, local_run)
+    import shutil
+
+    shutil.rmtree(local_run / "x")
+    code, _, err = run_cli(*args, "--engine", "ray", "--ray-workers", "2")
     assert code == 0, err
-    assert marker.is_file()  # a worker did die
-    for name in NAMES:
-        assert tree(out / name) == tree(local / name)
-    assert units(out) == units(local)
+    assert marker.is_file()  # a worker did die, on its first unit
+    got = tree(local_run / "x")
+    assert json.loads(got.pop("manifest.json"))["engine"] == "ray"
+    local.pop("manifest.json")
+    assert got == local
+    assert [u["status"] for u in units(local_run / "x")] == ["done"] * 3

@@ -153,3 +153,21 @@ def test_ray_is_imported_only_for_engine_ray(tmp_path):
             f"rc = main(['extract', {str(FOLDER)!r}, {str(ROS1)!r}, '--out', {str(tmp_path / 'o')!r}, "
             "'--no-progress', '--limit', '1']); assert rc == 0, rc; assert 'ray' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, timeout=120)
+
+
+def test_model_fruits_reads_each_sources_predictions_from_an_earlier_many_source_run(run_cli, tmp_path):
+    seg, fruits = tmp_path / "seg", tmp_path / "fruits"
+    srcs = (ROS1, ROS2)
+    code, _, err = run_cli("segment", *srcs, "--out", seg, "--no-progress", "--limit", "1")
+    assert code == 0, err
+    code, _, err = run_cli("model-fruits", *srcs, "--predictions", seg, "--out", fruits, "--no-progress",
+                           "--limit", "1")
+    assert code == 0, err
+    for name in ("recording", "recording_2"):
+        assert (fruits / name / "fruits.json").is_file()
+    # the same as one source's model-fruits on its own predictions
+    single = tmp_path / "single.json"
+    assert run_cli("model-fruits", ROS1, "--predictions", seg / "recording" / "predictions.json", "--out", single,
+                   "--no-progress", "--limit", "1")[0] == 0
+    a, b = (json.loads(p.read_text()) for p in (single, fruits / "recording" / "fruits.json"))
+    assert a.get("fruits", a) == b.get("fruits", b)

@@ -193,6 +193,8 @@ def run_unit(job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
         return {"status": "failed", "reason": _one_line(f"{where}{err.strerror or err}"), "counts": {},
                 "seconds": _secs(t0)}
     except Exception as err:  # noqa: BLE001 - one bad source must not stop the others; named in the manifest
+        if os.environ.get("HARVEST_DEBUG", "") not in ("", "0"):
+            raise  # the traceback, as for one source
         return {"status": "failed", "reason": _one_line(f"{type(err).__name__}: {err}"), "counts": {},
                 "seconds": _secs(t0)}
     mark.unlink(missing_ok=True)

@@ -8,7 +8,6 @@ import json
 import sys
 from pathlib import Path
 
-import pytest
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 FOLDER = SAMPLES / "synth"

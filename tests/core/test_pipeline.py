@@ -78,7 +78,6 @@ def _options(d: Path):
 def _config(**kw):
     from harvestcli.core.pipeline import RunConfig
     from harvestcli.core.predict import PredictConfig
-    from harvestcli.core.workspace import WorkspaceConfig
 
     # min_points 10: 160x120 frames put fewer points in a 5 cm voxel than 640x480 ones
     return RunConfig(predict=PredictConfig(device="cpu"), workspace=_workspace(), **kw)
@@ -206,7 +205,7 @@ def test_same_files_as_the_stage_commands(run_dir, synth, tmp_path):
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.fruits.run import run_model_fruits
     from harvestcli.core.planning import plan_files
-    from harvestcli.core.workspace import WorkspaceConfig, run_build_octree
+    from harvestcli.core.workspace import run_build_octree
 
     preds = run_dir / "predictions.json"
     run_model_fruits(synth / "color", predictions_path=preds, out_path=tmp_path / "fruits.json", config=FruitConfig(),
@@ -300,7 +299,7 @@ def test_resume_with_other_settings_is_refused(run_dir, synth, weights, tmp_path
 
 
 def test_fused_octree_equals_build_octree_with_poses(synth, weights, tmp_path):
-    from harvestcli.core.workspace import WorkspaceConfig, run_build_octree
+    from harvestcli.core.workspace import run_build_octree
 
     out = tmp_path / "fused"
     s = _run(synth, weights, out, fuse=True)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import random
 import time
@@ -36,8 +35,7 @@ from harvestcli.core.errors import InputError, ModelError, UsageError
 from harvestcli.core.nn.anchors import anchors_per_level, kmeans_anchors, mean_best_iou
 from harvestcli.core.nn.backbone import BACKBONES, load_pretrained
 from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint, warm_start
-from harvestcli.core.nn.data import (AugmentConfig, Sample, TrainDataset, collate, epoch_order, resolve_image_path,
-                                     samples_from_dataset,
+from harvestcli.core.nn.data import (AugmentConfig, Sample, TrainDataset, collate, epoch_order, samples_from_dataset,
                                      split_by_photo, training_box_sizes)
 from harvestcli.core.nn.inference import predict_samples, predictions_dataset
 from harvestcli.core.nn.losses import NEG_FORMS, LossConfig, yolo_loss

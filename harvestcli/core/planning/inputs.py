@@ -10,7 +10,6 @@ T_base_camera and their axis-aligned bounding box is taken (see `collision.trans
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path

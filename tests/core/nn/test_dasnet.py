@@ -749,7 +749,7 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
 
 
 def test_mask_only_needs_a_dasnet_v2_of_the_same_design(tmp_path):
-    from harvestcli.core.errors import InputError, UsageError
+    from harvestcli.core.errors import InputError
     from harvestcli.core.nn.train import TrainConfig, train
 
     synth = make_seg_dataset(tmp_path / "s", n=2)

@@ -1,4 +1,26 @@
-"""Benchmark of `harvest label`: speed on one core against a plain cv2.HoughCircles pass, and F1 on held-out photos.
+"""Benchmark of `harvest label`: --method model (the default) on the bundled segmenter's test photos, and the
+classical --method crcnn (speed on one core against a plain cv2.HoughCircles pass, and F1 on held-out photos).
+
+--method model (issue #22):
+    python3 benchmarks/label_bench.py model --set applebbch81 [--model M] [--limit N] [--threads 2]
+    python3 benchmarks/label_bench.py model --set applebbch76
+        labels the TEST photos of the bundled segmenter's real-tile split (scripts/train_default_segmenter.sh:
+        split_by_photo of SET-dev/annotations.json, 70/15/15, seed 0: photos no bundled model was trained or
+        selected on) with core/label/model_labeller.py as `harvest label` does (both views, masks, at the
+        labeller's threshold: 0.5 for the bundled model, a --fit folder's calibrated one) and prints per-image F1
+        at IoU 0.5 (core.metrics, the figures of `harvest evaluate`), pooled P/R, seconds per 640x640 image on
+        --threads torch threads, the stage shares (pre, forward, post = decoding + masks + RLE, flip = the
+        mirrored view for review.csv), and the ratio to the bare forward pass timed in the same run.
+    Measured 2026-12-23 (bundled DaSNet-v2, threshold 0.5, no --fit; a 2-core machine shared with other jobs,
+    load average ~7, so only the ratio is meaningful): applebbch81 123 test tiles per-image F1 0.872 (P 0.928,
+    R 0.836); applebbch76 54 test tiles F1 0.734 (P 0.797, R 0.756); 4.4 s/image at 2 threads under that load,
+    1.95x the bare forward pass timed in the same run (forward 46%, mirrored view 48%, decoding 6%).
+    --fit on 10 tiles of other (training-split) photos of one set, then measured the same way:
+    python3 benchmarks/label_bench.py model-seed --set applebbch81 --out /tmp/lbm81/seed.json
+    harvest label /tmp/lbm81/seed.json --fit /tmp/lbm81/seed.json --out /tmp/lbm81/fit
+    python3 benchmarks/label_bench.py model --set applebbch81 --model /tmp/lbm81/fit
+
+--method crcnn:
 
     python3 benchmarks/label_bench.py split --out /tmp/lb
         splits each dev set (../shared/data/orchard-rgb/applebbch81-dev, applebbch76-dev) BY PHOTO into
@@ -200,6 +222,83 @@ def run_speed(args: argparse.Namespace) -> None:
     print(f"label stage shares: {shares}")
 
 
+def _test_split(name: str):
+    """The bundled segmenter's real-tile split of SET-dev (by photo, 70/15/15, seed 0), parts as Datasets."""
+    from harvestcli.core.io.formats.coco import load_coco
+    from harvestcli.core.nn.data import split_by_photo
+
+    ds = load_coco(DATA / f"{name}-dev" / "annotations.json")
+    return split_by_photo(ds, fractions={"train": 0.70, "val": 0.15, "test": 0.15}, seed=0)
+
+
+def run_model_seed(args: argparse.Namespace) -> None:
+    """seed.json: --n tiles, one from each of --n photos of the TRAIN part of the split (never the test photos)."""
+    from dataclasses import replace
+
+    from harvestcli.core.io.formats._common import image_source_path
+    from harvestcli.core.io.formats.coco import save_coco
+    from harvestcli.core.records import Dataset
+
+    train = _test_split(args.set)["train"]
+    rng = np.random.default_rng(args.seed)
+    by_photo: dict[str, list] = {}
+    for im in train.images:
+        by_photo.setdefault(str(im.extra.get("photo", im.file_name)), []).append(im)
+    photos = sorted(by_photo)
+    pick = [by_photo[p][int(rng.integers(len(by_photo[p])))] for p in rng.choice(photos, args.n, replace=False)]
+    ids = {im.id for im in pick}
+    images = [replace(im, file_name=str(image_source_path(train, im).resolve())) for im in pick]
+    anns = [a for a in train.annotations if a.image_id in ids]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    save_coco(Path(args.out), Dataset(images=images, annotations=anns, categories=list(train.categories)))
+    print(f"{args.out}: {len(images)} tiles of {len(images)} training photos of {args.set}, {len(anns)} boxes")
+
+
+def run_model(args: argparse.Namespace) -> None:
+    import torch
+
+    from harvestcli.core.io.formats._common import image_source_path
+    from harvestcli.core.label.model_labeller import ModelLabeller
+    from harvestcli.core.metrics.detection import counts_at, match_images, summarise_counts
+    from harvestcli.core.records import Annotation, Dataset
+
+    torch.set_num_threads(args.threads)
+    test = _test_split(args.set)["test"]
+    images = test.images[: args.limit] if args.limit else test.images
+    test = Dataset(images=images, annotations=[a for a in test.annotations if a.image_id in {i.id for i in images}],
+                   categories=test.categories, root=test.root, info=test.info)
+    lab = ModelLabeller.load(args.model, threshold=args.conf)
+    pixels = [_read(image_source_path(test, im)) for im in images]
+    lab.label(pixels[0])  # warm-up
+    lab.times.__init__()
+    anns = []
+    t0 = time.perf_counter()
+    for im, img in zip(images, pixels):
+        for label in lab.label(img).labels:
+            x0, y0, x1, y1 = label.box_xyxy
+            anns.append(Annotation(id=len(anns) + 1, image_id=im.id, category_id=1,
+                                   bbox_xywh=(x0, y0, x1 - x0, y1 - y0), score=label.score))
+    per_image = (time.perf_counter() - t0) / len(images)
+    batch, _ = lab.detector.preprocess([pixels[0]])
+    t1 = time.perf_counter()
+    for img in pixels[: min(10, len(pixels))]:
+        lab.detector.forward(lab.detector.preprocess([img])[0])
+    forward = (time.perf_counter() - t1) / min(10, len(pixels))
+    gt = Dataset(images=test.images, annotations=[a for a in test.annotations if a.category_id == 1],
+                 categories=test.categories)
+    m = summarise_counts(counts_at(match_images(gt, Dataset(images=test.images, annotations=anns,
+                                                            categories=test.categories), iou_thr=0.5),
+                                   conf_thr=lab.threshold))
+    total = sum(lab.times.seconds.values())
+    shares = " ".join(f"{k}={v / total:.0%}" for k, v in lab.times.seconds.items())
+    sizes = {img.shape[:2] for img in pixels}
+    print(f"label model {args.set} test photos ({len(images)} tiles, {sorted(sizes)}) model={lab.weights.name} "
+          f"threshold={lab.threshold:.2f}: per-image F1 {m['f1']:.3f} (P {m['precision']:.3f} R {m['recall']:.3f}; "
+          f"pooled P {m['precision_pooled']:.3f} R {m['recall_pooled']:.3f})")
+    print(f"label model speed threads={args.threads}: {per_image:.4f} s/image; bare forward {forward:.4f} s/image; "
+          f"ratio label/forward = {per_image / forward:.2f}; stage shares: {shares}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -219,8 +318,23 @@ def main() -> None:
         p.add_argument("--repeat", type=int, default=2)
         p.add_argument("--conf", type=float, default=None, help="score threshold (default: the model's fitted one)")
         p.add_argument("--out", default=None, help="f1: also write the labels as COCO (for `harvest evaluate`)")
+    m = sub.add_parser("model")
+    m.add_argument("--set", choices=SETS, default="applebbch81")
+    m.add_argument("--model", default=None, help="a harvest checkpoint or a `label --fit` folder (default: bundled)")
+    m.add_argument("--conf", type=float, default=None)
+    m.add_argument("--limit", type=int, default=None)
+    m.add_argument("--threads", type=int, default=2)
+    m = sub.add_parser("model-seed")
+    m.add_argument("--set", choices=SETS, default="applebbch81")
+    m.add_argument("--out", required=True)
+    m.add_argument("--n", type=int, default=10)
+    m.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    if args.cmd == "split":
+    if args.cmd == "model":
+        run_model(args)
+    elif args.cmd == "model-seed":
+        run_model_seed(args)
+    elif args.cmd == "split":
         split(args.data, args.out, n_seed=args.n_seed, n_val=args.n_val, seed=args.seed)
     elif args.cmd == "speed":
         run_speed(args)

@@ -15,7 +15,10 @@ classical --method crcnn (speed on one core against a plain cv2.HoughCircles pas
     load average ~7, so only the ratio is meaningful): applebbch81 123 test tiles per-image F1 0.872 (P 0.928,
     R 0.836); applebbch76 54 test tiles F1 0.734 (P 0.797, R 0.756); 4.4 s/image at 2 threads under that load,
     1.95x the bare forward pass timed in the same run (forward 46%, mirrored view 48%, decoding 6%).
-    --fit on 10 tiles of other (training-split) photos of one set, then measured the same way:
+    Unloaded (load average < 1, same day): 0.217-0.266 s/image, 2.3-2.5x the bare forward (0.087-0.115 s).
+    --fit on 10 tiles of other (training-split) photos of one set, then measured the same way (2026-12-23:
+    fit 174 s unloaded / 886 s at load ~7, threshold 0.59, cross-validated seed F1 0.954; applebbch81 test F1
+    0.829 (P 0.873, R 0.820): LOWER than the unfitted 0.872, the schedule needs tuning for a same-orchard seed):
     python3 benchmarks/label_bench.py model-seed --set applebbch81 --out /tmp/lbm81/seed.json
     harvest label /tmp/lbm81/seed.json --fit /tmp/lbm81/seed.json --out /tmp/lbm81/fit
     python3 benchmarks/label_bench.py model --set applebbch81 --model /tmp/lbm81/fit

@@ -140,7 +140,8 @@ def label(
             if not json_out:
                 console.print(f"fitted the labeller on {fit_info['seed_images']} images ({fit_info['seed_boxes']} "
                               f"boxes) in {t_fit:.1f} s → {fit_info['weights']}; score threshold "
-                              f"{fit_info['threshold']:.2f} (cross-validated F1 {fit_info['cv_f1']:.3f})")
+                              f"{fit_info['threshold']:.2f}" + (f" (cross-validated per-image F1 {cv_f1:.3f})"
+                                                    if (cv_f1 := fit_info["cv"]["f1"]) is not None else ""))
             model = out
         _set_threads(workers)
         from harvestcli.core.many import shared

@@ -189,11 +189,12 @@ def test_fit_from_the_command_and_reuse_uses_the_sidecar_threshold(run_cli, tmp_
     seed = _blue_discs(tmp_path / "imgs", 2, 0)
     out = tmp_path / "out"
     code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", out, "--fit", seed, "--epochs", "1",
-                                "--fit-imgsz", "64", "--json", "--no-progress")
+                                "--fit-imgsz", "64", "--no-progress")
     assert code == 0, err
-    s = _summary(stdout)
     sidecar = json.loads((out / "labeller.pt.json").read_text())
-    assert s["method"] == "model" and s["threshold_from"] == "fit" and s["conf"] == sidecar["threshold"]
+    assert "fitted the labeller on 2 images" in stdout and f"score threshold {sidecar['threshold']:.2f}" in stdout
+    args = json.loads(json.dumps(__import__("yaml").safe_load((out / "args.yaml").read_text())))
+    assert args["method"] == "model" and args["conf"] == sidecar["threshold"]
     assert (out / "labeller.pt").is_file() and sidecar["schedule"]["epochs"] == 1
     # reuse with --model DIR: the sidecar's threshold decides which labels are kept
     sidecar["threshold"] = 0.9

@@ -36,6 +36,16 @@ NUMERICS_PATHS = (
     "commands/test_export.py",
 )
 
+# Inside those, tests that only compare two runs on the same machine (worker counts, resume, processes) or check
+# shapes: any kernel choice gives them equally, so the repeats skip them (they run once, with the suite).
+NUMERICS_EXCLUDE = (
+    "commands/test_label.py::test_workers_give_the_same_labels",
+    "commands/test_synth.py::test_worker_count_does_not_change_the_files",
+    "core/nn/test_nn_train.py::test_torchrun_two_cpu_processes",
+    "core/nn/test_nn_train.py::test_resume_is_bit_exact",
+    "core/nn/test_nn_modules.py::",
+)
+
 
 def pytest_collection_modifyitems(config, items):
     tests_root = REPO / "tests"
@@ -43,6 +53,9 @@ def pytest_collection_modifyitems(config, items):
         try:
             rel = Path(str(item.fspath)).resolve().relative_to(tests_root).as_posix()
         except ValueError:
+            continue
+        test_id = rel + "::" + item.name.split("[")[0]
+        if any(test_id.startswith(x) for x in NUMERICS_EXCLUDE):
             continue
         if any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in NUMERICS_PATHS):
             item.add_marker(pytest.mark.numerics)

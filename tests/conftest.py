@@ -3,6 +3,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,3 +81,24 @@ def run_cli(capsys):
         return code, out, err
 
     return _run
+
+
+def tiny_disc_coco(root: Path, n: int = 4, size: int = 64) -> Path:
+    """n size x size images of one red disc on green, as a COCO file in `root` (tiny training runs)."""
+    import json
+
+    import cv2
+
+    rng = np.random.default_rng(0)
+    root.mkdir(parents=True)
+    images, anns = [], []
+    for i in range(n):
+        img = np.full((size, size, 3), (50, 120, 60), np.uint8)
+        cx, cy = rng.uniform(16, size - 16, 2)
+        cv2.circle(img, (int(cx), int(cy)), 8, (30, 30, 200), -1)
+        cv2.imwrite(str(root / f"{i}.png"), img)
+        images.append({"id": i + 1, "file_name": f"{i}.png", "width": size, "height": size})
+        anns.append({"id": i + 1, "image_id": i + 1, "category_id": 1, "bbox": [cx - 8, cy - 8, 16, 16]})
+    (root / "labels.json").write_text(json.dumps({"images": images, "annotations": anns,
+                                                 "categories": [{"id": 1, "name": "apple"}]}))
+    return root / "labels.json"

@@ -1,28 +1,11 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-import numpy as np
 import pytest
 
 
-def _tiny(root: Path, n: int = 4, size: int = 64) -> Path:
-    import cv2
-
-    rng = np.random.default_rng(0)
-    root.mkdir(parents=True)
-    images, anns = [], []
-    for i in range(n):
-        img = np.full((size, size, 3), (50, 120, 60), np.uint8)
-        cx, cy = rng.uniform(16, size - 16, 2)
-        cv2.circle(img, (int(cx), int(cy)), 8, (30, 30, 200), -1)
-        cv2.imwrite(str(root / f"{i}.png"), img)
-        images.append({"id": i + 1, "file_name": f"{i}.png", "width": size, "height": size})
-        anns.append({"id": i + 1, "image_id": i + 1, "category_id": 1, "bbox": [cx - 8, cy - 8, 16, 16]})
-    (root / "labels.json").write_text(json.dumps({"images": images, "annotations": anns,
-                                                 "categories": [{"id": 1, "name": "apple"}]}))
-    return root / "labels.json"
+from tests.conftest import tiny_disc_coco as _tiny  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -83,6 +83,17 @@ def run_cli(capsys):
     return _run
 
 
+# OpenCV prints this line at import when OPENCV_CPU_DISABLE names a feature it does not know (it spells SSE4.2 with
+# a dot; `SSE4_2` draws the complaint). It comes from the environment the tests run in, not from harvest.
+_OPENCV_ENV_COMPLAINT = "OPENCV: Trying to disable unknown CPU feature"
+
+
+def stderr_lines(text: str) -> list[str]:
+    """A subprocess's stderr lines that harvest printed (blank lines and OpenCV's complaint about the
+    environment's OPENCV_CPU_DISABLE left out)."""
+    return [line for line in text.splitlines() if line.strip() and not line.startswith(_OPENCV_ENV_COMPLAINT)]
+
+
 def tiny_disc_coco(root: Path, n: int = 4, size: int = 64) -> Path:
     """n size x size images of one red disc on green, as a COCO file in `root` (tiny training runs)."""
     import json

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import stderr_lines
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -79,7 +81,7 @@ def test_a_write_past_the_file_size_limit_is_exit_4_naming_the_file(tmp_path, co
     proc = _harvest(*args, preexec_fn=limit)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 4, err
-    (line,) = err.strip().splitlines()
+    (line,) = stderr_lines(err)
     assert line.startswith(f"harvest: error: {tmp_path / 'out'}/") and line.endswith(": File too large")
     assert ".tmp" not in line
     assert _temporaries(tmp_path / "out") == []

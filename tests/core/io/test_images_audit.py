@@ -13,6 +13,7 @@ from harvestcli.core.errors import InputError
 from harvestcli.core.io.formats._common import image_size_wh
 from harvestcli.core.io.images import read_color, read_depth
 from tests.commands.test_info_images import _jpeg, _png
+from tests.conftest import stderr_lines
 
 
 def _harvest(*args: str) -> subprocess.CompletedProcess:
@@ -42,7 +43,7 @@ def test_extract_of_a_huge_png_exits_3_with_one_line(tmp_path):
     (tmp_path / "huge.png").write_bytes(_png(30000, 30000))
     proc = _harvest("extract", tmp_path / "huge.png", "--out", tmp_path / "out")
     assert proc.returncode == 3
-    lines = proc.stderr.strip().splitlines()
+    lines = stderr_lines(proc.stderr)
     assert len(lines) == 1 and str(tmp_path / "huge.png") in lines[0] and "30000x30000" in lines[0]
 
 
@@ -73,7 +74,7 @@ def test_float_tiff_depth_as_colour_refused_in_one_line_without_opencv_warning(t
     cv2.imwrite(str(tmp_path / "d.tif"), np.full((30, 40), 2.5, np.float32))
     proc = _harvest("extract", tmp_path / "d.tif", "--out", tmp_path / "out")
     assert proc.returncode == 3
-    lines = proc.stderr.strip().splitlines()
+    lines = stderr_lines(proc.stderr)
     assert len(lines) == 1 and "WARN" not in proc.stderr
     assert str(tmp_path / "d.tif") in lines[0] and "float32" in lines[0]
 

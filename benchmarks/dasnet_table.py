@@ -178,7 +178,7 @@ def sizes_and_speed(names: list[str], *, run: Path, threads: int, rounds: int) -
     import torch
 
     from harvestcli.core.nn.checkpoint import export_weights, load_checkpoint, model_from_checkpoint
-    from harvestcli.core.nn.model import count_parameters
+    from harvestcli.core.nn.modeling.model import count_parameters
 
     torch.set_num_threads(threads)
     tmp = Path(tempfile.mkdtemp(prefix="dasnet-table-"))

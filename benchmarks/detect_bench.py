@@ -54,7 +54,7 @@ def make_frames(folder: Path, n: int) -> None:
 
 def random_checkpoint(path: Path, backbone: str = "lwnet") -> Path:
     from harvestcli.core.nn.checkpoint import save_checkpoint
-    from harvestcli.core.nn.model import ModelConfig, build_model
+    from harvestcli.core.nn.modeling.model import ModelConfig, build_model
 
     torch.manual_seed(0)
     cfg = ModelConfig(backbone=backbone)
@@ -116,7 +116,7 @@ def main() -> None:
 
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
-    from harvestcli.core.predict import Detector, PredictConfig
+    from harvestcli.core.detect.predictor import Detector, PredictConfig
 
     torch.set_num_threads(args.threads)
     malloc = "default" if args.default_malloc else f"raised:{retain_freed_memory()}"  # as harvest detect

@@ -228,7 +228,7 @@ def run_speed(args: argparse.Namespace) -> None:
 def _test_split(name: str):
     """The bundled segmenter's real-tile split of SET-dev (by photo, 70/15/15, seed 0), parts as Datasets."""
     from harvestcli.core.io.formats.coco import load_coco
-    from harvestcli.core.nn.data import split_by_photo
+    from harvestcli.core.nn.data.detection import split_by_photo
 
     ds = load_coco(DATA / f"{name}-dev" / "annotations.json")
     return split_by_photo(ds, fractions={"train": 0.70, "val": 0.15, "test": 0.15}, seed=0)

@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from harvestcli.core.geometry import octree as ot  # noqa: E402
+from harvestcli.core.octree import tree as ot
 
 RES = 0.05
 

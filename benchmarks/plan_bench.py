@@ -43,7 +43,7 @@ def main() -> None:
     )
     from harvestcli.core.planning.collision import capsule_hits, segment_box_distance, transform_boxes
     from harvestcli.core.planning.planner import camera_pose
-    from harvestcli.core.synth.generate import file_safe
+    from harvestcli.core.names import file_safe
 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp) / "synth"

@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from harvestcli.core.io.record_writers import write_recording  # noqa: E402
+from harvestcli.core.io.writers.recording import write_recording  # noqa: E402
 from harvestcli.core.records import CameraIntrinsics, Frame  # noqa: E402
 
 COLOR_TOPIC = "/camera/color/image_raw"

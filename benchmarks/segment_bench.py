@@ -63,8 +63,8 @@ def make_frames(folder: Path, n: int, *, fmt: str = "png") -> None:
 
 
 def model_config(model: str, variant: str = ""):
-    from harvestcli.core.nn.model import ModelConfig
-    from harvestcli.core.nn.seg_train import MASK_BOX_CHANNELS, MASK_BOX_SCALE
+    from harvestcli.core.nn.modeling.model import ModelConfig
+    from harvestcli.core.train.segmenter import MASK_BOX_CHANNELS, MASK_BOX_SCALE
 
     extra = ({"aspp_dilations": [1, 2, 4], "mask_box_channels": MASK_BOX_CHANNELS, "mask_box_scale": MASK_BOX_SCALE}
              if model == "dasnet-v2"
@@ -78,9 +78,9 @@ def bare_with_decoder(seg, frames_dir: Path, x, *, batch: int):
     import torch
 
     from harvestcli.core.io.sources import open_source
-    from harvestcli.core.nn.mask_head import decode_masks, mask_boxes
+    from harvestcli.core.nn.modeling.mask_head import decode_masks, mask_boxes
     from harvestcli.core.nn.postprocess import decode
-    from harvestcli.core.segment import _gather_embeddings, _select
+    from harvestcli.core.segment.predictor import _gather_embeddings, _select
 
     cfg, pc = seg.model_config, seg.config
     kept = []  # per frame: (flat indices, their boxes in input pixels)
@@ -132,9 +132,9 @@ def main() -> None:
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.nn.checkpoint import save_checkpoint
-    from harvestcli.core.nn.model import build_model, count_parameters
-    from harvestcli.core.predict import PredictConfig
-    from harvestcli.core.segment import Segmenter, rles_from_masks
+    from harvestcli.core.nn.modeling.model import build_model, count_parameters
+    from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.segment.predictor import Segmenter, rles_from_masks
 
     torch.set_num_threads(args.threads)
     malloc = "default" if args.default_malloc else f"thresholds raised: {retain_freed_memory()}"  # as harvest segment

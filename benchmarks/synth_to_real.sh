@@ -49,7 +49,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 from harvestcli.core.io.formats.coco import load_coco, save_coco
-from harvestcli.core.nn.data import resolve_image_path, split_by_photo
+from harvestcli.core.nn.data.detection import resolve_image_path, split_by_photo
 data, out = Path(sys.argv[1]), Path(sys.argv[2])
 for name in ("applebbch81-dev", "applebbch76-dev"):
     ds = load_coco(data / name / "annotations.json")
@@ -76,7 +76,7 @@ fi
 python3 - "$RUN/run/weights/best.pt" "$RUN/untrained.pt" <<'PY'
 import sys, torch
 from harvestcli.core.nn.checkpoint import load_checkpoint, save_checkpoint
-from harvestcli.core.nn.model import build_model
+from harvestcli.core.nn.modeling.model import build_model
 ck = load_checkpoint(sys.argv[1])
 torch.manual_seed(0)
 model = build_model(ck["model_config"])

@@ -29,7 +29,7 @@ import json, sys
 from dataclasses import replace
 from pathlib import Path
 from harvestcli.core.io.formats.coco import load_coco, save_coco
-from harvestcli.core.nn.data import image_group, resolve_image_path, split_by_photo
+from harvestcli.core.nn.data.detection import image_group, resolve_image_path, split_by_photo
 data, out, seed = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
 record = {"seed": seed, "fractions": {"train": 0.70, "val": 0.15, "test": 0.15}, "sets": {}}
 for name in ("applebbch81-dev", "applebbch76-dev"):

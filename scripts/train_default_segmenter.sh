@@ -127,7 +127,7 @@ from dataclasses import replace
 from pathlib import Path
 import numpy as np
 from harvestcli.core.io.formats.coco import load_coco, save_coco
-from harvestcli.core.nn.data import resolve_image_path, split_by_photo
+from harvestcli.core.nn.data.detection import resolve_image_path, split_by_photo
 from harvestcli.core.records import Dataset
 data, out, seed, n_tiles = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 fractions = {"train": 0.70, "val": 0.15, "test": 0.15}  # = scripts/train_default_detector.sh

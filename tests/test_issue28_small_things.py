@@ -105,7 +105,7 @@ def test_label_overlays_drawn_and_named_as_detect(run_cli, tmp_path):
 # -- d. report frame titles: seconds from the recording's start and the key ---------------------------------------
 
 def _report_page(frames, **summary_extra):
-    from harvestcli.core.report import render_report
+    from harvestcli.core.pipeline.report import render_report
 
     summary = {"source": "rec.bag", "weights": "w.pt", "octree_mode": "per_frame", "model": {},
                "counts": {"frames": len(frames), "resumed": 0, "apples": 0, "fruits_ok": 0, "fruits_rejected": 0,

@@ -167,7 +167,7 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
         resumable = "resume" in sig.parameters
 
         def unit(*, source: Path, out: Path, resume: bool, overwrite: bool, options: dict):
-            from ._console import capture_json
+            from harvestcli.commands._console import capture_json
 
             from harvestcli.core.many import MANIFEST_NAME
 
@@ -233,7 +233,7 @@ def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, ou
     from harvestcli.core import many
     from harvestcli.core.paths import check_output_dir
 
-    from ._console import print_json_line, stdout_console
+    from harvestcli.commands._console import print_json_line, stdout_console
 
     out = check_output_dir(kwargs[out_param])
     resume, overwrite, json_out = kwargs.get("resume", False), kwargs.get("overwrite", False), kwargs["json_out"]

@@ -30,7 +30,7 @@ def predict_frames(stream: Iterable[Any], *, writer, total: int | None, descript
     overlay image; `log_frame(log, pred, index=i)` writes it to the Foxglove log at `mcap_out`."""
     log = None
     if mcap_out is not None:
-        from harvestcli.core.io.foxglove import FoxgloveMcapWriter  # noqa: PLC0415 - mcap only when asked
+        from harvestcli.core.io.writers.foxglove import FoxgloveMcapWriter  # noqa: PLC0415 - mcap only when asked
 
         log = FoxgloveMcapWriter(mcap_out)
     n_new = n_skipped = n_found = 0

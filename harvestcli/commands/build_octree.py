@@ -7,13 +7,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import (
-    ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
-    NoProgress, OutDir, Overwrite, Recursive, SourceArg, Start, source_options,
-)
-from ._options import ExtrinsicsFile, many_sources
-from ._options import finite, positive
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, SourceArg, Start, source_options
+from harvestcli.commands._options import ExtrinsicsFile, many_sources
+from harvestcli.commands._options import finite, positive
 
 app = typer.Typer()
 
@@ -61,8 +58,8 @@ def build_octree(
     --depth-dir samples/synth/depth --intrinsics samples/synth/camera.yaml --limit 1 --out ws
     """
     from harvestcli.core.paths import claim_output_dir, claim_output_file
-    from harvestcli.core.workspace import run_build_octree
-    from harvestcli.core.workspace import WorkspaceConfig
+    from harvestcli.core.octree.workspace import run_build_octree
+    from harvestcli.core.octree.workspace import WorkspaceConfig
 
     claim_output_dir(out, "build-octree", overwrite=overwrite)  # a wrong-kind or used output fails now, not later
     if mcap_out is not None:

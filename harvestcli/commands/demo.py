@@ -7,8 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._console import print_json_line, stdout_console
-from ._options import Device, JsonFlag, NoProgress, Overwrite
+from harvestcli.commands._console import print_json_line, stdout_console
+from harvestcli.commands._options import Device, JsonFlag, NoProgress, Overwrite
 
 app = typer.Typer()
 
@@ -50,8 +50,8 @@ def demo(
     """
     from harvestcli.core.errors import InputError
 
-    from .run import json_summary, print_summary, run_command
-    from .segment import default_weights
+    from harvestcli.commands.run import json_summary, print_summary, run_command
+    from harvestcli.commands.segment import default_weights
 
     p = demo_inputs()
     if weights is None:

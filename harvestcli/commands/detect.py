@@ -12,13 +12,10 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, stderr_console, stdout_console
-from ._predict_loop import predict_frames, prefer_passive_openmp
-from ._options import (
-    ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
-    Start, source_options,
-)
-from ._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
+from harvestcli.commands._console import print_json_line, stderr_console, stdout_console
+from harvestcli.commands._predict_loop import predict_frames, prefer_passive_openmp
+from harvestcli.commands._options import ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
+from harvestcli.commands._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -76,7 +73,7 @@ def detect(
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.paths import check_output_dir, claim_output_dir, claim_output_file
-    from harvestcli.core.predict import Detector, PredictConfig, PredictionsWriter, model_summary
+    from harvestcli.core.detect.predictor import Detector, PredictConfig, PredictionsWriter, model_summary
 
     if mcap_images not in MCAP_IMAGE_FORMATS:
         raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
@@ -159,7 +156,7 @@ def detect(
 
 
 def _log_frame(log, det, *, index: int, image_format: str) -> None:
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
 
     frame = det.frame
     stamp = frame.stamp_ns if frame.topic else index * IMAGE_SOURCE_PERIOD_NS

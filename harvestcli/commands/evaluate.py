@@ -14,9 +14,9 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import JsonFlag, NoProgress, OutDir, Overwrite
-from ._options import finite, positive
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite
+from harvestcli.commands._options import finite, positive
 
 app = typer.Typer()
 
@@ -202,7 +202,7 @@ def evaluate(
     if ev.notes:
         from rich.markup import escape
 
-        from ._console import stderr_console
+        from harvestcli.commands._console import stderr_console
 
         err = stderr_console()
         for note in ev.notes:  # one line each: what makes the figures differ from a plain reading

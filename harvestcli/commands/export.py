@@ -7,9 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._console import print_json_line, stdout_console
-from ._options import JsonFlag, Overwrite
-from ._options import MAX_IMGSZ, stride32
+from harvestcli.commands._console import print_json_line, stdout_console
+from harvestcli.commands._options import JsonFlag, Overwrite
+from harvestcli.commands._options import MAX_IMGSZ, stride32
 
 app = typer.Typer()
 
@@ -34,12 +34,12 @@ def export(
         harvest export --weights runs/train/weights/best.pt --format onnx --out lednet.onnx
     """
     from harvestcli.core.errors import InputError, UsageError
-    from harvestcli.core.onnx_export import FORMATS, export_onnx
+    from harvestcli.core.detect.onnx_export import FORMATS, export_onnx
 
     if fmt not in FORMATS:
         raise UsageError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if weights is None:
-        from .detect import default_weights
+        from harvestcli.commands.detect import default_weights
 
         weights = default_weights()
         if not weights.is_file():

@@ -14,12 +14,9 @@ from typing import Any
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import (
-    ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt,
-    NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options,
-)
-from ._options import ExtrinsicsFile, many_sources
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
+from harvestcli.commands._options import ExtrinsicsFile, many_sources
 
 app = typer.Typer()
 

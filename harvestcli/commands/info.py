@@ -6,12 +6,9 @@ from typing import Annotated, Any
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import (
-    ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, NoProgress, Recursive,
-    SourceArg, source_options,
-)
-from ._options import ExtrinsicsFile
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, NoProgress, Recursive, SourceArg, source_options
+from harvestcli.commands._options import ExtrinsicsFile
 
 app = typer.Typer()
 

@@ -7,11 +7,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag,
-                       Limit, MaxDt, NoProgress, Overwrite, Recursive, Resume, SourceArg, Start, source_options)
-from ._options import ExtrinsicsFile, many_sources
-from ._options import finite, positive
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, Overwrite, Recursive, Resume, SourceArg, Start, source_options
+from harvestcli.commands._options import ExtrinsicsFile, many_sources
+from harvestcli.commands._options import finite, positive
 
 app = typer.Typer()
 

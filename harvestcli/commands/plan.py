@@ -7,8 +7,8 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import JsonFlag, NoProgress, Overwrite
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import JsonFlag, NoProgress, Overwrite
 
 app = typer.Typer()
 

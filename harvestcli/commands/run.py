@@ -8,12 +8,10 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import (ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile,
-                       JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start,
-                       source_options)
-from ._options import ExtrinsicsFile, many_sources
-from ._options import MAX_IMGSZ, finite, positive, stride32
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
+from harvestcli.commands._options import ExtrinsicsFile, many_sources
+from harvestcli.commands._options import MAX_IMGSZ, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -87,7 +85,7 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
 
     # a wrong-kind output, or one holding an earlier run, fails now, not after the first stage
     claim_output_dir(out, "run", resume=resume, overwrite=overwrite, resumable=resumable)
-    from ._predict_loop import prefer_passive_openmp
+    from harvestcli.commands._predict_loop import prefer_passive_openmp
 
     prefer_passive_openmp()  # before torch loads: a shared CPU's cores are not spun away
     from harvestcli.core.nn.allocator import retain_freed_memory
@@ -95,11 +93,11 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
     from harvestcli.core.errors import InputError
     from harvestcli.core.fruits import FruitConfig
-    from harvestcli.core.pipeline import RunConfig, run_pipeline
-    from harvestcli.core.predict import PredictConfig
-    from harvestcli.core.workspace import WorkspaceConfig
+    from harvestcli.core.pipeline.run import RunConfig, run_pipeline
+    from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.octree.workspace import WorkspaceConfig
 
-    from .segment import default_weights
+    from harvestcli.commands.segment import default_weights
 
     if weights is None:
         weights = default_weights()

@@ -13,13 +13,10 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, stdout_console
-from ._predict_loop import predict_frames, prefer_passive_openmp
-from ._options import (
-    ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg,
-    Start, source_options,
-)
-from ._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
+from harvestcli.commands._console import print_json_line, stdout_console
+from harvestcli.commands._predict_loop import predict_frames, prefer_passive_openmp
+from harvestcli.commands._options import ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
+from harvestcli.commands._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
 
 app = typer.Typer()
 
@@ -73,8 +70,8 @@ def segment(
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.paths import check_output_dir, claim_output_dir, claim_output_file
-    from harvestcli.core.predict import PredictConfig, model_summary
-    from harvestcli.core.segment import Segmenter, SegmentationWriter
+    from harvestcli.core.detect.predictor import PredictConfig, model_summary
+    from harvestcli.core.segment.predictor import Segmenter, SegmentationWriter
 
     check_output_dir(out)  # a wrong-kind output fails now, not after the whole run
     check_output_dir(out / "semantic")
@@ -147,7 +144,7 @@ def segment(
 
 
 def _log_frame(log, seg, *, index: int) -> None:
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
     from harvestcli.core.render.segmentation import segmentation_annotations
 
     frame = seg.frame

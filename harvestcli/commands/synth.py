@@ -7,9 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._console import print_json_line, progress, stdout_console
-from ._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume
-from ._options import MAX_SEED, MAX_WORKERS
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume
+from harvestcli.commands._options import MAX_SEED, MAX_WORKERS
 from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()

@@ -9,9 +9,9 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ._console import print_json_line, stderr_console, stdout_console
-from ._options import Device, JsonFlag, NoProgress, OutDir, Overwrite
-from ._options import MAX_IMGSZ, MAX_SEED, MAX_WORKERS, finite, positive, stride32
+from harvestcli.commands._console import print_json_line, stderr_console, stdout_console
+from harvestcli.commands._options import Device, JsonFlag, NoProgress, OutDir, Overwrite
+from harvestcli.commands._options import MAX_IMGSZ, MAX_SEED, MAX_WORKERS, finite, positive, stride32
 from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()
@@ -174,7 +174,7 @@ def train(
     import os
 
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.nn.train import TrainConfig, train as run_train
+    from harvestcli.core.train.detector import TrainConfig, train as run_train
 
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
@@ -196,7 +196,7 @@ def train(
                     keep_epochs=keep_epochs)
     rank = int(os.environ.get("RANK", 0))
     if resume:  # the run's saved settings, but for those given again on the command line
-        from harvestcli.core.nn.train import resume_config
+        from harvestcli.core.train.detector import resume_config
 
         # by name: typer's ParameterSource need not be the installed click's
         given = {{"datasets": "data"}.get(n, n) for n in ctx.params

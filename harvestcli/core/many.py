@@ -99,7 +99,7 @@ def source_name(path: Path) -> str:
 def unique_names(sources: Sequence[Path]) -> list[str]:
     """File-safe folder names, unique (case-insensitively) in the order given, by the frame-stem rule of
     core/names.py: the first keeps the plain name, later ones get `_2`, `_3`, ..."""
-    from harvestcli.core.synth.generate import file_safe
+    from harvestcli.core.names import file_safe
 
     taken: set[str] = set()
     names = []

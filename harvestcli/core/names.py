@@ -1,4 +1,4 @@
-"""File stems for frame keys, unique within one output folder.
+"""File stems for frame keys: `file_safe` (one key) and `FrameNames` (unique within one output folder).
 
 A frame's semantic PNG and overlay are named after its key made file-safe (SPEC §2), but that is not one-to-one:
 `x.png` and `x.jpg` in one folder, or `sub/y.png` and `sub_y.png` under `--recursive`, give the same stem, and the
@@ -7,6 +7,14 @@ order the frames come (the source's order, so a resumed run names its new frames
 """
 
 from __future__ import annotations
+
+import re
+
+
+def file_safe(key: str) -> str:
+    """A frame key as a file name stem: path separators, '@' and other odd characters become '_'."""
+    stem = re.sub(r"\.(png|jpe?g|bmp|tiff?)$", "", key, flags=re.IGNORECASE)
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("_") or "frame"
 
 
 class FrameNames:
@@ -22,8 +30,6 @@ class FrameNames:
         self._taken.add(stem.lower())
 
     def stem(self, key: str) -> str:
-        from harvestcli.core.synth.generate import file_safe
-
         if key in self._by_key:
             return self._by_key[key]
         base = file_safe(key)

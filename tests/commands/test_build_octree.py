@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from harvestcli.core.geometry import octree as ot
+from harvestcli.core.octree import tree as ot
 
 
 @pytest.fixture(scope="module")

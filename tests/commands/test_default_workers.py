@@ -47,7 +47,7 @@ def test_synth_label_and_train_default_to_the_usable_cores(cores, run_cli, tmp_p
     import cv2
 
     import harvestcli.core.label.parallel as parallel
-    import harvestcli.core.nn.train as nn_train
+    import harvestcli.core.train.detector as nn_train
 
     code, stdout, err = run_cli("synth", "--out", tmp_path / "s", "--frames", "1", "--size", "64x48", "--json",
                                 "--no-progress")

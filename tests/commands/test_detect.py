@@ -16,7 +16,7 @@ from tests.conftest import SAMPLES  # noqa: E402
 def tiny_checkpoint(path: Path, *, seed: int = 0) -> Path:
     """A tiny random LedNet whose stride-32 level fires everywhere (so NMS leaves a grid of boxes)."""
     from harvestcli.core.nn.checkpoint import save_checkpoint
-    from harvestcli.core.nn.model import ModelConfig, build_model
+    from harvestcli.core.nn.modeling.model import ModelConfig, build_model
 
     torch.manual_seed(seed)
     cfg = ModelConfig(width=0.25)

@@ -23,7 +23,7 @@ def test_export_onnx_parity(run_cli, tmp_path):
     assert s["max_abs_diff"] is not None and s["max_abs_diff"] < 1e-3
     assert [p["input"] for p in s["parity"]] == [[2, 3, 128, 128], [2, 3, 96, 128]]  # dynamic height/width
     if s["metadata"]:
-        from harvestcli.core.onnx_export import model_config_from_onnx
+        from harvestcli.core.detect.onnx_export import model_config_from_onnx
 
         assert model_config_from_onnx(out)["backbone"] == "lwnet"
 

@@ -113,7 +113,7 @@ def test_resume_continues_the_partial_source(run_cli, tmp_path):
 
 
 def test_detect_several_sources_load_the_model_once(run_cli, tmp_path, monkeypatch):
-    from harvestcli.core.predict import Detector
+    from harvestcli.core.detect.predictor import Detector
 
     loads = []
     real = Detector.load.__func__

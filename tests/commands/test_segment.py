@@ -17,7 +17,7 @@ from tests.conftest import SAMPLES  # noqa: E402
 def tiny_segmenter(path: Path, *, model: str = "dasnet-v2", seed: int = 0) -> Path:
     """A tiny random DaSNet whose stride-32 level fires everywhere (a grid of boxes, each with a mask)."""
     from harvestcli.core.nn.checkpoint import save_checkpoint
-    from harvestcli.core.nn.model import ModelConfig, build_model
+    from harvestcli.core.nn.modeling.model import ModelConfig, build_model
 
     torch.manual_seed(seed)
     extra = {"aspp_dilations": [1, 2, 4]} if model == "dasnet-v2" else {"variant": "B", "aspp_branch_channels": 64}

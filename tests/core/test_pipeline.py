@@ -37,7 +37,7 @@ def ground_truth_masks(synth: Path):
     import cv2
 
     from harvestcli.core.io.formats.coco import load_coco, mask_from_rle
-    from harvestcli.core.segment import FrameSegmentation, Segmenter
+    from harvestcli.core.segment.predictor import FrameSegmentation, Segmenter
 
     ds = load_coco(synth / "annotations.json")
     by_image = ds.annotations_by_image()
@@ -64,7 +64,7 @@ def ground_truth_masks(synth: Path):
 
 
 def _workspace():
-    from harvestcli.core.workspace import WorkspaceConfig
+    from harvestcli.core.octree.workspace import WorkspaceConfig
 
     return WorkspaceConfig(min_points=10)
 
@@ -76,15 +76,15 @@ def _options(d: Path):
 
 
 def _config(**kw):
-    from harvestcli.core.pipeline import RunConfig
-    from harvestcli.core.predict import PredictConfig
+    from harvestcli.core.pipeline.run import RunConfig
+    from harvestcli.core.detect.predictor import PredictConfig
 
     # min_points 10: 160x120 frames put fewer points in a 5 cm voxel than 640x480 ones
     return RunConfig(predict=PredictConfig(device="cpu"), workspace=_workspace(), **kw)
 
 
 def _run(synth: Path, weights: Path, out: Path, **kw):
-    from harvestcli.core.pipeline import run_pipeline
+    from harvestcli.core.pipeline.run import run_pipeline
 
     config = kw.pop("config", None) or _config(fuse=kw.pop("fuse", False))
     with ground_truth_masks(synth):
@@ -104,7 +104,7 @@ def test_outputs_present_and_schema_valid(run_dir):
 
     from harvestcli.core.io.formats.coco import load_coco
     from harvestcli.core.planning import fruits_from_doc, obstacles_from_doc
-    from harvestcli.core.workspace import spheres_from_doc
+    from harvestcli.core.octree.workspace import spheres_from_doc
 
     ds = load_coco(run_dir / "predictions.json")
     keys = [im.file_name for im in ds.images]
@@ -205,7 +205,7 @@ def test_same_files_as_the_stage_commands(run_dir, synth, tmp_path):
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.fruits.run import run_model_fruits
     from harvestcli.core.planning import plan_files
-    from harvestcli.core.workspace import run_build_octree
+    from harvestcli.core.octree.workspace import run_build_octree
 
     preds = run_dir / "predictions.json"
     run_model_fruits(synth / "color", predictions_path=preds, out_path=tmp_path / "fruits.json", config=FruitConfig(),
@@ -254,7 +254,7 @@ def test_poses_match_robot_yaml_keys_by_suffix(run_dir, synth):
 
 
 def test_resume_skips_done_frames_and_gives_the_same_files(run_dir, synth, weights, tmp_path, monkeypatch):
-    import harvestcli.core.pipeline as pl
+    import harvestcli.core.pipeline.run as pl
 
     out = tmp_path / "out"
     real = pl._stage_fruits
@@ -299,7 +299,7 @@ def test_resume_with_other_settings_is_refused(run_dir, synth, weights, tmp_path
 
 
 def test_fused_octree_equals_build_octree_with_poses(synth, weights, tmp_path):
-    from harvestcli.core.workspace import run_build_octree
+    from harvestcli.core.octree.workspace import run_build_octree
 
     out = tmp_path / "fused"
     s = _run(synth, weights, out, fuse=True)
@@ -320,7 +320,7 @@ def test_fused_octree_equals_build_octree_with_poses(synth, weights, tmp_path):
 def test_source_without_depth_is_an_input_error(synth, weights, tmp_path):
     from harvestcli.core.errors import InputError
     from harvestcli.core.io.sources import SourceOptions
-    from harvestcli.core.pipeline import run_pipeline
+    from harvestcli.core.pipeline.run import run_pipeline
 
     with pytest.raises(InputError) as err:
         run_pipeline(synth / "color", out_dir=tmp_path / "o", weights=weights, robot_path=synth / "robot.yaml",
@@ -330,7 +330,7 @@ def test_source_without_depth_is_an_input_error(synth, weights, tmp_path):
 
 
 def test_overlay_and_report_render_from_plain_records(tmp_path):
-    from harvestcli.core.report import draw_overlay, render_report, write_overlay_jpeg
+    from harvestcli.core.pipeline.report import draw_overlay, render_report, write_overlay_jpeg
 
     img = np.full((60, 80, 3), 90, np.uint8)
     masks = np.zeros((2, 60, 80), bool)

@@ -19,7 +19,7 @@ from harvestcli.core.records import Frame  # noqa: E402
 def tiny_checkpoint(path: Path, *, seed: int = 0) -> Path:
     """A tiny random LedNet whose stride-32 level fires everywhere (so NMS leaves a grid of boxes)."""
     from harvestcli.core.nn.checkpoint import save_checkpoint
-    from harvestcli.core.nn.model import ModelConfig, build_model
+    from harvestcli.core.nn.modeling.model import ModelConfig, build_model
 
     torch.manual_seed(seed)
     cfg = ModelConfig(width=0.25)
@@ -40,7 +40,7 @@ def weights(tmp_path_factory) -> Path:
 
 
 def _detector(weights: Path, **kw):
-    from harvestcli.core.predict import Detector, PredictConfig
+    from harvestcli.core.detect.predictor import Detector, PredictConfig
 
     kw.setdefault("imgsz", 160)
     kw.setdefault("device", "cpu")
@@ -101,7 +101,7 @@ def test_stream_batches_by_shape_keeps_order_and_matches_one_by_one(weights):
 
 
 def test_stream_skip_passes_stored_frames_through(weights):
-    from harvestcli.core.predict import FrameDetections
+    from harvestcli.core.detect.predictor import FrameDetections
 
     frames = [Frame(key=f"f{i}.png", stamp_ns=0, color=_image(96, 128, i)) for i in range(4)]
     stored = FrameDetections(frame=frames[1], boxes_xyxy=np.zeros((0, 4), np.float32),
@@ -128,7 +128,7 @@ def test_half_runs_bf16_on_cpu(weights):
 
 
 def test_config_rejects_bad_values():
-    from harvestcli.core.predict import PredictConfig
+    from harvestcli.core.detect.predictor import PredictConfig
 
     for kw in ({"conf_thr": 1.5}, {"iou_thr": 0}, {"imgsz": 100}, {"batch": 0}, {"device": "tpu"}):
         with pytest.raises(UsageError):
@@ -138,7 +138,7 @@ def test_config_rejects_bad_values():
 # -- predictions file ---------------------------------------------------------------------------------------------
 
 def _fd(key: str, n: int, *, topic: str = ""):
-    from harvestcli.core.predict import FrameDetections
+    from harvestcli.core.detect.predictor import FrameDetections
 
     boxes = np.array([[10 * i, 5, 10 * i + 8, 20] for i in range(n)], np.float32).reshape(-1, 4)
     frame = Frame(key=key, stamp_ns=123 if topic else 0, color=np.zeros((40, 60, 3), np.uint8), topic=topic,
@@ -149,7 +149,7 @@ def _fd(key: str, n: int, *, topic: str = ""):
 
 def test_writer_writes_coco_dataset_form(tmp_path):
     from harvestcli.core.io.formats.coco import load_coco
-    from harvestcli.core.predict import PredictionsWriter
+    from harvestcli.core.detect.predictor import PredictionsWriter
 
     w = PredictionsWriter(tmp_path, settings={"conf": 0.5})
     w.add(_fd("a.png", 2))
@@ -168,7 +168,7 @@ def test_writer_writes_coco_dataset_form(tmp_path):
 
 
 def test_writer_resumes_from_a_crashed_part_file(tmp_path):
-    from harvestcli.core.predict import PredictionsWriter
+    from harvestcli.core.detect.predictor import PredictionsWriter
 
     w = PredictionsWriter(tmp_path, settings={"conf": 0.5})
     w.add(_fd("a.png", 2))
@@ -194,7 +194,7 @@ def test_writer_resumes_from_a_crashed_part_file(tmp_path):
 
 
 def test_writer_rejects_a_corrupt_part_file(tmp_path):
-    from harvestcli.core.predict import PredictionsWriter
+    from harvestcli.core.detect.predictor import PredictionsWriter
 
     (tmp_path / "predictions.part.jsonl").write_text('garbage\n{"image": {}, "dets": []}\n')
     with pytest.raises(InputError, match="line 1"):
@@ -225,7 +225,7 @@ def _check_required(schema: dict, value, where: str = "msg") -> None:
 
 
 def test_image_annotations_follow_the_foxglove_schema():
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
 
     boxes = np.array([[1, 2, 11, 22], [5, 5, 6, 6]], np.float32)
     msg = fx.detection_annotations(boxes, np.array([0.9, 0.55], np.float32), stamp_ns=1_500_000_001)
@@ -241,7 +241,7 @@ def test_image_annotations_follow_the_foxglove_schema():
 
 
 def test_schema_registry():
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
 
     assert {"foxglove.ImageAnnotations", "foxglove.CompressedImage", "foxglove.RawImage"} <= set(fx.JSON_SCHEMAS)
     fx.register_schema("test.Thing", {"type": "object", "properties": {}})
@@ -265,7 +265,7 @@ def test_draw_detections_outlines_boxes_on_a_copy():
 # -- tiles --------------------------------------------------------------------------------------------------------
 
 def test_tile_windows_cover_the_image_with_overlap():
-    from harvestcli.core.predict import tile_windows
+    from harvestcli.core.detect.predictor import tile_windows
 
     wins = tile_windows(2000, 3008, tile=640, overlap=0.25)
     assert len(wins) == 24 and all(x1 - x0 == 640 and y1 - y0 == 640 for x0, y0, x1, y1 in wins)
@@ -275,7 +275,7 @@ def test_tile_windows_cover_the_image_with_overlap():
 
 
 def test_merge_tiles_drops_cut_boxes_and_duplicates():
-    from harvestcli.core.predict import merge_tiles
+    from harvestcli.core.detect.predictor import merge_tiles
 
     f32 = lambda *rows: np.array(rows, np.float32).reshape(-1, 4)  # noqa: E731
     windows = [(0, 0, 100, 100), (60, 0, 160, 100)]
@@ -290,7 +290,7 @@ def test_merge_tiles_drops_cut_boxes_and_duplicates():
 
 
 def test_detect_tiles_large_frames(weights):
-    from harvestcli.core.predict import Detector, PredictConfig
+    from harvestcli.core.detect.predictor import Detector, PredictConfig
 
     det = Detector.load(weights, config=PredictConfig(imgsz=160, tile=160, device="cpu"))
     frames = [Frame(key="big.png", stamp_ns=0, color=_image(300, 400, 5)),

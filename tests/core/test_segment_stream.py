@@ -23,8 +23,8 @@ def weights(tmp_path_factory) -> Path:
 
 
 def _segmenter(weights: Path, **kw):
-    from harvestcli.core.predict import PredictConfig
-    from harvestcli.core.segment import Segmenter
+    from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.segment.predictor import Segmenter
 
     kw.setdefault("imgsz", 160)
     kw.setdefault("device", "cpu")
@@ -38,7 +38,7 @@ def _frames(sizes) -> list[Frame]:
 
 
 def test_gathered_embeddings_equal_the_flat_order():
-    from harvestcli.core.segment import _gather_embeddings
+    from harvestcli.core.segment.predictor import _gather_embeddings
 
     torch.manual_seed(0)
     a, d = 2, 5
@@ -53,8 +53,8 @@ def test_gathered_embeddings_equal_the_flat_order():
 
 def test_paste_into_regions_bound_the_masks_and_give_the_same_rles():
     from harvestcli.core.io.formats.coco import rle_from_mask
-    from harvestcli.core.nn.mask_head import empty_masks, paste_masks, paste_masks_into
-    from harvestcli.core.segment import rles_from_masks
+    from harvestcli.core.nn.modeling.mask_head import empty_masks, paste_masks, paste_masks_into
+    from harvestcli.core.segment.predictor import rles_from_masks
 
     rng = np.random.default_rng(1)
     h, w = 60, 80
@@ -83,7 +83,7 @@ def test_paste_into_regions_bound_the_masks_and_give_the_same_rles():
 
 
 def test_split_decoding_equals_decode_outputs(weights):
-    from harvestcli.core.segment import decode_host, decode_outputs
+    from harvestcli.core.segment.predictor import decode_host, decode_outputs
 
     seg = _segmenter(weights, prefetch=False)
     imgs = [f.color for f in _frames([(120, 160), (120, 160)])]
@@ -119,7 +119,7 @@ def test_pipelined_stream_gives_the_same_frames_in_order(weights, batch):
 
 def test_pipelined_stream_passes_resumed_frames_through_and_reraises(weights):
     from harvestcli.core.errors import InputError
-    from harvestcli.core.predict import FrameDetections
+    from harvestcli.core.detect.predictor import FrameDetections
 
     frames = _frames([(96, 128)] * 5)
     stored = FrameDetections(frame=frames[2], boxes_xyxy=np.zeros((0, 4), np.float32),
@@ -143,7 +143,7 @@ def test_pipelined_stream_passes_resumed_frames_through_and_reraises(weights):
 
 
 def test_writer_uses_the_streamed_rles(weights, tmp_path):
-    from harvestcli.core.segment import SegmentationWriter
+    from harvestcli.core.segment.predictor import SegmentationWriter
 
     seg = _segmenter(weights, batch=2, pipeline=True)
     frames = _frames([(120, 160)] * 2)

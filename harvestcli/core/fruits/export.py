@@ -19,7 +19,7 @@ import numpy as np
 from harvestcli.core.atomic import write_bytes
 from harvestcli.core.geometry.transforms import quat_xyzw_from_matrix, rot_y
 
-from .model import FruitResult
+from harvestcli.core.fruits.model import FruitResult
 
 PALETTE = np.array([
     [230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180], [70, 240, 240],
@@ -140,7 +140,7 @@ class SceneWriter:
     `core.io.foxglove.FoxgloveMcapWriter` with this module's schema."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        from harvestcli.core.io.foxglove import FoxgloveMcapWriter
+        from harvestcli.core.io.writers.foxglove import FoxgloveMcapWriter
 
         self._log = FoxgloveMcapWriter(path, library="harvestcli model-fruits")
         self._log.channel(SCENE_TOPIC, "foxglove.SceneUpdate", schema=_schema())  # the channel even with no frames

@@ -26,7 +26,7 @@ from harvestcli.core.atomic import write_json
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.records import Annotation, Dataset, Frame, ImageEntry
 
-from .model import FruitConfig, FruitResult, model_instances
+from harvestcli.core.fruits.model import FruitConfig, FruitResult, model_instances
 
 CHECKPOINT_S = 10.0
 
@@ -163,9 +163,9 @@ def run_model_fruits(
 
     from harvestcli.core.io.formats.coco import load_coco
     from harvestcli.core.io.sources import SourceOptions, open_source
-    from harvestcli.core.synth import file_safe
+    from harvestcli.core.names import file_safe
 
-    from .export import SceneWriter, write_frame_ply
+    from harvestcli.core.fruits.export import SceneWriter, write_frame_ply
 
     predictions_path, out_path = Path(predictions_path), Path(out_path)
     ds = load_coco(predictions_path)

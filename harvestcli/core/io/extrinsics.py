@@ -109,7 +109,7 @@ def realsense_extrinsics(reader: Any, topic_types: dict[str, str], color: str, d
 def tf_static_extrinsics(reader: Any, topic_types: dict[str, str], color_frame: str,
                          depth_frame: str) -> Extrinsics | None:
     """From /tf_static (tf2_msgs/TFMessage or Foxglove FrameTransforms), between the two named frames."""
-    from .tf import TF_TYPES, TfBuffer, add_message
+    from harvestcli.core.io.recording.tf import TF_TYPES, TfBuffer, add_message
 
     if not color_frame or not depth_frame or color_frame.lstrip("/") == depth_frame.lstrip("/"):
         return None

@@ -17,9 +17,9 @@ from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
 
-from .formats.coco import dataset_image_dir, image_search_dirs, resolve_image_file
-from .images import IMAGE_SUFFIXES, read_color, read_depth
-from .intrinsics import load_intrinsics
+from harvestcli.core.io.formats.coco import dataset_image_dir, image_search_dirs, resolve_image_file
+from harvestcli.core.io.images import IMAGE_SUFFIXES, read_color, read_depth
+from harvestcli.core.io.intrinsics import load_intrinsics
 
 RECORDING_KINDS = ("ros1", "ros2", "mcap")
 
@@ -158,7 +158,7 @@ def open_source(path: str | os.PathLike[str], options: SourceOptions | None = No
         return ImageFolderSource(p, options)
     if kind == "coco":
         return CocoImagesSource(p, _with_dataset_depth(p.parent, options))
-    from .recordings import open_recording  # noqa: PLC0415 - rosbags/mcap only when a recording is read
+    from harvestcli.core.io.recording.source import open_recording  # noqa: PLC0415 - rosbags/mcap only when a recording is read
 
     return open_recording(p, options, kind=kind)
 
@@ -268,7 +268,7 @@ class _ImageListSource(Source):
             yield self._frame(key, image_path)
 
     def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
-        from .images import probe_image
+        from harvestcli.core.io.images import probe_image
 
         sizes: dict[str, int] = {}
         unreadable: list[dict[str, str]] = []

@@ -5,9 +5,9 @@ class) → centres.py (patches, circle Hough, anchors, NMS) → refine.py (NCC t
 score) → roi_filter.py (small CNN, torch: drops non-fruit ROIs, regresses boxes). fit.py learns a model from seed boxes; model.py saves and loads it without pickle.
 """
 
-from .fit import FitConfig, fit, load_seed
-from .model import LabellerModel, LabellerParams, default_model_path, load_model, save_model
-from .pipeline import STAGES, Label, Labeller
+from harvestcli.core.label.fit import FitConfig, fit, load_seed
+from harvestcli.core.label.model import LabellerModel, LabellerParams, default_model_path, load_model, save_model
+from harvestcli.core.label.pipeline import STAGES, Label, Labeller
 
 __all__ = ["FitConfig", "Label", "Labeller", "LabellerModel", "LabellerParams", "STAGES", "default_model_path",
            "fit", "load_model", "load_seed", "save_model"]

@@ -32,11 +32,11 @@ import numpy as np
 from harvestcli.core.errors import InputError
 from harvestcli.core.records import CATEGORY_IDS
 
-from .features import FEATURE_DIM, pyramid_features
-from .model import LabellerModel, LabellerParams
-from .pixels import PixelModel, fit_mixture, fit_pca
-from .refine import build_template
-from .scoring import best_threshold, box_iou
+from harvestcli.core.label.features import FEATURE_DIM, pyramid_features
+from harvestcli.core.label.model import LabellerModel, LabellerParams
+from harvestcli.core.label.pixels import PixelModel, fit_mixture, fit_pca
+from harvestcli.core.label.refine import build_template
+from harvestcli.core.label.scoring import best_threshold, box_iou
 
 
 @dataclass(kw_only=True)
@@ -212,7 +212,7 @@ def _label_boxes(boxes: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndar
     """(kept boxes, 0/1 labels, deltas to their seed box): a box is fruit when its centre lies in a seed box it
     overlaps by IoU >= 0.25, not fruit when it overlaps every seed box by IoU < 0.2; the boxes between are left
     out."""
-    from .roi_filter import box_deltas
+    from harvestcli.core.label.roi_filter import box_deltas
 
     if not len(gt):
         return boxes, np.zeros(len(boxes), np.int64), np.zeros((len(boxes), 4), np.float32)
@@ -232,7 +232,7 @@ def _filter_sampler(seeds: list[SeedImage], labeller: Any, *, seed: int, jitter_
     """`sample(epoch)` for roi_filter.train_filter: per seed box `jitter_per_box` copies shifted up to 0.45 and
     scaled up to e^0.5 times its size, the labeller's own candidates, and half as many random fruit-sized boxes
     as jittered ones; each labelled by _label_boxes and cropped."""
-    from .roi_filter import crops
+    from harvestcli.core.label.roi_filter import crops
 
     rng = np.random.default_rng(seed)
     prepared = []
@@ -285,7 +285,7 @@ def learned_patch_band(seeds: list[SeedImage], band: tuple[float, float]) -> tup
 def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = None,
         config: FitConfig | None = None) -> LabellerModel:
     """Fit a labeller on a seed COCO file."""
-    from .pipeline import Labeller
+    from harvestcli.core.label.pipeline import Labeller
 
     params = params or LabellerParams()
     config = config or FitConfig()
@@ -302,7 +302,7 @@ def fit(seed_path: str | os.PathLike[str], *, params: LabellerParams | None = No
     fine_maps = [labeller.foreground_maps(s.image)[0] for s in seeds]
     model.template = build_template(fine_maps, [s.boxes_xyxy for s in seeds], map_scale=params.scales[0])
     if config.train_filter:
-        from .roi_filter import train_filter
+        from harvestcli.core.label.roi_filter import train_filter
 
         sample = _filter_sampler(seeds, labeller, seed=config.seed)
         model.filter_state = train_filter(sample, epochs=config.filter_epochs, seed=config.seed, threads=config.threads)

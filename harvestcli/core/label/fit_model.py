@@ -33,7 +33,7 @@ import numpy as np
 
 from harvestcli.core.errors import InputError
 
-from .model_labeller import SIDECAR_NAME, WEIGHTS_NAME, resolve_model_path
+from harvestcli.core.label.model_labeller import SIDECAR_NAME, WEIGHTS_NAME, resolve_model_path
 
 IMAGE_STEPS = 480  # image presentations per training (each seed image ~IMAGE_STEPS / n times)
 WORK_DIR = ".fit"  # DIR/.fit/: the fold runs, removed when the fit is done
@@ -65,7 +65,7 @@ class ModelFitConfig:
 def load_seed(seed: str | Path):
     """The seed Dataset with absolute image paths; InputError (naming the seed) for no boxes or missing images."""
     from harvestcli.core.io.formats import load_dataset
-    from harvestcli.core.nn.train import _check_images, merge_datasets
+    from harvestcli.core.train.detector import _check_images, merge_datasets
 
     seed = Path(seed)
     if not seed.is_file():
@@ -106,7 +106,7 @@ def _train_once(data: Path, out: Path, *, init: Path, config: ModelFitConfig, n_
                 on_event: Callable[[dict[str, Any]], None] | None) -> Path:
     """Fine-tune from `init` on `data`; the last epoch's weights."""
     from harvestcli.core.nn.checkpoint import load_checkpoint
-    from harvestcli.core.nn.train import TrainConfig, train
+    from harvestcli.core.train.detector import TrainConfig, train
 
     mc = load_checkpoint(init)["model_config"]
     epochs, repeat = config.schedule(n_images)
@@ -137,7 +137,7 @@ def _predict(weights: Path, ds, *, imgsz: int, device: str):
     from harvestcli.core.io.formats._common import image_source_path
     from harvestcli.core.records import Annotation, Dataset
 
-    from .model_labeller import ModelLabeller
+    from harvestcli.core.label.model_labeller import ModelLabeller
 
     lab = ModelLabeller.load(weights, threshold=0.01, imgsz=imgsz, device=device, margin=0.0)
     anns = []
@@ -147,7 +147,7 @@ def _predict(weights: Path, ds, *, imgsz: int, device: str):
             raise InputError(image_source_path(ds, im), "cannot be read as an image")
         batch, params = lab.detector.preprocess([np.ascontiguousarray(bgr[..., ::-1])])
         raw = lab.detector.forward(batch)
-        from harvestcli.core.predict import Detector
+        from harvestcli.core.detect.predictor import Detector
 
         boxes, scores, _ = Detector.postprocess(lab.detector, getattr(raw, "det", raw), params=params,
                                                 sizes_hw=[bgr.shape[:2]])[0]

@@ -14,8 +14,8 @@ import numpy as np
 from harvestcli.core.atomic import atomic_path, write_json
 from harvestcli.core.errors import InputError
 
-from .features import LEVEL_SCALES
-from .pixels import PixelModel
+from harvestcli.core.label.features import LEVEL_SCALES
+from harvestcli.core.label.pixels import PixelModel
 
 FORMAT = "harvest-labeller"
 # 2: class-normalised pixel likelihoods (the template and threshold of a version-1 model no longer fit)
@@ -81,7 +81,7 @@ def save_model(model: LabellerModel, directory: str | os.PathLike[str]) -> Path:
     }
     write_json(d / "labeller.json", meta, indent=2)
     if model.filter_state is not None:
-        from .roi_filter import save_filter
+        from harvestcli.core.label.roi_filter import save_filter
 
         save_filter(d / FILTER_NAME, model.filter_state)
     model.path = npz

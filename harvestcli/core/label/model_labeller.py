@@ -26,7 +26,7 @@ import numpy as np
 from harvestcli.core.errors import InputError
 from harvestcli.core.records import Frame
 
-from .review import ImageReview, review_image
+from harvestcli.core.label.review import ImageReview, review_image
 
 WEIGHTS_NAME = "labeller.pt"
 SIDECAR_NAME = "labeller.pt.json"
@@ -111,7 +111,7 @@ class ModelLabeller:
         """The labeller at `path` (see resolve_model_path); `threshold` None: the sidecar's, else 0.5. Not a
         harvest checkpoint (or a pickle that would run code): InputError naming the file."""
         from harvestcli.core.nn.checkpoint import load_checkpoint
-        from harvestcli.core.predict import Detector, PredictConfig
+        from harvestcli.core.detect.predictor import Detector, PredictConfig
 
         weights, sidecar = resolve_model_path(path)
         ckpt = load_checkpoint(weights)  # refuses what is not ours before anything is built
@@ -122,7 +122,7 @@ class ModelLabeller:
         config = PredictConfig(conf_thr=max(0.01, float(threshold) - margin), imgsz=imgsz, batch=1, device=device,
                                prefetch=False)
         if ckpt["model_config"].model.startswith("dasnet"):
-            from harvestcli.core.segment import Segmenter
+            from harvestcli.core.segment.predictor import Segmenter
 
             detector = Segmenter.load(weights, config=config)
         else:
@@ -131,7 +131,7 @@ class ModelLabeller:
 
     def _flipped_boxes(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (in the unflipped image's pixels) and scores of the image mirrored left-right."""
-        from harvestcli.core.predict import Detector
+        from harvestcli.core.detect.predictor import Detector
 
         det = self.detector
         flipped = np.ascontiguousarray(image[:, ::-1])
@@ -146,7 +146,7 @@ class ModelLabeller:
 
     def label(self, image: np.ndarray) -> ModelResult:
         """Labels and review signals of one (H, W, 3) uint8 RGB image."""
-        from harvestcli.core.segment import rles_from_masks
+        from harvestcli.core.segment.predictor import rles_from_masks
 
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InputError(None, f"the labeller needs an HxWx3 uint8 RGB image, got {image.shape} {image.dtype}")

@@ -17,7 +17,7 @@ import numpy as np
 
 from harvestcli.core.records import Frame
 
-from .pipeline import Label, Labeller
+from harvestcli.core.label.pipeline import Label, Labeller
 
 _WORKER: dict[str, Any] = {}
 
@@ -38,7 +38,7 @@ def _single_threaded() -> list[Any]:
 
 
 def _init_worker(model_path: str, use_filter: bool) -> None:
-    from .model import load_model
+    from harvestcli.core.label.model import load_model
 
     _WORKER["keep"] = _single_threaded()
     _WORKER["labeller"] = Labeller(load_model(model_path), use_filter=use_filter, threads=1)

@@ -9,10 +9,10 @@ import numpy as np
 
 from harvestcli.core.errors import InputError
 
-from .centres import Candidate, find_candidates, nms
-from .features import pyramid_features
-from .model import FILTER_NAME, LabellerModel
-from .refine import ncc_at, refine_box
+from harvestcli.core.label.centres import Candidate, find_candidates, nms
+from harvestcli.core.label.features import pyramid_features
+from harvestcli.core.label.model import FILTER_NAME, LabellerModel
+from harvestcli.core.label.refine import ncc_at, refine_box
 
 STAGES = ("features", "pixels", "centres", "refine", "filter")
 
@@ -47,7 +47,7 @@ class Labeller:
     @property
     def roi_filter(self):
         if self._filter is None:
-            from .roi_filter import RoiFilter
+            from harvestcli.core.label.roi_filter import RoiFilter
 
             if self.model.filter_state is not None:
                 self._filter = RoiFilter(self.model.filter_state, threads=self.threads)

@@ -18,7 +18,7 @@ import torch
 
 from harvestcli.core.atomic import atomic_path
 from harvestcli.core.errors import InputError
-from harvestcli.core.nn.model import LedNet, ModelConfig, build_model
+from harvestcli.core.nn.modeling.model import LedNet, ModelConfig, build_model
 
 FORMAT = "harvestcli-detector"
 VERSION = 1

@@ -7,8 +7,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from harvestcli.core.nn.data import EvalDataset, Sample, eval_collate, letterbox
-from harvestcli.core.nn.model import ModelConfig
+from harvestcli.core.nn.data.detection import EvalDataset, Sample, eval_collate, letterbox
+from harvestcli.core.nn.modeling.model import ModelConfig
 from harvestcli.core.nn.postprocess import postprocess
 from harvestcli.core.records import Annotation, Dataset
 

@@ -20,9 +20,9 @@ def evaluate_weights(weights: str | Path, datasets: Sequence[str | Path], *, img
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.metrics import evaluate_detection
     from harvestcli.core.nn.checkpoint import load_model
-    from harvestcli.core.nn.data import samples_from_dataset
+    from harvestcli.core.nn.data.detection import samples_from_dataset
     from harvestcli.core.nn.inference import predict_samples, predictions_dataset
-    from harvestcli.core.nn.train import merge_datasets
+    from harvestcli.core.train.detector import merge_datasets
 
     model, cfg = load_model(weights)
     gt = merge_datasets([load_dataset(d) for d in datasets])
@@ -39,7 +39,7 @@ def evaluate_weights(weights: str | Path, datasets: Sequence[str | Path], *, img
 def package_weights(src: str | Path, dst: str | Path, *, sidecar: dict[str, Any]) -> dict[str, Any]:
     """`dst` (float16 model-only checkpoint) and `dst` with suffix .json (the sidecar plus file facts)."""
     from harvestcli.core.nn.checkpoint import export_weights, load_checkpoint
-    from harvestcli.core.nn.model import build_model, count_parameters
+    from harvestcli.core.nn.modeling.model import build_model, count_parameters
 
     export_weights(src, dst, half=True, meta={"sidecar": Path(dst).with_suffix(".json").name})
     ck = load_checkpoint(dst)

@@ -4,11 +4,11 @@
 (`harvest run`). NumPy only; mcap is imported inside `scene.write_scene_mcap`.
 """
 
-from .api import PlanResult, plan_files
-from .collision import Obstacles, capsule_hits, segment_box_distance, transform_boxes
-from .inputs import FruitFrame, PoseSource, fruits_from_doc, load_fruits, load_obstacles, obstacles_from_doc, obstacles_in_base
-from .planner import FruitTarget, Pick, camera_pose, finish_plan, plan_frame, plan_fruit
-from .robot import RobotConfig, load_robot, robot_from_dict
+from harvestcli.core.planning.api import PlanResult, plan_files
+from harvestcli.core.planning.collision import Obstacles, capsule_hits, segment_box_distance, transform_boxes
+from harvestcli.core.planning.inputs import FruitFrame, PoseSource, fruits_from_doc, load_fruits, load_obstacles, obstacles_from_doc, obstacles_in_base
+from harvestcli.core.planning.planner import FruitTarget, Pick, camera_pose, finish_plan, plan_frame, plan_fruit
+from harvestcli.core.planning.robot import RobotConfig, load_robot, robot_from_dict
 
 __all__ = ["FruitFrame", "FruitTarget", "Obstacles", "Pick", "PlanResult", "PoseSource", "RobotConfig",
            "camera_pose", "capsule_hits", "finish_plan", "fruits_from_doc", "load_fruits", "load_obstacles",

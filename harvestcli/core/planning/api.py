@@ -10,10 +10,10 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from .collision import Obstacles
-from .inputs import FruitFrame, PoseSource, load_fruits, load_obstacles, obstacles_in_base
-from .planner import Pick, camera_pose, finish_plan, plan_frame
-from .robot import RobotConfig, load_robot
+from harvestcli.core.planning.collision import Obstacles
+from harvestcli.core.planning.inputs import FruitFrame, PoseSource, load_fruits, load_obstacles, obstacles_in_base
+from harvestcli.core.planning.planner import Pick, camera_pose, finish_plan, plan_frame
+from harvestcli.core.planning.robot import RobotConfig, load_robot
 
 
 @dataclass

@@ -21,9 +21,9 @@ from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import rotation_from_angles, transform_from_any
 from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
-from .collision import Obstacles, transform_boxes
-from .planner import FruitTarget, camera_pose
-from .robot import RobotConfig
+from harvestcli.core.planning.collision import Obstacles, transform_boxes
+from harvestcli.core.planning.planner import FruitTarget, camera_pose
+from harvestcli.core.planning.robot import RobotConfig
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -176,7 +176,7 @@ class PoseSource:
             if rec is None:
                 raise InputError(robot.path, "key tf_topic: the recording to read it from is unknown; give "
                                              "recording: PATH in robot.yaml or --recording")
-            from harvestcli.core.io.tf import read_tf
+            from harvestcli.core.io.recording.tf import read_tf
 
             self.tf = read_tf(rec, tf_topic=robot.tf_topic)
         elif recording is not None:

@@ -45,11 +45,11 @@ import numpy as np
 
 from harvestcli.core.errors import GeometryError
 
-from . import ur5
-from .collision import Obstacles, capsule_hits
-from .order import path_cost, plan_order
-from .poses import cone_axes, frames_along
-from .robot import RobotConfig
+from harvestcli.core.planning import ur5
+from harvestcli.core.planning.collision import Obstacles, capsule_hits
+from harvestcli.core.planning.order import path_cost, plan_order
+from harvestcli.core.planning.poses import cone_axes, frames_along
+from harvestcli.core.planning.robot import RobotConfig
 
 LINE_STEPS = 6
 MAX_JOINT_STEP_RAD = 0.5

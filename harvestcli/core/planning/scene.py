@@ -18,7 +18,7 @@ import numpy as np
 
 from harvestcli.core.geometry.transforms import quat_xyzw_from_matrix, transform_from
 
-from .collision import Obstacles
+from harvestcli.core.planning.collision import Obstacles
 
 TOPIC = "/plan/scene"
 
@@ -161,7 +161,7 @@ def write_scene_mcap(path: str | os.PathLike[str], doc: dict[str, Any], obstacle
                      stamp_ns: int = 0) -> None:
     """Write the scene as one foxglove.SceneUpdate message (JSON) on /plan/scene, atomically (through
     `core.io.foxglove.FoxgloveMcapWriter`, with `scene_update_schema()`; NaN/inf refused)."""
-    from harvestcli.core.io.foxglove import FoxgloveMcapWriter
+    from harvestcli.core.io.writers.foxglove import FoxgloveMcapWriter
 
     msg = scene_update(doc, obstacles, stamp_ns=stamp_ns)
     with FoxgloveMcapWriter(path, allow_nan=False) as log:

@@ -1,5 +1,5 @@
 """Drawing results on images (OpenCV): detection boxes with scores, for overlays and reports."""
 
-from .overlays import draw_detections, overlay_name, write_overlay
+from harvestcli.core.render.overlays import draw_detections, overlay_name, write_overlay
 
 __all__ = ["draw_detections", "overlay_name", "write_overlay"]

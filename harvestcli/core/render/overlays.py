@@ -35,7 +35,7 @@ def draw_detections(image: np.ndarray, boxes_xyxy: np.ndarray, scores: np.ndarra
 
 def overlay_name(key: str) -> str:
     """The overlay file name for a frame key ('color/000001.png' → 'color_000001.jpg', 'TOPIC@STAMP' made safe)."""
-    from harvestcli.core.synth.generate import file_safe
+    from harvestcli.core.names import file_safe
 
     return f"{file_safe(key)}.jpg"
 

@@ -69,7 +69,7 @@ def segmentation_annotations(*, masks: np.ndarray, boxes_xyxy: np.ndarray, score
                              semantic: np.ndarray | None, stamp_ns: int) -> dict[str, Any]:
     """foxglove.ImageAnnotations: each apple's mask outline as a filled LINE_LOOP in its own colour with its score,
     branch regions as filled LINE_LOOPs in the branch colour."""
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
 
     pts, texts = [], []
     if semantic is not None:

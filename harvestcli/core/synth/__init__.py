@@ -13,8 +13,8 @@ Determinism: frame i draws from SeedSequence([seed, i, ...]) only, so the same s
 byte-identical files, and frames can be made in any order (resume, `workers` processes).
 """
 
-from .config import FORMATS, OCCLUSION_LEVELS, SynthConfig, parse_range, parse_size
-from .generate import SynthFrame, file_safe, frame_key, make_frame, run_synth
+from harvestcli.core.synth.config import FORMATS, OCCLUSION_LEVELS, SynthConfig, parse_range, parse_size
+from harvestcli.core.synth.generate import SynthFrame, frame_key, make_frame, run_synth
 
-__all__ = ["FORMATS", "OCCLUSION_LEVELS", "SynthConfig", "SynthFrame", "file_safe", "frame_key", "make_frame",
+__all__ = ["FORMATS", "OCCLUSION_LEVELS", "SynthConfig", "SynthFrame", "frame_key", "make_frame",
            "parse_range", "parse_size", "run_synth"]

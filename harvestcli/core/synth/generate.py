@@ -33,7 +33,6 @@ frame order, so recordings are written in order and memory stays flat.
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -43,13 +42,14 @@ import numpy as np
 from harvestcli.core.atomic import atomic_path, write_json, write_text, write_yaml
 from harvestcli.core.errors import HarvestError, InputError, UsageError
 from harvestcli.core.records import CATEGORIES, Annotation, Dataset, Frame, ImageEntry
+from harvestcli.core.names import file_safe
 
-from .config import CAMERA_FRAME_ID, MAX_RANGE_M, SynthConfig
-from .render import Rendered, render
-from .robot import BASE_FRAME, EE_FRAME, GRIPPER_FRAME, T_EE_GRIPPER, T_GRIPPER_CAMERA, robot_yaml, sample_T_base_ee
-from .scene import Scene, sample_scene
-from .sensor import sense_depth
-from .truth import VOXEL_M, apple_truth, fruit_record, occupancy_truth
+from harvestcli.core.synth.config import CAMERA_FRAME_ID, MAX_RANGE_M, SynthConfig
+from harvestcli.core.synth.render import Rendered, render
+from harvestcli.core.synth.robot import BASE_FRAME, EE_FRAME, GRIPPER_FRAME, T_EE_GRIPPER, T_GRIPPER_CAMERA, robot_yaml, sample_T_base_ee
+from harvestcli.core.synth.scene import Scene, sample_scene
+from harvestcli.core.synth.sensor import sense_depth
+from harvestcli.core.synth.truth import VOXEL_M, apple_truth, fruit_record, occupancy_truth
 
 COLOR_TOPIC = "/camera/color/image_raw"
 RECORDING_NAMES = {"ros1": "recording.bag", "ros2": "recording", "mcap": "recording.mcap"}
@@ -58,12 +58,6 @@ WRITER_FORMATS = {"ros1": "ros1", "ros2": "ros2-mcap", "mcap": "mcap"}
 
 def _stream(seed: int, index: int, purpose: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), int(index), int(purpose)])))
-
-
-def file_safe(key: str) -> str:
-    """A frame key as a file name stem: path separators, '@' and other odd characters become '_'."""
-    stem = re.sub(r"\.(png|jpe?g|bmp|tiff?)$", "", key, flags=re.IGNORECASE)
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("_") or "frame"
 
 
 def frame_key(config: SynthConfig, index: int) -> str:
@@ -349,7 +343,7 @@ def _finish(out: Path, config: SynthConfig, parts: list[dict[str, Any]]) -> dict
 
 
 def _transforms(T_base_ee: np.ndarray):
-    from harvestcli.core.io.record_writers import StampedTransform
+    from harvestcli.core.io.writers.recording import StampedTransform
 
     return [StampedTransform(parent_frame_id=BASE_FRAME, child_frame_id=EE_FRAME, T_parent_child=T_base_ee),
             StampedTransform(parent_frame_id=EE_FRAME, child_frame_id=GRIPPER_FRAME, T_parent_child=T_EE_GRIPPER),
@@ -397,7 +391,7 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: 
             made.close()  # stops the pool if the loop ends early
         skipped = len(reuse)
     else:
-        from harvestcli.core.io.record_writers import write_recording
+        from harvestcli.core.io.writers.recording import write_recording
 
         target = out / recording
         if target.exists() and len(cached) == config.frames:  # the recording is complete: nothing to redo
@@ -425,4 +419,4 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: 
     return summary
 
 
-__all__ = ["SynthFrame", "file_safe", "frame_key", "make_frame", "run_synth"]
+__all__ = ["SynthFrame", "frame_key", "make_frame", "run_synth"]

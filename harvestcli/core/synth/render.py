@@ -19,7 +19,7 @@ import numpy as np
 
 from harvestcli.core.records import CameraIntrinsics
 
-from .scene import CLASS_APPLE, CLASS_BACKGROUND, CLASS_BRANCH, Scene
+from harvestcli.core.synth.scene import CLASS_APPLE, CLASS_BACKGROUND, CLASS_BRANCH, Scene
 
 SKY, GROUND, ROW = -1, -2, -3
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import SynthConfig
+from harvestcli.core.synth.config import SynthConfig
 
 # Apple varieties (index into VARIETIES): base colour, second colour, display-space RGB in 0..1.
 VARIETIES = ("red", "bicolour", "green")

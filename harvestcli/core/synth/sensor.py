@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import MAX_RANGE_M, MIN_RANGE_M
+from harvestcli.core.synth.config import MAX_RANGE_M, MIN_RANGE_M
 
 SIGMA_AT_1M = 0.008  # metres of noise at 1 m; sigma(z) = SIGMA_AT_1M * z**2 → 2 mm at 0.5 m
 

@@ -32,9 +32,9 @@ import numpy as np
 from harvestcli.core.geometry.transforms import angles_from_axis
 from harvestcli.core.records import CameraIntrinsics
 
-from .config import MAX_RANGE_M
-from .render import Rendered
-from .scene import CLASS_BRANCH, Scene
+from harvestcli.core.synth.config import MAX_RANGE_M
+from harvestcli.core.synth.render import Rendered
+from harvestcli.core.synth.scene import CLASS_BRANCH, Scene
 
 MIN_VISIBLE_PX = 20
 VOXEL_M = 0.05

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harvestcli.core.geometry import octree as ot
+from harvestcli.core.octree import tree as ot
 from harvestcli.core.geometry.transforms import apply, invert, rot_y, rot_z, transform_from
-from harvestcli.core.workspace import BRANCH, LEAF, FramePoints, FruitSphere, WorkspaceBuilder, WorkspaceConfig
+from harvestcli.core.octree.workspace import BRANCH, LEAF, FramePoints, FruitSphere, WorkspaceBuilder, WorkspaceConfig
 
 RES = 0.05
 

@@ -22,7 +22,7 @@ def _read(path):
 
 
 def test_writer_round_trip_registry_and_explicit_schemas(tmp_path):
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
 
     rgb = np.random.default_rng(0).integers(0, 255, (6, 8, 3), dtype=np.uint8)
     own = {"title": "test.Thing", "type": "object", "properties": {"n": {"type": "integer"}}}
@@ -54,7 +54,7 @@ def test_writer_round_trip_registry_and_explicit_schemas(tmp_path):
 
 
 def test_images_read_back_through_our_sources(tmp_path):
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
     from harvestcli.core.io.sources import open_source
 
     frames = [np.full((4, 6, 3), 40 * k, np.uint8) for k in range(3)]
@@ -71,7 +71,7 @@ def test_images_read_back_through_our_sources(tmp_path):
 
 
 def test_nan_refused_on_request_and_aborted_log_leaves_nothing(tmp_path):
-    from harvestcli.core.io import foxglove as fx
+    from harvestcli.core.io.writers import foxglove as fx
 
     assert json.loads(fx.to_json_bytes({"x": float("nan")}).replace(b"NaN", b"null")) == {"x": None}
     with pytest.raises(ValueError):
@@ -88,7 +88,7 @@ def test_nan_refused_on_request_and_aborted_log_leaves_nothing(tmp_path):
 
 
 def test_scene_writers_use_their_own_schemas(tmp_path):
-    from harvestcli.core import workspace
+    from harvestcli.core.octree import workspace
     from harvestcli.core.fruits import export
     from harvestcli.core.planning import scene
     from harvestcli.core.planning.collision import Obstacles

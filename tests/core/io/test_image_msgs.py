@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.io.image_msgs import (
+from harvestcli.core.io.recording.image_msgs import (
     ImageView, decode_color, decode_depth, image_view, intrinsics_from_info, is_depth_encoding, mm_to_metres,
     normalize_type,
 )

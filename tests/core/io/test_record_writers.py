@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import UsageError
-from harvestcli.core.io.record_writers import (
+from harvestcli.core.io.writers.recording import (
     COLOR_ENCODINGS,
     StampedTransform,
     bayer_mosaic,

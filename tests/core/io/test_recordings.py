@@ -269,7 +269,7 @@ def test_selection_every_start_end_limit(tmp_path):
 def test_stream_reads_ahead_only_a_little(tmp_path, monkeypatch):
     msgs, _, _ = rgbd_messages(TS1, n=30)
     path = write(tmp_path / "long.bag", "ros1", msgs)
-    from harvestcli.core.io import rosbag
+    from harvestcli.core.io.recording import rosbag
 
     pulled = []
     original = rosbag.RosbagReader.messages
@@ -309,7 +309,7 @@ def test_repeated_camera_info_is_parsed_once_per_content(tmp_path, kind, monkeyp
         msgs.append(("/cam/camera_info", INFO, t, info(ts, t, 100.0 if i < 3 else 200.0)))
         msgs.append(("/cam/image_raw", IMAGE, t, image(ts, t, "mono8", np.zeros((H, W), np.uint8))))
     path = write(tmp_path / f"r{suffix(kind)}", kind, msgs)
-    from harvestcli.core.io import image_msgs
+    from harvestcli.core.io.recording import image_msgs
 
     parsed = []
     original = image_msgs.intrinsics_from_info
@@ -361,7 +361,7 @@ def test_foxglove_json_and_protobuf_mcap(tmp_path):
     comp_set = fds("CompressedImage", [("timestamp", 1, F.TYPE_MESSAGE, ".google.protobuf.Timestamp"),
                                        ("frame_id", 4, F.TYPE_STRING, None), ("data", 2, F.TYPE_BYTES, None),
                                        ("format", 3, F.TYPE_STRING, None)])
-    from harvestcli.core.io.mcap_log import protobuf_class
+    from harvestcli.core.io.recording.mcap import protobuf_class
 
     RawImage = protobuf_class("foxglove.RawImage", raw_set.SerializeToString())
     Compressed = protobuf_class("foxglove.CompressedImage", comp_set.SerializeToString())
@@ -487,7 +487,7 @@ def test_realsense_rgbd_frame(shared_data):
     # extrinsics (Depth_0/tf/0, Color_0/tf/0), and the frame carries Color_0's intrinsics
     from harvestcli.core.geometry.registration import register_depth
     from harvestcli.core.geometry.transforms import transform_from_pq_xyzw
-    from harvestcli.core.io.image_msgs import intrinsics_from_info
+    from harvestcli.core.io.recording.image_msgs import intrinsics_from_info
 
     with AnyReader([path]) as reader:
         conn = next(c for c in reader.connections if c.topic == "/device_0/sensor_0/Depth_0/info/camera_info")

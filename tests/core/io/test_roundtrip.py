@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.io.record_writers import (
+from harvestcli.core.io.writers.recording import (
     COLOR_ENCODINGS,
     bayer_mosaic,
     compressed_depth_quant_params,

@@ -5,7 +5,7 @@ import pytest
 
 from harvestcli.core.errors import BagError, GeometryError
 from harvestcli.core.geometry.transforms import rot_x, rot_z, transform_from
-from harvestcli.core.io.tf import TfBuffer, buffer_from_samples, read_tf, slerp_xyzw
+from harvestcli.core.io.recording.tf import TfBuffer, buffer_from_samples, read_tf, slerp_xyzw
 from harvestcli.core.records import Frame
 
 
@@ -52,7 +52,7 @@ def test_chains_frames_and_static_edges():
                                             ("mcap", "rec.mcap", "ros2"), ("mcap", "rec.mcap", "foxglove-json"),
                                             ("mcap", "rec.mcap", "foxglove-protobuf")])
 def test_read_tf_from_recordings(tmp_path, fmt, name, enc):
-    from harvestcli.core.io.record_writers import StampedTransform, write_recording
+    from harvestcli.core.io.writers.recording import StampedTransform, write_recording
 
     frames = [Frame(key=str(i), stamp_ns=1_000_000_000 + i * 100_000_000,
                     color=np.full((8, 8, 3), 40 * i, np.uint8)) for i in range(3)]

@@ -11,7 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from harvestcli.core.nn.model import ModelConfig, build_model  # noqa: E402
+from harvestcli.core.nn.modeling.model import ModelConfig, build_model  # noqa: E402
 
 ANCHORS = [[[6, 6], [9, 9]], [[12, 12], [16, 16]], [[24, 24], [32, 32]]]
 
@@ -103,7 +103,7 @@ def test_variants_share_what_they_say():
 # -- mask decoder and paste -----------------------------------------------------------------------------------------
 
 def test_mask_decoder_shape():
-    from harvestcli.core.nn.mask_head import MaskDecoder
+    from harvestcli.core.nn.modeling.mask_head import MaskDecoder
 
     dec = MaskDecoder(16, size=28)
     assert tuple(dec(torch.randn(5, 16)).shape) == (5, 28, 28)
@@ -111,7 +111,7 @@ def test_mask_decoder_shape():
 
 
 def test_box_reading_decoder_shape_and_needs_maps():
-    from harvestcli.core.nn.mask_head import MaskDecoder
+    from harvestcli.core.nn.modeling.mask_head import MaskDecoder
 
     dec = MaskDecoder(16, size=28, box_channels=4)
     assert tuple(dec(torch.randn(3, 16), torch.randn(3, 7, 28, 28)).shape) == (3, 28, 28)
@@ -125,7 +125,7 @@ def test_sample_in_boxes_uses_the_box_convention():
     import cv2
     import torch.nn.functional as F
 
-    from harvestcli.core.nn.mask_head import box_mask_targets, sample_in_boxes
+    from harvestcli.core.nn.modeling.mask_head import box_mask_targets, sample_in_boxes
 
     h, w = 64, 96
     ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
@@ -152,7 +152,7 @@ def test_sample_in_boxes_uses_the_box_convention():
 def test_box_targets_and_paste_round_trip():
     import cv2
 
-    from harvestcli.core.nn.mask_head import box_mask_targets, paste_masks
+    from harvestcli.core.nn.modeling.mask_head import box_mask_targets, paste_masks
 
     h, w = 120, 160
     disc = np.zeros((h, w), np.uint8)
@@ -168,7 +168,7 @@ def test_box_targets_and_paste_round_trip():
 
 
 def test_mask_boxes_scale_about_the_centre():
-    from harvestcli.core.nn.mask_head import mask_boxes
+    from harvestcli.core.nn.modeling.mask_head import mask_boxes
 
     b = torch.tensor([[10.0, 20.0, 30.0, 60.0]])
     assert mask_boxes(b, scale=1.0) is b
@@ -186,8 +186,8 @@ def test_runs_before_mask_box_scale_keep_ground_truth_boxes(monkeypatch):
     one made since on its own boxes, whatever the loss config says."""
     from types import SimpleNamespace
 
-    from harvestcli.core.nn import seg_train
-    from harvestcli.core.nn.seg_losses import SegLossConfig
+    from harvestcli.core.train import segmenter as seg_train
+    from harvestcli.core.nn.losses.segmentation import SegLossConfig
 
     seen = []
     monkeypatch.setattr(seg_train, "dasnet_loss", lambda *a, config, **k: seen.append(config.mask_on_predicted_boxes))
@@ -204,7 +204,7 @@ def test_resampled_targets_land_on_the_same_pixels():
     disc again; resampling into the same box changes nothing."""
     import cv2
 
-    from harvestcli.core.nn.mask_head import box_mask_targets, mask_boxes, paste_masks, resample_box_masks
+    from harvestcli.core.nn.modeling.mask_head import box_mask_targets, mask_boxes, paste_masks, resample_box_masks
 
     h, w = 120, 160
     disc = np.zeros((h, w), np.uint8)
@@ -239,8 +239,8 @@ def test_decode_cells_is_decode_level_at_those_cells():
 def test_mask_loss_decodes_in_the_networks_own_box(monkeypatch, predicted):
     """The decoder reads the box the network predicts at the positive cell (scaled by its box_scale) and the
     target is resampled into it; a predicted box overlapping the ground truth less than 0.5 is not used."""
-    from harvestcli.core.nn import seg_losses
-    from harvestcli.core.nn.losses import assign_targets
+    from harvestcli.core.nn.losses import segmentation as seg_losses
+    from harvestcli.core.nn.losses.detection import assign_targets
     from harvestcli.core.nn.postprocess import encode_boxes
 
     cfg = _cfg("dasnet-v2", mask_box_channels=8, mask_box_scale=1.2)
@@ -286,8 +286,8 @@ def test_rles_from_masks_equal_pycocotools_per_mask():
     import cv2
 
     from harvestcli.core.io.formats.coco import mask_from_rle, rle_from_mask
-    from harvestcli.core.nn.mask_head import empty_masks
-    from harvestcli.core.segment import rles_from_masks
+    from harvestcli.core.nn.modeling.mask_head import empty_masks
+    from harvestcli.core.segment.predictor import rles_from_masks
 
     h, w = 48, 64
     rng = np.random.default_rng(0)
@@ -309,7 +309,7 @@ def test_rles_from_masks_equal_pycocotools_per_mask():
 
 
 def test_paste_stays_in_box_and_image():
-    from harvestcli.core.nn.mask_head import paste_masks
+    from harvestcli.core.nn.modeling.mask_head import paste_masks
 
     ones = np.ones((2, 28, 28), np.float32)
     boxes = np.array([[10.0, 20.0, 30.0, 25.0], [-5.0, 90.0, 20.0, 130.0]])
@@ -327,7 +327,7 @@ def test_paste_stays_in_box_and_image():
 
 def test_training_examples_carry_label_flags(tmp_path):
     from harvestcli.core.io.formats import load_dataset
-    from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
+    from harvestcli.core.nn.data.segmentation import SegTrainDataset, seg_collate, seg_samples_from_dataset
 
     synth = seg_samples_from_dataset(load_dataset(make_seg_dataset(tmp_path / "s", n=2)), category_ids=[1])
     tiles = seg_samples_from_dataset(load_dataset(make_seg_dataset(tmp_path / "t", n=2, seed=5, with_masks=False)),
@@ -366,7 +366,7 @@ def _labels(bsz: int, *, masks: bool, semantic: bool, size: int = 64) -> dict:
 
 @pytest.mark.parametrize("model", ["dasnet-v1", "dasnet-v2"])
 def test_losses_only_where_labels_exist(model):
-    from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
+    from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
 
     torch.manual_seed(0)
     cfg = _cfg(model)
@@ -395,8 +395,8 @@ def test_losses_only_where_labels_exist(model):
 
 
 def test_v2_detection_loss_is_the_focal_form():
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig
 
     c = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2")).loss_config()
     assert (c.det.alpha, c.det.beta, c.det.gamma, c.det.neg_form) == (8.0, 0.5, 2.0, "focal") and c.branch_only
@@ -405,7 +405,7 @@ def test_v2_detection_loss_is_the_focal_form():
 
 
 def test_branch_only_targets():
-    from harvestcli.core.nn.seg_losses import semantic_targets
+    from harvestcli.core.nn.losses.segmentation import semantic_targets
 
     s = torch.tensor([[0, 1, 2, 255]])
     assert semantic_targets(s, branch_only=True).tolist() == [[0, 0, 1, 255]]
@@ -423,8 +423,8 @@ def _frozen(modules) -> bool:
 
 
 def test_m2_schedule_freezes_in_two_phases():
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig
 
     net = build_model(_cfg("dasnet-v1", variant="B"))
     task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
@@ -442,8 +442,8 @@ def test_m2_schedule_freezes_in_two_phases():
 
 
 def test_v2_backbone_frozen_for_the_first_epochs():
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig
 
     net = build_model(_cfg("dasnet-v2"))
     cfg = TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6, pretrained="bb.pt")
@@ -463,7 +463,7 @@ def test_v2_backbone_frozen_for_the_first_epochs():
 
 def test_bad_dasnet_options():
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.nn.train import TrainConfig
+    from harvestcli.core.train.detector import TrainConfig
 
     with pytest.raises(UsageError, match="variant"):
         TrainConfig(data=["x"], out="o", model="dasnet-v1", variant="D")
@@ -476,7 +476,7 @@ def test_bad_dasnet_options():
 # -- semantic decoding ----------------------------------------------------------------------------------------------
 
 def test_semantic_decode_undoes_the_letterbox():
-    from harvestcli.core.segment import semantic_from_logits, v1_instance_masks
+    from harvestcli.core.segment.predictor import semantic_from_logits, v1_instance_masks
 
     # a 40x80 image letterboxed into 64x64 at scale 0.8: rows 16..48 hold it
     logits = torch.zeros(3, 64, 64)
@@ -493,8 +493,8 @@ def test_semantic_decode_undoes_the_letterbox():
 
 
 def test_v2_semantic_composes_branches_and_apple_masks():
-    from harvestcli.core.segment import decode_outputs
-    from harvestcli.core.nn.dasnet import DaSNetOutput
+    from harvestcli.core.segment.predictor import decode_outputs
+    from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
 
     torch.manual_seed(0)
     cfg = _cfg("dasnet-v2")
@@ -521,8 +521,8 @@ def test_v2_semantic_composes_branches_and_apple_masks():
 def test_v2_mask_covers_the_scaled_box():
     """With mask_box_scale > 1 the mask is decoded in, and pasted into, the detected box scaled about its centre:
     an all-mask decoder fills that larger box; the reported box stays the detected one."""
-    from harvestcli.core.nn.dasnet import DaSNetOutput
-    from harvestcli.core.segment import decode_outputs
+    from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
+    from harvestcli.core.segment.predictor import decode_outputs
 
     torch.manual_seed(0)
     cfg = _cfg("dasnet-v2", mask_box_channels=8, mask_box_scale=1.5)
@@ -554,10 +554,10 @@ def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale, min_iou_mask)
     """Targets, decoder and paste agree: a tiny DaSNet-v2 learns a few frames (embedding-only decoder, the
     box-reading one, and that one decoding in the scaled box)."""
     from harvestcli.core.io.formats import load_dataset
-    from harvestcli.core.nn.seg_data import SegTrainDataset, seg_collate, seg_samples_from_dataset
-    from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
-    from harvestcli.core.nn.losses import LossConfig
-    from harvestcli.core.nn.seg_train import validate_segmentation
+    from harvestcli.core.nn.data.segmentation import SegTrainDataset, seg_collate, seg_samples_from_dataset
+    from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
+    from harvestcli.core.nn.losses.detection import LossConfig
+    from harvestcli.core.train.segmenter import validate_segmentation
 
     ds = load_dataset(make_seg_dataset(tmp_path / "d", n=3, size=64, seed=1))
     samples = seg_samples_from_dataset(ds, category_ids=[1])
@@ -583,7 +583,7 @@ def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale, min_iou_mask)
 def test_train_loop_on_mixed_labels(tmp_path):
     """`train` with --model dasnet-v2 on synthetic-like frames + box-only tiles: runs, writes the DaSNet columns."""
     from harvestcli.core.nn.checkpoint import load_model
-    from harvestcli.core.nn.train import TrainConfig, train
+    from harvestcli.core.train.detector import TrainConfig, train
 
     synth = make_seg_dataset(tmp_path / "s", n=3)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)
@@ -602,8 +602,8 @@ def test_train_loop_on_mixed_labels(tmp_path):
 def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
     """M2 freezes detection after freeze_epochs, so box F1 cannot improve then; best.pt must still be an epoch
     whose segmentation heads have trained, not the last detection-only epoch."""
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig, train
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig, train
 
     task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
     assert [task.best_eligible(e) for e in (1, 2, 3)] == [False, False, True]
@@ -617,8 +617,8 @@ def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
 
 
 def test_best_epoch_rule_for_m2_and_plain_runs():
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig, _improves
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig, _improves
 
     m2 = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=4, freeze_epochs=2))
     rows = [{"epoch": 1, "f1": 0.5, "miou": 0.1}, {"epoch": 2, "f1": 0.6, "miou": 0.1},
@@ -641,7 +641,7 @@ def test_best_epoch_rule_for_m2_and_plain_runs():
 def test_lovasz_hinge_is_the_jaccard_loss_on_binary_errors():
     """With hinge errors of 0 or 1 (logit = the sign on right pixels, 0 on wrong ones) the Lovasz extension is the
     Jaccard loss of the set it describes: 1 - IoU of (the ground truth, right pixels kept, wrong ones flipped)."""
-    from harvestcli.core.nn.seg_losses import lovasz_hinge
+    from harvestcli.core.nn.losses.segmentation import lovasz_hinge
 
     rng = np.random.default_rng(3)
     labels = (rng.random((5, 40)) < 0.4).astype(np.float32)
@@ -660,7 +660,7 @@ def test_lovasz_hinge_integrates_the_jaccard_loss_over_error_levels():
     """Real-valued errors m >= 0: the Lovasz extension is the integral over t of the Jaccard loss of the pixels
     whose error exceeds t (counted on a fine grid here, an independent route); bf16 logits give the same, and a
     row without foreground scores its largest error."""
-    from harvestcli.core.nn.seg_losses import lovasz_hinge
+    from harvestcli.core.nn.losses.segmentation import lovasz_hinge
 
     rng = np.random.default_rng(5)
     labels = (rng.random((4, 30)) < 0.5).astype(np.float32)
@@ -683,8 +683,8 @@ def test_lovasz_hinge_integrates_the_jaccard_loss_over_error_levels():
 
 
 def test_mask_lovasz_adds_to_the_mask_term_only():
-    from harvestcli.core.nn.losses import LossConfig
-    from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
+    from harvestcli.core.nn.losses.detection import LossConfig
+    from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
 
     cfg = _cfg("dasnet-v2", mask_box_channels=4)
     torch.manual_seed(0)
@@ -703,7 +703,7 @@ def test_mask_lovasz_adds_to_the_mask_term_only():
 
 def test_mask_only_options_are_checked():
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.nn.train import TrainConfig
+    from harvestcli.core.train.detector import TrainConfig
 
     with pytest.raises(UsageError, match="--init"):
         TrainConfig(data=["x"], out="o", model="dasnet-v2", mask_only=True)
@@ -717,8 +717,8 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
     """--mask-only from a trained run: only the mask path's tensors change, every other tensor (batch-norm
     statistics included) is --init's, so the predictions' boxes and scores are too; best epoch by mask IoU."""
     from harvestcli.core.nn.checkpoint import load_model
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig, _improves, train
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig, _improves, train
 
     synth = make_seg_dataset(tmp_path / "s", n=3)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)  # box-only frames: left out
@@ -750,7 +750,7 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
 
 def test_mask_only_needs_a_dasnet_v2_of_the_same_design(tmp_path):
     from harvestcli.core.errors import InputError
-    from harvestcli.core.nn.train import TrainConfig, train
+    from harvestcli.core.train.detector import TrainConfig, train
 
     synth = make_seg_dataset(tmp_path / "s", n=2)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)
@@ -773,9 +773,9 @@ def test_min_visible_decides_which_cut_box_only_objects_stay_targets(tmp_path):
     import cv2
 
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.nn.seg_data import SegAugmentConfig, SegSample, make_training_example
-    from harvestcli.core.nn.seg_train import SegTask
-    from harvestcli.core.nn.train import TrainConfig
+    from harvestcli.core.nn.data.segmentation import SegAugmentConfig, SegSample, make_training_example
+    from harvestcli.core.train.segmenter import SegTask
+    from harvestcli.core.train.detector import TrainConfig
 
     cv2.imwrite(str(tmp_path / "t.png"), np.full((128, 128, 3), 90, np.uint8))
     xs = np.arange(4) * 32.0 + 1

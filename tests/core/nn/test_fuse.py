@@ -10,8 +10,8 @@ torch = pytest.importorskip("torch")
 
 
 def test_folded_dasnet_v2_matches_within_float_tolerance():
-    from harvestcli.core.nn.fuse import fold_batch_norms
-    from harvestcli.core.nn.model import ModelConfig, build_model
+    from harvestcli.core.nn.modeling.fuse import fold_batch_norms
+    from harvestcli.core.nn.modeling.model import ModelConfig, build_model
 
     torch.manual_seed(0)
     net = build_model(ModelConfig(model="dasnet-v2", width=0.25, aspp_dilations=[1, 2, 4], mask_box_channels=8))
@@ -24,7 +24,7 @@ def test_folded_dasnet_v2_matches_within_float_tolerance():
     net.eval()
     folded = copy.deepcopy(net)
     n = fold_batch_norms(folded)
-    from harvestcli.core.nn.backbone import ConvBNAct
+    from harvestcli.core.nn.modeling.backbone import ConvBNAct
 
     blocks = [m for m in folded.modules() if isinstance(m, ConvBNAct)]
     assert n == len(blocks) > 20 and not any(isinstance(c, torch.nn.BatchNorm2d) for m in blocks for c in m)

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.nn.backbone import BACKBONES, build_backbone, load_pretrained
-from harvestcli.core.nn.model import ModelConfig, build_model, count_parameters
-from harvestcli.core.nn.neck import ASPP, FPN
+from harvestcli.core.nn.modeling.backbone import BACKBONES, build_backbone, load_pretrained
+from harvestcli.core.nn.modeling.model import ModelConfig, build_model, count_parameters
+from harvestcli.core.nn.modeling.neck import ASPP, FPN
 
 
 def _check_backbone(name: str, h: int, w: int) -> None:

@@ -13,7 +13,7 @@ import torch
 
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.nn.checkpoint import export_weights, load_checkpoint, load_model
-from harvestcli.core.nn.train import TrainConfig, train
+from harvestcli.core.train.detector import TrainConfig, train
 
 TINY = dict(epochs=2, batch=2, imgsz=64, width=0.25, warmup_iters=2, threads=1, val_fraction=0.34, seed=1)
 
@@ -22,10 +22,10 @@ def test_tiny_model_overfits(tmp_path, make_dataset):
     """Loss, targets and decoding agree: a handful of synthetic images are learnt to F1 >= 0.9."""
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.metrics import evaluate_detection
-    from harvestcli.core.nn.data import TrainDataset, collate, samples_from_dataset
+    from harvestcli.core.nn.data.detection import TrainDataset, collate, samples_from_dataset
     from harvestcli.core.nn.inference import predict_samples, predictions_dataset
-    from harvestcli.core.nn.losses import LossConfig, yolo_loss
-    from harvestcli.core.nn.model import ModelConfig, build_model
+    from harvestcli.core.nn.losses.detection import LossConfig, yolo_loss
+    from harvestcli.core.nn.modeling.model import ModelConfig, build_model
 
     ds = load_dataset(make_dataset(tmp_path / "d", n=4, size=64, seed=2))
     samples = samples_from_dataset(ds, category_ids=[1])
@@ -76,7 +76,7 @@ def test_resume_is_bit_exact(tmp_path, tiny_dataset):
 def test_keep_epochs_keeps_every_epochs_weights(tmp_path, tiny_dataset):
     """--keep-epochs: weights/epochNNN.pt of every epoch, each the state that epoch ended with (the last one equals
     last.pt); without it only best.pt and last.pt."""
-    from harvestcli.core.nn.train import epoch_weights_path
+    from harvestcli.core.train.detector import epoch_weights_path
 
     kept, plain = tmp_path / "kept", tmp_path / "plain"
     train(TrainConfig(data=[str(tiny_dataset)], out=str(kept), keep_epochs=True, **TINY))

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from harvestcli.core.nn import plots
-from harvestcli.core.nn.train import TrainConfig, train
+from harvestcli.core.train import plots
+from harvestcli.core.train.detector import TrainConfig, train
 
 TINY = dict(epochs=2, batch=2, imgsz=64, width=0.25, warmup_iters=2, threads=1, val_fraction=0.34, seed=1)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from harvestcli.core.nn.data import AugmentConfig, _crop_window, augment
+from harvestcli.core.nn.data.detection import AugmentConfig, _crop_window, augment
 
 SIZES = range(64, 1025, 32)
 

@@ -18,8 +18,7 @@ from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Dataset
 
-from ._common import (IMAGE_MODES, SaveResult, check_images_exist, is_recording_frame, output_names, place_image,
-                      place_images, safe_relpath)
+from harvestcli.core.io.formats._common import IMAGE_MODES, SaveResult, check_images_exist, is_recording_frame, output_names, place_image, place_images, safe_relpath
 
 FORMATS = ("coco", "yolo", "voc", "labelme", "cvat")
 COCO_FILE_NAME = "labels.json"
@@ -94,8 +93,8 @@ def detect_format(path: str | os.PathLike[str]) -> str:
             return "yolo"
         raise InputError(p, f"unknown label file type {suffix or '(no suffix)'}: expected a COCO/LabelMe .json, "
                          "a CVAT/VOC .xml, a YOLO data.yaml, or a dataset folder")
-    from .cvat import find_cvat_xml
-    from .yolo import find_yaml
+    from harvestcli.core.io.formats.cvat import find_cvat_xml
+    from harvestcli.core.io.formats.yolo import find_yaml
 
     if find_yaml(p) is not None or ((p / "labels").is_dir() and (p / "images").is_dir()):
         return "yolo"
@@ -149,7 +148,7 @@ def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_
     kind = fmt or detect_format(p)
     ds = _load(p, kind, check_images=check_images and images_dir is None, notes=notes, progress=progress)
     if images_dir is not None:
-        from .coco import set_image_dir
+        from harvestcli.core.io.formats.coco import set_image_dir
 
         set_image_dir(ds, images_dir)
         if check_images:
@@ -160,7 +159,7 @@ def load_dataset(path: str | os.PathLike[str], *, fmt: str | None = None, check_
 def _load(p: Path, kind: str, *, check_images: bool, notes: list[str] | None,
           progress: ProgressFn | None) -> Dataset:
     if kind == "coco":
-        from .coco import load_coco
+        from harvestcli.core.io.formats.coco import load_coco
 
         f = _coco_file(p)
         ds = load_coco(f)
@@ -169,19 +168,19 @@ def _load(p: Path, kind: str, *, check_images: bool, notes: list[str] | None,
             check_images_exist(ds, label_file=f, sizes=True, progress=progress, allow_recording_frames=True)
         return ds
     if kind == "yolo":
-        from .yolo import load_yolo
+        from harvestcli.core.io.formats.yolo import load_yolo
 
         return load_yolo(p, notes=notes, progress=progress)  # YOLO reads every image (for its size) anyway
     if kind == "voc":
-        from .voc import load_voc
+        from harvestcli.core.io.formats.voc import load_voc
 
         return load_voc(p, check_images=check_images, notes=notes, progress=progress)
     if kind == "labelme":
-        from .labelme import load_labelme
+        from harvestcli.core.io.formats.labelme import load_labelme
 
         return load_labelme(p, check_images=check_images, notes=notes, progress=progress)
     if kind == "cvat":
-        from .cvat import load_cvat
+        from harvestcli.core.io.formats.cvat import load_cvat
 
         return load_cvat(p, check_images=check_images, notes=notes, progress=progress)
     raise UsageError(f"unknown label format {kind!r}; choose one of {', '.join(FORMATS)}")
@@ -196,7 +195,7 @@ def save_coco_folder(ds: Dataset, out_dir: Path, *, images: str = "link",
                      progress: ProgressFn | None = None) -> SaveResult:
     """`out_dir/labels.json` with the images beside it at their `file_name` (renamed only when not file-safe).
     `progress` wraps the per-image loops (see `core.progress`)."""
-    from .coco import save_coco, without_image_root
+    from harvestcli.core.io.formats.coco import save_coco, without_image_root
 
     result = SaveResult(path=out_dir / COCO_FILE_NAME, format="coco", images=len(ds.images),
                         annotations=len(ds.annotations))
@@ -247,19 +246,19 @@ def save_dataset(ds: Dataset, out_dir: str | os.PathLike[str], *, fmt: str, imag
     if fmt == "coco":
         result = save_coco_folder(src, out, images=images, progress=progress)
     elif fmt == "yolo":
-        from .yolo import save_yolo
+        from harvestcli.core.io.formats.yolo import save_yolo
 
         result = save_yolo(src, out, images=images, segments=None if masks else False, progress=progress)
     elif fmt == "voc":
-        from .voc import save_voc
+        from harvestcli.core.io.formats.voc import save_voc
 
         result = save_voc(src, out, images=images, masks=masks, progress=progress)
     elif fmt == "labelme":
-        from .labelme import save_labelme
+        from harvestcli.core.io.formats.labelme import save_labelme
 
         result = save_labelme(src, out, images=images, masks=masks, progress=progress)
     else:
-        from .cvat import save_cvat
+        from harvestcli.core.io.formats.cvat import save_cvat
 
         result = save_cvat(src, out, images=images, masks=masks, progress=progress)
     if not masks and n_masks:

@@ -108,7 +108,7 @@ def image_source_path(ds: Dataset, im: ImageEntry) -> Path:
     separators also read as `/`), or absolute; the plain path when it is nowhere."""
     if ds.root is None and not ds.info:
         return Path(im.file_name)
-    from .coco import resolve_image_file
+    from harvestcli.core.io.formats.coco import resolve_image_file
 
     return resolve_image_file(ds.root, im.file_name, ds.info)
 
@@ -121,7 +121,7 @@ def is_recording_frame(im: ImageEntry) -> bool:
 def _missing_problem(ds: Dataset, missing: list[ImageEntry], total: int) -> str:
     """"images[i]: image file 'x.jpg' not found (N of M image files missing; looked in A, B, C)", or, for a
     recording's frames, how to get image files."""
-    from .coco import image_search_dirs
+    from harvestcli.core.io.formats.coco import image_search_dirs
 
     frames = [im for im in missing if is_recording_frame(im)]
     if frames:
@@ -266,7 +266,7 @@ def lost_notes(ds: Dataset, *, fmt: str, scores: bool, masks: bool, image_extra:
 def mask_of(ann: Annotation) -> np.ndarray | None:
     if ann.rle is None:
         return None
-    from .coco import mask_from_rle
+    from harvestcli.core.io.formats.coco import mask_from_rle
 
     return mask_from_rle(dict(ann.rle))
 

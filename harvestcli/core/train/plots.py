@@ -145,7 +145,7 @@ def results_image(rows: Sequence[dict[str, Any]], *, series: Sequence[tuple[str,
 def write_results(out: str | Path, rows: Sequence[dict[str, Any]], *, best_epoch: int | None, dasnet: bool) -> None:
     """RUN/results.csv and RUN/results.png (each atomically) from the epochs' rows (metrics.csv's)."""
     from harvestcli.core.io.images import write_image
-    from harvestcli.core.nn.train import _write_csv
+    from harvestcli.core.train.detector import _write_csv
 
     series = results_series(dasnet=dasnet)
     metric_keys = [k for k, _ in METRIC_SERIES + SEG_METRIC_SERIES]
@@ -169,7 +169,7 @@ def val_batch_image(gt, pred, *, conf_thr: float, max_images: int = MAX_BATCH_IM
     white, predictions scoring at least `conf_thr` green with their score."""
     import cv2
 
-    from harvestcli.core.nn.data import read_rgb, resolve_image_path
+    from harvestcli.core.nn.data.detection import read_rgb, resolve_image_path
 
     images = sorted(gt.images, key=lambda im: im.id)[:max_images]
     n = max(1, len(images))
@@ -243,7 +243,7 @@ def _predict_with_best(model, *, best_path: Path, gt, samples, model_config, con
     import copy
 
     from harvestcli.core.nn.checkpoint import load_checkpoint
-    from harvestcli.core.nn.train import validate
+    from harvestcli.core.train.detector import validate
 
     best = copy.deepcopy(model)
     best.load_state_dict(load_checkpoint(best_path)["model"])

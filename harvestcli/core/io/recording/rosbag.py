@@ -19,8 +19,8 @@ from typing import Any, Callable, Iterator
 
 from harvestcli.core.errors import BagError
 
-from .image_msgs import normalize_type
-from .recordings import TopicEntry
+from harvestcli.core.io.recording.image_msgs import normalize_type
+from harvestcli.core.io.recording.source import TopicEntry
 
 _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 _LZ4_MAGIC = b"\x04\x22\x4d\x18"
@@ -161,7 +161,7 @@ class RosbagReader:
     def __enter__(self) -> "RosbagReader":
         from rosbags.typesys import Stores, get_typestore
 
-        from .sources import regular_file_problem
+        from harvestcli.core.io.sources import regular_file_problem
 
         what = "ROS1 bag" if self.format == "ros1" else "ROS2 bag"
         for p in self._paths:

@@ -35,10 +35,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from harvestcli.core.nn.backbone import ConvBNAct, build_backbone
-from harvestcli.core.nn.heads import YoloHead
-from harvestcli.core.nn.mask_head import MaskDecoder, MaskEmbedHead
-from harvestcli.core.nn.neck import ASPP, FPN
+from harvestcli.core.nn.modeling.backbone import ConvBNAct, build_backbone
+from harvestcli.core.nn.modeling.heads import YoloHead
+from harvestcli.core.nn.modeling.mask_head import MaskDecoder, MaskEmbedHead
+from harvestcli.core.nn.modeling.neck import ASPP, FPN
 
 DASNET_MODELS = ("dasnet-v1", "dasnet-v2")
 VARIANTS = ("A", "B", "C")

@@ -15,9 +15,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from harvestcli.core.nn.backbone import BACKBONES, build_backbone
-from harvestcli.core.nn.heads import YoloHead
-from harvestcli.core.nn.neck import ASPP, FPN
+from harvestcli.core.nn.modeling.backbone import BACKBONES, build_backbone
+from harvestcli.core.nn.modeling.heads import YoloHead
+from harvestcli.core.nn.modeling.neck import ASPP, FPN
 
 MODELS = ("lednet", "dasnet-v1", "dasnet-v2")  # DaSNets: core/nn/dasnet.py
 # Anchors (w, h) in input pixels per level (stride 8, 16, 32); replaced by k-means on the training boxes.
@@ -96,7 +96,7 @@ class LedNet(nn.Module):
 def build_model(config: ModelConfig) -> LedNet:
     """A fresh (randomly initialised) model for `config`."""
     if config.model != "lednet":
-        from harvestcli.core.nn.dasnet import build_dasnet
+        from harvestcli.core.nn.modeling.dasnet import build_dasnet
 
         return build_dasnet(config)
     backbone = build_backbone(config.backbone, width=config.width)

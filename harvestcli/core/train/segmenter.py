@@ -18,11 +18,11 @@ import numpy as np
 import torch
 
 from harvestcli.core.errors import InputError, UsageError
-from harvestcli.core.nn.dasnet import SCHEDULES, VARIANTS, frozen_modules, set_trainable
-from harvestcli.core.nn.losses import LossConfig
-from harvestcli.core.nn.seg_data import (SegAugmentConfig, SegSample, SegTrainDataset, seg_collate,
+from harvestcli.core.nn.modeling.dasnet import SCHEDULES, VARIANTS, frozen_modules, set_trainable
+from harvestcli.core.nn.losses.detection import LossConfig
+from harvestcli.core.nn.data.segmentation import (SegAugmentConfig, SegSample, SegTrainDataset, seg_collate,
                                          seg_samples_from_dataset)
-from harvestcli.core.nn.seg_losses import SegLossConfig, dasnet_loss
+from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
 from harvestcli.core.records import Annotation, Dataset
 
 Callback = Callable[[dict[str, Any]], None]
@@ -204,10 +204,10 @@ def validate_segmentation(model: torch.nn.Module, *, gt: Dataset, model_config, 
     from harvestcli.core.io.formats.coco import rle_from_mask
     from harvestcli.core.metrics import evaluate_detection
     from harvestcli.core.metrics.semantic import confusion, iou_from_confusion
-    from harvestcli.core.nn.data import read_rgb
-    from harvestcli.core.nn.seg_data import read_semantic
-    from harvestcli.core.predict import PredictConfig
-    from harvestcli.core.segment import Segmenter, decode_outputs
+    from harvestcli.core.nn.data.detection import read_rgb
+    from harvestcli.core.nn.data.segmentation import read_semantic
+    from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.segment.predictor import Segmenter, decode_outputs
 
     was_training = model.training
     samples = seg_samples_from_dataset(gt, category_ids=model_config.category_ids)

@@ -50,9 +50,9 @@ import numpy as np
 
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.fruits.model import FruitConfig
-from harvestcli.core.predict import PredictConfig
+from harvestcli.core.detect.predictor import PredictConfig
 from harvestcli.core.records import Annotation, Frame
-from harvestcli.core.workspace import WorkspaceConfig
+from harvestcli.core.octree.workspace import WorkspaceConfig
 
 PART_NAME = "run.part.jsonl"
 SUMMARY_NAME = "summary.json"
@@ -199,7 +199,7 @@ def _stage_fruits(frame: Frame, rows: list[list[float]], masks: np.ndarray, *, a
 
 def _frame_points(frame: Frame, *, anns: list[Annotation], masks: np.ndarray, semantic: np.ndarray,
                   frec: dict[str, Any], st: _Stages):
-    from harvestcli.core.workspace import frame_points, spheres_from_doc
+    from harvestcli.core.octree.workspace import frame_points, spheres_from_doc
 
     spheres = spheres_from_doc({"frames": [frec]}).get(frec["key"], [])
     apples = [(a.id, m) for a, m in zip(anns, masks) if a.category_id == 1]
@@ -263,12 +263,12 @@ def run_pipeline(
     from harvestcli.core.io.sources import SourceOptions, open_source
     from harvestcli.core.planning import Obstacles, PoseSource, load_robot, obstacles_from_doc
     from harvestcli.core.planning.api import prepare_robot
-    from harvestcli.core.predict import detections_rows, model_summary
+    from harvestcli.core.detect.predictor import detections_rows, model_summary
     from harvestcli.core.names import FrameNames
-    from harvestcli.core.segment import Segmenter, SegmentationWriter
-    from harvestcli.core.workspace import WorkspaceBuilder, write_outputs
+    from harvestcli.core.segment.predictor import Segmenter, SegmentationWriter
+    from harvestcli.core.octree.workspace import WorkspaceBuilder, write_outputs
 
-    from . import report as rp
+    from harvestcli.core.pipeline import report as rp
 
     t_start = time.perf_counter()
     config = config or RunConfig()
@@ -519,7 +519,7 @@ def _stage_totals(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 def _summary(records: list[dict[str, Any]], *, doc: dict[str, Any], counts: dict[str, Any], octree_info: dict[str, Any],
              st: _Stages, weights: Path, source_path: Path, n_new: int, n_resumed: int, segmenter: Any,
              settings: dict[str, Any], fuse_s: float, finish_s: float, views_s: float = 0.0) -> dict[str, Any]:
-    from harvestcli.core.predict import model_summary
+    from harvestcli.core.detect.predictor import model_summary
 
     fr = [f for r in records for f in r["fruits"]["fruits"]]
     ps = doc["summary"]
@@ -559,7 +559,7 @@ def _workspace_views(st: _Stages, records: list[dict[str, Any]], doc: dict[str, 
     DIR/workspace/fused.png for a fused octree (base frame, every frame). Sets each record's `workspace`."""
     from harvestcli.core.planning.scene import write_scene_mcap
 
-    from . import report as rp
+    from harvestcli.core.pipeline import report as rp
 
     out = st.out
     write_scene_mcap(out / SCENE_NAME, doc, all_obs, stamp_ns=int(records[0]["stamp_ns"]) if records else 0)

@@ -68,7 +68,7 @@ IMAGE_ANNOTATIONS_SCHEMA = _obj("foxglove.ImageAnnotations", "Array of annotatio
 
 
 def _registry() -> dict[str, dict[str, Any]]:
-    from .record_writers import FOXGLOVE_JSON_SCHEMAS
+    from harvestcli.core.io.writers.recording import FOXGLOVE_JSON_SCHEMAS
 
     reg = {name: dict(schema) for name, schema in FOXGLOVE_JSON_SCHEMAS.items()}
     reg["foxglove.ImageAnnotations"] = IMAGE_ANNOTATIONS_SCHEMA
@@ -103,7 +103,7 @@ TRANSPARENT = color(0, 0, 0, 0)
 def compressed_image(rgb: np.ndarray, *, stamp_ns: int, frame_id: str, fmt: str = "jpeg",
                      jpeg_quality: int = 90) -> dict[str, Any]:
     """foxglove.CompressedImage of an (H, W, 3) uint8 RGB image ('jpeg' or 'png')."""
-    from .record_writers import encode_color
+    from harvestcli.core.io.writers.recording import encode_color
 
     payload = encode_color(rgb, fmt, jpeg_quality=jpeg_quality, legacy_format=True)
     return {"timestamp": int(stamp_ns), "frame_id": frame_id, "data": payload.data, "format": fmt}

@@ -38,7 +38,7 @@ from typing import Any, Iterable, Iterator, Mapping
 import numpy as np
 
 from harvestcli.core.errors import InputError, UsageError
-from harvestcli.core.geometry import octree as ot
+from harvestcli.core.octree import tree as ot
 from harvestcli.core.geometry.transforms import apply, check_transform, invert, transform_from_any, transform_from_pq_xyzw
 from harvestcli.core.records import Frame
 
@@ -666,7 +666,7 @@ def scene_update(ws: Workspace, *, stamp_ns: int) -> dict[str, Any]:
 def write_scene_mcap(path: Path, items: list[tuple[int, Workspace]], *, topic: str = "/harvest/octree") -> None:
     """Foxglove SceneUpdate messages (JSON encoding) in a plain MCAP file, written atomically (through
     `core.io.foxglove.FoxgloveMcapWriter`, with SCENE_UPDATE_SCHEMA)."""
-    from harvestcli.core.io.foxglove import FoxgloveMcapWriter
+    from harvestcli.core.io.writers.foxglove import FoxgloveMcapWriter
 
     with FoxgloveMcapWriter(path) as log:
         log.channel(topic, "foxglove.SceneUpdate", schema=SCENE_UPDATE_SCHEMA)
@@ -686,7 +686,7 @@ def run_build_octree(*, source: Path, options: Any, predictions: Path, out: Path
     the base frame) or `per_frame` (one model per frame under out/frames/KEY/)."""
     from harvestcli.core.atomic import write_json, write_yaml
     from harvestcli.core.io.sources import open_source
-    from harvestcli.core.synth.generate import file_safe
+    from harvestcli.core.names import file_safe
 
     if poses is not None and per_frame:
         raise UsageError("--poses fuses frames into one model; --per-frame keeps one model per frame: choose one")

@@ -165,14 +165,14 @@ class Detector:
 
     def input_shape(self, height: int, width: int) -> tuple[int, int]:
         """The network input (H, W) for a height x width image."""
-        from harvestcli.core.nn.data import inference_shape
+        from harvestcli.core.nn.data.detection import inference_shape
 
         return inference_shape(height, width, imgsz=self.imgsz)
 
     def preprocess(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(B, H, W, 3) uint8 letterboxed batch (all images must share one input shape) and the (B, 3)
         float32 (scale, pad_x, pad_y) that map it back: `x_image = (x_net - pad_x) / scale`."""
-        from harvestcli.core.nn.data import letterbox
+        from harvestcli.core.nn.data.detection import letterbox
 
         shape = self.input_shape(*images[0].shape[:2])
         params = np.empty((len(images), 3), np.float32)

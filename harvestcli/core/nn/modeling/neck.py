@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from harvestcli.core.nn.backbone import ConvBNAct
+from harvestcli.core.nn.modeling.backbone import ConvBNAct
 
 
 class FPN(nn.Module):

@@ -4,7 +4,7 @@ Every byte of a bag or MCAP file is written by the libraries' own writers (`rosb
 `rosbags.rosbag2.Writer`, `mcap.writer.Writer`); this module only builds message payloads (with rosbags'
 serialisers, protobuf or JSON) and chooses topics. Frames are written as they arrive, so memory stays flat.
 
-    from harvestcli.core.io.record_writers import write_recording
+    from harvestcli.core.io.writers.recording import write_recording
     write_recording("out.bag", frames, format="ros1")
     write_recording("out_bag", frames, format="ros2-mcap", message_compression="zstd")
     write_recording("out.mcap", frames, format="mcap", mcap_encoding="foxglove-protobuf")
@@ -179,7 +179,7 @@ def encode_color(rgb: np.ndarray, encoding: str, *, jpeg_quality: int = 95, lega
 
 def depth_mm(depth_m: np.ndarray) -> np.ndarray:
     """Metres → uint16 millimetres (rounded), 0 for invalid (NaN, non-positive, beyond 65.535 m)."""
-    from .images import depth_to_mm_u16
+    from harvestcli.core.io.images import depth_to_mm_u16
 
     return depth_to_mm_u16(depth_m)
 

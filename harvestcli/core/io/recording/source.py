@@ -27,7 +27,7 @@ from harvestcli.core.errors import InputError
 from harvestcli.core.progress import ProgressFn
 from harvestcli.core.records import CameraIntrinsics, Frame
 
-from .sources import Source, SourceOptions, selected_count
+from harvestcli.core.io.sources import Source, SourceOptions, selected_count
 
 MAX_PENDING = 16  # colour frames waiting for a later depth message
 MAX_DEPTHS = 32  # depth messages kept for pairing
@@ -78,7 +78,7 @@ _SUFFIX_MEANS = {".bag": "a ROS1 bag", ".db3": "a ROS2 SQLite bag file", ".mcap"
 def _check_container(path: Path) -> None:
     """Refuse a file whose first bytes say it is another kind of recording than its suffix (a .db3 or an MCAP file
     named .bag, a ROS1 bag named .mcap), saying how to read it; and a FIFO or device, without opening it."""
-    from .sources import regular_file_problem
+    from harvestcli.core.io.sources import regular_file_problem
 
     if (problem := regular_file_problem(path)) is not None:
         raise InputError(path, problem)
@@ -123,7 +123,7 @@ class RecordingSource(Source):
         self.kind = kind
         self.unpaired = 0  # colour frames of the last frames() pass that found no depth within max_dt
         self.notes: list[str] = []  # for the user (the command prints them): e.g. a depth topic read as colour
-        from .image_msgs import IMAGE_TYPES
+        from harvestcli.core.io.recording.image_msgs import IMAGE_TYPES
 
         self._open_reader: Any = None
         reader = self._open().__enter__()
@@ -160,16 +160,16 @@ class RecordingSource(Source):
 
     def _open(self) -> Any:
         if self.kind == "mcap":
-            from .mcap_log import McapLogReader
+            from harvestcli.core.io.recording.mcap import McapLogReader
 
             return McapLogReader(self.path)
-        from .rosbag import RosbagReader
+        from harvestcli.core.io.recording.rosbag import RosbagReader
 
         return RosbagReader(self.path, kind=self.kind)
 
     def _peek(self, reader: Any, topics: list[str]) -> None:
         """Remember the first message of each topic (image fields or intrinsics); costs a read per topic."""
-        from .image_msgs import IMAGE_TYPES, image_view, intrinsics_from_info
+        from harvestcli.core.io.recording.image_msgs import IMAGE_TYPES, image_view, intrinsics_from_info
 
         for name in topics:
             if name in self._first_view or name in self._first_info:
@@ -220,7 +220,7 @@ class RecordingSource(Source):
         return found
 
     def _is_depth(self, topic: str) -> bool:
-        from .image_msgs import is_depth_encoding
+        from harvestcli.core.io.recording.image_msgs import is_depth_encoding
 
         view = self._first_view.get(topic)
         if view is None:
@@ -228,7 +228,7 @@ class RecordingSource(Source):
         return is_depth_encoding(view, topic)
 
     def _info_next_to(self, image_topic: str | None) -> str | None:
-        from .image_msgs import INFO_TYPES
+        from harvestcli.core.io.recording.image_msgs import INFO_TYPES
 
         if image_topic is None:
             return None
@@ -245,7 +245,7 @@ class RecordingSource(Source):
         return next(iter(infos.values())) if len(infos) == 1 else None
 
     def _resolve(self) -> TopicPlan:
-        from .image_msgs import IMAGE_TYPES, INFO_TYPES
+        from harvestcli.core.io.recording.image_msgs import IMAGE_TYPES, INFO_TYPES
 
         opts = self.options
         images = [t.name for t in self.topics if t.msgtype in IMAGE_TYPES]
@@ -323,7 +323,7 @@ class RecordingSource(Source):
         return result
 
     def _find_extrinsics(self, plan: TopicPlan, color_info: str) -> Any:
-        from .extrinsics import find_extrinsics, frame_id_of, load_extrinsics
+        from harvestcli.core.io.extrinsics import find_extrinsics, frame_id_of, load_extrinsics
 
         if self.options.extrinsics_path is not None:
             return load_extrinsics(self.options.extrinsics_path)
@@ -392,7 +392,7 @@ class RecordingSource(Source):
         return [t for i, t in enumerate(order) if t and t not in order[:i]]
 
     def frames(self) -> Iterator[Frame]:
-        from .image_msgs import image_view
+        from harvestcli.core.io.recording.image_msgs import image_view
 
         plan = self.plan()
         opts = self.options
@@ -518,7 +518,7 @@ class RecordingSource(Source):
 
     def _frame(self, plan: TopicPlan, item: _Pending, match: tuple[Any, int | None] | None,
                info_order: list[str]) -> Frame:
-        from .image_msgs import decode_color, decode_depth
+        from harvestcli.core.io.recording.image_msgs import decode_color, decode_depth
 
         color = decode_color(item.view, source=self.path, topic=plan.color)
         depth = None
@@ -555,7 +555,7 @@ class RecordingSource(Source):
             raise InputError(self.path, f"{plan.color}@{item.stamp_ns}: {err}") from None
 
     def _latest_intrinsics(self, latest: tuple[Any, Any] | None) -> CameraIntrinsics | None:
-        from .image_msgs import intrinsics_from_info
+        from harvestcli.core.io.recording.image_msgs import intrinsics_from_info
 
         if latest is None:
             return None
@@ -588,7 +588,7 @@ class RecordingSource(Source):
     def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
         """Topics, counts and the first message of each image/CameraInfo topic: read from the index and one
         message per topic, no per-frame loop, so `progress` is accepted and not called."""
-        from .image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
+        from harvestcli.core.io.recording.image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
 
         plan = self._plan
         self._peek_separately([t.name for t in self.topics if t.count > 0 and t.msgtype in IMAGE_TYPES | INFO_TYPES

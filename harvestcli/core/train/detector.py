@@ -32,15 +32,15 @@ import torch
 
 from harvestcli.core.atomic import write_json, write_text
 from harvestcli.core.errors import InputError, ModelError, UsageError
-from harvestcli.core.nn.anchors import anchors_per_level, kmeans_anchors, mean_best_iou
-from harvestcli.core.nn.backbone import BACKBONES, load_pretrained
+from harvestcli.core.nn.modeling.anchors import anchors_per_level, kmeans_anchors, mean_best_iou
+from harvestcli.core.nn.modeling.backbone import BACKBONES, load_pretrained
 from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint, warm_start
-from harvestcli.core.nn.data import (AugmentConfig, Sample, TrainDataset, collate, epoch_order, samples_from_dataset,
+from harvestcli.core.nn.data.detection import (AugmentConfig, Sample, TrainDataset, collate, epoch_order, samples_from_dataset,
                                      split_by_photo, training_box_sizes)
 from harvestcli.core.nn.inference import predict_samples, predictions_dataset
-from harvestcli.core.nn.losses import NEG_FORMS, LossConfig, yolo_loss
-from harvestcli.core.nn.model import MODELS, ModelConfig, build_model, count_parameters
-from harvestcli.core.nn import plots
+from harvestcli.core.nn.losses.detection import NEG_FORMS, LossConfig, yolo_loss
+from harvestcli.core.nn.modeling.model import MODELS, ModelConfig, build_model, count_parameters
+from harvestcli.core.train import plots
 from harvestcli.core.records import Dataset
 
 Callback = Callable[[dict[str, Any]], None]
@@ -111,7 +111,7 @@ class TrainConfig:
         if (self.mask_only or self.mask_lovasz) and self.model != "dasnet-v2":
             raise UsageError("--mask-only and --mask-lovasz apply to dasnet-v2 (its mask decoder)")
         if self.model != "lednet":
-            from harvestcli.core.nn.seg_train import check_options
+            from harvestcli.core.train.segmenter import check_options
 
             check_options(self)
         if self.backbone not in BACKBONES:
@@ -411,7 +411,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     cb = callback if rank == 0 else None
     task = None
     if config.model != "lednet":  # DaSNet-v1/v2: its data, freezing, loss and validation (nn.seg_train)
-        from harvestcli.core.nn.seg_train import SegTask
+        from harvestcli.core.train.segmenter import SegTask
 
         task = SegTask(config)
     columns = CSV_COLUMNS + (task.csv_columns if task else ())

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from harvestcli.core.nn.backbone import ConvBNAct
+from harvestcli.core.nn.modeling.backbone import ConvBNAct
 
 
 class MaskEmbedHead(nn.Module):

@@ -240,18 +240,18 @@ def add_message(buffer: TfBuffer, msg: Any, *, static: bool = False, log_ns: int
 def read_tf(path: str | os.PathLike[str], *, tf_topic: str = "/tf", static_topic: str | None = "/tf_static",
             max_extrapolation_ns: int = DEFAULT_MAX_EXTRAPOLATION_NS) -> TfBuffer:
     """All transforms on `tf_topic` (and `static_topic`) of a ROS1 bag, ROS2 bag or MCAP log, as a TfBuffer."""
-    from .sources import detect_kind
+    from harvestcli.core.io.sources import detect_kind
 
     p = Path(path)
     kind = detect_kind(p)
     if kind not in ("ros1", "ros2", "mcap"):
         raise BagError(p, f"not a recording (a ROS1 .bag, ROS2 bag or .mcap); cannot read {tf_topic} from it")
     if kind == "mcap":
-        from .mcap_log import McapLogReader
+        from harvestcli.core.io.recording.mcap import McapLogReader
 
         reader: Any = McapLogReader(p)
     else:
-        from .rosbag import RosbagReader
+        from harvestcli.core.io.recording.rosbag import RosbagReader
 
         reader = RosbagReader(p, kind=kind)
     buffer = TfBuffer(max_extrapolation_ns=max_extrapolation_ns, source=str(p))

@@ -40,7 +40,7 @@ import numpy as np
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.names import FrameNames
-from harvestcli.core.predict import (Detector, FrameDetections, PredictConfig, PredictionsWriter, _Done,
+from harvestcli.core.detect.predictor import (Detector, FrameDetections, PredictConfig, PredictionsWriter, _Done,
                                      detections_rows, image_record)
 from harvestcli.core.records import CATEGORIES, Frame
 
@@ -201,7 +201,7 @@ def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
     argmax; per image."""
     import torch
 
-    from harvestcli.core.nn.mask_head import decode_masks, mask_boxes
+    from harvestcli.core.nn.modeling.mask_head import decode_masks, mask_boxes
     from harvestcli.core.nn.postprocess import decode
 
     v2 = model_config.model == "dasnet-v2"
@@ -240,7 +240,7 @@ def decode_host(d: _NetDecoded, *, size_hw: tuple[int, int],
     """The numpy part of `decode_outputs` for one image: masks pasted into their boxes, the semantic map composed;
     (boxes clipped float32, scores, labels, masks (N, H, W) bool, semantic (H, W) uint8, per mask the region
     outside of which it is False, or None)."""
-    from harvestcli.core.nn.mask_head import empty_masks, paste_masks_into
+    from harvestcli.core.nn.modeling.mask_head import empty_masks, paste_masks_into
 
     h, w = size_hw
     b, sc, with_mask = d.boxes, d.scores, d.with_mask
@@ -301,7 +301,7 @@ class Segmenter(Detector):
         the summaries."""
         import torch
 
-        from harvestcli.core.nn.fuse import fold_batch_norms
+        from harvestcli.core.nn.modeling.fuse import fold_batch_norms
 
         self.parameter_count = sum(p.numel() for p in self.model.parameters())
         n = fold_batch_norms(self.model.eval())
@@ -311,7 +311,7 @@ class Segmenter(Detector):
     def forward(self, batch_nhwc: np.ndarray):
         import torch
 
-        from harvestcli.core.nn.dasnet import DaSNetOutput
+        from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
 
         x = torch.from_numpy(batch_nhwc).permute(0, 3, 1, 2).to(self.device, non_blocking=True).float()
         with torch.inference_mode():

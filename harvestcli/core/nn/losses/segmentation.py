@@ -25,8 +25,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from harvestcli.core.nn.losses import LossConfig, assign_targets, yolo_loss
-from harvestcli.core.nn.mask_head import decode_masks, gather_embeddings, mask_boxes, resample_box_masks
+from harvestcli.core.nn.losses.detection import LossConfig, assign_targets, yolo_loss
+from harvestcli.core.nn.modeling.mask_head import decode_masks, gather_embeddings, mask_boxes, resample_box_masks
 from harvestcli.core.nn.postprocess import box_iou, decode_cells, split_level
 
 IGNORE = 255

@@ -11,7 +11,7 @@ import math
 import torch
 from torch import nn
 
-from harvestcli.core.nn.backbone import ConvBNAct
+from harvestcli.core.nn.modeling.backbone import ConvBNAct
 
 
 class YoloHead(nn.Module):

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.nn.data import PAD_VALUE, letterbox_params, read_rgb, resolve_image_path
+from harvestcli.core.nn.data.detection import PAD_VALUE, letterbox_params, read_rgb, resolve_image_path
 from harvestcli.core.records import Dataset
 
 IGNORE = 255
@@ -169,7 +169,7 @@ def make_training_example(sample: SegSample, *, imgsz: int, mask_size: int, rng:
     targets (n, m, m), mask_valid (n,), semantic (imgsz, imgsz) uint8 (255 = no label / padding), has_semantic."""
     import cv2
 
-    from harvestcli.core.nn.mask_head import box_mask_targets
+    from harvestcli.core.nn.modeling.mask_head import box_mask_targets
 
     img = read_rgb(sample.path)
     h, w = img.shape[:2]

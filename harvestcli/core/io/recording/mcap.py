@@ -14,9 +14,9 @@ from typing import Any, BinaryIO, Callable, Iterator
 
 from harvestcli.core.errors import BagError
 
-from .image_msgs import normalize_type
-from .recordings import TopicEntry
-from .rosbag import _LZ4_MAGIC, _ZSTD_MAGIC, decompress_payload, stamp_free_key
+from harvestcli.core.io.recording.image_msgs import normalize_type
+from harvestcli.core.io.recording.source import TopicEntry
+from harvestcli.core.io.recording.rosbag import _LZ4_MAGIC, _ZSTD_MAGIC, decompress_payload, stamp_free_key
 
 
 def _mcap_errors() -> tuple[type[BaseException], ...]:

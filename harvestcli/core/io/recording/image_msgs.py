@@ -207,7 +207,7 @@ def _raw_array(view: ImageView, *, source: object, topic: str) -> tuple[np.ndarr
 
 
 def _cv2():
-    from .images import _cv2 as quiet_cv2  # cv2 with its log silenced, set in one place
+    from harvestcli.core.io.images import _cv2 as quiet_cv2  # cv2 with its log silenced, set in one place
 
     return quiet_cv2()
 
@@ -247,7 +247,7 @@ def decode_color(view: ImageView, *, source: object, topic: str) -> np.ndarray:
 
 
 def _decode_compressed_color(view: ImageView, *, source: object, topic: str) -> np.ndarray:
-    from .images import decode_image_bytes
+    from harvestcli.core.io.images import decode_image_bytes
 
     if is_depth_encoding(view):
         raise InputError(source, f"{_where(topic, view.stamp_ns)}: format {view.encoding!r} is compressed depth, "

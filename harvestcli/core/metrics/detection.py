@@ -2,6 +2,9 @@
 IoU of matched pairs, the F1-vs-confidence curve, and COCO AP (exactly pycocotools' numbers, computed by
 faster-coco-eval).
 
+The matching lives in `metrics.matching`, COCO AP in `metrics.coco_ap`; this module reads P/R/F1, IoU and the
+curves from the matches, and re-exports both (`from harvestcli.core.metrics import detection as det` reaches all).
+
 Conventions (the thesis's F1 is "computed per image and averaged over images"; its test images all hold
 fruit, so it is silent on empty images; these rules agree with it wherever it is defined):
 
@@ -34,9 +37,17 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from harvestcli.core.progress import ProgressFn, tracked
-from harvestcli.core.records import Annotation, Dataset
+
+from harvestcli.core.metrics.coco_ap import ap_from_precision, coco_ap, coco_dicts, coco_precision, max_dets_list
+from harvestcli.core.metrics.matching import ImageMatches, box_iou_xywh, greedy_match, mask_iou, match_images, rle_bytes
 
 CONF_GRID = np.round(np.linspace(0.0, 1.0, 101), 10)
+
+__all__ = [
+    "CONF_GRID", "ConfCurves", "ImageCounts", "ImageMatches", "ap_from_precision", "box_iou_xywh", "coco_ap",
+    "coco_dicts", "coco_precision", "conf_curves", "counts_at", "gc_paused", "greedy_match", "mask_iou",
+    "mask_pair_ious", "match_images", "max_dets_list", "operating_points", "pr_curves", "prf", "summarise_counts",
+]
 
 
 @contextmanager
@@ -51,171 +62,6 @@ def gc_paused() -> Iterator[None]:
         if was_enabled:
             gc.enable()
 
-
-# -- IoU ----------------------------------------------------------------------------------------------------------
-
-def _pair_iou(d: np.ndarray, g: np.ndarray, g_crowd: np.ndarray) -> np.ndarray:
-    """IoU of paired boxes d[i], g[i] (`[x, y, w, h]`), pycocotools' formula; crowd: union = d's area."""
-    iw = np.minimum(d[:, 0] + d[:, 2], g[:, 0] + g[:, 2]) - np.maximum(d[:, 0], g[:, 0])
-    ih = np.minimum(d[:, 1] + d[:, 3], g[:, 1] + g[:, 3]) - np.maximum(d[:, 1], g[:, 1])
-    inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
-    da = d[:, 2] * d[:, 3]
-    union = np.where(g_crowd, da, da + g[:, 2] * g[:, 3] - inter)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(union > 0, inter / union, 0.0)
-
-
-def box_iou_xywh(pred_xywh: np.ndarray, gt_xywh: np.ndarray, *, gt_crowd: np.ndarray | None = None) -> np.ndarray:
-    """IoU of every prediction with every ground-truth box, shape (N, M); boxes `[x, y, w, h]` in pixels.
-
-    For crowd ground truth the union is the prediction's area (pycocotools' convention).
-    """
-    d = np.asarray(pred_xywh, dtype=np.float64).reshape(-1, 4)
-    g = np.asarray(gt_xywh, dtype=np.float64).reshape(-1, 4)
-    n, m = len(d), len(g)
-    crowd = np.zeros(m, dtype=bool) if gt_crowd is None else np.asarray(gt_crowd, dtype=bool)
-    return _pair_iou(np.repeat(d, m, axis=0), np.tile(g, (n, 1)), np.tile(crowd, n)).reshape(n, m)
-
-
-def mask_iou(pred_rle: dict[str, Any], gt_rle: dict[str, Any]) -> float:
-    """IoU of two COCO RLE masks of the same size."""
-    from pycocotools import mask as mask_utils
-
-    return float(mask_utils.iou([_rle_bytes(pred_rle)], [_rle_bytes(gt_rle)], [0])[0][0])
-
-
-def _rle_bytes(rle: dict[str, Any]) -> dict[str, Any]:
-    counts = rle["counts"]
-    return {"size": [int(v) for v in rle["size"]], "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
-
-
-# -- matching -----------------------------------------------------------------------------------------------------
-
-def greedy_match(ious: np.ndarray, *, iou_thr: float, gt_crowd: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy one-to-one matching; rows are predictions already sorted by descending score.
-
-    Returns (match, match_iou): `match[i]` is the matched ground-truth column, -1 for a false positive, -2 for a
-    prediction ignored because it lies on a crowd region; `match_iou[i]` the IoU of the match (0 otherwise).
-    Ties in IoU go to the later column, as in pycocotools.
-    """
-    n, m = ious.shape
-    match = np.full(n, -1, dtype=np.int64)
-    match_iou = np.zeros(n)
-    if n == 0 or m == 0:
-        return match, match_iou
-    crowd = np.zeros(m, dtype=bool) if gt_crowd is None else np.asarray(gt_crowd, dtype=bool)
-    work = np.where(ious >= iou_thr, ious, -1.0)
-    if crowd.any():
-        crowd_hit = (work[:, crowd] >= 0).any(axis=1)
-        work[:, crowd] = -1.0
-    else:
-        crowd_hit = np.zeros(n, dtype=bool)
-    candidates = np.flatnonzero(work.max(axis=1) >= 0)
-    rev = work[:, ::-1]  # a view: argmax on it picks the last of equal maxima, as pycocotools does
-    if len(candidates):
-        # The leading candidates whose first choices all differ take them; greedy goes on from the first clash.
-        first_choice = rev[candidates].argmax(axis=1)
-        _, first_seen = np.unique(first_choice, return_index=True)
-        clash = np.ones(len(candidates), dtype=bool)
-        clash[first_seen] = False
-        c = int(np.argmax(clash)) if clash.any() else len(candidates)
-        rows, cols = candidates[:c], m - 1 - first_choice[:c]
-        match[rows] = cols
-        match_iou[rows] = ious[rows, cols]
-        work[:, cols] = -1.0
-        for i in candidates[c:]:
-            row = rev[i]
-            j_rev = int(row.argmax())
-            if row[j_rev] < 0:
-                continue
-            j = m - 1 - j_rev
-            match[i] = j
-            match_iou[i] = ious[i, j]
-            work[:, j] = -1.0
-    match[(match == -1) & crowd_hit] = -2
-    return match, match_iou
-
-
-@dataclass
-class ImageMatches:
-    """One image's predictions (sorted by descending score) after matching against its ground truth."""
-
-    image_id: int
-    file_name: str
-    scores: np.ndarray  # (N,)
-    tp: np.ndarray  # (N,) bool: matched
-    ignored: np.ndarray  # (N,) bool: on a crowd region, neither TP nor FP
-    match_iou: np.ndarray  # (N,) box IoU of the match
-    match_gt: np.ndarray  # (N,) index into `gt`, -1 if unmatched
-    pred: list[Annotation]  # in score order
-    gt: list[Annotation]  # non-crowd ground truth of the image
-    category_ids: np.ndarray  # (N,) category of each prediction
-
-    @property
-    def n_gt(self) -> int:
-        return len(self.gt)
-
-
-def match_images(gt: Dataset, pred: Dataset, *, iou_thr: float,
-                 progress: ProgressFn | None = None) -> list[ImageMatches]:
-    """Match every prediction of every GT image (all scores); `pred` uses GT's image ids. `progress` wraps the
-    per-image loop (see `core.progress`).
-
-    Because matching is greedy by score, the matches of the predictions with score >= c are the same whether
-    or not lower-scored predictions exist, so one matching serves every confidence threshold. Categories are
-    matched separately (a pair of different categories never matches).
-    """
-    if not 0.0 < iou_thr <= 1.0:
-        raise ValueError(f"iou_thr must lie in (0, 1], got {iou_thr}")
-    img_pos = {im.id: k for k, im in enumerate(gt.images)}
-    n_img = len(gt.images)
-    g_list, p_list = gt.annotations, pred.annotations
-    g_img = np.array([img_pos.get(a.image_id, n_img) for a in g_list], dtype=np.int64)
-    g_crowd = np.array([bool(a.iscrowd) for a in g_list], dtype=bool)
-    g_cat = np.array([a.category_id for a in g_list], dtype=np.int64)
-    g_box = np.array([a.bbox_xywh for a in g_list], dtype=np.float64).reshape(-1, 4)
-    p_img = np.array([img_pos.get(a.image_id, n_img) for a in p_list], dtype=np.int64)
-    p_cat = np.array([a.category_id for a in p_list], dtype=np.int64)
-    p_box = np.array([a.bbox_xywh for a in p_list], dtype=np.float64).reshape(-1, 4)
-    p_score = np.array([a.score if a.score is not None else 1.0 for a in p_list], dtype=np.float64)
-    # GT: by image, regular before crowd, file order; predictions: by image, score descending, stable.
-    g_order = np.lexsort((g_crowd, g_img))
-    p_order = np.lexsort((-p_score, p_img))
-    g_start = np.searchsorted(g_img[g_order], np.arange(n_img + 1))
-    p_start = np.searchsorted(p_img[p_order], np.arange(n_img + 1))
-    from pycocotools import mask as mask_utils
-
-    out: list[ImageMatches] = []
-    for k, im in enumerate(tracked(gt.images, progress=progress, stage="matching")):
-        gs = g_order[g_start[k]:g_start[k + 1]]
-        ps = p_order[p_start[k]:p_start[k + 1]]
-        crowd = g_crowd[gs]
-        n_reg = int((~crowd).sum())
-        n = len(ps)
-        match_gt = np.full(n, -1, dtype=np.int64)
-        match_iou = np.zeros(n)
-        ignored = np.zeros(n, dtype=bool)
-        pc = p_cat[ps]
-        if n and len(gs):
-            gc = g_cat[gs]
-            # pycocotools' own box IoU (C; crowd: union = the prediction's area), bit-identical to COCOeval's
-            ious = np.asarray(mask_utils.iou(p_box[ps], g_box[gs], crowd.astype(np.uint8)), dtype=np.float64)
-            if not (pc.min() == pc.max() == gc.min() == gc.max()):
-                ious = np.where(pc[:, None] != gc[None, :], -1.0, ious)  # categories are matched separately
-            m, miou = greedy_match(ious, iou_thr=iou_thr, gt_crowd=crowd)
-            hit = m >= 0
-            match_gt[hit] = m[hit]  # regular GT come first, so a column is an index into `regular`
-            match_iou[hit] = miou[hit]
-            ignored = m == -2
-        out.append(ImageMatches(
-            image_id=im.id, file_name=im.file_name, scores=p_score[ps], tp=match_gt >= 0, ignored=ignored,
-            match_iou=match_iou, match_gt=match_gt, pred=[p_list[i] for i in ps],
-            gt=[g_list[i] for i in gs[:n_reg]], category_ids=pc,
-        ))
-    return out
-
-
-# -- P/R/F1 -------------------------------------------------------------------------------------------------------
 
 def _ratio(num: float, den: float) -> float | None:
     return float(num) / float(den) if den > 0 else None
@@ -305,8 +151,8 @@ def mask_pair_ious(matches: Sequence[ImageMatches], *, conf_thr: float,
         if len(idx) == 0:
             out.append((idx, np.zeros(0)))
             continue
-        d = [_rle_bytes(m.pred[i].rle) for i in idx]
-        g = [_rle_bytes(m.gt[m.match_gt[i]].rle) for i in idx]
+        d = [rle_bytes(m.pred[i].rle) for i in idx]
+        g = [rle_bytes(m.gt[m.match_gt[i]].rle) for i in idx]
         ious = np.asarray(mask_utils.iou(d, g, [0] * len(g)), dtype=np.float64).reshape(len(d), len(g))
         out.append((idx, np.diag(ious).copy()))
     return out
@@ -419,101 +265,3 @@ def operating_points(matches: Sequence[ImageMatches], *, conf_thr: float) -> dic
             tp[int(c)] = tp.get(int(c), 0) + int(t)
     return {c: (tp.get(c, 0) / g, tp.get(c, 0) / n_pred[c] if n_pred.get(c) else 1.0) for c, g in n_gt.items()}
 
-
-# -- COCO AP ------------------------------------------------------------------------------------------------------
-
-def max_dets_list(max_dets: int) -> list[int]:
-    """COCO's maxDets list for a given cap: 1, 10, 100 as far as they are below it, then the cap."""
-    if max_dets < 1:
-        raise ValueError(f"max_dets must be >= 1, got {max_dets}")
-    return sorted({m for m in (1, 10, 100) if m < max_dets} | {int(max_dets)})
-
-
-def coco_dicts(gt: Dataset, pred: Dataset, *, with_masks: bool) -> tuple[dict[str, Any], dict[str, Any]]:
-    """GT and prediction dicts as pycocotools sees them after `COCO(gt)` and `gt.loadRes(results)`.
-
-    GT ids are renumbered 1..n (pycocotools treats an annotation id 0 as "unmatched"); a GT `area` comes from
-    the file, else the mask area, else the box area (what `save_coco` writes); a prediction's area is its box
-    area and its iscrowd 0, exactly as `loadRes` sets them.
-    """
-    from pycocotools import mask as mask_utils
-
-    images = [{"id": im.id, "width": im.width, "height": im.height, "file_name": im.file_name} for im in gt.images]
-    categories = [{"id": c["id"], "name": c.get("name", str(c["id"]))} for c in gt.categories]
-    g_anns = []
-    for i, a in enumerate(gt.annotations):
-        if "area" in a.extra:
-            area = float(a.extra["area"])
-        elif a.rle is not None:
-            area = float(mask_utils.area(_rle_bytes(a.rle)))
-        else:
-            area = a.bbox_xywh[2] * a.bbox_xywh[3]
-        d = {"id": i + 1, "image_id": a.image_id, "category_id": a.category_id, "bbox": list(a.bbox_xywh),
-             "area": area, "iscrowd": int(a.iscrowd)}
-        if with_masks:
-            d["segmentation"] = _rle_bytes(a.rle)
-        g_anns.append(d)
-    d_anns = []
-    for i, a in enumerate(pred.annotations):
-        x, y, w, h = a.bbox_xywh
-        d = {"id": i + 1, "image_id": a.image_id, "category_id": a.category_id, "bbox": [x, y, w, h],
-             "area": w * h, "iscrowd": 0, "score": float(a.score if a.score is not None else 1.0)}
-        if with_masks:
-            d["segmentation"] = _rle_bytes(a.rle)
-        d_anns.append(d)
-    return ({"images": images, "annotations": g_anns, "categories": categories},
-            {"images": images, "annotations": d_anns, "categories": categories})
-
-
-def coco_precision(gt_dict: dict[str, Any], dt_dict: dict[str, Any], *, iou_type: str, max_dets: int) -> tuple[np.ndarray, Any]:
-    """COCOeval's accumulated `eval['precision']` [T, R, K, A, M] (faster-coco-eval) and its params."""
-    import logging
-
-    from faster_coco_eval import COCO, COCOeval_faster
-
-    quiet = logging.getLogger("harvestcli.metrics.coco").debug
-    g = COCO(gt_dict, print_function=quiet)
-    d = COCO(dt_dict, print_function=quiet)
-    ev = COCOeval_faster(g, d, iou_type, print_function=quiet)
-    ev.params.maxDets = max_dets_list(max_dets)
-    ev.evaluate()
-    ev.accumulate()
-    return np.asarray(ev.eval["precision"]), ev.params
-
-
-def ap_from_precision(precision: np.ndarray, *, iou_thrs: np.ndarray, area_labels: Sequence[str],
-                      max_dets: Sequence[int], max_det: int, suffix: str = "") -> dict[str, float | None]:
-    """`ap`, `ap50`, `ap75`, `ap_small`, `ap_medium`, `ap_large` (+ suffix) as pycocotools' `_summarize`
-    computes them, at `max_det`; None where pycocotools gives -1."""
-    m = list(max_dets).index(max_det)
-    thrs = np.asarray(iou_thrs)
-
-    def _one(t: float | None, area: str) -> float | None:
-        a = list(area_labels).index(area)
-        s = precision[:, :, :, a, m] if t is None else precision[np.flatnonzero(np.isclose(thrs, t)), :, :, a, m]
-        v = s[s > -1]
-        return float(np.mean(v)) if v.size else None
-
-    return {
-        f"ap{suffix}": _one(None, "all"),
-        f"ap50{suffix}": _one(0.5, "all"),
-        f"ap75{suffix}": _one(0.75, "all"),
-        f"ap_small{suffix}": _one(None, "small"),
-        f"ap_medium{suffix}": _one(None, "medium"),
-        f"ap_large{suffix}": _one(None, "large"),
-    }
-
-
-def coco_ap(gt: Dataset, pred: Dataset, *, max_dets: int = 300, masks: bool = False) -> dict[str, float | None]:
-    """Box AP (and mask AP with `masks`, keys suffixed `_mask`), equal to pycocotools COCOeval."""
-    out: dict[str, float | None] = {}
-    gt_box, dt_box = coco_dicts(gt, pred, with_masks=False)
-    prec, params = coco_precision(gt_box, dt_box, iou_type="bbox", max_dets=max_dets)
-    out.update(ap_from_precision(prec, iou_thrs=params.iouThrs, area_labels=params.areaRngLbl,
-                                 max_dets=params.maxDets, max_det=max_dets))
-    if masks:
-        gt_m, dt_m = coco_dicts(gt, pred, with_masks=True)
-        prec, params = coco_precision(gt_m, dt_m, iou_type="segm", max_dets=max_dets)
-        out.update(ap_from_precision(prec, iou_thrs=params.iouThrs, area_labels=params.areaRngLbl,
-                                     max_dets=params.maxDets, max_det=max_dets, suffix="_mask"))
-    return out

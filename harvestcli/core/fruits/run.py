@@ -25,6 +25,7 @@ import numpy as np
 from harvestcli.core.atomic import write_json
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.records import Annotation, Dataset, Frame, ImageEntry
+from harvestcli.core.runs import settings_differ
 
 from harvestcli.core.fruits.model import FruitConfig, FruitResult, model_instances
 
@@ -141,11 +142,11 @@ def load_previous(path: Path, *, expect: dict[str, Any] | None = None) -> list[d
     for i, fr in enumerate(data["frames"]):
         if not isinstance(fr, dict) or not isinstance(fr.get("key"), str) or not isinstance(fr.get("fruits"), list):
             raise InputError(path, f"cannot resume: frames[{i}] needs 'key' and a 'fruits' list")
-    differ = []
+    differ = []  # one message for every section (config, inputs), as runs.check_same_settings words it
     for section, now in (expect or {}).items():
         before = data.get(section)
         if isinstance(before, dict) and isinstance(now, dict):
-            differ += [f"{k} {before[k]!r} (now {now[k]!r})" for k in now if k in before and before[k] != now[k]]
+            differ += settings_differ(before, now)
     if differ:
         raise UsageError(f"--resume: {path} was made with {', '.join(differ)}; use the same inputs and settings "
                          "or a new --out")

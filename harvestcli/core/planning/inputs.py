@@ -94,13 +94,15 @@ def fruits_from_doc(doc: Any, *, path: Path | None = None) -> list[FruitFrame]:
                                            f"got {radius!r}")
                 radius = 0.0
             T = None  # noqa: N806
+            centre = _finite(f.get("center_m"), 3)
             if f.get("T_camera_fruit") is not None:
                 try:
                     T = transform_from_any(f["T_camera_fruit"], name="T_camera_fruit")  # noqa: N806
                 except GeometryError as err:
                     raise InputError(path, f"{fw}: {err}") from None
+                if centre is None:
+                    centre = T[:3, 3].copy()
             else:
-                centre = _finite(f.get("center_m"), 3)
                 theta, phi = f.get("theta_rad", 0.0), f.get("phi_rad", 0.0)
                 if centre is None or _finite([theta, phi], 2) is None:
                     if status == "ok":
@@ -113,7 +115,7 @@ def fruits_from_doc(doc: Any, *, path: Path | None = None) -> list[FruitFrame]:
             targets.append(FruitTarget(key=fr["key"], stamp_ns=int(stamp), fruit_id=f.get("id", j + 1),
                                        annotation_id=f.get("annotation_id"), status=status,
                                        reason=str(f.get("reason", "") or ""), T_camera_fruit=T,
-                                       radius_m=float(radius)))
+                                       radius_m=float(radius), center_m=centre))
         frames.append(FruitFrame(key=fr["key"], stamp_ns=int(stamp), frame_id=str(fr.get("frame_id", "") or ""),
                                  targets=targets))
     return frames

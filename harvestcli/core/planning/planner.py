@@ -69,6 +69,7 @@ class FruitTarget:
     reason: str = ""
     T_camera_fruit: np.ndarray  # noqa: N815
     radius_m: float
+    center_m: np.ndarray | None = None  # fruits.json's center_m as written (build-octree's clearance spheres)
 
 
 @dataclass(kw_only=True)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harvestcli.core.octree import tree as ot
+from harvestcli.core import octree as ot
+from harvestcli.core.octree import tree as tree_module
 from harvestcli.core.geometry.transforms import apply, invert, rot_y, rot_z, transform_from
 from harvestcli.core.octree.workspace import BRANCH, LEAF, FramePoints, FruitSphere, WorkspaceBuilder, WorkspaceConfig
 
@@ -38,7 +39,7 @@ def test_voxelize_dense_and_sparse_paths_agree(monkeypatch):
     pts = rng.uniform(-1, 1, (20000, 3))
     cls = rng.integers(0, 3, len(pts))
     k1, c1 = ot.voxelize(pts, resolution_m=RES, classes=cls)
-    monkeypatch.setattr(ot, "DENSE_CELLS_MAX", 10)
+    monkeypatch.setattr(tree_module, "DENSE_CELLS_MAX", 10)
     k2, c2 = ot.voxelize(pts, resolution_m=RES, classes=cls)
     assert np.array_equal(k1, k2) and np.array_equal(c1, c2)
     assert c1.sum() == len(pts)

@@ -1,5 +1,5 @@
 """Fruit modelling (`harvest model-fruits`, SPEC §4): centre, radius and grasp orientation of each fruit from
-RGB-D and instance masks.
+RGB-D and instance masks. Start at `run.run_model_fruits` (the command's one call) or `model.model_instances`.
 
 - `points`: mask ∩ valid depth → camera-frame points; denoising and rejection; voxel down-sampling;
 - `sphere`: the 3D sphere Hough transform (coarse to fine, vectorised) and the RANSAC / least-squares baselines;

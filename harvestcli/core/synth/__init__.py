@@ -1,8 +1,10 @@
-"""Synthetic RGB-D orchard frames with exact ground truth (`harvest synth`).
+"""Synthetic RGB-D orchard frames with exact ground truth (`harvest synth`). Start at `generate.run_synth`.
 
 - `config`: SynthConfig (frames, seed, format, size, distance range, occlusion level) and the D435-like camera;
 - `scene`: per-frame scene sampling (apples, leaves, branches, ground, background row, sun, exposure);
-- `render`: the vectorised NumPy z-buffer ray caster and deferred shading;
+- `render`: `render(scene, intrinsics)`, the vectorised NumPy ray caster: `raster` (the z-buffer) over
+  `primitives` (each primitive's bounds, row spans and ray hits) and `fragments` (pixel bookkeeping), then
+  `shading` (deferred shading, shadows, the far row's texture);
 - `sensor`: the RealSense-like depth model (noise ∝ z², dropouts, range limits);
 - `truth`: masks, boxes, occlusion, approach axes and angles, occupancy voxels from the exact geometry;
 - `robot`: the UR5 set-up written to robot.yaml;

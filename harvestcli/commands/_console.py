@@ -82,6 +82,18 @@ def progress(
     print(f"{description}: {done} {unit} done in {elapsed:.1f} s", file=sys.stderr, flush=True)
 
 
+def progress_fn(description: str, *, enabled: bool = True, unit: str = "frames", stages: bool = False):
+    """The `core.progress.ProgressFn` a command hands to core: `progress(items, total, stage)` shown by
+    `progress` above as `description`, or as 'description (stage)' with `stages` (a core function with several
+    per-item loops, each named by its stage)."""
+
+    def show(items, total, stage=None):  # stage=None: core callers not yet passing one (see core/progress.py)
+        text = f"{description} ({stage})" if stages else description
+        return progress(items, total=total, description=text, enabled=enabled, unit=unit)
+
+    return show
+
+
 @contextmanager
 def capture_json() -> Iterator[list[dict[str, Any]]]:
     """Inside: print_json_line keeps each summary in the yielded list instead of printing it (a many-source run

@@ -1,7 +1,27 @@
-"""Option types shared by commands, so every command spells SOURCE options the same way."""
+"""Option types shared by commands, so every command spells SOURCE options the same way.
+
+The SOURCE block (--color-topic ... --limit) is declared once, here: `SourceParams` holds the parsed values (one
+default per option, the field's), `SOURCE_OPTIONS` the typer option of each, and a command takes the block as one
+parameter:
+
+    @app.command("extract")
+    @many_sources("extract")
+    @source_params()                     # or source_params("color_topic", "every", ...) for part of the block
+    def extract(source: SourceArg, out: OutDir, src: SourceParams, ...):
+        open_source(source, src.options(require_depth=require_depth))
+
+Typer reads a command's options from its signature and has no dataclass parameters, so `source_params` does the
+least it can: it replaces the one parameter annotated `SourceParams` by the block's options (in `SourceParams`'
+field order, at that parameter's place), and builds the `SourceParams` from them before calling the command.
+Nothing else of the signature changes, so the command's other options, its `--help` and `many_sources` (which
+sees the flat options and hands them, plain values, to each unit) behave as if the options were written out.
+The defaults equal `core.io.sources.SourceOptions`' (a test checks it); they are restated here, not read from
+there, because that module imports numpy and `harvest --help` must stay fast.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Annotated, Optional
@@ -82,31 +102,88 @@ def conf_and_max_det(conf: float | None, max_det: int | None, *, val: bool) -> t
     return conf, max_det
 
 
-def source_options(
-    *,
-    color_topic: str | None = None,
-    depth_topic: str | None = None,
-    info_topic: str | None = None,
-    max_dt: float = 0.02,
-    depth_dir: Path | None = None,
-    intrinsics: Path | None = None,
-    extrinsics: Path | None = None,
-    depth_scale: float = 0.001,
-    recursive: bool = False,
-    every: int = 1,
-    start: float | None = None,
-    end: float | None = None,
-    limit: int | None = None,
-    require_depth: bool = False,
-):
-    """Build the core SourceOptions from the shared CLI options."""
-    from harvestcli.core.io.sources import SourceOptions
+@dataclasses.dataclass(frozen=True)
+class SourceParams:
+    """The SOURCE options as given on the command line (CLI names and units: seconds for --max-dt, --start,
+    --end). `options()` turns them into the core's SourceOptions."""
 
-    return SourceOptions(
-        color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt_s=max_dt,
-        depth_dir=depth_dir, intrinsics_path=intrinsics, extrinsics_path=extrinsics, depth_scale=depth_scale, recursive=recursive,
-        every=every, start_s=start, end_s=end, limit=limit, require_depth=require_depth,
-    )
+    color_topic: str | None = None
+    depth_topic: str | None = None
+    info_topic: str | None = None
+    max_dt: float = 0.02
+    depth_dir: Path | None = None
+    intrinsics: Path | None = None
+    extrinsics: Path | None = None
+    depth_scale: float = 0.001
+    recursive: bool = False
+    every: int = 1
+    start: float | None = None
+    end: float | None = None
+    limit: int | None = None
+
+    def options(self, *, require_depth: bool = False, **fixed):
+        """The core SourceOptions; `fixed` sets options a command does not offer (label: depth_topic="none")."""
+        from harvestcli.core.io.sources import SourceOptions
+
+        p = dataclasses.replace(self, **fixed)
+        return SourceOptions(
+            color_topic=p.color_topic, depth_topic=p.depth_topic, info_topic=p.info_topic, max_dt_s=p.max_dt,
+            depth_dir=p.depth_dir, intrinsics_path=p.intrinsics, extrinsics_path=p.extrinsics,
+            depth_scale=p.depth_scale, recursive=p.recursive, every=p.every, start_s=p.start, end_s=p.end,
+            limit=p.limit, require_depth=require_depth,
+        )
+
+
+SOURCE_OPTIONS = {  # SourceParams field -> its typer option (the aliases above, which not yet converted commands use)
+    "color_topic": ColorTopic, "depth_topic": DepthTopic, "info_topic": InfoTopic, "max_dt": MaxDt,
+    "depth_dir": DepthDir, "intrinsics": IntrinsicsFile, "extrinsics": ExtrinsicsFile, "depth_scale": DepthScale,
+    "recursive": Recursive, "every": Every, "start": Start, "end": End, "limit": Limit,
+}
+
+
+def source_params(*names: str):
+    """Give a command the SOURCE options `names` (default: all of SourceParams' fields) in place of its one
+    parameter annotated `SourceParams`; the command gets them as that parameter (see the module docstring)."""
+    import inspect
+    import typing
+
+    fields = [f for f in dataclasses.fields(SourceParams) if not names or f.name in names]
+    unknown = set(names) - {f.name for f in fields}
+    if unknown:
+        raise TypeError(f"not SourceParams fields: {sorted(unknown)}")
+
+    def deco(fn):
+        hints = typing.get_type_hints(fn, include_extras=True)
+        sig = inspect.signature(fn)
+        target = next((p.name for p in sig.parameters.values() if hints.get(p.name) is SourceParams), None)
+        if target is None:
+            raise TypeError(f"{fn.__name__} has no parameter annotated SourceParams")
+        params = []
+        for p in sig.parameters.values():
+            if p.name != target:
+                params.append(p.replace(annotation=hints.get(p.name, p.annotation)))
+                continue
+            params += [inspect.Parameter(f.name, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=f.default,
+                                         annotation=SOURCE_OPTIONS[f.name]) for f in fields]
+
+        def wrapper(**kwargs):
+            kwargs[target] = SourceParams(**{f.name: kwargs.pop(f.name) for f in fields if f.name in kwargs})
+            return fn(**kwargs)
+
+        wrapper.__signature__ = sig.replace(parameters=params)
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        wrapper.__doc__, wrapper.__name__, wrapper.__module__ = fn.__doc__, fn.__name__, fn.__module__
+        wrapper.__qualname__ = fn.__qualname__
+        return wrapper
+
+    return deco
+
+
+def source_options(*, require_depth: bool = False, **given):
+    """The core SourceOptions from SOURCE options given by CLI name (`max_dt=`, `start=`, ...): for commands
+    that still spell the block out; a converted one takes a SourceParams (`source_params`) and calls its
+    `options()`."""
+    return SourceParams(**given).options(require_depth=require_depth)
 
 
 # ---------------------------------------------------------------- several SOURCEs (SPEC §3 "Many recordings")

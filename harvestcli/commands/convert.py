@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
 from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite
 
 app = typer.Typer()
@@ -60,9 +60,8 @@ def convert(
     claim_output_dir(out, "convert", overwrite=overwrite)  # after the check above: never removes the input
     notes: list[str] = []
 
-    def wrap(items, total, stage):  # one display per per-image loop of the reader and the writer
-        return progress(items, total=total, description=f"convert ({stage})", enabled=not no_progress,
-                        unit="images")
+    # one display per per-image loop of the reader and the writer
+    wrap = progress_fn("convert", enabled=not no_progress, unit="images", stages=True)
 
     ds = load_dataset(input_path, fmt=in_fmt, check_images=images != "none", notes=notes, progress=wrap,
                       images_dir=images_dir)

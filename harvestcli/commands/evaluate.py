@@ -14,7 +14,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
 from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite
 from harvestcli.commands._options import finite, positive
 
@@ -176,10 +176,9 @@ def evaluate(
     claim_output_dir(out, "evaluate", overwrite=overwrite)  # a wrong-kind or used output fails now, not after scoring
     task_name = task.value
     by_name = by.value if by is not None else None
-    unit = "frames" if task_name == "fruits" else "images"
-
-    def wrap(items, total, stage):  # one display per per-image (fruits: per-frame) loop
-        return progress(items, total=total, description=f"evaluate ({stage})", enabled=not no_progress, unit=unit)
+    # one display per per-image (fruits: per-frame) loop
+    wrap = progress_fn("evaluate", enabled=not no_progress, unit="frames" if task_name == "fruits" else "images",
+                       stages=True)
 
     ev = run_evaluate(pred, gt_path=gt, task=task_name, iou_thr=iou, conf_thr=conf, max_dets=max_dets, by=by_name,
                       ignore_extra=ignore_extra, only_predicted=only_predicted, progress=wrap)

@@ -15,8 +15,8 @@ from typing import Any
 import typer
 
 from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
-from harvestcli.commands._options import ExtrinsicsFile, many_sources
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume, SourceArg, SourceParams
+from harvestcli.commands._options import many_sources, source_params
 
 app = typer.Typer()
 
@@ -33,23 +33,12 @@ def frame_file_stem(key: str) -> str:
 
 @app.command("extract")
 @many_sources("extract")
+@source_params()
 def extract(
     source: SourceArg,
     out: OutDir,
-    color_topic: ColorTopic = None,
-    depth_topic: DepthTopic = None,
-    info_topic: InfoTopic = None,
-    max_dt: MaxDt = 0.02,
+    src: SourceParams,
     require_depth: bool = typer.Option(False, "--require-depth", help="Fail when a colour frame has no depth."),
-    depth_dir: DepthDir = None,
-    intrinsics: IntrinsicsFile = None,
-    extrinsics: ExtrinsicsFile = None,
-    depth_scale: DepthScale = 0.001,
-    recursive: Recursive = False,
-    every: Every = 1,
-    start: Start = None,
-    end: End = None,
-    limit: Limit = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
     no_progress: NoProgress = False,
@@ -66,13 +55,8 @@ def extract(
     check_output_dir(out)  # a wrong-kind output fails now, not after reading the source
     check_output_dir(Path(out) / "color")
     out = claim_output_dir(out, "extract", resume=resume, overwrite=overwrite, resumable=True)
-    opts = source_options(
-        color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-        depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics, depth_scale=depth_scale, recursive=recursive,
-        every=every, start=start, end=end, limit=limit, require_depth=require_depth,
-    )
-    src = open_source(source, opts)
-    summary = _extract(src, out=out, resume=resume, show_progress=not no_progress)
+    summary = _extract(open_source(source, src.options(require_depth=require_depth)), out=out, resume=resume,
+                       show_progress=not no_progress)
     if json_out:
         print_json_line(summary)
         return
@@ -82,7 +66,7 @@ def extract(
     skipped = f", {summary['skipped']} already there" if summary["skipped"] else ""
     con.print(f"{summary['frames']} frames ({summary['with_depth']} with depth{skipped}) → {out}: {', '.join(parts)}")
     if summary["unpaired"]:
-        con.print(f"[yellow]note:[/yellow] {summary['unpaired']} frames had no depth within {max_dt * 1000:g} ms "
+        con.print(f"[yellow]note:[/yellow] {summary['unpaired']} frames had no depth within {src.max_dt * 1000:g} ms "
                   "(raise --max-dt, or --require-depth to fail instead)")
 
 

@@ -6,9 +6,8 @@ from typing import Annotated, Any
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, InfoTopic, IntrinsicsFile, JsonFlag, MaxDt, NoProgress, Recursive, SourceArg, source_options
-from harvestcli.commands._options import ExtrinsicsFile
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
+from harvestcli.commands._options import JsonFlag, NoProgress, SourceArg, SourceParams, source_params
 
 app = typer.Typer()
 
@@ -16,17 +15,11 @@ GROUP_MIN = 8  # at least this many other topics under one prefix (and no image 
 
 
 @app.command("info")
+@source_params("color_topic", "depth_topic", "info_topic", "max_dt", "depth_dir", "intrinsics", "extrinsics",
+               "depth_scale", "recursive")
 def info(
     source: SourceArg,
-    color_topic: ColorTopic = None,
-    depth_topic: DepthTopic = None,
-    info_topic: InfoTopic = None,
-    max_dt: MaxDt = 0.02,
-    depth_dir: DepthDir = None,
-    intrinsics: IntrinsicsFile = None,
-    extrinsics: ExtrinsicsFile = None,
-    depth_scale: DepthScale = 0.001,
-    recursive: Recursive = False,
+    src: SourceParams,
     all_topics: Annotated[bool, typer.Option("--all-topics", help="List every topic in the table (by default "
                                              f"{GROUP_MIN} or more non-image topics under one prefix with no image "
                                              "topic share a row, e.g. a RealSense bag's option topics).")] = False,
@@ -41,15 +34,9 @@ def info(
     """
     from harvestcli.core.io.sources import open_source
 
-    opts = source_options(
-        color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-        depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics, depth_scale=depth_scale, recursive=recursive,
-    )
-
-    def wrap(items, total, stage):  # image sources decode a sample of their images for the sizes
-        return progress(items, total=total, description=f"info ({stage})", enabled=not no_progress, unit="images")
-
-    data = open_source(source, opts).info(progress=wrap)
+    # image sources decode a sample of their images for the sizes
+    wrap = progress_fn("info", enabled=not no_progress, unit="images", stages=True)
+    data = open_source(source, src.options()).info(progress=wrap)
     if json_out:
         print_json_line(data)
     elif "topics" in data:

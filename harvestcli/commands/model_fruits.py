@@ -7,9 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, Overwrite, Recursive, Resume, SourceArg, Start, source_options
-from harvestcli.commands._options import ExtrinsicsFile, many_sources
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
+from harvestcli.commands._options import JsonFlag, NoProgress, Overwrite, Resume, SourceArg, SourceParams
+from harvestcli.commands._options import many_sources, source_params
 from harvestcli.commands._options import finite, positive
 
 app = typer.Typer()
@@ -30,6 +30,7 @@ def _parse_radius_range(text: str) -> tuple[float, float]:
 @app.command("model-fruits")
 @many_sources("model-fruits", per_source_files=("ply", "mcap_out"), per_source_inputs={"predictions": "predictions.json"},
               out_file="fruits.json")
+@source_params()
 def model_fruits(
     source: SourceArg,
     predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (segment's output or synth's annotations.json); file_name = frame key.", show_default=False, exists=True, dir_okay=False)],
@@ -48,19 +49,7 @@ def model_fruits(
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
-    color_topic: ColorTopic = None,
-    depth_topic: DepthTopic = None,
-    info_topic: InfoTopic = None,
-    max_dt: MaxDt = 0.02,
-    depth_dir: DepthDir = None,
-    intrinsics: IntrinsicsFile = None,
-    extrinsics: ExtrinsicsFile = None,
-    depth_scale: DepthScale = 0.001,
-    recursive: Recursive = False,
-    every: Every = 1,
-    start: Start = None,
-    end: End = None,
-    limit: Limit = None,
+    src: SourceParams = SourceParams(),
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -87,17 +76,11 @@ def model_fruits(
     config = FruitConfig(method=method, radius_range_m=_parse_radius_range(radius_range), min_points=min_points,
                          clamp=clamp, silhouette=silhouette, orient_map=orient_map, orient_surface=orient_surface,
                          dedupe=dedupe, **px)
-    options = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-                             depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
-                             depth_scale=depth_scale, recursive=recursive,
-                             every=every, start=start, end=end, limit=limit, require_depth=True)
-
-    def wrap(it, total):
-        return progress(it, total=total, description="model-fruits", enabled=not no_progress)
+    options = src.options(require_depth=True)
 
     summary = run_model_fruits(source, predictions_path=predictions, out_path=out, config=config,
                                source_options=options, ply_dir=ply, mcap_out=mcap_out, resume=resume,
-                               min_score=conf, progress=wrap)
+                               min_score=conf, progress=progress_fn("model-fruits", enabled=not no_progress))
     if json_out:
         print_json_line(summary)
         return

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
 from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume
 from harvestcli.commands._options import MAX_SEED, MAX_WORKERS
 from harvestcli.core.cores import DEFAULT_WORKERS
@@ -48,11 +48,8 @@ def synth(
     width, height = parse_size(size)
     config = SynthConfig(frames=frames, seed=seed, format=fmt, width=width, height=height,
                          distance_m=parse_range(distance), occlusion=occlusion, look=look)
-
-    def wrap(it, total):
-        return progress(it, total=total, description="synth", enabled=not no_progress)
-
-    summary = run_synth(config, Path(out), resume=resume, workers=workers or usable_cores(), progress=wrap)
+    summary = run_synth(config, Path(out), resume=resume, workers=workers or usable_cores(),
+                        progress=progress_fn("synth", enabled=not no_progress))
     if json_out:
         print_json_line(summary)
         return

@@ -1,8 +1,11 @@
 """Progress hooks for core loops. Core never prints: a command passes a wrapper that shows the progress.
 
-A `ProgressFn` is called as `progress(items, total, stage)` and returns an iterable over the same items, in the
-same order (the command's `_console.progress` generator, say); `stage` names the loop ('placing images',
-'writing labels', ...) so that a function with several per-item loops shows each.
+The contract, one for every core function that takes `progress=`: a `ProgressFn` is called as
+`progress(items, total, stage)`, always with the three arguments, and returns an iterable over the same items, in
+the same order (the command's `_console.progress_fn(...)`). `total` is the item count, None (or 0) when unknown;
+`stage` names the loop ('placing images', 'writing labels', 'label', ...) so that a function with several per-item
+loops shows each. A core loop calls it through `tracked` (or, where `total` may be None and must stay None,
+directly as `progress(items, total, stage)` when it is not None).
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from typing import Any, Callable, Iterable, Sized, TypeVar
 
 T = TypeVar("T")
 
-ProgressFn = Callable[[Iterable[Any], int, str], Iterable[Any]]
+ProgressFn = Callable[[Iterable[Any], int | None, str], Iterable[Any]]
 
 
 def tracked(items: Iterable[T], *, progress: ProgressFn | None, stage: str, total: int | None = None) -> Iterable[T]:

@@ -2,6 +2,11 @@
 
 Images are (H, W, 3) uint8 RGB; depth is (H, W) float32 metres with 0 (or NaN) for invalid pixels;
 stamps are integer nanoseconds.
+
+As in detectron2's `structures/` and supervision's `Detections`, a record depends on no model or file format and
+checks its own shapes and types in `__post_init__` (cheap checks only: a bad record fails where it is made, with
+a ValueError naming the field, not three stages later). The label formats (`core.io.formats`) convert files to and
+from `Dataset`; the stages exchange `Frame`s.
 """
 
 from __future__ import annotations
@@ -29,6 +34,12 @@ def sane_number(value: Any) -> bool:
     """A real number (not a bool), finite and within ±MAX_MAGNITUDE."""
     return (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
             and math.isfinite(value) and abs(value) <= MAX_MAGNITUDE)
+
+
+def _check_extra(extra: Any, where: str) -> None:
+    """`extra` is a mapping (it is read with `in` and `.get` and written out as a JSON object)."""
+    if not isinstance(extra, Mapping):
+        raise ValueError(f"{where}: extra must be a mapping, got {type(extra).__name__}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,6 +164,7 @@ class ImageEntry:
             raise ValueError("image file_name must not be empty")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"image {self.file_name!r} has size {self.width}x{self.height}")
+        _check_extra(self.extra, f"image {self.file_name!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -182,6 +194,7 @@ class Annotation:
             object.__setattr__(self, "score", s)
         if self.rle is not None and not (isinstance(self.rle, Mapping) and "size" in self.rle and "counts" in self.rle):
             raise ValueError("mask must be COCO RLE {'size': [h, w], 'counts': ...}")
+        _check_extra(self.extra, f"annotation {self.id!r}")
 
     @property
     def box_xyxy(self) -> tuple[float, float, float, float]:
@@ -207,6 +220,14 @@ class Dataset:
     categories: list[dict[str, Any]] = field(default_factory=lambda: [dict(c) for c in CATEGORIES])
     info: dict[str, Any] = field(default_factory=dict)
     root: Path | None = None
+
+    def __post_init__(self) -> None:
+        # lists, not tuples or generators: stages append to them and index them, and a generator would be empty the
+        # second time it is read
+        for name in ("images", "annotations", "categories"):
+            value = getattr(self, name)
+            if not isinstance(value, list):
+                raise ValueError(f"Dataset.{name} must be a list, got {type(value).__name__}")
 
     def annotations_by_image(self) -> dict[int, list[Annotation]]:
         out: dict[int, list[Annotation]] = {im.id: [] for im in self.images}

@@ -30,7 +30,8 @@ from harvestcli.core.errors import InputError
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
 
-from harvestcli.core.io.formats._common import CategoryMap, SaveResult, bbox_of_mask, category_names, fmt_num, lost_notes, mask_from_polygons, mask_of, output_names, parse_xml, place_images, read_text, xywh_of_mask
+from harvestcli.core.io.formats._common import CategoryMap, SaveResult, category_names, fmt_num, lost_notes, output_names, parse_xml, place_images, read_text
+from harvestcli.core.io.formats.masks import bbox_of_mask, mask_from_polygons, mask_of, xywh_of_mask
 from harvestcli.core.io.formats.coco import rle_from_mask
 
 _COLOURS = ("#ff2000", "#8c5a2b", "#33ddff", "#fa7dbb", "#3df53d", "#ffcc33")

@@ -7,7 +7,7 @@ import pytest
 
 from harvestcli.core.fruits import FruitConfig, fit_hough, model_points
 from harvestcli.core.fruits.points import denoise, voxel_downsample
-from harvestcli.core.fruits.sphere import _ray_residuals, depth_sigma, ray_polish
+from harvestcli.core.fruits.polish import _ray_residuals, depth_sigma, ray_polish
 from tests.core.test_fruits import pixel_rays, visible_cap
 
 

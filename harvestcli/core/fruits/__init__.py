@@ -3,6 +3,7 @@ RGB-D and instance masks. Start at `run.run_model_fruits` (the command's one cal
 
 - `points`: mask ∩ valid depth → camera-frame points; denoising and rejection; voxel down-sampling;
 - `sphere`: the 3D sphere Hough transform (coarse to fine, vectorised) and the RANSAC / least-squares baselines;
+- `polish`: the fit's refinement (robust depth-noise likelihood along the rays, silhouette; or radial);
 - `orientation`: the approach axis, (θ, φ), the ±π/3 limit and `T_camera_fruit`;
 - `model`: `FruitConfig` and the per-fruit / per-frame pipeline producing fruits.json records;
 - `run`: a SOURCE plus a COCO predictions file → fruits.json (matching frames to predictions, resume);

@@ -38,7 +38,7 @@ class FruitConfig:
       "angles" (the literal |θ|, |φ| <= π/3) or "none";
     - `use_rays`: mask pixels without depth join the orientation through their rays (see `approach_axis`);
     - `silhouette`: the Hough polish also fits the mask's outline: mask pixels without depth must meet the
-      sphere, background pixels bordering the mask must pass it (`points.background_rays`, `sphere.ray_polish`),
+      sphere, background pixels bordering the mask must pass it (`points.background_rays`, `polish.ray_polish`),
       to within `silhouette_px` pixels (the outline's uncertainty) for masks without a score (ground truth,
       synth) and `silhouette_px_scored` for scored predictions, whose outlines are off by a pixel or more;
     - `orient_map`: how pixels map onto the fitted sphere for C_Q: "ray" (every pixel's viewing ray meets the

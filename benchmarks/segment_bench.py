@@ -80,7 +80,7 @@ def bare_with_decoder(seg, frames_dir: Path, x, *, batch: int):
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.modeling.mask_head import decode_masks, mask_boxes
     from harvestcli.core.nn.postprocess import decode
-    from harvestcli.core.segment.predictor import _gather_embeddings, _select
+    from harvestcli.core.segment.decode import _gather_embeddings, _select
 
     cfg, pc = seg.model_config, seg.config
     kept = []  # per frame: (flat indices, their boxes in input pixels)
@@ -134,7 +134,7 @@ def main() -> None:
     from harvestcli.core.nn.checkpoint import save_checkpoint
     from harvestcli.core.nn.modeling.model import build_model, count_parameters
     from harvestcli.core.detect.predictor import PredictConfig
-    from harvestcli.core.segment.predictor import Segmenter, rles_from_masks
+    from harvestcli.core.segment import Segmenter, rles_from_masks
 
     torch.set_num_threads(args.threads)
     malloc = "default" if args.default_malloc else f"thresholds raised: {retain_freed_memory()}"  # as harvest segment

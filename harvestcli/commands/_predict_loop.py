@@ -1,72 +1,24 @@
-"""The frame loop `detect` and `segment` share: stream predictions into a resumable writer, draw overlays, log
-Foxglove frames, and close or abort everything together; and the OpenMP wait policy they (and `run`) set before
+"""What `detect` and `segment` share on the command side: the progress display they hand to their core run (the
+frame loop itself is `core.detect.loop.predict_frames`), and the OpenMP wait policy they (and `run`) set before
 torch loads."""
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Iterable
 from typing import Any
 
 from harvestcli.commands._console import progress
+from harvestcli.core.progress import ProgressFn
 
 
-@dataclass
-class LoopResult:
-    images: int  # frames predicted in this run
-    skipped: int  # frames already in the writer (--resume)
-    found: int  # instances in the new frames
-    seconds: float
-    counts: dict[str, Any]  # the writer's totals after finishing
+def images_progress(*, enabled: bool = True) -> ProgressFn:
+    """The `ProgressFn` detect and segment hand to their core run: a progress display counting images, titled by
+    the loop's stage."""
 
+    def shown(items: Iterable[Any], total: int | None, stage: str) -> Iterable[Any]:
+        return progress(items, total=total, description=stage, enabled=enabled, unit="images")
 
-def predict_frames(stream: Iterable[Any], *, writer, total: int | None, description: str, no_progress: bool,
-                   info: dict[str, Any], overlay_dir: Path | None = None,
-                   draw: Callable[[Any], Any] | None = None, mcap_out: Path | None = None,
-                   log_frame: Callable[..., None] | None = None) -> LoopResult:
-    """Each prediction (with `.frame.key`, `len()`) goes to `writer` unless already done; `draw(pred)` gives its
-    overlay image; `log_frame(log, pred, index=i)` writes it to the Foxglove log at `mcap_out`."""
-    log = None
-    if mcap_out is not None:
-        from harvestcli.core.io.writers.foxglove import FoxgloveMcapWriter  # noqa: PLC0415 - mcap only when asked
-
-        log = FoxgloveMcapWriter(mcap_out)
-    n_new = n_skipped = n_found = 0
-    overlay_names = None
-    t0 = time.perf_counter()
-    try:
-        for index, pred in enumerate(progress(stream, total=total, description=description, enabled=not no_progress,
-                                              unit="images")):
-            is_new = pred.frame.key not in writer.done
-            if is_new:
-                writer.add(pred)
-                n_new += 1
-                n_found += len(pred)
-            else:
-                n_skipped += 1
-            if overlay_dir is not None and draw is not None:
-                from harvestcli.core.names import FrameNames  # noqa: PLC0415
-                from harvestcli.core.render import write_overlay  # noqa: PLC0415
-
-                # every frame of the stream claims its name, done or not, so a resumed run names them as before
-                overlay_names = overlay_names or FrameNames()
-                path = overlay_dir / f"{overlay_names.stem(pred.frame.key)}.jpg"
-                if is_new or not path.is_file():
-                    write_overlay(path, draw(pred))
-            if log is not None and log_frame is not None:
-                log_frame(log, pred, index=index)
-        elapsed = time.perf_counter() - t0
-        counts = writer.finish(info=info)
-        if log is not None:
-            log.close()
-    except BaseException:
-        writer.close()
-        if log is not None:
-            log.abort()
-        raise
-    return LoopResult(images=n_new, skipped=n_skipped, found=n_found, seconds=elapsed, counts=counts)
+    return shown
 
 
 def prefer_passive_openmp() -> str:

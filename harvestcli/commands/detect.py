@@ -8,24 +8,23 @@ opens in Foxglove's Image panel.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Optional
 
 import typer
 
 from harvestcli.commands._console import print_json_line, stderr_console, stdout_console
-from harvestcli.commands._predict_loop import predict_frames, prefer_passive_openmp
+from harvestcli.commands._predict_loop import images_progress, prefer_passive_openmp
 from harvestcli.commands._options import ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
 from harvestcli.commands._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
 
 app = typer.Typer()
 
-DEFAULT_WEIGHTS_NAME = "lednet_lwnet.pt"
-MCAP_IMAGE_FORMATS = ("jpeg", "png", "raw")
-IMAGE_SOURCE_PERIOD_NS = 100_000_000  # image folders have no stamps: frames are laid 0.1 s apart in the MCAP
-
 
 def default_weights() -> Path:
-    return Path(__file__).resolve().parents[1] / "data" / DEFAULT_WEIGHTS_NAME
+    """The bundled detector (harvestcli/data/lednet_lwnet.pt); export, and tests, look it up here."""
+    from harvestcli.core.detect.run import bundled_weights
+
+    return bundled_weights()
 
 
 @app.command("detect")
@@ -69,11 +68,10 @@ def detect(
         harvest detect photos/ --out runs/photos --tile 640
     """
     omp_wait = prefer_passive_openmp()
-    from harvestcli.core.errors import InputError, UsageError
-    from harvestcli.core.io.sources import open_source
-    from harvestcli.core.nn.allocator import retain_freed_memory
+    from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.detect.run import MCAP_IMAGE_FORMATS, run_detect
+    from harvestcli.core.errors import UsageError
     from harvestcli.core.paths import check_output_dir, claim_output_dir, claim_output_file
-    from harvestcli.core.detect.predictor import Detector, PredictConfig, PredictionsWriter, model_summary
 
     if mcap_images not in MCAP_IMAGE_FORMATS:
         raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
@@ -86,87 +84,24 @@ def detect(
     conf, max_det = conf_and_max_det(conf, max_det, val=val)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det, tile=tile, tile_overlap=tile_overlap)
-    if weights is None:
-        weights = default_weights()
-        if not weights.is_file():
-            raise InputError(weights, "the bundled default detector is not installed; pass --weights W "
-                             "(a checkpoint from `harvest train`)")
-    src = open_source(source, source_options(color_topic=color_topic, recursive=recursive, every=every, start=start,
-                                             end=end, limit=limit, depth_topic="none"))
-    for note in src.notes:  # e.g. --color-topic naming a depth topic
-        stderr_console().print(f"warning: {note}", markup=False)
-    retain_freed_memory()  # frame after frame the same buffers: keep them mapped
-    from harvestcli.core.many import shared
-
-    detector = shared(("detect", str(weights), repr(config)), lambda: Detector.load(weights, config=config))
-    settings = {"source": str(Path(source).resolve()), "weights": str(Path(weights).resolve()), "conf": conf,
-                "iou": iou, "imgsz": detector.imgsz, "half": half, "max_det": max_det, "tile": tile,
-                "tile_overlap": tile_overlap if tile else None}
-    writer = PredictionsWriter(out, settings=settings, resume=resume, image_dir=src.image_dir)
-
-
-    overlay_dir = out / "overlays" if overlays else None
-    names = {int(c): n for c, n in zip(detector.category_ids, detector.model_config.category_names)}
-
-    def draw(det):
-        from harvestcli.core.render import draw_detections
-
-        labels = [names.get(int(c), str(c)) for c in det.category_ids] if len(names) > 1 else None
-        return draw_detections(det.frame.color, det.boxes_xyxy, det.scores, labels=labels)
-
-    done = predict_frames(
-        detector.stream(src.frames(), skip=writer.previous if resume else None), writer=writer,
-        total=src.count_hint(), description="detect", no_progress=no_progress,
-        info={"description": "harvest detect", "model": model_summary(detector)}, overlay_dir=overlay_dir,
-        draw=draw, mcap_out=mcap_out,
-        log_frame=lambda log, det, index: _log_frame(log, det, index=index, image_format=mcap_images))
-    # written with the outputs, so it describes the run that made them (a run failing on bad input leaves the
-    # earlier run's args.yaml beside the earlier run's predictions)
-    from harvestcli.core.atomic import write_yaml
-
-    write_yaml(out / "args.yaml", {
-        "command": "detect", "source": str(source), "out": str(out), "weights": str(weights), "conf": conf, "iou": iou,
-        "imgsz": detector.imgsz, "batch": batch, "max_det": max_det, "tile": tile, "tile_overlap": tile_overlap,
-        "overlays": overlays,
-        "mcap_out": str(mcap_out) if mcap_out else None, "mcap_images": mcap_images, "device": device, "half": half,
-        "resume": resume, "omp_wait_policy": omp_wait, "color_topic": color_topic, "recursive": recursive,
-        "every": every, "start": start,
-        "end": end, "limit": limit,
-    })
-    n_new, n_skipped, n_boxes, elapsed, counts = done.images, done.skipped, done.found, done.seconds, done.counts
-    t = detector.timings
-    summary: dict[str, Any] = {
-        "command": "detect", "predictions": str(writer.path), "images": n_new, "skipped": n_skipped,
-        "annotations": n_boxes, "total_images": counts["images"], "total_annotations": counts["annotations"],
-        "weights": str(weights), **model_summary(detector), "conf": conf, "iou": iou, "batch": batch,
-        "seconds": round(elapsed, 3), "images_per_s": round(n_new / elapsed, 2) if n_new and elapsed > 0 else None,
-        "timings_s": t.as_dict(), "overlays": str(overlay_dir) if overlay_dir else None,
-        "mcap": str(mcap_out) if mcap_out else None,
-    }
+    options = source_options(color_topic=color_topic, recursive=recursive, every=every, start=start, end=end,
+                             limit=limit, depth_topic="none")
+    summary = run_detect(
+        source, out=out, config=config, options=options, weights=weights, bundled=default_weights(), resume=resume,
+        overlays=overlays, mcap_out=mcap_out, mcap_images=mcap_images,
+        args={"omp_wait_policy": omp_wait, "color_topic": color_topic, "recursive": recursive, "every": every,
+              "start": start, "end": end, "limit": limit},
+        progress=images_progress(enabled=not no_progress),
+        warn=lambda note: stderr_console().print(f"warning: {note}", markup=False))
     if json_out:
-        print_json_line(summary)
-    else:
-        rate = f" ({summary['images_per_s']} images/s)" if summary["images_per_s"] else ""
-        skipped = f", {n_skipped} already done" if n_skipped else ""
-        stdout_console().print(f"detected {n_boxes} apples in {n_new} images{skipped}{rate} → {writer.path}")
-        if overlay_dir is not None:
-            stdout_console().print(f"overlays → {overlay_dir}")
-        if mcap_out is not None:
-            stdout_console().print(f"Foxglove MCAP → {mcap_out}")
-
-
-def _log_frame(log, det, *, index: int, image_format: str) -> None:
-    from harvestcli.core.io.writers import foxglove as fx
-
-    frame = det.frame
-    stamp = frame.stamp_ns if frame.topic else index * IMAGE_SOURCE_PERIOD_NS
-    topic = frame.topic or "/camera/image"
-    frame_id = frame.frame_id or "camera"
-    if image_format == "raw":
-        log.write(topic, fx.raw_image(frame.color, stamp_ns=stamp, frame_id=frame_id), schema_name="foxglove.RawImage",
-                  stamp_ns=stamp)
-    else:
-        log.write(topic, fx.compressed_image(frame.color, stamp_ns=stamp, frame_id=frame_id, fmt=image_format),
-                  schema_name="foxglove.CompressedImage", stamp_ns=stamp)
-    log.write(f"{topic.rstrip('/')}/annotations", fx.detection_annotations(det.boxes_xyxy, det.scores, stamp_ns=stamp),
-              schema_name="foxglove.ImageAnnotations", stamp_ns=stamp)
+        print_json_line(summary.as_dict())
+        return
+    rate = f" ({summary.images_per_s} images/s)" if summary.images_per_s else ""
+    skipped = f", {summary.skipped} already done" if summary.skipped else ""
+    con = stdout_console()
+    con.print(f"detected {summary.annotations} apples in {summary.images} images{skipped}{rate} → "
+              f"{summary.predictions}")
+    if summary.overlays is not None:
+        con.print(f"overlays → {summary.overlays}")
+    if summary.mcap is not None:
+        con.print(f"Foxglove MCAP → {summary.mcap}")

@@ -149,7 +149,7 @@ def _fd(key: str, n: int, *, topic: str = ""):
 
 def test_writer_writes_coco_dataset_form(tmp_path):
     from harvestcli.core.io.formats.coco import load_coco
-    from harvestcli.core.detect.predictor import PredictionsWriter
+    from harvestcli.core.detect.writer import PredictionsWriter
 
     w = PredictionsWriter(tmp_path, settings={"conf": 0.5})
     w.add(_fd("a.png", 2))
@@ -168,7 +168,7 @@ def test_writer_writes_coco_dataset_form(tmp_path):
 
 
 def test_writer_resumes_from_a_crashed_part_file(tmp_path):
-    from harvestcli.core.detect.predictor import PredictionsWriter
+    from harvestcli.core.detect.writer import PredictionsWriter
 
     w = PredictionsWriter(tmp_path, settings={"conf": 0.5})
     w.add(_fd("a.png", 2))
@@ -194,7 +194,7 @@ def test_writer_resumes_from_a_crashed_part_file(tmp_path):
 
 
 def test_writer_rejects_a_corrupt_part_file(tmp_path):
-    from harvestcli.core.detect.predictor import PredictionsWriter
+    from harvestcli.core.detect.writer import PredictionsWriter
 
     (tmp_path / "predictions.part.jsonl").write_text('garbage\n{"image": {}, "dets": []}\n')
     with pytest.raises(InputError, match="line 1"):
@@ -265,7 +265,7 @@ def test_draw_detections_outlines_boxes_on_a_copy():
 # -- tiles --------------------------------------------------------------------------------------------------------
 
 def test_tile_windows_cover_the_image_with_overlap():
-    from harvestcli.core.detect.predictor import tile_windows
+    from harvestcli.core.detect.tiling import tile_windows
 
     wins = tile_windows(2000, 3008, tile=640, overlap=0.25)
     assert len(wins) == 24 and all(x1 - x0 == 640 and y1 - y0 == 640 for x0, y0, x1, y1 in wins)
@@ -275,7 +275,7 @@ def test_tile_windows_cover_the_image_with_overlap():
 
 
 def test_merge_tiles_drops_cut_boxes_and_duplicates():
-    from harvestcli.core.detect.predictor import merge_tiles
+    from harvestcli.core.detect.tiling import merge_tiles
 
     f32 = lambda *rows: np.array(rows, np.float32).reshape(-1, 4)  # noqa: E731
     windows = [(0, 0, 100, 100), (60, 0, 160, 100)]

@@ -38,7 +38,7 @@ def _frames(sizes) -> list[Frame]:
 
 
 def test_gathered_embeddings_equal_the_flat_order():
-    from harvestcli.core.segment.predictor import _gather_embeddings
+    from harvestcli.core.segment.decode import _gather_embeddings
 
     torch.manual_seed(0)
     a, d = 2, 5
@@ -54,7 +54,7 @@ def test_gathered_embeddings_equal_the_flat_order():
 def test_paste_into_regions_bound_the_masks_and_give_the_same_rles():
     from harvestcli.core.io.formats.coco import rle_from_mask
     from harvestcli.core.nn.modeling.mask_head import empty_masks, paste_masks, paste_masks_into
-    from harvestcli.core.segment.predictor import rles_from_masks
+    from harvestcli.core.segment.rle import rles_from_masks
 
     rng = np.random.default_rng(1)
     h, w = 60, 80
@@ -83,7 +83,7 @@ def test_paste_into_regions_bound_the_masks_and_give_the_same_rles():
 
 
 def test_split_decoding_equals_decode_outputs(weights):
-    from harvestcli.core.segment.predictor import decode_host, decode_outputs
+    from harvestcli.core.segment.decode import decode_host, decode_outputs
 
     seg = _segmenter(weights, prefetch=False)
     imgs = [f.color for f in _frames([(120, 160), (120, 160)])]
@@ -143,7 +143,7 @@ def test_pipelined_stream_passes_resumed_frames_through_and_reraises(weights):
 
 
 def test_writer_uses_the_streamed_rles(weights, tmp_path):
-    from harvestcli.core.segment.predictor import SegmentationWriter
+    from harvestcli.core.segment.writer import SegmentationWriter
 
     seg = _segmenter(weights, batch=2, pipeline=True)
     frames = _frames([(120, 160)] * 2)

@@ -11,17 +11,16 @@ torch views as a channels_last NCHW tensor without a copy (normalisation is insi
 mapped back to the frame's pixels in one vectorised step. Consecutive frames of one network shape share a batch;
 reading and letterboxing run one batch ahead on a thread (OpenCV and torch release the GIL).
 
-`PredictionsWriter` keeps the output resumable: every finished frame is appended to
-`predictions.part.jsonl` (flushed), and `finish()` writes the COCO dataset-form `predictions.json` atomically
-and removes the part file; `resume=True` skips the frames either file already holds.
+Results are validated records: `Detections` (boxes, scores, category ids of one image; what `detect()` returns)
+and `FrameDetections` (the same with its frame; what `stream()` yields). The package's other modules:
+`tiling` (large frames in overlapping tiles), `batching` (batches of one input shape, read-ahead thread),
+`writer` (the resumable predictions.json), `loop` (the frame loop detect and segment share), `run` (the
+`harvest detect` run).
 """
 
 from __future__ import annotations
 
 import json
-import math
-import queue
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,12 +28,12 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from harvestcli.core.errors import InputError, UsageError
-from harvestcli.core.records import CATEGORIES, Frame
+from harvestcli.core.detect.batching import Prefetched, shape_groups
+from harvestcli.core.detect.tiling import TiledFrame, merge_tiles, tile_windows
+from harvestcli.core.errors import ModelError, UsageError
+from harvestcli.core.records import Frame
 
 DEFAULT_IMGSZ = 640
-PREDICTIONS_NAME = "predictions.json"
-PART_NAME = "predictions.part.jsonl"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,17 +73,49 @@ class PredictConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class FrameDetections:
-    """One frame and its detections: boxes (N, 4) xyxy float32 in the frame's pixels, scores (N,) float32 best
-    first, COCO category ids (N,) int64."""
+class Detections:
+    """One image's detections: boxes (N, 4) xyxy float32 in the image's pixels, scores (N,) float32 best first,
+    COCO category ids (N,) int64; checked on construction (ModelError: a decoder that broke the contract, caught
+    where it happens, not in the writer). Unpacks as (boxes, scores, category_ids), the tuple `detect()` gave
+    before it returned these."""
 
-    frame: Frame
     boxes_xyxy: np.ndarray
     scores: np.ndarray
     category_ids: np.ndarray
 
+    def __post_init__(self) -> None:
+        s = self.scores
+        n = s.shape[0] if isinstance(s, np.ndarray) and s.ndim == 1 else None
+        problems = []
+        if not _is(self.boxes_xyxy, np.float32, (n, 4)):
+            problems.append(f"boxes_xyxy {_described(self.boxes_xyxy)}, expected (N, 4) float32")
+        if n is None or s.dtype != np.float32:
+            problems.append(f"scores {_described(s)}, expected (N,) float32")
+        if not _is(self.category_ids, np.int64, (n,)):
+            problems.append(f"category_ids {_described(self.category_ids)}, expected (N,) int64")
+        if problems:
+            raise ModelError("detections that do not fit together: " + "; ".join(problems))
+
     def __len__(self) -> int:
         return int(self.scores.shape[0])
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return iter((self.boxes_xyxy, self.scores, self.category_ids))
+
+
+def _is(a: Any, dtype: type, shape: tuple) -> bool:
+    return isinstance(a, np.ndarray) and a.dtype == dtype and a.shape == shape
+
+
+def _described(a: Any) -> str:
+    return f"{tuple(a.shape)} {a.dtype}" if isinstance(a, np.ndarray) else type(a).__name__
+
+
+@dataclass(frozen=True, eq=False)
+class FrameDetections(Detections):
+    """One frame and its detections (boxes in the frame's pixels); what `Detector.stream` yields."""
+
+    frame: Frame = field(kw_only=True)
 
 
 @dataclass
@@ -101,19 +132,6 @@ class Timings:
 
     def as_dict(self) -> dict[str, float]:
         return {k: round(v, 6) if isinstance(v, float) else v for k, v in asdict(self).items()}
-
-
-def resolve_device(name: str):
-    """torch.device for auto/cpu/cuda[:N]; UsageError when CUDA is asked for and absent."""
-    import torch
-
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise UsageError("--device cuda: no CUDA device is available (use --device cpu or auto)")
-        return torch.device(name)
-    return torch.device("cpu")
 
 
 def checkpoint_imgsz(ckpt: dict[str, Any]) -> int | None:
@@ -153,6 +171,7 @@ class Detector:
     def load(cls, weights: str | Path, *, config: PredictConfig | None = None) -> "Detector":
         """Load a harvestcli checkpoint (InputError naming the file if it is not one) onto config.device."""
         from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint
+        from harvestcli.core.nn.device import resolve_device
 
         config = config or PredictConfig()
         device = resolve_device(config.device)
@@ -193,8 +212,9 @@ class Detector:
             params[i] = (k, px, py)
         return batch, params
 
-    def forward(self, batch_nhwc: np.ndarray):
-        """Raw head outputs (float32, on the model's device) for a (B, H, W, 3) uint8 batch."""
+    def _model_outputs(self, batch_nhwc: np.ndarray):
+        """The model's outputs, as it returns them, for a (B, H, W, 3) uint8 batch (under `torch.inference_mode`,
+        with the configured autocast)."""
         import torch
 
         x = torch.from_numpy(batch_nhwc).permute(0, 3, 1, 2)  # a channels_last view: no copy
@@ -202,9 +222,12 @@ class Detector:
         with torch.inference_mode():
             if self.amp_dtype is not None:
                 with torch.autocast(self.device.type, dtype=self.amp_dtype):
-                    raw = self.model(x)
-            else:
-                raw = self.model(x)
+                    return self.model(x)
+            return self.model(x)
+
+    def forward(self, batch_nhwc: np.ndarray):
+        """Raw head outputs (float32, on the model's device) for a (B, H, W, 3) uint8 batch."""
+        raw = self._model_outputs(batch_nhwc)
         raw = getattr(raw, "det", raw)  # a DaSNet's outputs: its detection levels
         return [r.float() for r in raw]
 
@@ -237,27 +260,32 @@ class Detector:
         """The numpy/OpenCV rest of post-processing, per image (a detector has none)."""
         return net
 
-    def detect(self, images: Sequence[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def detect(self, images: Sequence[np.ndarray]) -> list[Detections]:
         """Detections for (H, W, 3) uint8 RGB images in memory (any sizes; batched by input shape)."""
-        results: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        for group in _shape_groups(list(images), key=lambda im: self.input_shape(*im.shape[:2]),
-                                   size=self.config.batch):
+        results: list[Detections] = []
+        for group in shape_groups(list(images), key=lambda im: self.input_shape(*im.shape[:2]),
+                                  size=self.config.batch):
             batch, params = self.preprocess(group)
-            results += self.postprocess(self.forward(batch), params=params, sizes_hw=[im.shape[:2] for im in group])
+            dets = self.postprocess(self.forward(batch), params=params, sizes_hw=[im.shape[:2] for im in group])
+            results += [self._detections(det) for det in dets]
         return results
+
+    def _detections(self, det: tuple) -> Detections:
+        """An image's result from one item of `postprocess` (subclasses that return more build more)."""
+        return Detections(*det)
 
     def needs_tiles(self, height: int, width: int) -> bool:
         t = self.config.tile
         return t is not None and (height > t or width > t)
 
-    def detect_tiled(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def detect_tiled(self, image: np.ndarray) -> Detections:
         """Detections on a large image from overlapping tile x tile windows, merged (see `merge_tiles`)."""
         h, w = image.shape[:2]
         windows = tile_windows(h, w, tile=int(self.config.tile), overlap=self.config.tile_overlap)
         crops = [image[y0:y1, x0:x1] for x0, y0, x1, y1 in windows]
         dets = self.detect(crops)
-        return merge_tiles(dets, windows=windows, size_hw=(h, w), iou_thr=self.config.iou_thr,
-                           max_det=self.config.max_det)
+        return Detections(*merge_tiles(dets, windows=windows, size_hw=(h, w), iou_thr=self.config.iou_thr,
+                                       max_det=self.config.max_det))
 
     # -- streaming --------------------------------------------------------------------------------------------
 
@@ -282,7 +310,7 @@ class Detector:
                 if pending:
                     yield self._prepared(pending)
                     pending = []
-                yield done if done is not None else _Tiled(frame)
+                yield done if done is not None else TiledFrame(frame)
                 continue
             fshape = self.input_shape(frame.height, frame.width)
             if pending and (fshape != shape or len(pending) >= self.config.batch):
@@ -300,7 +328,7 @@ class Detector:
     def _result(self, frame: Frame, det: tuple) -> FrameDetections:
         """A frame's result from one item of `postprocess` (subclasses that return more build more)."""
         b, s, c = det
-        return FrameDetections(frame=frame, boxes_xyxy=b, scores=s, category_ids=c)
+        return FrameDetections(boxes_xyxy=b, scores=s, category_ids=c, frame=frame)
 
     def _networked(self, batches: Iterable) -> Iterator[tuple]:
         """The torch stage of streaming: per batch ("batch", frames, the network's part of post-processing,
@@ -310,10 +338,10 @@ class Detector:
             if isinstance(item, FrameDetections):
                 yield "done", item, 0.0
                 continue
-            if isinstance(item, _Tiled):
+            if isinstance(item, TiledFrame):
                 t0 = time.perf_counter()
                 b, s, c = self.detect_tiled(item.frame.color)
-                yield "tiled", FrameDetections(frame=item.frame, boxes_xyxy=b, scores=s, category_ids=c), \
+                yield "tiled", FrameDetections(boxes_xyxy=b, scores=s, category_ids=c, frame=item.frame), \
                     time.perf_counter() - t0  # tiles: pre and post are counted with the forward
                 continue
             group, batch, params = item
@@ -340,10 +368,10 @@ class Detector:
         """
         batches = self._batches(frames, skip)
         if self.config.prefetch:
-            batches = _prefetched(batches, depth=2)
+            batches = Prefetched(batches, depth=2)
         items = self._networked(batches)
         if self.config.pipeline:
-            items = _prefetched(items, depth=1)
+            items = Prefetched(items, depth=1)
         t = self.timings
         try:
             for item in items:
@@ -370,280 +398,6 @@ class Detector:
                     close()
 
 
-@dataclass(frozen=True, eq=False)
-class _Tiled:
-    frame: Frame
-
-
-def tile_windows(height: int, width: int, *, tile: int, overlap: float) -> list[tuple[int, int, int, int]]:
-    """(x0, y0, x1, y1) windows of at most tile x tile covering the image, neighbours sharing at least
-    `overlap` x tile pixels, evenly spread, row-major."""
-
-    def starts(length: int) -> list[int]:
-        if length <= tile:
-            return [0]
-        step = tile * (1.0 - overlap)
-        n = int(math.ceil((length - tile) / step)) + 1
-        return [int(round(v)) for v in np.linspace(0, length - tile, n)]
-
-    return [(x, y, min(x + tile, width), min(y + tile, height)) for y in starts(height) for x in starts(width)]
-
-
-def merge_tiles(dets: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], *,
-                windows: Sequence[tuple[int, int, int, int]], size_hw: tuple[int, int], iou_thr: float,
-                max_det: int, edge_px: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Tile detections → image detections: shift each tile's boxes by its origin, drop boxes cut by a tile edge
-    that lies inside the image (a neighbouring tile sees that object whole), then class-aware NMS over all."""
-    import torch
-
-    from harvestcli.core.nn.postprocess import batched_nms
-
-    h, w = size_hw
-    boxes, scores, cats = [], [], []
-    for (b, s, c), (x0, y0, x1, y1) in zip(dets, windows):
-        b = b + np.array([x0, y0, x0, y0], np.float32)
-        cut = np.zeros(len(b), bool)
-        if x0 > 0:
-            cut |= b[:, 0] <= x0 + edge_px
-        if y0 > 0:
-            cut |= b[:, 1] <= y0 + edge_px
-        if x1 < w:
-            cut |= b[:, 2] >= x1 - edge_px
-        if y1 < h:
-            cut |= b[:, 3] >= y1 - edge_px
-        boxes.append(b[~cut])
-        scores.append(s[~cut])
-        cats.append(c[~cut])
-    b, s, c = np.concatenate(boxes), np.concatenate(scores), np.concatenate(cats)
-    if not len(b):
-        return b.reshape(0, 4).astype(np.float32), s.astype(np.float32), c.astype(np.int64)
-    keep = batched_nms(torch.from_numpy(b), torch.from_numpy(s), torch.from_numpy(c), iou_thr=iou_thr)[:max_det]
-    keep = keep.numpy()
-    return b[keep], s[keep], c[keep]
-
-
-def _shape_groups(items: list, *, key, size: int) -> Iterator[list]:
-    group: list = []
-    current = None
-    for item in items:
-        k = key(item)
-        if group and (k != current or len(group) >= size):
-            yield group
-            group = []
-        current = k
-        group.append(item)
-    if group:
-        yield group
-
-
-_END = object()
-
-
-class _prefetched:
-    """Run a generator one or two items ahead on a daemon thread; its exceptions re-raise in the consumer."""
-
-    def __init__(self, gen: Iterator, *, depth: int) -> None:
-        self._gen = gen
-        self._q: queue.Queue = queue.Queue(maxsize=depth)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="harvest-prefetch", daemon=True)
-        self._thread.start()
-
-    def _put(self, item: Any) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _run(self) -> None:
-        try:
-            for item in self._gen:
-                if not self._put((True, item)):
-                    return
-            self._put((True, _END))
-        except BaseException as err:  # noqa: BLE001 - handed to the consumer, which re-raises it
-            self._put((False, err))
-
-    def __iter__(self) -> "_prefetched":
-        return self
-
-    def __next__(self):
-        ok, item = self._q.get()
-        if not ok:
-            raise item
-        if item is _END:
-            raise StopIteration
-        return item
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        if not self._thread.is_alive():
-            close = getattr(self._gen, "close", None)
-            if close is not None:
-                close()
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# The predictions file
-
-
-def image_record(frame: Frame) -> dict[str, Any]:
-    """The COCO image entry of a frame (without id): file_name = the frame key; recordings add source, topic,
-    stamp_ns."""
-    rec: dict[str, Any] = {"file_name": frame.key, "width": frame.width, "height": frame.height}
-    if frame.topic:
-        rec.update({"source": frame.source, "topic": frame.topic, "stamp_ns": int(frame.stamp_ns)})
-    return rec
-
-
-def detections_rows(det: FrameDetections) -> list[list[float]]:
-    """[[x, y, w, h, score, category_id], ...] rounded to 0.01 px and 1e-5."""
-    if not len(det):
-        return []
-    b = det.boxes_xyxy.astype(np.float64)
-    xywh = np.round(np.concatenate([b[:, :2], b[:, 2:] - b[:, :2]], 1), 2)
-    scores = np.round(det.scores.astype(np.float64), 5)
-    return [[*map(float, r), float(s), int(c)] for r, s, c in zip(xywh, scores, det.category_ids)]
-
-
-@dataclass
-class _Done:
-    image: dict[str, Any]
-    dets: list[list[float]]
-
-
-@dataclass
-class PredictionsWriter:
-    """Writes DIR/predictions.json through a JSON-lines part file, so an interrupted run loses at most the
-    frame in flight and `resume=True` continues it."""
-
-    out_dir: Path
-    settings: dict[str, Any]
-    resume: bool = False
-    records: list[_Done] = field(default_factory=list)
-    image_dir: Path | None = None  # the source's image folder (`Source.image_dir`), recorded as info.image_root
-
-    def __post_init__(self) -> None:
-        self.out_dir = Path(self.out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.path = self.out_dir / PREDICTIONS_NAME
-        self.part = self.out_dir / PART_NAME
-        self.done: set[str] = set()
-        self._by_key: dict[str, _Done] = {}
-        self.resumed = 0
-        if self.resume:
-            self._load_previous()
-        else:
-            self.part.unlink(missing_ok=True)
-        with open(self.part, "w", encoding="utf-8") as fh:
-            fh.write(json.dumps({"settings": self.settings}, sort_keys=True) + "\n")
-            for rec in self.records:
-                fh.write(json.dumps({"image": rec.image, "dets": rec.dets}) + "\n")
-        self._fh = open(self.part, "a", encoding="utf-8")  # noqa: SIM115 - closed in finish()/close()
-        self.resumed = len(self.records)
-
-    def _check_settings(self, previous: dict[str, Any] | None, where: Path) -> None:
-        if not previous:
-            return
-        differ = [k for k in ("source", "weights", "conf", "iou", "imgsz", "half", "tile")
-                  if k in previous and k in self.settings and previous[k] != self.settings[k]]
-        if differ:
-            said = ", ".join(f"{k} {previous[k]!r} (now {self.settings[k]!r})" for k in differ)
-            raise UsageError(f"--resume: {where} was made with {said}; use the same settings or a new --out")
-
-    def _add_loaded(self, image: dict[str, Any], dets: list[list[float]]) -> None:
-        key = image["file_name"]
-        if key in self.done:
-            return
-        self.done.add(key)
-        self.records.append(_Done(image=image, dets=dets))
-        self._by_key[key] = self.records[-1]
-
-    @staticmethod
-    def _det_row(ann: Any) -> list[Any]:
-        """One stored detection as the part file holds it: [x, y, w, h, score, category_id]."""
-        return [*ann.bbox_xywh, float(ann.score if ann.score is not None else 1.0), ann.category_id]
-
-    def _load_previous(self) -> None:
-        if self.path.is_file():
-            from harvestcli.core.io.formats.coco import load_coco
-
-            ds = load_coco(self.path)
-            info = ds.info.get("info")
-            self._check_settings(info.get("settings") if isinstance(info, dict) else None, self.path)
-            by_image = ds.annotations_by_image()
-            for im in ds.images:
-                image = {"file_name": im.file_name, "width": im.width, "height": im.height, **dict(im.extra)}
-                self._add_loaded(image, [self._det_row(a) for a in by_image.get(im.id, [])])
-        if self.part.is_file():
-            with open(self.part, encoding="utf-8") as fh:
-                lines = fh.read().splitlines()
-            for n, line in enumerate(lines):
-                try:
-                    obj = json.loads(line)
-                except ValueError:
-                    if n == len(lines) - 1:
-                        break  # the line being written when the run stopped
-                    raise InputError(self.part, f"line {n + 1}: not JSON; delete the file to start afresh") from None
-                if "settings" in obj:
-                    self._check_settings(obj["settings"], self.part)
-                elif isinstance(obj.get("image"), dict) and isinstance(obj.get("dets"), list):
-                    self._add_loaded(obj["image"], obj["dets"])
-                else:
-                    raise InputError(self.part, f"line {n + 1}: expected {{image, dets}}; delete the file to start afresh")
-
-    def previous(self, frame: Frame) -> FrameDetections | None:
-        """The detections an earlier run stored for this frame (None when it is still to do)."""
-        if frame.key not in self.done:
-            return None
-        rec = self._by_key[frame.key]
-        d = np.asarray(rec.dets, np.float64).reshape(-1, 6)
-        boxes = np.concatenate([d[:, :2], d[:, :2] + d[:, 2:4]], 1).astype(np.float32)
-        return FrameDetections(frame=frame, boxes_xyxy=boxes, scores=d[:, 4].astype(np.float32),
-                               category_ids=d[:, 5].astype(np.int64))
-
-    def add(self, det: FrameDetections) -> None:
-        image = image_record(det.frame)
-        rows = detections_rows(det)
-        self.done.add(image["file_name"])
-        self.records.append(_Done(image=image, dets=rows))
-        self._by_key[image["file_name"]] = self.records[-1]
-        self._fh.write(json.dumps({"image": image, "dets": rows}) + "\n")
-        self._fh.flush()
-
-    def dataset_dict(self, *, info: dict[str, Any] | None = None) -> dict[str, Any]:
-        images, annotations = [], []
-        for i, rec in enumerate(self.records, 1):
-            images.append({"id": i, **rec.image})
-            for x, y, w, h, score, cat in rec.dets:
-                annotations.append({"id": len(annotations) + 1, "image_id": i, "category_id": int(cat),
-                                    "bbox": [x, y, w, h], "area": round(w * h, 4), "iscrowd": 0,
-                                    "score": score})
-        from harvestcli.core.io.formats.coco import with_image_root
-
-        data = {"info": {**(info or {}), "settings": self.settings}, "images": images, "annotations": annotations,
-                "categories": [dict(c) for c in CATEGORIES]}
-        return with_image_root(data, self.image_dir, self.path)  # file_name = the frame key, found from there
-
-    def finish(self, *, info: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Write predictions.json atomically, remove the part file; returns counts."""
-        from harvestcli.core.atomic import write_json
-
-        data = self.dataset_dict(info=info)
-        write_json(self.path, data)
-        self.close()
-        self.part.unlink(missing_ok=True)
-        return {"images": len(data["images"]), "annotations": len(data["annotations"])}
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
-
-
 def model_summary(detector: Detector) -> dict[str, Any]:
     cfg = detector.model_config
     n = getattr(detector, "parameter_count", None) or sum(p.numel() for p in detector.model.parameters())
@@ -651,5 +405,5 @@ def model_summary(detector: Detector) -> dict[str, Any]:
             "device": str(detector.device), "dtype": "fp32" if detector.amp_dtype is None else str(detector.amp_dtype).split(".")[-1]}
 
 
-__all__ = ["DEFAULT_IMGSZ", "Detector", "FrameDetections", "PredictConfig", "PredictionsWriter", "Timings",
-           "checkpoint_imgsz", "image_record", "model_summary", "resolve_device"]
+__all__ = ["DEFAULT_IMGSZ", "Detections", "Detector", "FrameDetections", "PredictConfig", "Timings",
+           "checkpoint_imgsz", "model_summary"]

@@ -146,7 +146,7 @@ class ModelLabeller:
 
     def label(self, image: np.ndarray) -> ModelResult:
         """Labels and review signals of one (H, W, 3) uint8 RGB image."""
-        from harvestcli.core.segment.predictor import rles_from_masks
+        from harvestcli.core.segment.rle import rles_from_masks
 
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InputError(None, f"the labeller needs an HxWx3 uint8 RGB image, got {image.shape} {image.dtype}")

@@ -1,7 +1,9 @@
 """Where frames come from: SOURCE auto-detection and the image-folder and COCO-dataset sources.
 
-Recordings (ROS1 bags, ROS2 bags, MCAP logs) live in `recordings.py`; every source yields `Frame`s lazily
-so memory stays flat however long the input is.
+Recordings (ROS1 bags, ROS2 bags, MCAP logs) live in `recording/` (`recording.source.open_recording`); every
+source yields `Frame`s lazily so memory stays flat however long the input is. The `Source` interface and
+`SourceOptions` are in `source_api.py`, SOURCE kind detection in `kinds.py`; both are re-exported here, where
+callers have always imported them.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import abc
 import json
 import os
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -20,126 +22,13 @@ from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
 from harvestcli.core.io.formats.coco import dataset_image_dir, image_search_dirs, resolve_image_file
 from harvestcli.core.io.images import IMAGE_SUFFIXES, read_color, read_depth
 from harvestcli.core.io.intrinsics import load_intrinsics
+from harvestcli.core.io.kinds import RECORDING_KINDS, detect_kind, regular_file_problem
+from harvestcli.core.io.source_api import Source, SourceOptions, select_by_index, selected_count
 
-RECORDING_KINDS = ("ros1", "ros2", "mcap")
-
-
-@dataclass(frozen=True, kw_only=True)
-class SourceOptions:
-    """How to read a SOURCE. Times are seconds from the start of the recording; `max_dt_s` pairs depth to colour."""
-
-    color_topic: str | None = None
-    depth_topic: str | None = None
-    info_topic: str | None = None
-    max_dt_s: float = 0.02
-    require_depth: bool = False
-    depth_dir: Path | None = None
-    intrinsics_path: Path | None = None
-    extrinsics_path: Path | None = None  # T_color_depth for a recording whose depth is another camera's
-    depth_scale: float = 0.001  # metres per unit of a uint16 depth PNG (0.001: millimetres)
-    recursive: bool = False
-    every: int = 1
-    start_s: float | None = None
-    end_s: float | None = None
-    limit: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.every < 1:
-            raise UsageError(f"--every must be at least 1, got {self.every}")
-        if self.limit is not None and self.limit < 0:
-            raise UsageError(f"--limit must not be negative, got {self.limit}")
-        if self.max_dt_s < 0:
-            raise UsageError(f"--max-dt must not be negative, got {self.max_dt_s}")
-        if self.depth_scale <= 0:
-            raise UsageError(f"--depth-scale must be positive, got {self.depth_scale}")
-        if self.start_s is not None and self.end_s is not None and self.end_s < self.start_s:
-            raise UsageError(f"--end ({self.end_s}) is before --start ({self.start_s})")
-
-
-class Source(abc.ABC):
-    """A readable SOURCE. `frames()` may be called more than once; each call streams from the start."""
-
-    kind: str
-    path: Path
-    notes: list[str] | tuple[str, ...] = ()  # one line each for the user (the command prints them on stderr)
-
-    @abc.abstractmethod
-    def frames(self) -> Iterator[Frame]:
-        """Frames in order, after the selection options (every/start/end/limit) are applied."""
-
-    @abc.abstractmethod
-    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
-        """What the source holds, JSON-able: format, counts, topics, sizes, RGB-D pairing. `progress` wraps a
-        per-image loop, where there is one (see `core.progress`)."""
-
-    def count_hint(self) -> int | None:
-        """How many frames `frames()` will yield, when known cheaply (for progress bars)."""
-        return None
-
-    @property
-    def image_dir(self) -> Path | None:
-        """The folder the frame keys are image paths relative to (what a COCO file of these frames records as
-        its `info.image_root`); None for a recording, whose frames have no image file."""
-        return None
-
-
-def select_by_index(frames: Iterator[Frame], options: SourceOptions) -> Iterator[Frame]:
-    """Apply --every and --limit to a frame stream (start/end are applied by timed sources themselves)."""
-    emitted = 0
-    for i, frame in enumerate(frames):
-        if options.limit is not None and emitted >= options.limit:
-            return
-        if i % options.every:
-            continue
-        emitted += 1
-        yield frame
-
-
-def selected_count(total: int, options: SourceOptions) -> int:
-    n = (total + options.every - 1) // options.every
-    return n if options.limit is None else min(n, options.limit)
-
-
-def regular_file_problem(path: Path) -> str | None:
-    """Why `path` (not a folder) is no file to read: a FIFO, socket or device would block or never end. None for
-    a regular file (or a link to one); checked by name (stat), never by opening it."""
-    import stat
-
-    try:
-        mode = path.stat().st_mode
-    except OSError:
-        return None  # missing: whoever opens it says so
-    if stat.S_ISREG(mode):
-        return None
-    what = ("a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
-            else "a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
-            else "a folder" if stat.S_ISDIR(mode) else "not a file")
-    return f"not a regular file ({what})"
-
-
-def detect_kind(path: Path) -> str:
-    """'image', 'folder', 'coco', 'ros1', 'ros2' or 'mcap'; InputError for anything else."""
-    if not path.exists():
-        raise InputError(path, "no such file or folder")
-    if not path.is_dir() and (problem := regular_file_problem(path)):
-        raise InputError(path, problem)
-    if path.is_dir():
-        if (path / "metadata.yaml").is_file() or any(path.glob("*.db3")) or any(path.glob("*.mcap")):
-            return "ros2"
-        return "folder"
-    suffix = path.suffix.lower()
-    if suffix in IMAGE_SUFFIXES:
-        return "image"
-    if suffix == ".bag":
-        return "ros1"
-    if suffix == ".db3":
-        return "ros2"
-    if suffix == ".mcap":
-        return "ros2" if (path.parent / "metadata.yaml").is_file() else "mcap"
-    if suffix == ".json":
-        return "coco"
-    raise InputError(path, f"unknown file type {suffix or '(no suffix)'}: expected an image, a folder of images, "
-                     "a COCO .json, a ROS1 .bag, a ROS2 bag (.db3/.mcap/folder) or an .mcap log")
+__all__ = [
+    "RECORDING_KINDS", "CocoImagesSource", "ImageFolderSource", "Source", "SourceOptions", "detect_kind",
+    "open_source", "regular_file_problem", "select_by_index", "selected_count",
+]
 
 
 def open_source(path: str | os.PathLike[str], options: SourceOptions | None = None) -> Source:

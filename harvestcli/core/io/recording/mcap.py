@@ -14,9 +14,9 @@ from typing import Any, BinaryIO, Callable, Iterator
 
 from harvestcli.core.errors import BagError
 
+from harvestcli.core.io.recording._types import TopicEntry
+from harvestcli.core.io.recording.compression import COMPRESSED_MAGICS, decompress_payload, stamp_free_key
 from harvestcli.core.io.recording.image_msgs import normalize_type
-from harvestcli.core.io.recording.source import TopicEntry
-from harvestcli.core.io.recording.rosbag import _LZ4_MAGIC, _ZSTD_MAGIC, decompress_payload, stamp_free_key
 
 
 def _mcap_errors() -> tuple[type[BaseException], ...]:
@@ -175,7 +175,7 @@ class McapLogReader:
             raise BagError(self.path, f"corrupt data while reading: {_clean(err)}") from None
 
     def content_key(self, payload: Any) -> bytes | None:
-        """The bytes of a ros1/cdr message less its stamp (see `rosbag.stamp_free_key`); None for other encodings."""
+        """The bytes of a ros1/cdr message less its stamp (see `compression.stamp_free_key`); None for other encodings."""
         schema, channel, data = payload
         enc = channel.message_encoding
         if schema is None or enc not in ("ros1", "cdr"):
@@ -225,7 +225,7 @@ class McapLogReader:
                                               "for CDR (ros2msg only)")
 
                 def fn(data: bytes, _inner: Callable[[bytes], Any] = inner) -> Any:
-                    if data[:4] in (_ZSTD_MAGIC, _LZ4_MAGIC):
+                    if data[:4] in COMPRESSED_MAGICS:
                         data = decompress_payload(data)
                     return _inner(data)
             else:

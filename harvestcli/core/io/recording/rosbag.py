@@ -19,11 +19,10 @@ from typing import Any, Callable, Iterator
 
 from harvestcli.core.errors import BagError
 
+from harvestcli.core.io.kinds import regular_file_problem
+from harvestcli.core.io.recording._types import TopicEntry
+from harvestcli.core.io.recording.compression import COMPRESSED_MAGICS, decompress_payload, stamp_free_key
 from harvestcli.core.io.recording.image_msgs import normalize_type
-from harvestcli.core.io.recording.source import TopicEntry
-
-_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
-_LZ4_MAGIC = b"\x04\x22\x4d\x18"
 
 
 def store_name(msgtype: str, fielddefs: Any) -> str:
@@ -41,39 +40,6 @@ def _old_style(msgtype: str) -> bool:
 
 def _natural_key(path: Path) -> list[Any]:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
-
-
-def decompress_payload(raw: Any) -> Any:
-    """A zstd- or lz4-framed payload decompressed; anything else returned as is."""
-    head = bytes(raw[:4])
-    if head == _ZSTD_MAGIC:
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(bytes(raw), max_output_size=1 << 31)
-    if head == _LZ4_MAGIC:
-        import lz4.frame
-
-        return lz4.frame.decompress(bytes(raw))
-    return raw
-
-
-# Bytes before a message's content that only say when it was stamped: std_msgs/Header's `seq` + `stamp` in ROS1,
-# its `stamp` in CDR (after the 4-byte encapsulation header); Foxglove's CameraCalibration has no seq.
-_STAMP_BYTES = {"sensor_msgs/CameraInfo": (12, 8), "foxglove_msgs/CameraCalibration": (8, 8)}
-
-
-def stamp_free_key(raw: Any, *, msgtype: str, ros1: bool) -> bytes | None:
-    """`raw` without its leading seq/stamp (ROS1 or CDR wire format), or None for other types and for payloads
-    compressed per message (their bytes differ whenever the stamp does)."""
-    skip = _STAMP_BYTES.get(msgtype)
-    if skip is None:
-        return None
-    if ros1:
-        return bytes(raw[skip[0]:])
-    head = bytes(raw[:4])
-    if head in (_ZSTD_MAGIC, _LZ4_MAGIC) or len(raw) < 4 + skip[1]:
-        return None
-    return head + bytes(raw[4 + skip[1]:])
 
 
 def _read_errors() -> tuple[type[BaseException], ...]:
@@ -160,8 +126,6 @@ class RosbagReader:
 
     def __enter__(self) -> "RosbagReader":
         from rosbags.typesys import Stores, get_typestore
-
-        from harvestcli.core.io.sources import regular_file_problem
 
         what = "ROS1 bag" if self.format == "ros1" else "ROS2 bag"
         for p in self._paths:
@@ -260,7 +224,7 @@ class RosbagReader:
                 if name is None:
                     name = names[msgtype] = store_name(msgtype, self._fielddefs)
                 if is2:
-                    if raw[:4] in (_ZSTD_MAGIC, _LZ4_MAGIC):
+                    if raw[:4] in COMPRESSED_MAGICS:
                         raw = decompress_payload(raw)
                     # CDR decoding slices off the 4-byte encapsulation header: on bytes that copies the whole
                     # payload (an image), on a memoryview it does not; arrays then view the payload itself

@@ -1,7 +1,8 @@
 """Recordings as frame sources: ROS1 bags, ROS2 bags (sqlite3/mcap) and plain MCAP logs.
 
-`open_recording` picks the reader (`rosbag.RosbagReader` or `mcap_log.McapLogReader`), chooses the colour,
-depth and CameraInfo topics, and streams `Frame`s: depth pairs with colour by the nearest header stamp
+`open_recording` picks the reader (`rosbag.RosbagReader` or `mcap.McapLogReader`; both speak `_types.py`'s
+`RecordingReader` and never import this dispatcher), chooses the colour, depth and CameraInfo topics
+(`topics.py`), and streams `Frame`s (`pairing.py`): depth pairs with colour by the nearest header stamp
 within `max_dt_s`, looking ahead only a few messages, so memory stays flat however long the recording is.
 
 Intrinsics: `info_topic` when given; otherwise, when a depth topic is read, the CameraInfo next to it (it
@@ -18,41 +19,20 @@ colour camera's intrinsics; without extrinsics, frames() refuses.
 from __future__ import annotations
 
 import os
-from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple
+from typing import Any, Iterator
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.progress import ProgressFn
 from harvestcli.core.records import CameraIntrinsics, Frame
 
-from harvestcli.core.io.sources import Source, SourceOptions, selected_count
+from harvestcli.core.io.kinds import regular_file_problem
+from harvestcli.core.io.recording._types import TopicEntry
+from harvestcli.core.io.recording.pairing import Pending, StreamState, paired_frames
+from harvestcli.core.io.recording.topics import TopicPlan, choose_topics, is_depth, strip_slash
+from harvestcli.core.io.source_api import Source, SourceOptions, selected_count
 
-MAX_PENDING = 16  # colour frames waiting for a later depth message
-MAX_DEPTHS = 32  # depth messages kept for pairing
-LOOKAHEAD_NS = 1_000_000_000  # wait at most this much log time for depth after a colour frame
-
-
-class TopicEntry(NamedTuple):
-    """One topic of a recording; `msgtype` is normalised (`sensor_msgs/Image`, `foxglove.RawImage`, ...)."""
-
-    name: str
-    msgtype: str
-    count: int
-
-
-@dataclass(frozen=True)
-class TopicPlan:
-    """Which topics make the frames."""
-
-    color: str
-    color_type: str
-    depth: str | None = None
-    depth_type: str | None = None
-    info: str | None = None  # given with --info-topic: used for every frame
-    color_info: str | None = None
-    depth_info: str | None = None
+__all__ = ["RecordingSource", "TopicEntry", "TopicPlan", "open_recording"]
 
 
 def open_recording(path: str | os.PathLike[str], options: SourceOptions | None = None, *, kind: str) -> "RecordingSource":
@@ -78,8 +58,6 @@ _SUFFIX_MEANS = {".bag": "a ROS1 bag", ".db3": "a ROS2 SQLite bag file", ".mcap"
 def _check_container(path: Path) -> None:
     """Refuse a file whose first bytes say it is another kind of recording than its suffix (a .db3 or an MCAP file
     named .bag, a ROS1 bag named .mcap), saying how to read it; and a FIFO or device, without opening it."""
-    from harvestcli.core.io.sources import regular_file_problem
-
     if (problem := regular_file_problem(path)) is not None:
         raise InputError(path, problem)
     expected = _SUFFIX_MEANS.get(path.suffix.lower())
@@ -92,26 +70,6 @@ def _check_container(path: Path) -> None:
         if head.startswith(magic) and expected is not None and what != expected:
             how = f"rename it to {suffix}" + (" (or pass the bag folder that holds it)" if suffix == ".db3" else "")
             raise InputError(path, f"this is {what}, not {expected}: {how}")
-
-
-def _strip(topic: str) -> str:
-    return topic.lstrip("/")
-
-
-MAX_LISTED = 20  # topics named in one message; the rest are counted
-
-
-def _names(items: list[str]) -> str:
-    """`items` joined for a message: the first MAX_LISTED, then how many more."""
-    more = len(items) - MAX_LISTED
-    return ", ".join(items[:MAX_LISTED]) + (f", and {more} more" if more > 0 else "")
-
-
-class _Pending(NamedTuple):
-    view: Any
-    stamp_ns: int
-    log_ns: int
-    info: tuple[Any, Any] | None  # (decoder, payload) of the newest CameraInfo when the frame arrived
 
 
 class RecordingSource(Source):
@@ -144,7 +102,7 @@ class RecordingSource(Source):
             else:  # the colour topic's encoding: is it depth?
                 self._peek(reader, [t.name for t in self.topics if t.msgtype in IMAGE_TYPES and t.count > 0
                                     and t.name not in self.undecodable
-                                    and _strip(t.name) == _strip(options.color_topic)][:1])
+                                    and strip_slash(t.name) == strip_slash(options.color_topic)][:1])
         except BaseException:
             reader.__exit__(None, None, None)
             raise
@@ -202,99 +160,14 @@ class RecordingSource(Source):
             stream.close()
         return None
 
-    # -- topic choice -------------------------------------------------------------------------------------
-
-    def _listing(self) -> str:
-        return _names([f"{t.name} ({t.msgtype or 'no schema'}, {t.count})" for t in self.topics]) or "(none)"
-
-    def _find(self, name: str, *, what: str, types: frozenset[str]) -> str:
-        hits = [t.name for t in self.topics if t.name == name] or \
-            [t.name for t in self.topics if _strip(t.name) == _strip(name)]
-        if not hits:
-            raise InputError(self.path, f"no topic {name!r} in this recording (wanted {what} topic); "
-                                        f"topics: {self._listing()}")
-        found = hits[0]
-        if self._types[found] not in types:
-            raise InputError(self.path, f"topic {found} is {self._types[found] or 'schema-less'}, not {what} "
-                                        f"({', '.join(sorted(types))})")
-        return found
+    # -- topic choice (topics.py) -------------------------------------------------------------------------
 
     def _is_depth(self, topic: str) -> bool:
-        from harvestcli.core.io.recording.image_msgs import is_depth_encoding
-
-        view = self._first_view.get(topic)
-        if view is None:
-            return "depth" in topic.lower()
-        return is_depth_encoding(view, topic)
-
-    def _info_next_to(self, image_topic: str | None) -> str | None:
-        from harvestcli.core.io.recording.image_msgs import INFO_TYPES
-
-        if image_topic is None:
-            return None
-        infos = {_strip(t.name): t.name for t in self.topics if t.msgtype in INFO_TYPES and t.count > 0}
-        if not infos:
-            return None
-        parts = _strip(image_topic).split("/")
-        for k in range(len(parts) - 1, -1, -1):
-            prefix = "/".join(parts[:k])
-            for leaf in ("camera_info", "info/camera_info", "calibration", "camera_calibration"):
-                hit = infos.get(f"{prefix}/{leaf}" if prefix else leaf)
-                if hit is not None:
-                    return hit
-        return next(iter(infos.values())) if len(infos) == 1 else None
+        return is_depth(topic, self._first_view.get(topic))
 
     def _resolve(self) -> TopicPlan:
-        from harvestcli.core.io.recording.image_msgs import IMAGE_TYPES, INFO_TYPES
-
-        opts = self.options
-        images = [t.name for t in self.topics if t.msgtype in IMAGE_TYPES]
-        if not images:
-            raise InputError(self.path, f"no image topic (sensor_msgs/Image, sensor_msgs/CompressedImage, "
-                                        f"foxglove.RawImage, foxglove.CompressedImage); topics: {self._listing()}")
-        live = [t for t in images if self._types[t] and t not in self.undecodable
-                and any(e.name == t and e.count > 0 for e in self.topics)]
-        depth_topics = [t for t in live if self._is_depth(t)]
-        color_topics = [t for t in live if t not in depth_topics]
-        if opts.color_topic:
-            color = self._find(opts.color_topic, what="an image", types=IMAGE_TYPES)
-            if color in depth_topics:
-                view = self._first_view.get(color)
-                what = f"depth ({view.encoding})" if view is not None else "depth (by its name)"
-                self.notes.append(f"{color} holds {what}, not colour; detections on it are unlikely to mean "
-                                  "anything")
-        elif len(color_topics) == 1:
-            color = color_topics[0]
-        elif not color_topics:
-            if not live:
-                raise InputError(self.path, f"image topics hold no messages: {_names(images)}")
-            raise InputError(self.path, f"no colour image topic, only depth: {_names(depth_topics)}; "
-                                        "give --color-topic to read one as an image")
-        else:
-            raise InputError(self.path, f"several colour image topics: {_names(color_topics)}; "
-                                        "choose one with --color-topic")
-        depth: str | None
-        if opts.depth_topic is not None and opts.depth_topic.strip().lower() in ("", "none"):
-            depth = None
-        elif opts.depth_topic:
-            depth = self._find(opts.depth_topic, what="an image", types=IMAGE_TYPES)
-            if depth == color:
-                raise InputError(self.path, f"--depth-topic and the colour topic are both {color}")
-        else:
-            candidates = [t for t in depth_topics if t != color]
-            if len(candidates) > 1:
-                raise InputError(self.path, f"several depth image topics: {_names(candidates)}; choose one "
-                                            "with --depth-topic (or --depth-topic none)")
-            depth = candidates[0] if candidates else None
-        if depth is None and opts.require_depth:
-            raise InputError(self.path, f"depth was asked for but the recording has no depth image topic; "
-                                        f"image topics: {_names(images)}")
-        info = self._find(opts.info_topic, what="a camera info", types=INFO_TYPES) if opts.info_topic else None
-        return TopicPlan(
-            color=color, color_type=self._types[color], depth=depth,
-            depth_type=self._types[depth] if depth else None, info=info,
-            color_info=self._info_next_to(color), depth_info=self._info_next_to(depth),
-        )
+        return choose_topics(self.path, self.topics, self.options, first_view=self._first_view,
+                             undecodable=self.undecodable, notes=self.notes)
 
     def plan(self) -> TopicPlan:
         """The topics frames come from; InputError when they cannot be chosen (no or ambiguous image topics)."""
@@ -344,7 +217,7 @@ class RecordingSource(Source):
             if own:
                 reader.__exit__(None, None, None)
 
-    def _register(self, plan: TopicPlan, item: _Pending, depth: Any, info_order: list[str], *,
+    def _register(self, plan: TopicPlan, item: Pending, depth: Any, info_order: list[str], *,
                   size_wh: tuple[int, int]) -> Any:
         """Depth from the depth camera → depth in the colour camera's pixels."""
         from harvestcli.core.errors import GeometryError
@@ -392,15 +265,12 @@ class RecordingSource(Source):
         return [t for i, t in enumerate(order) if t and t not in order[:i]]
 
     def frames(self) -> Iterator[Frame]:
-        from harvestcli.core.io.recording.image_msgs import image_view
-
         plan = self.plan()
         opts = self.options
         registration = self._registration(plan)
         if registration is not None and registration[1] is None:
             raise InputError(self.path, f"depth ({plan.depth}) and colour ({plan.color}) are different cameras and "
                                         "the recording holds no extrinsics between them; pass --extrinsics FILE")
-        every, limit = opts.every, opts.limit
         max_dt_ns = int(round(opts.max_dt_s * 1e9))
         info_order = self._info_order(plan)
         # only the preferred CameraInfo is streamed; a fallback topic serves with its first message
@@ -410,85 +280,20 @@ class RecordingSource(Source):
         self.unpaired = 0
         self._parsed_info = (None, None)
         self._intrinsics_cache: dict[Any, CameraIntrinsics | None] = {}
-        if limit == 0:
+        if opts.limit == 0:
             return
         reader, self._open_reader = self._open_reader, None
         if reader is None:
             reader = self._open().__enter__()
         try:
             decode = {t: reader.decoder(t) for t in topics}
-            color_decode, color_type = decode[plan.color], plan.color_type
-            depth_decode = decode.get(plan.depth)
-            info_decode = decode.get(info_topic)
             content_key = getattr(reader, "content_key", None)
-            latest_info = None  # (decode, payload) of the newest CameraInfo, parsed only when a frame uses it
-            latest_key = None  # its bytes less the stamp: a repeat of an unchanged CameraInfo is not parsed again
-            self._stream_first_info = None  # the first CameraInfo of this pass: for frames that came before it
-            pending: deque[_Pending] = deque()
-            depths: deque[tuple[int, Any]] = deque()
-            newest_depth = newest_color = None
-            index = -1
-            emitted = 0
-            lookahead_ns = max(LOOKAHEAD_NS, 4 * max_dt_ns)
-            for topic, log_ns, payload in reader.messages(topics, start_ns=start_ns, stop_ns=stop_ns):
-                if topic == plan.color:
-                    index += 1
-                    if index % every or (limit is not None and emitted + len(pending) >= limit):
-                        if not pending and limit is not None and emitted >= limit:
-                            return
-                        continue
-                    view = image_view(color_decode(payload), msgtype=color_type)
-                    stamp = view.stamp_ns or log_ns
-                    item = _Pending(view, stamp, log_ns, latest_info)
-                    newest_color = stamp
-                    if depth_decode is None:
-                        yield self._frame(plan, item, None, info_order)
-                        emitted += 1
-                        if limit is not None and emitted >= limit:
-                            return
-                        continue
-                    pending.append(item)
-                elif topic == info_topic:
-                    key = content_key(payload) if content_key is not None else None
-                    if key is None or key != latest_key:
-                        latest_info, latest_key = (info_decode, payload), key
-                    if self._stream_first_info is None:
-                        self._stream_first_info = latest_info
-                    continue
-                else:
-                    view = image_view(depth_decode(payload), msgtype=plan.depth_type)
-                    dstamp = view.stamp_ns or log_ns
-                    depths.append((dstamp, view))
-                    if newest_depth is None or dstamp > newest_depth:
-                        newest_depth = dstamp
-                    if len(depths) > MAX_DEPTHS:
-                        depths.popleft()
-                # finalise colour frames that no later depth can pair better: depth stamps grow, so once one
-                # at or after the colour stamp has come, every later one is farther away
-                while pending and (
-                    len(pending) > MAX_PENDING
-                    or (newest_depth is not None and newest_depth >= pending[0].stamp_ns)
-                    or log_ns - pending[0].log_ns > lookahead_ns
-                ):
-                    item = pending.popleft()
-                    frame = self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns), info_order)
-                    item = view = payload = None  # let the message bytes go before the next ones are read
-                    yield frame
-                    frame = None
-                    emitted += 1
-                    if limit is not None and emitted >= limit:
-                        return
-                # forget depth too old for any waiting or future colour frame
-                floor = pending[0].stamp_ns if pending else newest_color
-                if floor is not None:
-                    while depths and depths[0][0] < floor - max_dt_ns:
-                        depths.popleft()
-            while pending:
-                item = pending.popleft()
-                yield self._frame(plan, item, self._nearest(depths, item.stamp_ns, max_dt_ns), info_order)
-                emitted += 1
-                if limit is not None and emitted >= limit:
-                    return
+            self._stream = StreamState()
+            yield from paired_frames(
+                reader.messages(topics, start_ns=start_ns, stop_ns=stop_ns), color=plan.color,
+                color_type=plan.color_type, depth=plan.depth, depth_type=plan.depth_type, info_topic=info_topic,
+                decode=decode, content_key=content_key, every=opts.every, limit=opts.limit, max_dt_ns=max_dt_ns,
+                state=self._stream, make_frame=lambda item, match: self._frame(plan, item, match, info_order))
         finally:
             reader.__exit__(None, None, None)
 
@@ -504,19 +309,7 @@ class RecordingSource(Source):
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
 
-    @staticmethod
-    def _nearest(depths: deque[tuple[int, Any]], stamp_ns: int, max_dt_ns: int) -> tuple[Any, int | None]:
-        """(view, |dt|) of the depth message nearest `stamp_ns`; view None when beyond max_dt or none at all."""
-        best_dt, best = None, None
-        for dstamp, view in depths:
-            dt = abs(dstamp - stamp_ns)
-            if best_dt is None or dt < best_dt:
-                best_dt, best = dt, view
-        if best_dt is None or best_dt > max_dt_ns:
-            return None, best_dt
-        return best, best_dt
-
-    def _frame(self, plan: TopicPlan, item: _Pending, match: tuple[Any, int | None] | None,
+    def _frame(self, plan: TopicPlan, item: Pending, match: tuple[Any, int | None] | None,
                info_order: list[str]) -> Frame:
         from harvestcli.core.io.recording.image_msgs import decode_color, decode_depth
 
@@ -565,12 +358,12 @@ class RecordingSource(Source):
             self._parsed_info = (latest[1], parsed)
         return parsed
 
-    def _intrinsics(self, plan: TopicPlan, item: _Pending, info_order: list[str], *,
+    def _intrinsics(self, plan: TopicPlan, item: Pending, info_order: list[str], *,
                     size_wh: tuple[int, int]) -> CameraIntrinsics | None:
         for i, topic in enumerate(info_order):
             intr = None
             if i == 0:
-                intr = self._latest_intrinsics(item.info or self._stream_first_info)
+                intr = self._latest_intrinsics(item.info or self._stream.first_info)
             intr = intr or self._first_intrinsics(topic)
             if intr is None:
                 continue

@@ -240,7 +240,7 @@ def add_message(buffer: TfBuffer, msg: Any, *, static: bool = False, log_ns: int
 def read_tf(path: str | os.PathLike[str], *, tf_topic: str = "/tf", static_topic: str | None = "/tf_static",
             max_extrapolation_ns: int = DEFAULT_MAX_EXTRAPOLATION_NS) -> TfBuffer:
     """All transforms on `tf_topic` (and `static_topic`) of a ROS1 bag, ROS2 bag or MCAP log, as a TfBuffer."""
-    from harvestcli.core.io.sources import detect_kind
+    from harvestcli.core.io.kinds import detect_kind
 
     p = Path(path)
     kind = detect_kind(p)

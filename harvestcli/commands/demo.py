@@ -48,17 +48,10 @@ def demo(
 
     Example: harvest demo --out runs/demo
     """
-    from harvestcli.core.errors import InputError
-
-    from harvestcli.commands.run import json_summary, print_summary, run_command
-    from harvestcli.commands.segment import default_weights
+    from harvestcli.commands.run import json_summary, print_summary, resolve_weights, run_command
 
     p = demo_inputs()
-    if weights is None:
-        weights = default_weights()
-        if not weights.is_file():
-            raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
-                             "(a checkpoint from `harvest train --model dasnet-v2`)")
+    weights = resolve_weights(weights)
     con = stdout_console()
     if not json_out:
         con.print(f"harvest demo: harvest run {p['source']} --depth-dir {p['depth_dir']} --intrinsics "

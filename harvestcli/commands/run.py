@@ -4,7 +4,7 @@ with a self-contained HTML report."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any, Callable, Optional
 
 import typer
 
@@ -91,19 +91,12 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
     from harvestcli.core.nn.allocator import retain_freed_memory
 
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
-    from harvestcli.core.errors import InputError
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.pipeline.run import RunConfig, run_pipeline
-    from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.detect import PredictConfig
     from harvestcli.core.octree.workspace import WorkspaceConfig
 
-    from harvestcli.commands.segment import default_weights
-
-    if weights is None:
-        weights = default_weights()
-        if not weights.is_file():
-            raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
-                             "(a checkpoint from `harvest train --model dasnet-v2`)")
+    weights = resolve_weights(weights)
     config = RunConfig(predict=PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, half=half, device=device),
                        fruits=FruitConfig(method=method), workspace=WorkspaceConfig(voxel_m=voxel, clearance_m=clearance),
                        fuse=fuse)
@@ -116,8 +109,35 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
     def wrap(it, total):
         return progress(it, total=total, description="run", enabled=not no_progress)
 
-    return run_pipeline(source, out_dir=out, weights=weights, robot_path=robot, config=config, source_options=opts,
-                        resume=resume, progress=wrap, args=args)
+    return run_pipeline(source, out_dir=out, segmenter=segmenter_loader(weights, config.predict), robot_path=robot,
+                        config=config, source_options=opts, resume=resume, progress=wrap, args=args)
+
+
+def resolve_weights(weights: Path | None) -> Path:
+    """The checkpoint to load: `weights`, else the bundled default (InputError when that is not installed)."""
+    from harvestcli.core.errors import InputError
+
+    from harvestcli.commands.segment import default_weights
+
+    if weights is None:
+        weights = default_weights()
+        if not weights.is_file():
+            raise InputError(weights, "the bundled default segmenter is not installed; pass --weights W "
+                             "(a checkpoint from `harvest train --model dasnet-v2`)")
+    return weights
+
+
+def segmenter_loader(weights: Path, predict: Any) -> Callable[[], Any]:
+    """What loads the segmenter for the pipeline, which calls it once SOURCE and robot.yaml have passed their
+    checks. A many-source run loads it once for all its sources (`core.many.shared`)."""
+
+    def load():
+        from harvestcli.core.many import shared
+        from harvestcli.core.segment import Segmenter
+
+        return shared(("segment", str(weights), repr(predict)), lambda: Segmenter.load(weights, config=predict))
+
+    return load
 
 
 def json_summary(summary: dict[str, Any]) -> dict[str, Any]:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import re
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -30,8 +29,7 @@ def weights(tmp_path_factory) -> Path:
     return tiny_segmenter(tmp_path_factory.mktemp("w") / "tiny.pt")
 
 
-@contextmanager
-def ground_truth_masks(synth: Path):
+def ground_truth_segmenter(synth: Path, weights: Path, config):
     """The tiny random net still runs (and is timed), but each frame's boxes, masks and semantic map are replaced by
     the synth ground truth, so fruits fit, obstacles exist and approaches get blocked as on real data."""
     import cv2
@@ -47,20 +45,22 @@ def ground_truth_masks(synth: Path):
         sem = cv2.imread(str(synth / "semantic" / f"{Path(im.file_name).parent.name}_{Path(im.file_name).stem}.png"),
                          cv2.IMREAD_UNCHANGED)
         truth[Path(im.file_name).name] = (anns, sem)
-    real = Segmenter.stream
+    real = Segmenter.load(weights, config=config.predict)
 
-    def stream(self, frames, *, skip=None):
-        for seg in real(self, frames, skip=skip):
-            anns, sem = truth[Path(seg.frame.key).name]
-            h, w = seg.frame.height, seg.frame.width
-            yield FrameSegmentation(
-                frame=seg.frame, boxes_xyxy=np.array([a.box_xyxy for a in anns], np.float32).reshape(-1, 4),
-                scores=np.linspace(0.95, 0.6, len(anns)).astype(np.float32), category_ids=np.ones(len(anns), np.int64),
-                masks=np.array([mask_from_rle(a.rle) for a in anns], bool).reshape(-1, h, w), semantic=sem)
+    class GroundTruth:  # the loaded segmenter, its stream's results replaced
+        def __getattr__(self, name):
+            return getattr(real, name)
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(Segmenter, "stream", stream)
-        yield
+        def stream(self, frames, *, skip=None):
+            for seg in real.stream(frames, skip=skip):
+                anns, sem = truth[Path(seg.frame.key).name]
+                h, w = seg.frame.height, seg.frame.width
+                yield FrameSegmentation(
+                    frame=seg.frame, boxes_xyxy=np.array([a.box_xyxy for a in anns], np.float32).reshape(-1, 4),
+                    scores=np.linspace(0.95, 0.6, len(anns)).astype(np.float32), category_ids=np.ones(len(anns), np.int64),
+                    masks=np.array([mask_from_rle(a.rle) for a in anns], bool).reshape(-1, h, w), semantic=sem)
+
+    return GroundTruth()
 
 
 def _workspace():
@@ -87,9 +87,9 @@ def _run(synth: Path, weights: Path, out: Path, **kw):
     from harvestcli.core.pipeline.run import run_pipeline
 
     config = kw.pop("config", None) or _config(fuse=kw.pop("fuse", False))
-    with ground_truth_masks(synth):
-            return run_pipeline(kw.pop("source", synth / "color"), out_dir=out, weights=weights,
-                            robot_path=synth / "robot.yaml", config=config, source_options=_options(synth), **kw)
+    return run_pipeline(kw.pop("source", synth / "color"), out_dir=out,
+                        segmenter=ground_truth_segmenter(synth, weights, config),
+                        robot_path=synth / "robot.yaml", config=config, source_options=_options(synth), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -254,7 +254,7 @@ def test_poses_match_robot_yaml_keys_by_suffix(run_dir, synth):
 
 
 def test_resume_skips_done_frames_and_gives_the_same_files(run_dir, synth, weights, tmp_path, monkeypatch):
-    import harvestcli.core.pipeline.run as pl
+    import harvestcli.core.pipeline.stages as pl
 
     out = tmp_path / "out"
     real = pl._stage_fruits
@@ -321,10 +321,12 @@ def test_source_without_depth_is_an_input_error(synth, weights, tmp_path):
     from harvestcli.core.errors import InputError
     from harvestcli.core.io.sources import SourceOptions
     from harvestcli.core.pipeline.run import run_pipeline
+    from harvestcli.core.segment.predictor import Segmenter
 
+    config = _config()
     with pytest.raises(InputError) as err:
-        run_pipeline(synth / "color", out_dir=tmp_path / "o", weights=weights, robot_path=synth / "robot.yaml",
-                     config=_config(), source_options=SourceOptions())
+        run_pipeline(synth / "color", out_dir=tmp_path / "o", segmenter=Segmenter.load(weights, config=config.predict),
+                     robot_path=synth / "robot.yaml", config=config, source_options=SourceOptions())
     assert "color" in str(err.value) and "depth" in str(err.value)
     assert not (tmp_path / "o" / "predictions.json").exists()
 

@@ -5,7 +5,8 @@ workspace views PNG), no scripts, no links to fetch; it opens the same from a ma
 folder. Sections: the run's counts, the pipeline's time per stage, the plan summary, the fused octree's workspace
 view (fused runs), then one row per frame (its overlay: each apple in its own colour with its fruit id, branches in
 one colour; its fruit table: centre, radius, distance, status, pick order; its workspace from above and from the
-side, `core.render.workspace_view`, with the command that opens the run's Foxglove scene for a 3D view).
+side, drawn by `core.pipeline.views`, with the command that opens the run's Foxglove scene for a 3D view).
+`report_frames` joins a run's frame records with the plan's picks into the rows the page shows.
 """
 
 from __future__ import annotations
@@ -71,73 +72,6 @@ def write_overlay_jpeg(path: str | Path, image_rgb: np.ndarray, *, quality: int 
     from harvestcli.core.render.overlays import write_overlay
 
     write_overlay(path, image_rgb, quality=quality)
-
-
-# -- workspace views -----------------------------------------------------------------------------------------------
-
-MAX_VIEW_CAMERAS = 24  # frustums drawn in the fused view (evenly spread over the frames beyond that)
-
-
-def _xyz(T: Any) -> np.ndarray:
-    return np.asarray(T, np.float64)[:3, 3]
-
-
-def _move(T: np.ndarray, p: Sequence[float]) -> np.ndarray:
-    return T[:3, :3] @ np.asarray(p, np.float64) + T[:3, 3]
-
-
-def workspace_scene(*, frame: str, frame_name: str, title: str, T_view_base: np.ndarray,
-                    frames: Sequence[tuple[dict[str, Any], np.ndarray]], picks: Sequence[dict[str, Any]],
-                    obstacles: Sequence[dict[str, Any]], voxels_m: np.ndarray, voxel_size_m: float,
-                    T_view_octree: np.ndarray | None = None) -> Any:
-    """The scene of a workspace view (core.render.workspace_view) from a run's records, in the view's frame:
-    `frames` = (fruits.json frame record, T_base_camera) for each frame shown (its fruits and camera frustum),
-    `picks` plan.json's picks (base frame; those of the frames shown are drawn: planned ones as arrows from
-    pre-grasp to grasp, blocked ones in red with the boxes in their `blocked_by`), `obstacles` and `voxels_m` an
-    octree's boxes and voxel centres in the octree's frame (`T_view_octree` moves them into the view; default
-    identity). Fruit status: rejected (by model-fruits), else its pick's status."""
-    from harvestcli.core.render import workspace_view as wv
-
-    T_vb = np.asarray(T_view_base, np.float64)  # noqa: N806
-    T_vo = np.eye(4) if T_view_octree is None else np.asarray(T_view_octree, np.float64)  # noqa: N806
-    keys = {fr["key"] for fr, _ in frames}
-    by_fruit = {(p["key"], p["fruit_id"]): p for p in picks if p.get("key") in keys}
-    fruits, cameras = [], []
-    for fr, T_bc in frames:  # noqa: N806
-        T_vc = T_vb @ np.asarray(T_bc, np.float64)  # noqa: N806
-        if fr.get("intrinsics"):
-            cameras.append(wv.Camera(T=T_vc, intrinsics=fr["intrinsics"]))
-        for f in fr.get("fruits", []):
-            if not f.get("center_m") or f.get("radius_m") is None:
-                continue
-            p = by_fruit.get((fr["key"], f["id"]), {})
-            status = "rejected" if f.get("status") != "ok" else (p.get("status") or "skipped")
-            fruits.append(wv.Fruit(center=_move(T_vc, f["center_m"]), radius=float(f["radius_m"]), status=status,
-                                   id=f["id"]))
-    approaches, blocking = [], set()
-    for p in by_fruit.values():
-        blocked = p.get("status") != "planned" and bool(p.get("blocked_by"))
-        if (p.get("status") == "planned" or blocked) and p.get("T_base_approach") and p.get("T_base_grasp"):
-            approaches.append(wv.Approach(start=_move(T_vb, _xyz(p["T_base_approach"])),
-                                          end=_move(T_vb, _xyz(p["T_base_grasp"])), blocked=blocked))
-        if blocked:
-            blocking.update(str(b) for b in p["blocked_by"])
-    boxes = [wv.Box.from_min_max(o["min_m"], o["max_m"], T=T_vo, cls=o.get("class", "other"), id=o.get("id"),
-                                 blocking=str(o.get("id")) in blocking) for o in obstacles]
-    vox = np.asarray(voxels_m, np.float64).reshape(-1, 3)
-    if len(vox):
-        vox = vox @ T_vo[:3, :3].T + T_vo[:3, 3]
-    if len(cameras) > MAX_VIEW_CAMERAS:
-        cameras = [cameras[i] for i in sorted(_image_indices(len(cameras), MAX_VIEW_CAMERAS))]
-    return wv.WorkspaceScene(frame=frame, frame_name=frame_name, title=title, boxes=boxes, voxels=vox,
-                             voxel_size=float(voxel_size_m), fruits=fruits, approaches=approaches, cameras=cameras)
-
-
-def write_workspace_view(path: str | Path, scene: Any) -> None:
-    """Draw `scene` (top and side view, legend) and write it as PNG atomically."""
-    from harvestcli.core.render.workspace_view import draw_workspace, write_png
-
-    write_png(path, draw_workspace(scene).image)
 
 
 # -- the page ------------------------------------------------------------------------------------------------------
@@ -208,7 +142,8 @@ def _data_uri(path: Path) -> str | None:
     return f"data:{mime};base64," + base64.b64encode(data).decode("ascii")
 
 
-def _image_indices(n: int, limit: int) -> set[int]:
+def image_indices(n: int, limit: int) -> set[int]:
+    """The indices of the `limit` of `n` frames whose pictures the report embeds: all, else evenly spread."""
     if n <= limit:
         return set(range(n))
     if limit <= 0:
@@ -366,7 +301,7 @@ def render_report(*, summary: dict[str, Any], plan: dict[str, Any], frames: list
     meta = (f"source <code>{_e(summary['source'])}</code> · weights <code>{_e(Path(summary['weights']).name)}</code> "
             f"({_e(model.get('model', ''))}, {_e(model.get('backbone', ''))}, {_e(model.get('device', ''))}) · "
             f"octree {_e(summary['octree_mode'].replace('_', ' '))} · {_e(when)}")
-    with_img = _image_indices(len(frames), max_images)
+    with_img = image_indices(len(frames), max_images)
     # frame times count from the recording's start (summary's source_start_ns), else from the earliest frame
     start_ns = summary.get("source_start_ns") or min((int(f["stamp_ns"]) for f in frames if f.get("stamp_ns")),
                                                       default=None)
@@ -399,4 +334,28 @@ def render_report(*, summary: dict[str, Any], plan: dict[str, Any], frames: list
         "</main></body></html>\n")
 
 
-__all__ = ["draw_overlay", "render_report", "write_overlay_jpeg"]
+def report_frames(records: list[dict[str, Any]], doc: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per frame: what the report shows (fruit rows joined with their pick), from the run's frame records and
+    plan.json's document."""
+    picks = {(p["key"], p["fruit_id"]): p for p in doc["picks"]}
+    out = []
+    for r in records:
+        rows = []
+        scores = r.get("scores") or []
+        for i, f in enumerate(r["fruits"]["fruits"]):
+            p = picks.get((r["key"], f["id"]), {})
+            c = f.get("center_m")
+            rows.append({"id": f["id"], "score": scores[i] if i < len(scores) else None, "center_m": c,
+                         "radius_m": f.get("radius_m"), "distance_m": float(np.linalg.norm(c)) if c else None,
+                         "status": f["status"], "reason": f.get("reason") or "",
+                         "plan_status": p.get("status"), "plan_reason": p.get("reason") or "",
+                         "order": p.get("order"), "approach_source": p.get("approach_source"),
+                         "blocked_by": p.get("blocked_by") or p.get("own_blocked_by") or []})
+        planned = sum(1 for x in rows if x["plan_status"] == "planned")
+        out.append({"key": r["key"], "stamp_ns": r["stamp_ns"], "overlay": r["overlay"], "apples": r["apples"],
+                    "workspace": r.get("workspace"),
+                    "octree": r["octree"], "timings_s": r["timings_s"], "fruits": rows, "planned": planned})
+    return out
+
+
+__all__ = ["draw_overlay", "image_indices", "render_report", "report_frames", "write_overlay_jpeg"]

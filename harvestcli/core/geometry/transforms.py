@@ -74,17 +74,14 @@ def rot_z(angle_rad: float) -> np.ndarray:
 
 
 def matrix_from_quat_xyzw(q: Sequence[float]) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) → (3, 3) rotation matrix (normalised first)."""
+    """Unit quaternion (x, y, z, w) → (3, 3) rotation matrix (normalised first; scipy's `Rotation`)."""
+    from scipy.spatial.transform import Rotation
+
     x, y, z, w = (float(v) for v in q)
     n = np.sqrt(x * x + y * y + z * z + w * w)
     if n < 1e-12:
         raise GeometryError("quaternion has zero length")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
 def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:  # noqa: N803

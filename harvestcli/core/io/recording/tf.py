@@ -3,9 +3,9 @@
 Reads `tf2_msgs/TFMessage` (ROS1 and ROS2 bags through rosbags, MCAP logs through mcap's ROS decoders) and
 `foxglove.FrameTransforms` (JSON or protobuf MCAP). Each (parent, child) edge keeps its stamped samples;
 `lookup(target, source, stamp_ns)` walks the frame tree from `source` to `target` and composes the edges,
-each interpolated at the stamp: translation linearly, rotation by spherical linear interpolation (slerp) of
-its quaternion. Static transforms hold at every stamp. A stamp outside an edge's samples by more than
-`max_extrapolation_ns` is an error (as tf2's ExtrapolationException); within it the nearest sample is used.
+each interpolated at the stamp: translation linearly, rotation by spherical linear interpolation (slerp, scipy's
+`Slerp`) of its quaternion. Static transforms hold at every stamp. A stamp outside an edge's samples by more
+than `max_extrapolation_ns` is an error (as tf2's ExtrapolationException); within it the nearest sample is used.
 """
 
 from __future__ import annotations
@@ -27,18 +27,13 @@ DEFAULT_MAX_EXTRAPOLATION_NS = 100_000_000  # 0.1 s
 
 
 def slerp_xyzw(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    """Spherical linear interpolation between unit quaternions (x, y, z, w), along the shorter arc."""
+    """Spherical linear interpolation between unit quaternions (x, y, z, w), along the shorter arc (scipy's
+    `Slerp`; scipy imported here, when a stamp falls between two samples)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
     q0 = np.asarray(q0, dtype=np.float64) / np.linalg.norm(q0)
     q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:  # nearly parallel: normalised lerp is exact to round-off
-        q = q0 + t * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    s = np.sin(theta)
-    return (np.sin((1.0 - t) * theta) * q0 + np.sin(t * theta) * q1) / s
+    return Slerp([0.0, 1.0], Rotation.from_quat(np.stack([q0, q1])))(float(t)).as_quat()
 
 
 @dataclass

@@ -19,6 +19,7 @@ import torch
 from harvestcli.core.atomic import atomic_path
 from harvestcli.core.errors import InputError
 from harvestcli.core.nn.modeling.model import LedNet, ModelConfig, build_model
+from harvestcli.core.nn.weights_file import would_run_code  # also imported from here (label.roi_filter)
 
 FORMAT = "harvestcli-detector"
 VERSION = 1
@@ -31,24 +32,6 @@ def save_checkpoint(path: str | Path, *, model_config: ModelConfig, model_state:
     ckpt.update(extra or {})
     with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
-
-
-def would_run_code(path: str | Path, err: BaseException) -> bool:
-    """Whether torch's weights-only loader refused `path` (the UnpicklingError `err`) as a pickle: one holding more
-    than tensors and plain values, which only the unsafe loader (running its code) reads. It is never loaded so."""
-    import pickle
-    import zipfile
-
-    if not isinstance(err, pickle.UnpicklingError):
-        return False
-    try:
-        if zipfile.is_zipfile(path):  # torch.save's format: a zip holding data.pkl
-            with zipfile.ZipFile(path) as z:
-                return any(n.endswith(".pkl") for n in z.namelist())
-        with open(path, "rb") as fh:
-            return fh.read(1) == b"\x80"  # a raw pickle (protocol 2 and later open with PROTO)
-    except OSError:
-        return False
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

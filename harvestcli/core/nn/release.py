@@ -20,9 +20,8 @@ def evaluate_weights(weights: str | Path, datasets: Sequence[str | Path], *, img
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.metrics import evaluate_detection
     from harvestcli.core.nn.checkpoint import load_model
-    from harvestcli.core.nn.data.detection import samples_from_dataset
+    from harvestcli.core.nn.data.detection import merge_datasets, samples_from_dataset
     from harvestcli.core.nn.inference import predict_samples, predictions_dataset
-    from harvestcli.core.train.detector import merge_datasets
 
     model, cfg = load_model(weights)
     gt = merge_datasets([load_dataset(d) for d in datasets])

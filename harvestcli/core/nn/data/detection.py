@@ -89,6 +89,30 @@ def split_by_photo(ds: Dataset, *, fractions: dict[str, float], seed: int) -> di
     return out
 
 
+def merge_datasets(parts: list[Dataset]) -> Dataset:
+    """One Dataset with fresh image/annotation ids; file names made absolute (the parts' roots differ)."""
+    from dataclasses import replace
+
+    from harvestcli.core.io.formats._common import image_source_path
+
+    images, anns = [], []
+    for ds in parts:
+        root = ds.root or Path(".")
+        new_id = {}
+        for im in ds.images:
+            new_id[im.id] = len(images) + 1
+            extra = im.extra
+            if isinstance(extra.get("semantic_file"), str) and extra["semantic_file"]:  # DaSNet's semantic maps
+                extra = {**extra, "semantic_file": str((root / extra["semantic_file"]).resolve())}
+            images.append(replace(im, id=new_id[im.id], file_name=str(image_source_path(ds, im).resolve()),
+                                  extra=extra))
+        for a in ds.annotations:
+            if a.image_id in new_id:
+                anns.append(replace(a, id=len(anns) + 1, image_id=new_id[a.image_id]))
+    cats = parts[0].categories if parts else []
+    return Dataset(images=images, annotations=anns, categories=list(cats), root=Path("/"))
+
+
 def resolve_image_path(root: Path | None, file_name: str) -> Path:
     """Where an image of a dataset lies: `root/file_name`, or `root/images/file_name` (the common COCO layout
     of a JSON beside an images/ folder) when only that exists."""
@@ -250,15 +274,14 @@ def jitter_colour(image: np.ndarray, *, rng: np.random.Generator, aug: AugmentCo
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
 
 
-class TrainDataset(torch.utils.data.Dataset):
-    """Augmented training images; `set_epoch` before each epoch (the RNG depends on it)."""
+class SeededDataset(torch.utils.data.Dataset):
+    """Training samples whose random choices for sample `index` all come from `rng(index)`, seeded by (seed,
+    epoch, index): the same examples whatever the worker count, and on resume. `set_epoch` before each epoch."""
 
-    def __init__(self, samples: list[Sample], *, imgsz: int, seed: int, aug: AugmentConfig | None = None,
-                 augment_images: bool = True) -> None:
+    def __init__(self, samples: Sequence[Any], *, imgsz: int, seed: int, augment_images: bool = True) -> None:
         self.samples = samples
         self.imgsz = imgsz
         self.seed = seed
-        self.aug = aug or AugmentConfig()
         self.augment_images = augment_images
         self.epoch = 0
 
@@ -268,11 +291,23 @@ class TrainDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+    def rng(self, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch, index])
+
+
+class TrainDataset(SeededDataset):
+    """Augmented training images; `set_epoch` before each epoch (the RNG depends on it)."""
+
+    def __init__(self, samples: list[Sample], *, imgsz: int, seed: int, aug: AugmentConfig | None = None,
+                 augment_images: bool = True) -> None:
+        super().__init__(samples, imgsz=imgsz, seed=seed, augment_images=augment_images)
+        self.aug = aug or AugmentConfig()
+
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.samples[index]
         img = read_rgb(s.path)
         if self.augment_images:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rng = self.rng(index)
             img, boxes, classes = augment(img, s.boxes, s.classes, rng=rng, imgsz=self.imgsz, aug=self.aug)
         else:
             img, k, (px, py) = letterbox(img, size_hw=(self.imgsz, self.imgsz))

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.nn.data.detection import PAD_VALUE, letterbox_params, read_rgb, resolve_image_path
+from harvestcli.core.nn.data.detection import PAD_VALUE, SeededDataset, letterbox_params, read_rgb, resolve_image_path
 from harvestcli.core.records import Dataset
 
 IGNORE = 255
@@ -220,29 +220,18 @@ def make_training_example(sample: SegSample, *, imgsz: int, mask_size: int, rng:
             "semantic": out_sem, "has_semantic": np.bool_(has_sem)}
 
 
-class SegTrainDataset(torch.utils.data.Dataset):
+class SegTrainDataset(SeededDataset):
     """Augmented DaSNet training examples (`augment_images=False`: letterboxed as in validation)."""
 
     def __init__(self, samples: list[SegSample], *, imgsz: int, seed: int, mask_size: int = 28,
                  aug: SegAugmentConfig | None = None, augment_images: bool = True) -> None:
-        self.samples = samples
-        self.imgsz = imgsz
-        self.seed = seed
+        super().__init__(samples, imgsz=imgsz, seed=seed, augment_images=augment_images)
         self.mask_size = mask_size
         self.aug = aug or SegAugmentConfig()
-        self.augment_images = augment_images
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return len(self.samples)
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
-        rng = np.random.default_rng([self.seed, self.epoch, index])
-        return make_training_example(self.samples[index], imgsz=self.imgsz, mask_size=self.mask_size, rng=rng,
-                                     aug=self.aug if self.augment_images else None)
+        return make_training_example(self.samples[index], imgsz=self.imgsz, mask_size=self.mask_size,
+                                     rng=self.rng(index), aug=self.aug if self.augment_images else None)
 
 
 def seg_collate(batch: list[dict[str, np.ndarray]]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

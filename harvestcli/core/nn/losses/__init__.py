@@ -1,1 +1,1 @@
-"""losses."""
+"""Losses: `detection.py` (YOLOv3 with the thesis's focal objectness) and `segmentation.py` (DaSNet's terms)."""

@@ -241,7 +241,7 @@ def load_pretrained(backbone: nn.Module, path: str | Path) -> list[str]:
             warnings.simplefilter("ignore")
             sd = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a state dict"
-        from harvestcli.core.nn.checkpoint import would_run_code
+        from harvestcli.core.nn.weights_file import would_run_code
 
         if would_run_code(p, err):  # torch's own message advises weights_only=False: never
             raise InputError(p, "not a PyTorch state dict (refused: it would run code)") from None

@@ -129,13 +129,9 @@ class DaSNetV1(nn.Module):
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
         self.variant = variant
-        self.backbone = backbone
-        self.det_fpn = det_fpn
-        self.det_aspp = det_aspp
-        self.head = head
-        self.seg_fpn = seg_fpn
-        self.seg_aspp = seg_aspp
-        self.semantic_head = semantic_head
+        # submodules in this order (the parameters' order, which the optimiser's saved state follows)
+        self.backbone, self.det_fpn, self.det_aspp, self.head = backbone, det_fpn, det_aspp, head
+        self.seg_fpn, self.seg_aspp, self.semantic_head = seg_fpn, seg_aspp, semantic_head
         self.register_buffer("pixel_mean", torch.tensor(pixel_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(pixel_std).view(1, 3, 1, 1), persistent=False)
 
@@ -193,14 +189,10 @@ class DaSNetV2(nn.Module):
                  mask_embed: nn.Module, mask_decoder: nn.Module, branch_head: nn.Module, pixel_mean: list[float],
                  pixel_std: list[float], mask_proj: nn.Module | None = None) -> None:
         super().__init__()
-        self.backbone = backbone
-        self.neck = neck
-        self.aspp = aspp
-        self.head = head
-        self.mask_embed = mask_embed
-        self.mask_decoder = mask_decoder
-        self.mask_proj = mask_proj
-        self.branch_head = branch_head
+        # submodules in this order (the parameters' order, which the optimiser's saved state follows)
+        self.backbone, self.neck, self.aspp, self.head = backbone, neck, aspp, head
+        self.mask_embed, self.mask_decoder = mask_embed, mask_decoder
+        self.mask_proj, self.branch_head = mask_proj, branch_head
         self.register_buffer("pixel_mean", torch.tensor(pixel_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(pixel_std).view(1, 3, 1, 1), persistent=False)
 

@@ -16,13 +16,14 @@ if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null 2>&1; then
     || echo "setup: could not install ${need_apt[*]} (continuing)" >&2
 fi
 
-# torch is pinned to 2.13.0 in pyproject.toml: the CPU build on this machine's disk satisfies it. When everything
-# is already installed this only checks the requirements and refreshes the editable install (seconds). The
-# cluster extra (ray, for --engine ray) is installed too, so CI runs the Ray tests.
+# pyproject.toml asks only torch>=2.5 (a GPU user keeps a CUDA build); constraints.txt pins the CPU build of
+# 2.13.0 on this machine's disk, and the versions of ruff and mypy that .ci/run calls. When everything is already
+# installed this only checks the requirements and refreshes the editable install (seconds). The cluster extra (ray,
+# for --engine ray) is installed too, so CI runs the Ray tests.
 log=$(mktemp)
-if ! "$PY" -m pip install -q --disable-pip-version-check -e '.[dev,cluster]' >"$log" 2>&1; then
+if ! "$PY" -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[dev,cluster]' >"$log" 2>&1; then
   cat "$log" >&2
-  echo "setup: pip install -e '.[dev,cluster]' failed" >&2
+  echo "setup: pip install -c constraints.txt -e '.[dev,cluster]' failed" >&2
   exit 1
 fi
 rm -f "$log"

@@ -9,15 +9,9 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import UsageError
-from harvestcli.core.io.writers.recording import (
-    COLOR_ENCODINGS,
-    StampedTransform,
-    bayer_mosaic,
-    encode_color,
-    encode_depth,
-    foxglove_file_descriptor_set,
-    write_recording,
-)
+from harvestcli.core.io.writers.encoders import COLOR_ENCODINGS, bayer_mosaic, encode_color, encode_depth
+from harvestcli.core.io.writers.foxglove_proto import foxglove_file_descriptor_set
+from harvestcli.core.io.writers.recording import StampedTransform, write_recording
 from harvestcli.core.records import CameraIntrinsics, Frame
 
 W, H = 8, 6

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.io.writers.recording import (
+from harvestcli.core.io.writers.encoders import (
     COLOR_ENCODINGS,
     bayer_mosaic,
     compressed_depth_quant_params,
     encode_color,
     encode_depth,
-    write_recording,
 )
+from harvestcli.core.io.writers.recording import write_recording
 from harvestcli.core.io.sources import SourceOptions, open_source
 from harvestcli.core.records import CameraIntrinsics, Frame
 

@@ -1,12 +1,14 @@
 """Foxglove messages in JSON encoding and an MCAP log writer for them (every byte through mcap's Writer).
 
-A schema registry (`JSON_SCHEMAS`, `register_schema`) holds Foxglove JSON Schemas by name: the image, calibration
-and transform schemas of `record_writers` plus `foxglove.ImageAnnotations` (circles, points, texts; field names
-as Foxglove's published jsonschema/ImageAnnotations.json). Message builders return plain dicts;
-`FoxgloveMcapWriter` serialises them (timestamps as {sec, nsec}, bytes as base64) on channels it creates on
-first use. It is the one MCAP writer of Foxglove messages: detect/segment (images + annotations), model-fruits,
-build-octree and plan (their `foxglove.SceneUpdate` scenes, each with the JSON Schema of the fields it uses,
-passed as `schema=`) all write through it.
+A schema registry (`JSON_SCHEMAS`, `register_schema`) holds Foxglove JSON Schemas by name: the image,
+calibration and transform schemas of recordings (`FOXGLOVE_JSON_SCHEMAS`, also written by
+`codecs.FoxgloveJsonCodec`) plus `foxglove.ImageAnnotations` (circles, points, texts; field names as Foxglove's
+published jsonschema/ImageAnnotations.json). Message builders return plain dicts; `FoxgloveMcapWriter`
+serialises them (`to_json_bytes`: timestamps as {sec, nsec}, bytes as base64) on channels it creates on first
+use. It is the one MCAP writer of Foxglove annotation and scene logs: detect/segment (images + annotations),
+model-fruits, build-octree and plan (their `foxglove.SceneUpdate` scenes, each with the JSON Schema of the fields
+it uses, passed as `schema=`) all write through it. Recordings of frames (RGB-D, CameraInfo, /tf) in any encoding,
+Foxglove's included, are `recording.write_recording`'s.
 
     with FoxgloveMcapWriter("out.mcap") as log:
         log.write("/camera/image", compressed_image(rgb, stamp_ns=t, frame_id="camera"),
@@ -38,6 +40,40 @@ _COLOR = {"type": "object", "title": "foxglove.Color", "properties": {c: {"type"
           "required": list("rgba")}
 _KEY_VALUE = {"type": "array", "items": {"type": "object", "title": "foxglove.KeyValuePair", "properties": {
     "key": {"type": "string"}, "value": {"type": "string"}}, "required": ["key", "value"]}}
+_BYTES = {"type": "string", "contentEncoding": "base64"}
+
+# the messages of a recording written with mcap_encoding='foxglove-json' (`codecs.FoxgloveJsonCodec`)
+FOXGLOVE_JSON_SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.RawImage": {"title": "foxglove.RawImage", "description": "A raw image", "type": "object",
+                          "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                                         "width": {"type": "integer", "minimum": 0},
+                                         "height": {"type": "integer", "minimum": 0},
+                                         "encoding": {"type": "string"}, "step": {"type": "integer", "minimum": 0},
+                                         "data": _BYTES}},
+    "foxglove.CompressedImage": {"title": "foxglove.CompressedImage", "description": "A compressed image",
+                                 "type": "object",
+                                 "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                                                "data": _BYTES, "format": {"type": "string"}}},
+    "foxglove.CameraCalibration": {
+        "title": "foxglove.CameraCalibration", "description": "Camera calibration parameters", "type": "object",
+        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                       "width": {"type": "integer", "minimum": 0}, "height": {"type": "integer", "minimum": 0},
+                       "distortion_model": {"type": "string"},
+                       "D": {"type": "array", "items": {"type": "number"}},
+                       "K": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
+                       "R": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
+                       "P": {"type": "array", "items": {"type": "number"}, "minItems": 12, "maxItems": 12}}},
+    "foxglove.FrameTransforms": {
+        "title": "foxglove.FrameTransforms", "description": "An array of FrameTransform messages", "type": "object",
+        "properties": {"transforms": {"type": "array", "items": {
+            "type": "object", "title": "foxglove.FrameTransform",
+            "properties": {"timestamp": _TIME, "parent_frame_id": {"type": "string"},
+                           "child_frame_id": {"type": "string"},
+                           "translation": {"type": "object", "title": "foxglove.Vector3", "properties": {
+                               a: {"type": "number"} for a in "xyz"}},
+                           "rotation": {"type": "object", "title": "foxglove.Quaternion", "properties": {
+                               a: {"type": "number"} for a in "xyzw"}}}}}}},
+}
 
 
 def _obj(title: str, description: str, props: dict[str, Any], required: Sequence[str]) -> dict[str, Any]:
@@ -68,8 +104,6 @@ IMAGE_ANNOTATIONS_SCHEMA = _obj("foxglove.ImageAnnotations", "Array of annotatio
 
 
 def _registry() -> dict[str, dict[str, Any]]:
-    from harvestcli.core.io.writers.recording import FOXGLOVE_JSON_SCHEMAS
-
     reg = {name: dict(schema) for name, schema in FOXGLOVE_JSON_SCHEMAS.items()}
     reg["foxglove.ImageAnnotations"] = IMAGE_ANNOTATIONS_SCHEMA
     return reg
@@ -103,7 +137,7 @@ TRANSPARENT = color(0, 0, 0, 0)
 def compressed_image(rgb: np.ndarray, *, stamp_ns: int, frame_id: str, fmt: str = "jpeg",
                      jpeg_quality: int = 90) -> dict[str, Any]:
     """foxglove.CompressedImage of an (H, W, 3) uint8 RGB image ('jpeg' or 'png')."""
-    from harvestcli.core.io.writers.recording import encode_color
+    from harvestcli.core.io.writers.encoders import encode_color
 
     payload = encode_color(rgb, fmt, jpeg_quality=jpeg_quality, legacy_format=True)
     return {"timestamp": int(stamp_ns), "frame_id": frame_id, "data": payload.data, "format": fmt}

@@ -8,9 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, SourceArg, Start, source_options
-from harvestcli.commands._options import ExtrinsicsFile, many_sources
-from harvestcli.commands._options import finite, positive
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, SourceArg, SourceParams
+from harvestcli.commands._options import finite, many_sources, positive, source_params
 
 app = typer.Typer()
 
@@ -18,6 +17,7 @@ app = typer.Typer()
 @app.command("build-octree")
 @many_sources("build-octree", per_source_files=("mcap_out",),
               per_source_inputs={"predictions": "predictions.json", "fruits": "fruits.json"})
+@source_params()
 def build_octree(
     source: SourceArg,
     predictions: Annotated[Path, typer.Option("--predictions", "-p", help="COCO predictions (or ground truth) with apple masks and semantic_file entries.", show_default=False)],
@@ -34,19 +34,7 @@ def build_octree(
     per_frame: Annotated[bool, typer.Option("--per-frame", help="One model per frame in DIR/frames/KEY/ (independent views, no poses).")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate cubes (obstacles, voxels, fruit) to this MCAP file.")] = None,
     overwrite: Overwrite = False,
-    color_topic: ColorTopic = None,
-    depth_topic: DepthTopic = None,
-    info_topic: InfoTopic = None,
-    max_dt: MaxDt = 0.02,
-    depth_dir: DepthDir = None,
-    intrinsics: IntrinsicsFile = None,
-    extrinsics: ExtrinsicsFile = None,
-    depth_scale: DepthScale = 0.001,
-    recursive: Recursive = False,
-    every: Every = 1,
-    start: Start = None,
-    end: End = None,
-    limit: Limit = None,
+    src_params: SourceParams = SourceParams(),
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -66,10 +54,7 @@ def build_octree(
         claim_output_file(mcap_out, overwrite=overwrite, option="--mcap-out")
     config = WorkspaceConfig(voxel_m=voxel, min_points=min_points, clearance_m=clearance, mode=mode,
                              max_range_m=max_range, canopy_band_m=canopy_band if canopy_band > 0 else None)
-    opts = source_options(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic, max_dt=max_dt,
-                          depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
-                          depth_scale=depth_scale, recursive=recursive,
-                          every=every, start=start, end=end, limit=limit, require_depth=True)
+    opts = src_params.options(require_depth=True)
     args = {"source": str(source), "predictions": str(predictions), "fruits": str(fruits) if fruits else None,
             "out": str(out), **config.to_dict(), "poses": poses, "base_frame": base_frame, "per_frame": per_frame,
             "mcap_out": str(mcap_out) if mcap_out else None}

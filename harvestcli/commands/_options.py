@@ -7,8 +7,8 @@ parameter:
     @app.command("extract")
     @many_sources("extract")
     @source_params()                     # or source_params("color_topic", "every", ...) for part of the block
-    def extract(source: SourceArg, out: OutDir, src: SourceParams, ...):
-        open_source(source, src.options(require_depth=require_depth))
+    def extract(source: SourceArg, out: OutDir, src_params: SourceParams, ...):
+        open_source(source, src_params.options(require_depth=require_depth))
 
 Typer reads a command's options from its signature and has no dataclass parameters, so `source_params` does the
 least it can: it replaces the one parameter annotated `SourceParams` by the block's options (in `SourceParams`'

@@ -6,8 +6,6 @@ or per frame for fruits), DIR/args.yaml and, for detect/segment, DIR/pr_curve.pn
 
 from __future__ import annotations
 
-import csv
-import io
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -69,19 +67,6 @@ def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.4f}" if abs(value) < 1 else f"{value:.3f}"
     return str(value)
-
-
-def _csv_text(rows: list[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    if rows:
-        fields = list(rows[0].keys())
-        for r in rows[1:]:
-            fields += [k for k in r if k not in fields]
-        writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
-    return buf.getvalue()
 
 
 def _render(ev: Any, out: Path) -> None:
@@ -169,35 +154,18 @@ def evaluate(
 
     Example: harvest evaluate runs/detect/predictions.json --gt data/val/annotations.json --out runs/eval
     """
-    from harvestcli.core.atomic import write_json, write_text, write_yaml
-    from harvestcli.core.metrics.evaluate import evaluate as run_evaluate
+    from harvestcli.core.metrics.run import run_evaluate
     from harvestcli.core.paths import claim_output_dir
 
     claim_output_dir(out, "evaluate", overwrite=overwrite)  # a wrong-kind or used output fails now, not after scoring
     task_name = task.value
-    by_name = by.value if by is not None else None
     # one display per per-image (fruits: per-frame) loop
     wrap = progress_fn("evaluate", enabled=not no_progress, unit="frames" if task_name == "fruits" else "images",
                        stages=True)
-
-    ev = run_evaluate(pred, gt_path=gt, task=task_name, iou_thr=iou, conf_thr=conf, max_dets=max_dets, by=by_name,
-                      ignore_extra=ignore_extra, only_predicted=only_predicted, progress=wrap)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_yaml(out / "args.yaml", {"command": "evaluate", "pred": str(pred), "gt": str(gt), "task": task_name,
-                                   "iou": iou, "conf": conf, "max_dets": max_dets, "by": by_name,
-                                   "ignore_extra": ignore_extra, "only_predicted": only_predicted,
-                                   "out": str(out)})
-    write_json(out / "metrics.json", ev.metrics, indent=2)
-    write_text(out / "per_image.csv", _csv_text(ev.per_image))
-    if ev.curves is not None:
-        from harvestcli.core.io.images import write_image
-        from harvestcli.core.metrics.plots import f1_conf_image, pr_curve_image
-
-        write_image(out / "pr_curve.png", pr_curve_image(
-            ev.curves, category_names=ev.category_names, iou_thr=iou, ap50=ev.metrics.get("ap50"), conf_thr=conf,
-            operating_points=ev.operating_points))
-        write_image(out / "f1_conf.png", f1_conf_image(ev.curves, conf_thr=conf))
+    ev = run_evaluate(pred, gt=gt, out=out, task=task_name, iou=iou, conf=conf, max_dets=max_dets,
+                      by=by.value if by is not None else None, ignore_extra=ignore_extra,
+                      only_predicted=only_predicted, progress=wrap)
     if ev.notes:
         from rich.markup import escape
 

@@ -19,7 +19,7 @@ GROUP_MIN = 8  # at least this many other topics under one prefix (and no image 
                "depth_scale", "recursive")
 def info(
     source: SourceArg,
-    src: SourceParams,
+    src_params: SourceParams,
     all_topics: Annotated[bool, typer.Option("--all-topics", help="List every topic in the table (by default "
                                              f"{GROUP_MIN} or more non-image topics under one prefix with no image "
                                              "topic share a row, e.g. a RealSense bag's option topics).")] = False,
@@ -36,7 +36,7 @@ def info(
 
     # image sources decode a sample of their images for the sizes
     wrap = progress_fn("info", enabled=not no_progress, unit="images", stages=True)
-    data = open_source(source, src.options()).info(progress=wrap)
+    data = open_source(source, src_params.options()).info(progress=wrap)
     if json_out:
         print_json_line(data)
     elif "topics" in data:

@@ -57,7 +57,7 @@ def label(
     no_progress: opt.NoProgress = False,
     resume: opt.Resume = False,
     overwrite: opt.Overwrite = False,
-    src: SourceParams = SourceParams(),
+    src_params: SourceParams = SourceParams(),
 ) -> None:
     """Label apples automatically. --method model (default): boxes and instance masks from the bundled
     DaSNet-v2 (or --model), `--fit SEED.json` fine-tunes it on a few labelled images of your orchard first.
@@ -99,7 +99,7 @@ def label(
                       f"{f.weights}; score threshold {f.threshold:.2f}"
                       + (f" (cross-validated per-image F1 {f.cv_f1:.3f})" if f.cv_f1 is not None else ""))
 
-    summary = run_label(source, src.options(depth_topic="none"), out, config, resume=resume,
+    summary = run_label(source, src_params.options(depth_topic="none"), out, config, resume=resume,
                         progress=progress_fn("label", enabled=not no_progress),
                         fit_progress=_FitBar() if not no_progress and not json_out else False,
                         on_fit=None if json_out else on_fit)

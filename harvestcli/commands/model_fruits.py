@@ -49,7 +49,7 @@ def model_fruits(
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write Foxglove SceneUpdate spheres and approach arrows to this MCAP file.")] = None,
     resume: Resume = False,
     overwrite: Overwrite = False,
-    src: SourceParams = SourceParams(),
+    src_params: SourceParams = SourceParams(),
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -76,7 +76,7 @@ def model_fruits(
     config = FruitConfig(method=method, radius_range_m=_parse_radius_range(radius_range), min_points=min_points,
                          clamp=clamp, silhouette=silhouette, orient_map=orient_map, orient_surface=orient_surface,
                          dedupe=dedupe, **px)
-    options = src.options(require_depth=True)
+    options = src_params.options(require_depth=True)
 
     summary = run_model_fruits(source, predictions_path=predictions, out_path=out, config=config,
                                source_options=options, ply_dir=ply, mcap_out=mcap_out, resume=resume,

@@ -13,7 +13,6 @@ rotation and translation that take a point in the reference stream's coordinates
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path
@@ -23,6 +22,8 @@ import numpy as np
 
 from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import invert, transform_from_any, transform_from_pq_xyzw
+
+from harvestcli.core.io.documents import load_document
 
 _REALSENSE_STREAM = re.compile(r"^/?(device_\d+/sensor_\d+/[A-Za-z]+_\d+)/")
 
@@ -35,23 +36,9 @@ class Extrinsics(NamedTuple):
 def load_extrinsics(path: str | os.PathLike[str]) -> Extrinsics:
     """T_color_depth from a YAML/JSON file (`T_color_depth`, or `T_depth_color` inverted)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(p, "no such extrinsics file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(p, f"cannot read extrinsics: {err}") from None
-    try:
-        if p.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text)
-    except json.JSONDecodeError as err:
-        raise InputError(p, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
-    except Exception as err:  # noqa: BLE001 - yaml.YAMLError and its kin
-        raise InputError(p, f"malformed YAML: {str(err).splitlines()[0]}") from None
+    # any parser failure (not only yaml.YAMLError) reads as malformed YAML, as it always has here
+    data = load_document(p, missing="no such extrinsics file", cannot_read="cannot read extrinsics",
+                         also_catch=Exception)
     if not isinstance(data, dict) or not ({"T_color_depth", "T_depth_color"} & set(data)):
         raise InputError(p, "expected T_color_depth (a 4x4 matrix or {xyz: [x, y, z], quat_xyzw: [x, y, z, w]}) "
                             "mapping depth-camera points into the colour camera")

@@ -5,7 +5,6 @@ height}."""
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -13,6 +12,8 @@ from typing import Any
 from harvestcli.core.atomic import write_yaml
 from harvestcli.core.errors import InputError
 from harvestcli.core.records import CameraIntrinsics
+
+from harvestcli.core.io.documents import parse_document, read_text, syntax_of
 
 
 def intrinsics_from_mapping(data: Any, *, source: object) -> CameraIntrinsics:
@@ -63,28 +64,13 @@ def intrinsics_from_mapping(data: Any, *, source: object) -> CameraIntrinsics:
 
 def load_intrinsics(path: str | os.PathLike[str]) -> CameraIntrinsics:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(p, "no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(p, f"cannot read intrinsics: {err}") from None
-    if p.suffix.lower() == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise InputError(p, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
-    elif text.lstrip().startswith("%YAML:1.0") or "!!opencv-matrix" in text:
+    text = read_text(p, cannot_read="cannot read intrinsics")
+    if syntax_of(p) == "yaml" and (text.lstrip().startswith("%YAML:1.0") or "!!opencv-matrix" in text):
         # OpenCV FileStorage (`%YAML:1.0` up to OpenCV 4, `%YAML 1.2` after): PyYAML cannot read its matrix tags
         data = _opencv_storage(p)
     else:
-        import yaml
-
-        try:
-            # the first document: a topic echo ends its message with `---`
-            data = next((d for d in yaml.safe_load_all(text) if d is not None), None)
-        except yaml.YAMLError as err:
-            raise InputError(p, f"malformed YAML: {str(err).splitlines()[0]}") from None
+        # the first YAML document: a topic echo ends its message with `---`
+        data = parse_document(p, text, syntax=syntax_of(p), first_document=True)
     return intrinsics_from_mapping(data, source=p)
 
 

@@ -9,7 +9,6 @@ callers have always imported them.
 from __future__ import annotations
 
 import abc
-import json
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +18,7 @@ from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
 
+from harvestcli.core.io.documents import load_document
 from harvestcli.core.io.formats.coco import dataset_image_dir, image_search_dirs, resolve_image_file
 from harvestcli.core.io.images import IMAGE_SUFFIXES, read_color, read_depth
 from harvestcli.core.io.intrinsics import load_intrinsics
@@ -252,12 +252,7 @@ class CocoImagesSource(_ImageListSource):
     kind = "coco"
 
     def _list(self) -> list[tuple[str, Path]]:
-        try:
-            data = json.loads(self.path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise InputError(self.path, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
-        except (OSError, UnicodeDecodeError) as err:
-            raise InputError(self.path, f"cannot read: {err}") from None
+        data = load_document(self.path, syntax="json", missing=None)  # a missing file: "cannot read: [Errno 2] ..."
         if not isinstance(data, dict) or not isinstance(data.get("images"), list):
             raise InputError(self.path, "not a COCO dataset: expected an object with an 'images' list")
         items = []

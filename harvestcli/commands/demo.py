@@ -63,5 +63,5 @@ def demo(
         print_json_line(json_summary(summary))
         return
     print_summary(summary)
-    report = (Path(summary["out"]) / summary["files"]["report"]).resolve()
+    report = (Path(summary.out) / summary.files["report"]).resolve()
     con.print(f"open the report: {report.as_uri()}")

@@ -4,7 +4,7 @@ with a self-contained HTML report."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Callable, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Optional
 
 import typer
 
@@ -12,6 +12,11 @@ from harvestcli.commands._console import print_json_line, progress, stdout_conso
 from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
 from harvestcli.commands._options import ExtrinsicsFile, many_sources
 from harvestcli.commands._options import MAX_IMGSZ, finite, positive, stride32
+
+if TYPE_CHECKING:
+    from harvestcli.core.detect import PredictConfig
+    from harvestcli.core.pipeline.summary import RunSummary
+    from harvestcli.core.segment import Segmenter
 
 app = typer.Typer()
 
@@ -79,7 +84,7 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
                 imgsz: int | None = None, method: str = "hough", voxel: float = 0.05, clearance: float = 0.10,
                 fuse: bool = False, device: str = "auto", half: bool = False, resume: bool = False,
                 overwrite: bool = False, resumable: bool = True, no_progress: bool = False,
-                options: dict[str, Any] | None = None) -> dict[str, Any]:
+                options: dict[str, Any] | None = None) -> RunSummary:
     """Parse the settings into the core's configs and run the pipeline (shared with `harvest demo`)."""
     from harvestcli.core.paths import claim_output_dir
 
@@ -127,7 +132,7 @@ def resolve_weights(weights: Path | None) -> Path:
     return weights
 
 
-def segmenter_loader(weights: Path, predict: Any) -> Callable[[], Any]:
+def segmenter_loader(weights: Path, predict: PredictConfig) -> Callable[[], Segmenter]:
     """What loads the segmenter for the pipeline, which calls it once SOURCE and robot.yaml have passed their
     checks. A many-source run loads it once for all its sources (`core.many.shared`)."""
 
@@ -140,30 +145,30 @@ def segmenter_loader(weights: Path, predict: Any) -> Callable[[], Any]:
     return load
 
 
-def json_summary(summary: dict[str, Any]) -> dict[str, Any]:
+def json_summary(summary: RunSummary) -> dict[str, Any]:
     """The one-line JSON: everything but the per-frame list (that is in DIR/summary.json)."""
-    out = {k: v for k, v in summary.items() if k not in ("frames", "settings")}
-    out["report"] = str(Path(summary["out"]) / summary["files"]["report"])
+    out = {k: v for k, v in summary.as_dict().items() if k not in ("frames", "settings")}
+    out["report"] = str(Path(summary.out) / summary.files["report"])
     return out
 
 
-def print_summary(summary: dict[str, Any]) -> None:
+def print_summary(summary: RunSummary) -> None:
     from rich.table import Table
 
     con = stdout_console()
-    c, t, p = summary["counts"], summary["timings"], summary["plan"]
-    resumed = f" ({c['resumed']} resumed)" if c["resumed"] else ""
-    con.print(f"{c['frames']} frames{resumed}: {c['apples']} apples segmented, {c['fruits_ok']} fruits modelled "
-              f"({c['fruits_rejected']} rejected), {c['obstacles']} obstacle boxes, {p['planned']} of {p['fruits']} "
+    c, t, p = summary.counts, summary.timings, summary.plan
+    resumed = f" ({c.resumed} resumed)" if c.resumed else ""
+    con.print(f"{c.frames} frames{resumed}: {c.apples} apples segmented, {c.fruits_ok} fruits modelled "
+              f"({c.fruits_rejected} rejected), {c.obstacles} obstacle boxes, {p['planned']} of {p['fruits']} "
               f"picks planned")
     table = Table(show_edge=False, header_style="bold", title="time per stage")
     for col in ("stage", "total s", "ms / frame"):
         table.add_column(col, justify="left" if col == "stage" else "right")
-    for name, v in t["stages"].items():
-        table.add_row(name, f"{v['total_s']:.3f}", f"{v['mean_ms']:.1f}")
+    for name, v in t.stages.items():
+        table.add_row(name, f"{v.total_s:.3f}", f"{v.mean_ms:.1f}")
     con.print(table)
     reasons = ", ".join(f"{k} {v}" for k, v in p["by_reason"].items()) or "none"
     con.print(f"plan: skipped {reasons}; {p['approach_from_cone']} approaches from the cone")
-    out = Path(summary["out"])
+    out = Path(summary.out)
     con.print(f"outputs → {out} (predictions.json, fruits.json, octree/, plan.json, summary.json)")
-    con.print(f"report → {out / summary['files']['report']}")
+    con.print(f"report → {out / summary.files['report']}")

@@ -27,7 +27,7 @@ REJECTED_RGB = (90, 90, 90)
 
 # -- overlays ------------------------------------------------------------------------------------------------------
 
-def draw_overlay(image: np.ndarray, *, masks: np.ndarray, semantic: np.ndarray | None, fruit_ids: Sequence[Any],
+def draw_overlay(image: np.ndarray, *, masks: np.ndarray, semantic: np.ndarray | None, fruit_ids: Sequence[int],
                  statuses: Sequence[str], width: int = 640) -> np.ndarray:
     """The (H, W, 3) RGB image resized to `width`: branch pixels (semantic == 2) tinted in one colour, each fruit's
     mask in its own colour (`instance_colours`, in fruit order) with its outline and a tag with its id (grey tag:

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.pipeline.config import PART_NAME, SUMMARY_NAME
 from harvestcli.core.runs import check_same_settings
+
+if TYPE_CHECKING:
+    from harvestcli.core.detect import PredictionsWriter
 
 
 def read_part(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
@@ -76,7 +79,7 @@ def open_part(out: Path, settings: dict[str, Any], previous: dict[str, dict[str,
     return open(part, "a", encoding="utf-8")  # noqa: SIM115 - the caller closes it
 
 
-def annotation_base(writer: Any, key: str) -> int:
+def annotation_base(writer: PredictionsWriter, key: str) -> int:
     """How many annotations predictions.json holds before frame `key` (all of them when it has no such frame)."""
     n = 0
     for r in writer.records:
@@ -86,7 +89,7 @@ def annotation_base(writer: Any, key: str) -> int:
     return n
 
 
-def fix_annotation_ids(records: list[dict[str, Any]], writer: Any) -> None:
+def fix_annotation_ids(records: list[dict[str, Any]], writer: PredictionsWriter) -> None:
     """predictions.json numbers annotations in its image order; a frame re-done on resume moves to the end, so
     the frames after its old place get new ids: shift their fruits' annotation_id to match."""
     base, n = {}, 0

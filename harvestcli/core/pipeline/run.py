@@ -47,43 +47,25 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Protocol, Union
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.pipeline.config import FUSED_CLOUD_POINTS_PER_FRAME, OVERLAY_DIR, PART_NAME, REPORT_NAME, SUMMARY_NAME, RunConfig
 from harvestcli.core.pipeline.resume import fix_annotation_ids, open_part, previous_records
-from harvestcli.core.pipeline.stages import RunState, finish_octree, first_frame, write_plan
+from harvestcli.core.pipeline.stages import RunState, SegmenterArg, SegmentModel, finish_octree, first_frame, write_plan
 
 if TYPE_CHECKING:
-    from harvestcli.core.detect import Timings
-    from harvestcli.core.records import Frame
-    from harvestcli.core.segment import FrameSegmentation
-
-
-class SegmentModel(Protocol):
-    """What the pipeline uses of a loaded `core.segment.predictor.Segmenter` (and `detect.model_summary` reads of
-    it: model_config, device, amp_dtype, parameters): a test may hand in a stand-in with the same interface."""
-
-    weights: Path  # the checkpoint: summary.json's `weights`, and a setting `--resume` compares
-    imgsz: int
-    timings: Timings
-
-    def stream(self, frames: Iterable[Frame], *,
-               skip: Callable[[Frame], FrameSegmentation | None] | None = None) -> Iterator[FrameSegmentation]: ...
-
-
-# a loaded model, or the function that loads it (called once SOURCE and robot.yaml have passed their checks, so a
-# wrong input fails before the network loads, as it did when the pipeline loaded it itself)
-SegmenterArg = Union[SegmentModel, Callable[[], SegmentModel]]
+    from harvestcli.core.io.sources import SourceOptions
+    from harvestcli.core.pipeline.summary import RunSummary
 
 
 def run_pipeline(
     source_path: str | os.PathLike[str], *, out_dir: str | os.PathLike[str], segmenter: SegmenterArg,
-    robot_path: str | os.PathLike[str], config: RunConfig | None = None, source_options: Any = None,
+    robot_path: str | os.PathLike[str], config: RunConfig | None = None, source_options: SourceOptions | None = None,
     resume: bool = False, progress: Callable[[Iterator[Any], int | None], Iterator[Any]] | None = None,
     args: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Run every stage on every frame of SOURCE into `out_dir`; returns the summary (also DIR/summary.json).
+) -> RunSummary:
+    """Run every stage on every frame of SOURCE into `out_dir`; returns the summary (DIR/summary.json's content).
     `segmenter`: the DaSNet (loaded with `config.predict`), or a function loading it."""
     from harvestcli.core.atomic import write_json, write_text, write_yaml
     from harvestcli.core.detect import model_summary
@@ -182,11 +164,12 @@ def run_pipeline(
 
     summary = run_summary(records, doc=doc, counts=counts, octree_info=octree_info, st=st, weights=weights,
                           source_path=source_path, n_new=n_new, n_resumed=n_resumed, segmenter=model,
-                          settings=settings, fuse_s=fuse_s, finish_s=finish_s, views_s=views_s)
-    summary["wall_s"] = round(time.perf_counter() - t_start, 3)
-    summary["source_start_ns"] = getattr(src, "start_ns", None)  # a recording's start: the report's frame times
-    write_json(out / SUMMARY_NAME, summary, indent=1)
-    write_text(out / REPORT_NAME, render_report(summary=summary, plan=doc, frames=report_frames(records, doc),
+                          settings=settings, fuse_s=fuse_s, finish_s=finish_s, views_s=views_s,
+                          wall_s=round(time.perf_counter() - t_start, 3),
+                          source_start_ns=getattr(src, "start_ns", None))  # a recording's start: the report's frame times
+    doc_summary = summary.as_dict()
+    write_json(out / SUMMARY_NAME, doc_summary, indent=1)
+    write_text(out / REPORT_NAME, render_report(summary=doc_summary, plan=doc, frames=report_frames(records, doc),
                                                 out_dir=out, max_images=config.report_images, views=views))
     part.unlink(missing_ok=True)
     return summary

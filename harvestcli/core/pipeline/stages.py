@@ -4,7 +4,7 @@ A new frame goes through `new_frame`: its segmentation (already run by the strea
 model-fruits, build-octree, plan and its overlay, each timed; a frame finished by an earlier run goes through
 `resumed_frame`, which only redoes what later stages need from it (its camera pose, its plan or its points for the
 fused octree). `RunState` holds what the frames add up to: the plan's frames and picks, the obstacles, the fused
-model. At the end `finish_octree` closes the octree stage (the fused model, or the per-frame listing) and
+model. `SegmentModel` is what the stages need of the segmenter the command hands in. At the end `finish_octree` closes the octree stage (the fused model, or the per-frame listing) and
 `write_plan` orders every pick into plan.json.
 """
 
@@ -14,7 +14,7 @@ import itertools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Protocol, Union
 
 import numpy as np
 
@@ -26,9 +26,28 @@ from harvestcli.core.pipeline.resume import annotation_base
 from harvestcli.core.records import Annotation, Frame
 
 if TYPE_CHECKING:
+    from harvestcli.core.detect import Timings
+    from harvestcli.core.io.sources import Source
     from harvestcli.core.octree.workspace import FramePoints, Workspace, WorkspaceBuilder
-    from harvestcli.core.planning import Obstacles, PoseSource, RobotConfig
+    from harvestcli.core.planning import Obstacles, Pick, PoseSource, RobotConfig
     from harvestcli.core.segment import FrameSegmentation, SegmentationWriter
+
+
+class SegmentModel(Protocol):
+    """What the pipeline uses of a loaded `core.segment.predictor.Segmenter` (and `detect.model_summary` reads of
+    it: model_config, device, amp_dtype, parameters): a test may hand in a stand-in with the same interface."""
+
+    weights: Path  # the checkpoint: summary.json's `weights`, and a setting `--resume` compares
+    imgsz: int
+    timings: Timings
+
+    def stream(self, frames: Iterable[Frame], *,
+               skip: Callable[[Frame], FrameSegmentation | None] | None = None) -> Iterator[FrameSegmentation]: ...
+
+
+# a loaded model, or the function that loads it (called once SOURCE and robot.yaml have passed their checks, so a
+# wrong input fails before the network loads, as it did when the pipeline loaded it itself)
+SegmenterArg = Union[SegmentModel, Callable[[], SegmentModel]]
 
 
 # -- read ----------------------------------------------------------------------------------------------------------
@@ -44,7 +63,7 @@ def _timed(frames: Iterator[Frame], read_s: dict[str, float]) -> Iterator[Frame]
         yield frame
 
 
-def first_frame(src: Any, source_path: Path, read_s: dict[str, float]) -> tuple[Frame, Iterator[Frame]]:
+def first_frame(src: Source, source_path: Path, read_s: dict[str, float]) -> tuple[Frame, Iterator[Frame]]:
     """The source's frames with the first one checked for depth and intrinsics before any output is written."""
     t0 = time.perf_counter()
     it = iter(src.frames())
@@ -89,7 +108,7 @@ class RunState:
     writer: SegmentationWriter
     names: FrameNames = field(default_factory=FrameNames)  # a frame's overlay and octree folder stem, unique
     frame_docs: list[dict[str, Any]] = field(default_factory=list)
-    picks: list[Any] = field(default_factory=list)
+    picks: list[Pick] = field(default_factory=list)
     obstacles_base: list[Obstacles] = field(default_factory=list)
     first_ee: np.ndarray | None = None
     fused: WorkspaceBuilder | None = None
@@ -115,7 +134,7 @@ class RunState:
         self.frame_docs.append(frame_doc(self.robot, key=frec["key"], stamp_ns=int(frec["stamp_ns"]), T_base_ee=T))
         return T
 
-    def plan(self, frec: dict[str, Any], obstacles_base: Any) -> list[Any]:
+    def plan(self, frec: dict[str, Any], obstacles_base: Obstacles) -> list[Pick]:
         """The picks of one fruits.json frame record against obstacles in the base frame."""
         from harvestcli.core.planning import fruits_from_doc, plan_frame
 
@@ -287,4 +306,4 @@ def write_plan(st: RunState, records: list[dict[str, Any]]) -> tuple[dict[str, A
     return doc, all_obs
 
 
-__all__ = ["RunState", "finish_octree", "first_frame", "write_plan"]
+__all__ = ["RunState", "SegmentModel", "SegmenterArg", "finish_octree", "first_frame", "write_plan"]

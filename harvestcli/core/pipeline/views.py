@@ -20,13 +20,14 @@ from harvestcli.core.pipeline.report import image_indices
 
 if TYPE_CHECKING:
     from harvestcli.core.octree.workspace import Workspace
+    from harvestcli.core.planning import Obstacles
     from harvestcli.core.pipeline.stages import RunState
     from harvestcli.core.render.workspace_view import WorkspaceScene
 
 MAX_VIEW_CAMERAS = 24  # frustums drawn in the fused view (evenly spread over the frames beyond that)
 
 
-def _xyz(T: Any) -> np.ndarray:
+def _xyz(T: Sequence[Sequence[float]]) -> np.ndarray:
     return np.asarray(T, np.float64)[:3, 3]
 
 
@@ -88,7 +89,7 @@ def write_workspace_view(path: str | Path, scene: WorkspaceScene) -> None:
     write_png(path, draw_workspace(scene).image)
 
 
-def workspace_views(st: RunState, records: list[dict[str, Any]], doc: dict[str, Any], *, all_obs: Any,
+def workspace_views(st: RunState, records: list[dict[str, Any]], doc: dict[str, Any], *, all_obs: Obstacles,
                     fused: Workspace | None, max_images: int) -> dict[str, Any]:
     """The report's pictures of where things are: DIR/scene.mcap (the plan as a Foxglove scene, as `harvest plan
     --mcap-out` writes it) and, for the frames whose overlay the report shows, DIR/workspace/frames/STEM.png (top and side

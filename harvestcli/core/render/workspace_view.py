@@ -49,7 +49,7 @@ class Box:
 
     corners: np.ndarray
     cls: str = "other"
-    id: Any = None
+    id: int | str | None = None
     blocking: bool = False  # blocks a fruit's approach: outlined in red
 
     @staticmethod
@@ -67,7 +67,7 @@ class Fruit:
     center: Sequence[float]
     radius: float
     status: str  # planned | skipped | rejected
-    id: Any = None
+    id: int | str | None = None
 
 
 @dataclass(frozen=True)

@@ -23,3 +23,16 @@ def test_a_slow_loop_reports_its_steps(capsys, monkeypatch):
 def test_disabled_progress_prints_nothing(capsys):
     assert list(_console.progress(range(3), total=3, description="quiet", enabled=False)) == [0, 1, 2]
     assert capsys.readouterr().err == ""
+
+
+def test_progress_fn_is_the_core_progress_contract(capsys):
+    """core.progress.ProgressFn: (items, total, stage) → the same items; `stages` names the loop on the line."""
+    staged = _console.progress_fn("convert", unit="images", stages=True)
+    assert list(staged(range(3), 3, "placing images")) == [0, 1, 2]
+    plain = _console.progress_fn("label")
+    assert list(plain(iter(range(2)), None, "label")) == [0, 1]
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0].startswith("convert (placing images): 3 images done in")
+    assert lines[1].startswith("label: 2 frames done in")
+    quiet = _console.progress_fn("x", enabled=False)
+    assert list(quiet(range(2), 2, "x")) == [0, 1] and capsys.readouterr().err == ""

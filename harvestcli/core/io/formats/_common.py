@@ -283,12 +283,3 @@ def parse_xml(text: str | bytes, *, source: object):
     except ET.ParseError as err:
         line, col = err.position
         raise InputError(source, f"malformed XML at line {line} column {col + 1}: {str(err).split(':')[0]}") from None
-
-
-def read_text(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(path, f"cannot read: {err}") from None

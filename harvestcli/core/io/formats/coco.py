@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -15,6 +14,7 @@ import numpy as np
 
 from harvestcli.core.atomic import write_json
 from harvestcli.core.errors import InputError
+from harvestcli.core.io.documents import load_document
 from harvestcli.core.records import CATEGORIES, Annotation, Dataset, ImageEntry
 
 _IMAGE_KEYS = {"id", "file_name", "width", "height"}
@@ -274,19 +274,7 @@ def _parse_annotation(i: int, ann: Any, *, path: Path, images: dict[int, ImageEn
 
 def read_json(path: str | os.PathLike[str]) -> Any:
     """Parse a JSON file, InputError naming the file, line and column on malformed input."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(p, "no such file") from None
-    except IsADirectoryError:
-        raise InputError(p, "is a folder, expected a JSON file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(p, f"cannot read: {err}") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(p, f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
+    return load_document(path, syntax="json", folder="is a folder, expected a JSON file")
 
 
 def dataset_from_dict(data: Any, *, path: Path) -> Dataset:

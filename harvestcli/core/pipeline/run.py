@@ -39,7 +39,6 @@ Where the rest is: `config` (RunConfig, DIR's file names), `stages` (one frame's
 plan's end), `views` (workspace views, scene.mcap), `report` (overlays, report.html), `summary`, `resume`.
 """
 
-
 from __future__ import annotations
 
 import dataclasses

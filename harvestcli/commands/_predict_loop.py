@@ -1,14 +1,61 @@
-"""What `detect` and `segment` share on the command side: the progress display they hand to their core run (the
-frame loop itself is `core.detect.loop.predict_frames`), and the OpenMP wait policy they (and `run`) set before
-torch loads."""
+"""What `detect` and `segment` share on the command side: claiming their outputs, the progress display they hand to
+their core run (the frame loop itself is `core.detect.loop.predict_frames`), the summary they render, and the
+OpenMP wait policy they (and `run`) set before torch loads."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from typing import Any
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
-from harvestcli.commands._console import progress
+import typer
+
+from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._options import MAX_IMGSZ, finite, positive, stride32
 from harvestcli.core.progress import ProgressFn
+
+if TYPE_CHECKING:
+    from harvestcli.commands._options import SourceParams
+    from harvestcli.core.detect.run import PredictSummary
+
+
+# the network options detect and segment share (their help names what they find: boxes or apples)
+Iou = Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="NMS IoU threshold.")]
+ImgSz = Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")]
+Batch = Annotated[int, typer.Option("--batch", min=1, max=1024, help="Frames per forward pass.")]
+
+
+def weights_option(help: str):
+    return Annotated[Optional[Path], typer.Option("--weights", "-w", help=help)]
+
+
+def conf_option(found: str):
+    return Annotated[Optional[float], typer.Option("--conf", min=0.0, max=1.0, callback=finite, show_default=False, help=f"Keep {found} scoring at least this [default: 0.5; 0.001 with --val].")]
+
+
+def max_det_option(found: str):
+    return Annotated[Optional[int], typer.Option("--max-det", min=1, max=100000, show_default=False, help=f"At most this many {found} per frame [default: 300].")]
+
+
+def claim_outputs(out: Path, command: str, *, subdirs: Sequence[str], resume: bool, overwrite: bool,
+                  mcap_out: Path | None) -> Path:
+    """Check DIR and its `subdirs` (a wrong-kind output fails now, not after the whole run), claim DIR and
+    --mcap-out (resumable); returns DIR as claimed."""
+    from harvestcli.core.paths import check_output_dir, claim_output_dir, claim_output_file
+
+    check_output_dir(out)
+    for sub in subdirs:
+        check_output_dir(out / sub)
+    out = claim_output_dir(out, command, resume=resume, overwrite=overwrite, resumable=True)
+    if mcap_out is not None:
+        claim_output_file(mcap_out, resume=resume, overwrite=overwrite, resumable=True, option="--mcap-out")
+    return out
+
+
+def source_args(params: SourceParams) -> dict[str, Any]:
+    """The SOURCE options detect and segment take, as args.yaml records them."""
+    return {"color_topic": params.color_topic, "recursive": params.recursive, "every": params.every,
+            "start": params.start, "end": params.end, "limit": params.limit}
 
 
 def images_progress(*, enabled: bool = True) -> ProgressFn:
@@ -19,6 +66,23 @@ def images_progress(*, enabled: bool = True) -> ProgressFn:
         return progress(items, total=total, description=stage, enabled=enabled, unit="images")
 
     return shown
+
+
+def render_summary(summary: PredictSummary, *, verb: str, json_out: bool) -> None:
+    """The --json line, or the lines saying what the run found and where it went."""
+    if json_out:
+        print_json_line(summary.as_dict())
+        return
+    rate = f" ({summary.images_per_s} images/s)" if summary.images_per_s else ""
+    skipped = f", {summary.skipped} already done" if summary.skipped else ""
+    semantic = f", semantic masks → {summary.semantic_dir}" if summary.semantic_dir is not None else ""
+    con = stdout_console()
+    con.print(f"{verb} {summary.annotations} apples in {summary.images} images{skipped}{rate} → "
+              f"{summary.predictions}{semantic}")
+    if summary.overlays is not None:
+        con.print(f"overlays → {summary.overlays}")
+    if summary.mcap is not None:
+        con.print(f"Foxglove MCAP → {summary.mcap}")
 
 
 def prefer_passive_openmp() -> str:

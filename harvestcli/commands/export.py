@@ -33,17 +33,15 @@ def export(
 
         harvest export --weights runs/train/weights/best.pt --format onnx --out lednet.onnx
     """
-    from harvestcli.core.errors import InputError, UsageError
+    from harvestcli.commands.detect import default_weights
     from harvestcli.core.detect.onnx_export import FORMATS, export_onnx
+    from harvestcli.core.detect.run import weights_or_bundled
+    from harvestcli.core.errors import UsageError
 
     if fmt not in FORMATS:
         raise UsageError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    if weights is None:
-        from harvestcli.commands.detect import default_weights
-
-        weights = default_weights()
-        if not weights.is_file():
-            raise InputError(weights, "the bundled default detector is not installed; pass --weights W")
+    weights = weights_or_bundled(weights, bundled=default_weights(),
+                                 missing="the bundled default detector is not installed; pass --weights W")
     if out is None:
         out = Path(weights).with_suffix(".onnx")
     from harvestcli.core.paths import claim_output_file

@@ -13,12 +13,16 @@ from typing import Annotated, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, stdout_console
-from harvestcli.commands._predict_loop import images_progress, prefer_passive_openmp
-from harvestcli.commands._options import ColorTopic, Device, End, Every, JsonFlag, Limit, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
-from harvestcli.commands._options import MAX_IMGSZ, ValFlag, many_sources, conf_and_max_det, finite, positive, stride32
+from harvestcli.commands._predict_loop import Batch, ImgSz, Iou, claim_outputs, conf_option, images_progress, max_det_option, prefer_passive_openmp
+from harvestcli.commands._predict_loop import render_summary, source_args, weights_option
+from harvestcli.commands._options import Device, JsonFlag, NoProgress, OutDir, Overwrite, Resume, SourceArg, SourceParams, source_params
+from harvestcli.commands._options import ValFlag, many_sources, conf_and_max_det
 
 app = typer.Typer()
+
+Weights = weights_option("A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")
+Conf = conf_option("apples")
+MaxDet = max_det_option("apples")
 
 
 def default_weights() -> Path:
@@ -31,15 +35,16 @@ def default_weights() -> Path:
 
 @app.command("segment")
 @many_sources("segment", per_source_files=("mcap_out",))
+@source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def segment(
     source: SourceArg,
     out: OutDir,
-    weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")] = None,
-    conf: Annotated[Optional[float], typer.Option("--conf", min=0.0, max=1.0, callback=finite, show_default=False, help="Keep apples scoring at least this [default: 0.5; 0.001 with --val].")] = None,
-    iou: Annotated[float, typer.Option("--iou", max=1.0, callback=positive, help="NMS IoU threshold.")] = 0.45,
-    imgsz: Annotated[Optional[int], typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Network input's longer side, a multiple of 32 (default: the checkpoint's validation size, else 640).")] = None,
-    batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Frames per forward pass.")] = 4,
-    max_det: Annotated[Optional[int], typer.Option("--max-det", min=1, max=100000, show_default=False, help="At most this many apples per frame [default: 300].")] = None,
+    weights: Weights = None,
+    conf: Conf = None,
+    iou: Iou = 0.45,
+    imgsz: ImgSz = None,
+    batch: Batch = 4,
+    max_det: MaxDet = None,
     val: ValFlag = False,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw masks into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + masks as foxglove.ImageAnnotations.")] = None,
@@ -47,12 +52,7 @@ def segment(
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,
     resume: Resume = False,
     overwrite: Overwrite = False,
-    color_topic: ColorTopic = None,
-    recursive: Recursive = False,
-    every: Every = 1,
-    start: Start = None,
-    end: End = None,
-    limit: Limit = None,
+    src_params: SourceParams = SourceParams(),
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -67,36 +67,16 @@ def segment(
     """
     omp_wait = prefer_passive_openmp()  # before torch loads, as harvest detect
     from harvestcli.core.detect.predictor import PredictConfig
-    from harvestcli.core.paths import check_output_dir, claim_output_dir, claim_output_file
     from harvestcli.core.segment.run import run_segment
 
-    check_output_dir(out)  # a wrong-kind output fails now, not after the whole run
-    check_output_dir(out / "semantic")
-    if overlays:
-        check_output_dir(out / "overlays")
-    out = claim_output_dir(out, "segment", resume=resume, overwrite=overwrite, resumable=True)
-    if mcap_out is not None:
-        claim_output_file(mcap_out, resume=resume, overwrite=overwrite, resumable=True, option="--mcap-out")
+    out = claim_outputs(out, "segment", subdirs=["semantic", "overlays"] if overlays else ["semantic"],
+                        resume=resume, overwrite=overwrite, mcap_out=mcap_out)
     conf, max_det = conf_and_max_det(conf, max_det, val=val)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det)
-    options = source_options(color_topic=color_topic, recursive=recursive, every=every, start=start, end=end,
-                             limit=limit, depth_topic="none")
     summary = run_segment(
-        source, out=out, config=config, options=options, weights=weights, bundled=default_weights(), resume=resume,
-        overlays=overlays, mcap_out=mcap_out,
-        args={"color_topic": color_topic, "recursive": recursive, "every": every, "start": start, "end": end,
-              "limit": limit, "omp_wait_policy": omp_wait},
+        source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=weights,
+        bundled=default_weights(), resume=resume, overlays=overlays, mcap_out=mcap_out,
+        args={**source_args(src_params), "omp_wait_policy": omp_wait},
         progress=images_progress(enabled=not no_progress))
-    if json_out:
-        print_json_line(summary.as_dict())
-        return
-    rate = f" ({summary.images_per_s} images/s)" if summary.images_per_s else ""
-    skipped = f", {summary.skipped} already done" if summary.skipped else ""
-    con = stdout_console()
-    con.print(f"segmented {summary.annotations} apples in {summary.images} images{skipped}{rate} → "
-              f"{summary.predictions}, semantic masks → {summary.semantic_dir}")
-    if summary.overlays is not None:
-        con.print(f"overlays → {summary.overlays}")
-    if summary.mcap is not None:
-        con.print(f"Foxglove MCAP → {summary.mcap}")
+    render_summary(summary, verb="segmented", json_out=json_out)

@@ -105,6 +105,9 @@ def nms(boxes: torch.Tensor, scores: torch.Tensor, *, iou_thr: float) -> torch.T
 
     Box i (in score order) is kept iff no kept box before it overlaps it by more than `iou_thr`. The overlap
     matrix is computed at once (vectorised); the greedy walk then costs one row operation per kept box.
+    (`core.label.centres.nms`, the C-RCNN labeller's, stays on cv2.dnn.NMSBoxes: that one drops boxes scoring
+    exactly its threshold 0 and computes overlaps in float64 on OpenCV's rectangles, so its keep lists differ
+    at the edges, and the classical labeller needs no torch.)
     """
     if boxes.numel() == 0:
         return torch.zeros(0, dtype=torch.long, device=boxes.device)

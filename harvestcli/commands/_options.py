@@ -15,8 +15,12 @@ least it can: it replaces the one parameter annotated `SourceParams` by the bloc
 field order, at that parameter's place), and builds the `SourceParams` from them before calling the command.
 Nothing else of the signature changes, so the command's other options, its `--help` and `many_sources` (which
 sees the flat options and hands them, plain values, to each unit) behave as if the options were written out.
-The defaults equal `core.io.sources.SourceOptions`' (a test checks it); they are restated here, not read from
-there, because that module imports numpy and `harvest --help` must stay fast.
+`source_params` goes innermost (below `many_sources`) for that reason: a many-source Job, pickled for Ray, then
+holds plain option values, not a SourceParams. Other ways were weighed: a typer callback or click context would
+hide the options from the signature; one `SourceParams` built from `**kwargs` would lose typer's per-option
+parsing. The defaults equal `core.io.sources.SourceOptions`' (tests/commands/test_options.py checks it); they are
+restated here, not read from there, because that module imports numpy and `harvest --help` must stay fast.
+The per-option aliases (ColorTopic, MaxDt, ...) and `source_options(...)` remain for code that spells the block out.
 """
 
 from __future__ import annotations

@@ -66,11 +66,11 @@ def build_octree(
                                config=config, poses=poses, base_frame=base_frame, per_frame=per_frame,
                                mcap_out=mcap_out, args=args, progress=wrap)
     if json_out:
-        print_json_line(summary)
+        print_json_line(summary.as_dict())
         return
     con = stdout_console()
-    con.print(f"{summary['frames']} frames → {summary['occupied']} occupied {voxel:g} m voxels "
-              f"({summary['removed_by_clearance']} removed near {summary['fruits']} fruit), "
-              f"{summary['obstacles']} obstacle boxes → {out}")
-    if summary.get("skipped"):
-        con.print(f"skipped {summary['skipped']} frames without an entry in {predictions}")
+    con.print(f"{summary.frames} frames → {summary.occupied} occupied {voxel:g} m voxels "
+              f"({summary.removed_by_clearance} removed near {summary.fruits} fruit), "
+              f"{summary.obstacles} obstacle boxes → {out}")
+    if summary.skipped:
+        con.print(f"skipped {summary.skipped} frames without an entry in {predictions}")

@@ -38,30 +38,22 @@ def plan(
 
     Example: harvest plan --fruits fruits.json --obstacles octree/octree.json --robot robot.yaml --out plan.json
     """
-    from harvestcli.core.atomic import write_json
     from harvestcli.core.paths import claim_output_file
-    from harvestcli.core.planning import plan_files
+    from harvestcli.core.planning import run_plan
 
     claim_output_file(out, overwrite=overwrite)  # a wrong-kind or used output fails now, not after planning
     if mcap_out is not None:
         claim_output_file(mcap_out, overwrite=overwrite, option="--mcap-out")
+
     def wrap(it, total):
         return progress(it, total=total, description="plan", enabled=not no_progress)
 
-    result = plan_files(fruits=fruits, robot=robot, obstacles=obstacles, recording=recording, progress=wrap)
-    doc = result.doc
-    write_json(out, doc, indent=1)
-    if mcap_out is not None:
-        from harvestcli.core.planning.scene import write_scene_mcap
-
-        stamp = result.frames[0].stamp_ns if result.frames else 0
-        write_scene_mcap(mcap_out, doc, result.obstacles, stamp_ns=stamp)
-    summary = dict(doc["summary"])
-    summary.update({"out": str(out), "mcap_out": str(mcap_out) if mcap_out else None})
+    run = run_plan(fruits=fruits, robot=robot, out=out, obstacles=obstacles, recording=recording, mcap_out=mcap_out,
+                   progress=wrap)
     if json_out:
-        print_json_line(summary)
+        print_json_line(run.summary.as_dict())
         return
-    _render(doc, out=out, mcap_out=mcap_out)
+    _render(run.result.doc, out=out, mcap_out=mcap_out)
 
 
 def _fmt(v: Any, nd: int = 2) -> str:

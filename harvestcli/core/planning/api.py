@@ -1,4 +1,4 @@
-"""The body of `harvest plan`: files in, plan.json document out."""
+"""The body of `harvest plan`: files in, plan.json document out (`plan_files`), written with its summary (`run_plan`)."""
 
 from __future__ import annotations
 
@@ -73,4 +73,40 @@ def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
     return PlanResult(doc=doc, robot=cfg, obstacles=obs_base, frames=frames)
 
 
-__all__ = ["PlanResult", "frame_doc", "plan_files", "prepare_robot"]
+@dataclass(frozen=True, kw_only=True)
+class PlanSummary:
+    """What `harvest plan` reports (`--json` prints `as_dict()`): plan.json's summary and where the files went."""
+
+    plan: dict[str, Any]  # plan.json's "summary" as finish_plan and plan_files write it (its keys depend on the arm)
+    out: str
+    mcap_out: str | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.plan, "out": self.out, "mcap_out": self.mcap_out}
+
+
+@dataclass(frozen=True)
+class PlanRun:
+    result: PlanResult
+    summary: PlanSummary
+
+
+def run_plan(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str], out: str | os.PathLike[str],
+             obstacles: str | os.PathLike[str] | None = None, recording: str | os.PathLike[str] | None = None,
+             mcap_out: str | os.PathLike[str] | None = None,
+             progress: Callable[[Iterable[FruitFrame], int], Iterator[FruitFrame]] | None = None) -> PlanRun:
+    """`plan_files`, then plan.json at `out` (atomic) and, with `mcap_out`, the plan as a Foxglove SceneUpdate."""
+    from harvestcli.core.atomic import write_json
+
+    result = plan_files(fruits=fruits, robot=robot, obstacles=obstacles, recording=recording, progress=progress)
+    write_json(Path(out), result.doc, indent=1)
+    if mcap_out is not None:
+        from harvestcli.core.planning.scene import write_scene_mcap
+
+        stamp = result.frames[0].stamp_ns if result.frames else 0
+        write_scene_mcap(Path(mcap_out), result.doc, result.obstacles, stamp_ns=stamp)
+    summary = PlanSummary(plan=dict(result.doc["summary"]), out=str(out), mcap_out=str(mcap_out) if mcap_out else None)
+    return PlanRun(result=result, summary=summary)
+
+
+__all__ = ["PlanResult", "PlanRun", "PlanSummary", "frame_doc", "plan_files", "prepare_robot", "run_plan"]

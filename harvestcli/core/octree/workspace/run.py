@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -13,10 +15,30 @@ from harvestcli.core.octree.workspace.poses import RobotPoses, TfPoses, camera_p
 from harvestcli.core.octree.workspace.writers import write_outputs, write_scene_mcap
 
 
+@dataclass(frozen=True, kw_only=True)
+class BuildOctreeSummary:
+    """What `harvest build-octree` reports (`--json` prints `as_dict()`); counts summed over the models written."""
+
+    out: str
+    frames: int  # frames that had an entry in the predictions
+    skipped: int  # frames without one
+    mode: str
+    per_frame: bool
+    occupied: int
+    removed_by_clearance: int
+    obstacles: int
+    fruits: int
+    points: int  # non-fruit points classified
+    mcap: str | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
 def run_build_octree(*, source: Path, options: Any, predictions: Path, out: Path, config: WorkspaceConfig,
                      fruits: Path | None = None, poses: str | None = None, base_frame: str = "base",
                      per_frame: bool = False, mcap_out: Path | None = None, args: dict | None = None,
-                     progress: Any = None) -> dict[str, Any]:
+                     progress: Any = None) -> BuildOctreeSummary:
     """Read SOURCE's frames, classify their points, build the model(s) and write every output into `out`.
 
     Without `poses` a single frame gives a model in its camera frame; several frames need `poses` (fused in
@@ -98,8 +120,8 @@ def run_build_octree(*, source: Path, options: Any, predictions: Path, out: Path
         write_json(out / "frames.json", {"frames": results}, indent=1)
     if args is not None:
         write_yaml(out / "args.yaml", args)
-    return {"out": str(out), "frames": n_frames, "skipped": skipped, "mode": config.mode,
-            "per_frame": per_frame, **totals, "mcap": str(mcap_out) if mcap_out else None}
+    return BuildOctreeSummary(out=str(out), frames=n_frames, skipped=skipped, mode=config.mode, per_frame=per_frame,
+                              **totals, mcap=str(mcap_out) if mcap_out else None)
 
 
-__all__ = ["run_build_octree"]
+__all__ = ["BuildOctreeSummary", "run_build_octree"]

@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import invert, transform_from_any, transform_from_pq_xyzw
-
 from harvestcli.core.io.documents import load_document
 
 _REALSENSE_STREAM = re.compile(r"^/?(device_\d+/sensor_\d+/[A-Za-z]+_\d+)/")

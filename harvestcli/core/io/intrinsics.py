@@ -11,9 +11,8 @@ from typing import Any
 
 from harvestcli.core.atomic import write_yaml
 from harvestcli.core.errors import InputError
-from harvestcli.core.records import CameraIntrinsics
-
 from harvestcli.core.io.documents import parse_document, read_text, syntax_of
+from harvestcli.core.records import CameraIntrinsics
 
 
 def intrinsics_from_mapping(data: Any, *, source: object) -> CameraIntrinsics:

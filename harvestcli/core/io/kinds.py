@@ -9,7 +9,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from harvestcli.core.errors import InputError
-
 from harvestcli.core.io.images import IMAGE_SUFFIXES
 
 RECORDING_KINDS = ("ros1", "ros2", "mcap")

@@ -7,9 +7,10 @@ module imports none of them, so each can import it without a circle. `sources.py
 from __future__ import annotations
 
 import abc
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from harvestcli.core.errors import UsageError
 from harvestcli.core.progress import ProgressFn

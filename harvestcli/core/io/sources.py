@@ -10,20 +10,20 @@ from __future__ import annotations
 
 import abc
 import os
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from harvestcli.core.errors import InputError, UsageError
-from harvestcli.core.progress import ProgressFn, tracked
-from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
-
 from harvestcli.core.io.documents import load_document
 from harvestcli.core.io.formats.coco import dataset_image_dir, image_search_dirs, resolve_image_file
 from harvestcli.core.io.images import IMAGE_SUFFIXES, read_color, read_depth
 from harvestcli.core.io.intrinsics import load_intrinsics
 from harvestcli.core.io.kinds import RECORDING_KINDS, detect_kind, regular_file_problem
 from harvestcli.core.io.source_api import Source, SourceOptions, select_by_index, selected_count
+from harvestcli.core.progress import ProgressFn, tracked
+from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
 
 __all__ = [
     "RECORDING_KINDS", "CocoImagesSource", "ImageFolderSource", "Source", "SourceOptions", "detect_kind",

@@ -6,8 +6,9 @@ The readers (`rosbag.RosbagReader`, `mcap.McapLogReader`) import this module, ne
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 
 class TopicEntry(NamedTuple):

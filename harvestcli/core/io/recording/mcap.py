@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, BinaryIO, Callable, Iterator
+from typing import Any, BinaryIO
 
 from harvestcli.core.errors import BagError
-
 from harvestcli.core.io.recording._types import TopicEntry
 from harvestcli.core.io.recording.compression import COMPRESSED_MAGICS, decompress_payload, stamp_free_key
 from harvestcli.core.io.recording.image_msgs import normalize_type
@@ -66,7 +66,7 @@ class McapLogReader:
         self._fh: BinaryIO | None = None
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
 
-    def __enter__(self) -> "McapLogReader":
+    def __enter__(self) -> McapLogReader:
         from mcap.exceptions import InvalidMagic
         from mcap.reader import make_reader
 

@@ -9,8 +9,9 @@ caller's `make_frame`, once per yielded frame.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, NamedTuple
+from typing import Any, NamedTuple
 
 from harvestcli.core.records import Frame
 

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import re
 import struct
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from harvestcli.core.errors import BagError
-
 from harvestcli.core.io.kinds import regular_file_problem
 from harvestcli.core.io.recording._types import TopicEntry
 from harvestcli.core.io.recording.compression import COMPRESSED_MAGICS, decompress_payload, stamp_free_key
@@ -124,7 +124,7 @@ class RosbagReader:
             raise BagError(path, "not a ROS2 bag: no metadata.yaml and no .db3/.mcap storage files")
         return files, "sqlite3" if files[0].suffix == ".db3" else "mcap"
 
-    def __enter__(self) -> "RosbagReader":
+    def __enter__(self) -> RosbagReader:
         from rosbags.typesys import Stores, get_typestore
 
         what = "ROS1 bag" if self.format == "ros1" else "ROS2 bag"

@@ -19,23 +19,23 @@ colour camera's intrinsics; without extrinsics, frames() refuses.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.progress import ProgressFn
-from harvestcli.core.records import CameraIntrinsics, Frame
-
 from harvestcli.core.io.kinds import regular_file_problem
 from harvestcli.core.io.recording._types import TopicEntry
 from harvestcli.core.io.recording.pairing import Pending, StreamState, paired_frames
 from harvestcli.core.io.recording.topics import TopicPlan, choose_topics, is_depth, strip_slash
 from harvestcli.core.io.source_api import Source, SourceOptions, selected_count
+from harvestcli.core.progress import ProgressFn
+from harvestcli.core.records import CameraIntrinsics, Frame
 
 __all__ = ["RecordingSource", "TopicEntry", "TopicPlan", "open_recording"]
 
 
-def open_recording(path: str | os.PathLike[str], options: SourceOptions | None = None, *, kind: str) -> "RecordingSource":
+def open_recording(path: str | os.PathLike[str], options: SourceOptions | None = None, *, kind: str) -> RecordingSource:
     """Open a ROS1 bag ('ros1'), a ROS2 bag dir/.db3/.mcap ('ros2') or a plain MCAP log ('mcap')."""
     if kind not in ("ros1", "ros2", "mcap"):
         raise ValueError(f"unknown recording kind {kind!r}")

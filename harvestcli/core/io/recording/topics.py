@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 from harvestcli.core.errors import InputError
-
 from harvestcli.core.io.recording._types import TopicEntry
 from harvestcli.core.io.source_api import SourceOptions
 

@@ -8,17 +8,17 @@ Schemas and `to_json_bytes` of `foxglove.py`) and `FoxgloveProtobufCodec` (the d
 from __future__ import annotations
 
 import json
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from harvestcli.core.errors import UsageError
-from harvestcli.core.records import CameraIntrinsics
-
 from harvestcli.core.io.writers.encoders import ImagePayload
 from harvestcli.core.io.writers.foxglove import FOXGLOVE_JSON_SCHEMAS, to_json_bytes
 from harvestcli.core.io.writers.foxglove_proto import foxglove_file_descriptor_set, foxglove_proto_files
 from harvestcli.core.io.writers.transforms import StampedTransform, rotation_xyzw
+from harvestcli.core.records import CameraIntrinsics
 
 
 class Codec:

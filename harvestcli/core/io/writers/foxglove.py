@@ -22,8 +22,9 @@ from __future__ import annotations
 import base64
 import json
 import os
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -292,7 +293,7 @@ class FoxgloveMcapWriter:
             self._stream.close()
         self._tmp.unlink(missing_ok=True)
 
-    def __enter__(self) -> "FoxgloveMcapWriter":
+    def __enter__(self) -> FoxgloveMcapWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -9,7 +9,8 @@ themselves would not). Kept as they are, so files stay byte-identical to those w
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 
 def foxglove_file_descriptor_set(type_name: str) -> bytes:

@@ -24,13 +24,12 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from harvestcli.core.errors import UsageError
-from harvestcli.core.records import Frame
-
 from harvestcli.core.io.writers.codecs import make_codec
 from harvestcli.core.io.writers.encoders import (
     COLOR_ENCODINGS,
@@ -42,6 +41,7 @@ from harvestcli.core.io.writers.encoders import (
 )
 from harvestcli.core.io.writers.sinks import Sink, open_sink
 from harvestcli.core.io.writers.transforms import StampedTransform, TransformsArg, as_transform, per_frame_transforms
+from harvestcli.core.records import Frame
 
 # write_recording's own API: its `transforms` take StampedTransform, its encodings are these
 __all__ = ["COLOR_ENCODINGS", "DEPTH_ENCODINGS", "FORMATS", "MCAP_ENCODINGS", "MESSAGE_COMPRESSIONS",

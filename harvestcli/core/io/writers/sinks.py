@@ -7,8 +7,9 @@ when a sink is made. `open_sink` picks one for a recording format.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from harvestcli.core.io.writers.codecs import Codec, RosCodec
 

@@ -147,19 +147,10 @@ class _Reader:
 
 def load_robot(path: str | os.PathLike[str]) -> RobotConfig:
     """Read and validate robot.yaml; InputError (exit 3) naming the file and key for anything wrong."""
-    import yaml
+    from harvestcli.core.io.documents import load_document
 
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(p, "no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(p, f"cannot read: {err}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise InputError(p, f"not valid YAML: {' '.join(str(err).split())}") from None
+    data = load_document(p, syntax="yaml", yaml_label="not valid YAML", yaml_whole=True)
     if not isinstance(data, dict):
         raise InputError(p, "must be a YAML mapping of robot settings (arm, T_base_ee, T_ee_gripper, ...)")
     return robot_from_dict(data, path=p)

@@ -71,6 +71,18 @@ def shared_data() -> Path:
 
 
 @pytest.fixture
+def one_torch_thread():
+    """torch on one thread for the test, restored after: figures that hang on the thread count stay put. Used by
+    tests/core/nn (autouse there) and the train command tests (`pytestmark`)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
 def run_cli(capsys):
     """Run `harvest ARGS` in-process; returns (exit_code, stdout, stderr)."""
     from harvestcli.cli import main

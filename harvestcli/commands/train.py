@@ -10,8 +10,19 @@ from typing import Annotated, Any, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, stderr_console, stdout_console
-from harvestcli.commands._options import Device, JsonFlag, NoProgress, OutDir, Overwrite
-from harvestcli.commands._options import MAX_IMGSZ, MAX_SEED, MAX_WORKERS, finite, positive, stride32
+from harvestcli.commands._options import (
+    MAX_IMGSZ,
+    MAX_SEED,
+    MAX_WORKERS,
+    Device,
+    JsonFlag,
+    NoProgress,
+    OutDir,
+    Overwrite,
+    finite,
+    positive,
+    stride32,
+)
 from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()
@@ -174,17 +185,10 @@ def train(
     import os
 
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.train.detector import TrainConfig, train as run_train
+    from harvestcli.core.train.run import run_train
 
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
-    from harvestcli.core.cores import usable_cores
-    from harvestcli.core.paths import claim_output_dir
-
-    if workers is None:  # each of torchrun's processes on this machine gets its share of the cores
-        workers = max(1, usable_cores() // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", 1))))
-    # a wrong-kind output, or one holding an earlier run, fails now, not after loading the data and training
-    claim_output_dir(out, "train", resume=resume, overwrite=overwrite, resumable=True)
     settings = dict(data=[str(d) for d in datasets or []], val=[str(v) for v in (val or [])], out=str(out),
                     images=str(images) if images else None,
                     model=model, backbone=backbone, width=width,
@@ -194,21 +198,18 @@ def train(
                     amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
                     mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible,
                     keep_epochs=keep_epochs)
-    rank = int(os.environ.get("RANK", 0))
-    if resume:  # the run's saved settings, but for those given again on the command line
-        from harvestcli.core.train.detector import resume_config
+    # with --resume, the options given again (by name: typer's ParameterSource need not be the installed click's)
+    given = {{"datasets": "data"}.get(n, n) for n in ctx.params
+             if getattr(ctx.get_parameter_source(n), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")}
 
-        # by name: typer's ParameterSource need not be the installed click's
-        given = {{"datasets": "data"}.get(n, n) for n in ctx.params
-                 if getattr(ctx.get_parameter_source(n), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")}
-        config, changes = resume_config(out, {k: v for k, v in settings.items() if k in given})
-        for name, old, new in changes if rank == 0 else ():
-            print(f"resume: {name.replace('_', '-')} {_show(old)} -> {_show(new)}", file=sys.stderr, flush=True)
-    else:
-        config = TrainConfig(**settings)
+    def on_change(name: str, old: Any, new: Any) -> None:
+        print(f"resume: {name.replace('_', '-')} {_show(old)} -> {_show(new)}", file=sys.stderr, flush=True)
+
+    rank = int(os.environ.get("RANK", 0))
     reporter = _Reporter(enabled=not no_progress and rank == 0)
     try:
-        summary = run_train(config, resume=resume, callback=reporter)
+        summary = run_train(settings, resume=resume, overwrite=overwrite, given=given, callback=reporter,
+                            on_change=on_change)
     finally:
         reporter.close()
     if rank != 0:

@@ -10,22 +10,12 @@ import pytest
 import yaml
 
 import harvestcli
-
-
-
 from tests.conftest import tiny_disc_coco as _tiny  # noqa: E402
 
 SMALL = ["--batch", "2", "--imgsz", "64", "--device", "cpu", "--threads", "1", "--workers", "0", "--no-progress"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def bundled_weights(name: str) -> Path:
@@ -52,7 +42,7 @@ def test_default_init_is_the_bundled_detector(tmp_path, run_cli):
 
 def test_init_resolution():
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.train.detector import TrainConfig, resolve_init
+    from harvestcli.core.train.config import TrainConfig, resolve_init
 
     def init(**kw) -> str:
         return resolve_init(TrainConfig(data=["x.json"], out="o", **kw))
@@ -73,7 +63,8 @@ def test_init_resolution():
 def test_warmup_scales_to_a_small_run(tmp_path):
     """A fixed 100-step warm-up is 50 epochs of 2 batches: the learning rate must reach --lr within a few epochs
     (and at once in a run too short to warm up)."""
-    from harvestcli.core.train.detector import TrainConfig, train
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.detector import train
 
     data = _tiny(tmp_path / "d", n=4)
     run = tmp_path / "r"
@@ -85,7 +76,8 @@ def test_warmup_scales_to_a_small_run(tmp_path):
 
 
 def test_warmup_length():
-    from harvestcli.core.train.detector import TrainConfig, lr_at, warmup_steps
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.schedule import lr_at, warmup_steps
 
     cfg = TrainConfig(data=["x.json"], out="o", epochs=30)
     n = warmup_steps(cfg, batches=2)  # 3 epochs at most

@@ -65,7 +65,7 @@ class ModelFitConfig:
 def load_seed(seed: str | Path):
     """The seed Dataset with absolute image paths; InputError (naming the seed) for no boxes or missing images."""
     from harvestcli.core.io.formats import load_dataset
-    from harvestcli.core.train.detector import _check_images, merge_datasets
+    from harvestcli.core.train.data import _check_images, merge_datasets
 
     seed = Path(seed)
     if not seed.is_file():

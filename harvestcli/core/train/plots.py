@@ -12,8 +12,9 @@ download), each written atomically into the run folder:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -145,11 +146,11 @@ def results_image(rows: Sequence[dict[str, Any]], *, series: Sequence[tuple[str,
 def write_results(out: str | Path, rows: Sequence[dict[str, Any]], *, best_epoch: int | None, dasnet: bool) -> None:
     """RUN/results.csv and RUN/results.png (each atomically) from the epochs' rows (metrics.csv's)."""
     from harvestcli.core.io.images import write_image
-    from harvestcli.core.train.detector import _write_csv
+    from harvestcli.core.train.run_folder import write_csv
 
     series = results_series(dasnet=dasnet)
     metric_keys = [k for k, _ in METRIC_SERIES + SEG_METRIC_SERIES]
-    _write_csv(Path(out) / RESULTS_CSV, list(rows), columns=("epoch",) + tuple(k for k, _ in series))
+    write_csv(Path(out) / RESULTS_CSV, list(rows), columns=("epoch",) + tuple(k for k, _ in series))
     write_image(Path(out) / RESULTS_NAME, results_image(rows, series=series, best_epoch=best_epoch,
                                                         metric_keys=metric_keys))
 
@@ -243,7 +244,7 @@ def _predict_with_best(model, *, best_path: Path, gt, samples, model_config, con
     import copy
 
     from harvestcli.core.nn.checkpoint import load_checkpoint
-    from harvestcli.core.train.detector import validate
+    from harvestcli.core.train.validate import validate
 
     best = copy.deepcopy(model)
     best.load_state_dict(load_checkpoint(best_path)["model"])

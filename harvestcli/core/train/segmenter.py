@@ -1,4 +1,4 @@
-"""What `nn.train.train` does differently for DaSNet-v1/v2 (`--model dasnet-v1|dasnet-v2`): one `SegTask` the
+"""What `train.detector.train` does differently for DaSNet-v1/v2 (`--model dasnet-v1|dasnet-v2`): one `SegTask` the
 training loop asks for the model settings, the dataset and collate function, the per-epoch freezing and loss
 switches (schedules M1/M2, `--freeze-epochs`), the loss, and the validation metrics.
 
@@ -11,26 +11,32 @@ on the images with a semantic map.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from harvestcli.core.errors import InputError, UsageError
-from harvestcli.core.nn.modeling.dasnet import SCHEDULES, VARIANTS, frozen_modules, set_trainable
+from harvestcli.core.nn.data.segmentation import (
+    SegAugmentConfig,
+    SegSample,
+    SegTrainDataset,
+    seg_collate,
+    seg_samples_from_dataset,
+)
 from harvestcli.core.nn.losses.detection import LossConfig
-from harvestcli.core.nn.data.segmentation import (SegAugmentConfig, SegSample, SegTrainDataset, seg_collate,
-                                         seg_samples_from_dataset)
 from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
+from harvestcli.core.nn.modeling.dasnet import SCHEDULES, VARIANTS, frozen_modules, set_trainable
 from harvestcli.core.records import Annotation, Dataset
 
 Callback = Callable[[dict[str, Any]], None]
 EXTRA_COLUMNS = ("loss_mask", "loss_sem", "iou_mask", "iou_apple", "iou_branch", "miou")
 METRIC_KEYS = ("iou_mask", "iou_apple", "iou_branch", "miou")
-MASK_BOX_CHANNELS = 16  # DaSNet-v2 trained here: its mask decoder also reads the box's pixels (nn.mask_head)
+MASK_BOX_CHANNELS = 16  # DaSNet-v2 trained here: its mask decoder also reads the box's pixels (nn.modeling.mask_head)
 # ... inside the detected box scaled by this: room for the mask past a box that cuts the fruit short (the loss
-# trains the decoder on the network's own boxes, nn.seg_losses)
+# trains the decoder on the network's own boxes, nn.losses.segmentation)
 MASK_BOX_SCALE = 1.15
 
 
@@ -201,13 +207,13 @@ def validate_segmentation(model: torch.nn.Module, *, gt: Dataset, model_config, 
                           callback: Callback | None = None, keep: dict | None = None) -> dict[str, Any]:
     """Box, mask and semantic metrics of `model` on `gt` (see the module docstring); `keep` gets the
     predictions ("pred")."""
+    from harvestcli.core.detect.predictor import PredictConfig
     from harvestcli.core.io.formats.coco import rle_from_mask
     from harvestcli.core.metrics import evaluate_detection
     from harvestcli.core.metrics.semantic import confusion, iou_from_confusion
     from harvestcli.core.nn.data.detection import read_rgb
     from harvestcli.core.nn.data.segmentation import read_semantic
-    from harvestcli.core.detect.predictor import PredictConfig
-    from harvestcli.core.segment.predictor import Segmenter, decode_outputs
+    from harvestcli.core.segment import Segmenter, decode_outputs
 
     was_training = model.training
     samples = seg_samples_from_dataset(gt, category_ids=model_config.category_ids)

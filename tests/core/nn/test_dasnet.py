@@ -287,7 +287,7 @@ def test_rles_from_masks_equal_pycocotools_per_mask():
 
     from harvestcli.core.io.formats.coco import mask_from_rle, rle_from_mask
     from harvestcli.core.nn.modeling.mask_head import empty_masks
-    from harvestcli.core.segment.predictor import rles_from_masks
+    from harvestcli.core.segment.rle import rles_from_masks
 
     h, w = 48, 64
     rng = np.random.default_rng(0)
@@ -396,7 +396,7 @@ def test_losses_only_where_labels_exist(model):
 
 def test_v2_detection_loss_is_the_focal_form():
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig
+    from harvestcli.core.train.config import TrainConfig
 
     c = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2")).loss_config()
     assert (c.det.alpha, c.det.beta, c.det.gamma, c.det.neg_form) == (8.0, 0.5, 2.0, "focal") and c.branch_only
@@ -424,7 +424,7 @@ def _frozen(modules) -> bool:
 
 def test_m2_schedule_freezes_in_two_phases():
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig
+    from harvestcli.core.train.config import TrainConfig
 
     net = build_model(_cfg("dasnet-v1", variant="B"))
     task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
@@ -443,7 +443,7 @@ def test_m2_schedule_freezes_in_two_phases():
 
 def test_v2_backbone_frozen_for_the_first_epochs():
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig
+    from harvestcli.core.train.config import TrainConfig
 
     net = build_model(_cfg("dasnet-v2"))
     cfg = TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6, pretrained="bb.pt")
@@ -463,7 +463,7 @@ def test_v2_backbone_frozen_for_the_first_epochs():
 
 def test_bad_dasnet_options():
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.train.detector import TrainConfig
+    from harvestcli.core.train.config import TrainConfig
 
     with pytest.raises(UsageError, match="variant"):
         TrainConfig(data=["x"], out="o", model="dasnet-v1", variant="D")
@@ -476,7 +476,7 @@ def test_bad_dasnet_options():
 # -- semantic decoding ----------------------------------------------------------------------------------------------
 
 def test_semantic_decode_undoes_the_letterbox():
-    from harvestcli.core.segment.predictor import semantic_from_logits, v1_instance_masks
+    from harvestcli.core.segment.decode import semantic_from_logits, v1_instance_masks
 
     # a 40x80 image letterboxed into 64x64 at scale 0.8: rows 16..48 hold it
     logits = torch.zeros(3, 64, 64)
@@ -493,7 +493,7 @@ def test_semantic_decode_undoes_the_letterbox():
 
 
 def test_v2_semantic_composes_branches_and_apple_masks():
-    from harvestcli.core.segment.predictor import decode_outputs
+    from harvestcli.core.segment.decode import decode_outputs
     from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
 
     torch.manual_seed(0)
@@ -522,7 +522,7 @@ def test_v2_mask_covers_the_scaled_box():
     """With mask_box_scale > 1 the mask is decoded in, and pasted into, the detected box scaled about its centre:
     an all-mask decoder fills that larger box; the reported box stays the detected one."""
     from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
-    from harvestcli.core.segment.predictor import decode_outputs
+    from harvestcli.core.segment.decode import decode_outputs
 
     torch.manual_seed(0)
     cfg = _cfg("dasnet-v2", mask_box_channels=8, mask_box_scale=1.5)
@@ -583,7 +583,8 @@ def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale, min_iou_mask)
 def test_train_loop_on_mixed_labels(tmp_path):
     """`train` with --model dasnet-v2 on synthetic-like frames + box-only tiles: runs, writes the DaSNet columns."""
     from harvestcli.core.nn.checkpoint import load_model
-    from harvestcli.core.train.detector import TrainConfig, train
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.detector import train
 
     synth = make_seg_dataset(tmp_path / "s", n=3)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)
@@ -603,7 +604,8 @@ def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
     """M2 freezes detection after freeze_epochs, so box F1 cannot improve then; best.pt must still be an epoch
     whose segmentation heads have trained, not the last detection-only epoch."""
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig, train
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.detector import train
 
     task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
     assert [task.best_eligible(e) for e in (1, 2, 3)] == [False, False, True]
@@ -618,7 +620,8 @@ def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
 
 def test_best_epoch_rule_for_m2_and_plain_runs():
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig, _improves
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.detector import _improves
 
     m2 = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=4, freeze_epochs=2))
     rows = [{"epoch": 1, "f1": 0.5, "miou": 0.1}, {"epoch": 2, "f1": 0.6, "miou": 0.1},
@@ -703,7 +706,7 @@ def test_mask_lovasz_adds_to_the_mask_term_only():
 
 def test_mask_only_options_are_checked():
     from harvestcli.core.errors import UsageError
-    from harvestcli.core.train.detector import TrainConfig
+    from harvestcli.core.train.config import TrainConfig
 
     with pytest.raises(UsageError, match="--init"):
         TrainConfig(data=["x"], out="o", model="dasnet-v2", mask_only=True)
@@ -718,7 +721,8 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
     statistics included) is --init's, so the predictions' boxes and scores are too; best epoch by mask IoU."""
     from harvestcli.core.nn.checkpoint import load_model
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig, _improves, train
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.detector import _improves, train
 
     synth = make_seg_dataset(tmp_path / "s", n=3)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)  # box-only frames: left out
@@ -750,7 +754,8 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
 
 def test_mask_only_needs_a_dasnet_v2_of_the_same_design(tmp_path):
     from harvestcli.core.errors import InputError
-    from harvestcli.core.train.detector import TrainConfig, train
+    from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.detector import train
 
     synth = make_seg_dataset(tmp_path / "s", n=2)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)
@@ -775,7 +780,7 @@ def test_min_visible_decides_which_cut_box_only_objects_stay_targets(tmp_path):
     from harvestcli.core.errors import UsageError
     from harvestcli.core.nn.data.segmentation import SegAugmentConfig, SegSample, make_training_example
     from harvestcli.core.train.segmenter import SegTask
-    from harvestcli.core.train.detector import TrainConfig
+    from harvestcli.core.train.config import TrainConfig
 
     cv2.imwrite(str(tmp_path / "t.png"), np.full((128, 128, 3), 90, np.uint8))
     xs = np.arange(4) * 32.0 + 1

@@ -13,7 +13,8 @@ import torch
 
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.nn.checkpoint import export_weights, load_checkpoint, load_model
-from harvestcli.core.train.detector import TrainConfig, train
+from harvestcli.core.train.config import TrainConfig
+from harvestcli.core.train.detector import train
 
 TINY = dict(epochs=2, batch=2, imgsz=64, width=0.25, warmup_iters=2, threads=1, val_fraction=0.34, seed=1)
 
@@ -76,7 +77,7 @@ def test_resume_is_bit_exact(tmp_path, tiny_dataset):
 def test_keep_epochs_keeps_every_epochs_weights(tmp_path, tiny_dataset):
     """--keep-epochs: weights/epochNNN.pt of every epoch, each the state that epoch ended with (the last one equals
     last.pt); without it only best.pt and last.pt."""
-    from harvestcli.core.train.detector import epoch_weights_path
+    from harvestcli.core.train.run_folder import epoch_weights_path
 
     kept, plain = tmp_path / "kept", tmp_path / "plain"
     train(TrainConfig(data=[str(tiny_dataset)], out=str(kept), keep_epochs=True, **TINY))

@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 
 from harvestcli.core.train import plots
-from harvestcli.core.train.detector import TrainConfig, train
+from harvestcli.core.train.config import TrainConfig
+from harvestcli.core.train.detector import train
 
 TINY = dict(epochs=2, batch=2, imgsz=64, width=0.25, warmup_iters=2, threads=1, val_fraction=0.34, seed=1)
 

@@ -4,18 +4,9 @@ import json
 
 import pytest
 
-
 from tests.conftest import tiny_disc_coco as _tiny  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def test_train_one_epoch_writes_run(tmp_path, run_cli):

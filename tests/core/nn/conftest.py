@@ -38,13 +38,8 @@ def tiny_dataset(tmp_path: Path) -> Path:
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread):
+    """Every test here runs torch on one thread (tests/conftest.py: one_torch_thread)."""
 
 
 @pytest.fixture

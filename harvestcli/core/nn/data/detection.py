@@ -8,9 +8,10 @@ Determinism: every random choice for sample `index` in epoch `epoch` comes from
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch

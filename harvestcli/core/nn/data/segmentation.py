@@ -13,9 +13,10 @@ Determinism as `nn.data`: every random choice for sample `index` in epoch `epoch
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -16,8 +16,8 @@ Terms (each summed and divided by the batch size, as YOLOv3):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 import torch.nn.functional as F

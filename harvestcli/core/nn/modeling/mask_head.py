@@ -17,7 +17,7 @@ use this one affine map, so a mask resampled from the image and pasted back land
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

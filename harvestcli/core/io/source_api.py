@@ -1,4 +1,6 @@
-"""What every frame source shares: `SourceOptions` (how to read a SOURCE) and the `Source` interface.
+"""What every frame source shares: `SourceOptions` (how to read a SOURCE), the `Source` interface and the shape of
+what `Source.info()` returns (`SourceInfo`: `ImagesInfo` or `RecordingInfo`, plain JSON-able dicts that
+`harvest info` renders and prints with --json; a key absent from a TypedDict here is absent from the output).
 
 Image folders and COCO data sets (`sources.py`) and recordings (`recording/source.py`) implement `Source`; this
 module imports none of them, so each can import it without a circle. `sources.py` re-exports these names.
@@ -10,7 +12,7 @@ import abc
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 from harvestcli.core.errors import UsageError
 from harvestcli.core.progress import ProgressFn
@@ -49,6 +51,73 @@ class SourceOptions:
             raise UsageError(f"--end ({self.end_s}) is before --start ({self.start_s})")
 
 
+class ImagesInfo(TypedDict, total=False):
+    """`info()` of an image folder or a COCO data set's images (sizes from a sample of at most 50 headers)."""
+
+    format: str  # 'images' or 'coco'
+    path: str
+    images: int
+    image_sizes: dict[str, int]  # 'WxH' -> images of that size in the sample
+    sample_size: int
+    unreadable_in_sample: int
+    unreadable: list[dict[str, str]]  # {file, problem}
+    depth_dir: str | None
+    intrinsics: dict[str, Any] | None  # CameraIntrinsics.to_dict()
+    rgbd: bool
+    skipped: list[dict[str, str]]  # {file, problem}: image-named FIFOs, sockets, devices (folders only)
+
+
+class TopicRow(TypedDict, total=False):
+    """One topic of a recording in `RecordingInfo.topics`; role is color, depth, camera_info, undecodable or other."""
+
+    topic: str
+    type: str
+    count: int
+    role: str
+    problem: str
+    encoding: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+class RgbdPairing(TypedDict, total=False):
+    """How a recording's frames pair colour with depth (`RecordingInfo.rgbd`)."""
+
+    color_topic: str
+    depth_topic: str
+    info_topic: str | None
+    max_dt_s: float
+    first_stamp_dt_s: float | None  # how far apart the first colour and depth stamps are: a hint for --max-dt
+    registration: dict[str, Any]  # {depth_info_topic, extrinsics}: depth from another camera
+
+
+class RecordingInfo(TypedDict, total=False):
+    """`info()` of a recording (ROS1 bag, ROS2 bag, MCAP log)."""
+
+    format: str  # 'ros1', 'ros2' or 'mcap'
+    path: str
+    storage: str
+    compression: str | None
+    message_count: int
+    start_ns: int
+    end_ns: int
+    duration_s: float
+    topics: list[TopicRow]
+    undecodable: dict[str, str]
+    rgbd: RgbdPairing | None
+    frames: int | None
+    problem: str | None  # why no frames can be read (no or ambiguous image topics)
+    color_topic: str
+    info_topic: str | None
+
+
+SourceInfo = ImagesInfo | RecordingInfo
+
+
 class Source(abc.ABC):
     """A readable SOURCE. `frames()` may be called more than once; each call streams from the start."""
 
@@ -61,7 +130,7 @@ class Source(abc.ABC):
         """Frames in order, after the selection options (every/start/end/limit) are applied."""
 
     @abc.abstractmethod
-    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+    def info(self, *, progress: ProgressFn | None = None) -> SourceInfo:
         """What the source holds, JSON-able: format, counts, topics, sizes, RGB-D pairing. `progress` wraps a
         per-image loop, where there is one (see `core.progress`)."""
 

@@ -13,7 +13,6 @@ import os
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.io.documents import load_document
@@ -21,7 +20,7 @@ from harvestcli.core.io.formats.coco import dataset_image_dir, image_search_dirs
 from harvestcli.core.io.images import IMAGE_SUFFIXES, read_color, read_depth
 from harvestcli.core.io.intrinsics import load_intrinsics
 from harvestcli.core.io.kinds import RECORDING_KINDS, detect_kind, regular_file_problem
-from harvestcli.core.io.source_api import Source, SourceOptions, select_by_index, selected_count
+from harvestcli.core.io.source_api import ImagesInfo, Source, SourceOptions, select_by_index, selected_count
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import CameraIntrinsics, Dataset, Frame
 
@@ -156,7 +155,7 @@ class _ImageListSource(Source):
                 return
             yield self._frame(key, image_path)
 
-    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+    def info(self, *, progress: ProgressFn | None = None) -> ImagesInfo:
         from harvestcli.core.io.images import probe_image
 
         sizes: dict[str, int] = {}
@@ -239,7 +238,7 @@ class ImageFolderSource(_ImageListSource):
             raise InputError(self.path, f"folder holds no images ({', '.join(IMAGE_SUFFIXES)}){hint}{also}")
         return [(p.relative_to(self.path).as_posix(), p) for p in files]
 
-    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+    def info(self, *, progress: ProgressFn | None = None) -> ImagesInfo:
         out = super().info(progress=progress)
         if getattr(self, "skipped", None):
             out["skipped"] = [{"file": key, "problem": problem} for key, problem in self.skipped]

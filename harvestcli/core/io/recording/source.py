@@ -28,7 +28,7 @@ from harvestcli.core.io.kinds import regular_file_problem
 from harvestcli.core.io.recording._types import TopicEntry
 from harvestcli.core.io.recording.pairing import Pending, StreamState, paired_frames
 from harvestcli.core.io.recording.topics import TopicPlan, choose_topics, is_depth, strip_slash
-from harvestcli.core.io.source_api import Source, SourceOptions, selected_count
+from harvestcli.core.io.source_api import RecordingInfo, RgbdPairing, Source, SourceOptions, TopicRow, selected_count
 from harvestcli.core.progress import ProgressFn
 from harvestcli.core.records import CameraIntrinsics, Frame
 
@@ -378,7 +378,7 @@ class RecordingSource(Source):
 
     # -- info ---------------------------------------------------------------------------------------------
 
-    def info(self, *, progress: ProgressFn | None = None) -> dict[str, Any]:
+    def info(self, *, progress: ProgressFn | None = None) -> RecordingInfo:
         """Topics, counts and the first message of each image/CameraInfo topic: read from the index and one
         message per topic, no per-frame loop, so `progress` is accepted and not called."""
         from harvestcli.core.io.recording.image_msgs import IMAGE_TYPES, INFO_TYPES, image_size
@@ -388,7 +388,7 @@ class RecordingSource(Source):
                                and t.name not in self.undecodable])
         rows = []
         for t in self.topics:
-            row: dict[str, Any] = {"topic": t.name, "type": t.msgtype, "count": t.count}
+            row: TopicRow = {"topic": t.name, "type": t.msgtype, "count": t.count}
             if t.name in self.undecodable:
                 row["role"], row["problem"] = "undecodable", self.undecodable[t.name]
             elif t.msgtype in IMAGE_TYPES:
@@ -411,7 +411,7 @@ class RecordingSource(Source):
                 row["role"] = "other"
             rows.append(row)
         duration_ns = max(self.end_ns - self.start_ns, 0)
-        out: dict[str, Any] = {
+        out: RecordingInfo = {
             "format": self.kind,
             "path": str(self.path),
             "storage": self.storage,
@@ -433,7 +433,7 @@ class RecordingSource(Source):
                 first_c, first_d = self._first_view.get(plan.color), self._first_view.get(plan.depth)
                 gap = abs(first_c.stamp_ns - first_d.stamp_ns) / 1e9 if first_c and first_d and \
                     first_c.stamp_ns and first_d.stamp_ns else None
-                out["rgbd"] = {
+                rgbd: RgbdPairing = {
                     "color_topic": plan.color,
                     "depth_topic": plan.depth,
                     "info_topic": plan.info or plan.depth_info or plan.color_info,
@@ -441,11 +441,12 @@ class RecordingSource(Source):
                     # how far apart the first colour and depth stamps are: a hint for --max-dt
                     "first_stamp_dt_s": None if gap is None else round(gap, 6),
                 }
+                out["rgbd"] = rgbd
                 out["info_topic"] = plan.info or plan.depth_info or plan.color_info
                 registration = self._registration(plan)
                 if registration is not None:  # colour intrinsics; depth moved into the colour camera
-                    out["info_topic"] = out["rgbd"]["info_topic"] = plan.info or plan.color_info
-                    out["rgbd"]["registration"] = {"depth_info_topic": plan.depth_info, "extrinsics": (
+                    out["info_topic"] = rgbd["info_topic"] = plan.info or plan.color_info
+                    rgbd["registration"] = {"depth_info_topic": plan.depth_info, "extrinsics": (
                         None if registration[1] is None else registration[1].origin)}
             else:
                 out["info_topic"] = plan.info or plan.color_info

@@ -1,7 +1,8 @@
 """build-octree's inputs beside the frames: the predictions' masks per frame key, and fruits.json's spheres.
 
-fruits.json is read and validated by the one fruits.json reader, `planning.inputs.fruits_from_doc` (plan's
-input; build-octree keeps its ok fruits' centres and radii as clearance spheres).
+fruits.json is validated by the one fruits.json reader, `planning.inputs.fruits_from_doc` (plan's input, the
+stricter of the two readers there were; build-octree keeps its ok fruits' centres and radii as clearance
+spheres). The file itself is read as before (`formats.coco.read_json`), so its read errors read as they did.
 """
 
 from __future__ import annotations
@@ -80,9 +81,10 @@ class Predictions:
 
 def load_fruits(path: str | os.PathLike[str]) -> dict[str, list[FruitSphere]]:
     """fruits.json (SPEC §2) → {frame key: [FruitSphere]} of the fruits with status ok, camera frame."""
-    from harvestcli.core.planning.inputs import load_fruits as load_fruit_frames
+    from harvestcli.core.io.formats.coco import read_json
 
-    return spheres_from_frames(load_fruit_frames(path))
+    p = Path(path)
+    return spheres_from_doc(read_json(p), path=p)
 
 
 def spheres_from_doc(data: Any, *, path: Path | None = None) -> dict[str, list[FruitSphere]]:

@@ -21,13 +21,15 @@ class TopicEntry(NamedTuple):
 
 class RecordingReader(Protocol):
     """What `RecordingSource` asks of a reader: open with `with`, list topics, stream raw payloads in log-time
-    order and decode them per topic. Payloads are opaque to the caller (each reader's own form)."""
+    order and decode them per topic. Payloads are opaque to the caller (each reader's own form). A reader may also
+    list `undecodable` topics (topic -> why), as `RosbagReader` does; the caller reads it with getattr."""
 
     path: Path
     storage: str
     compression: str | None
-    message_count: int
-    undecodable: dict[str, str]  # topic -> why its messages cannot be decoded
+
+    @property
+    def message_count(self) -> int: ...
 
     @property
     def start_ns(self) -> int: ...

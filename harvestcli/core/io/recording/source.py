@@ -25,7 +25,7 @@ from typing import Any
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.kinds import regular_file_problem
-from harvestcli.core.io.recording._types import TopicEntry
+from harvestcli.core.io.recording._types import RecordingReader, TopicEntry
 from harvestcli.core.io.recording.pairing import Pending, StreamState, paired_frames
 from harvestcli.core.io.recording.topics import TopicPlan, choose_topics, is_depth, strip_slash
 from harvestcli.core.io.source_api import RecordingInfo, RgbdPairing, Source, SourceOptions, TopicRow, selected_count
@@ -116,7 +116,7 @@ class RecordingSource(Source):
 
     # -- reader -------------------------------------------------------------------------------------------
 
-    def _open(self) -> Any:
+    def _open(self) -> RecordingReader:
         if self.kind == "mcap":
             from harvestcli.core.io.recording.mcap import McapLogReader
 

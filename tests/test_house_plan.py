@@ -22,6 +22,7 @@ from __future__ import annotations
 import ast
 import collections
 import functools
+import re
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,7 @@ PACKAGE = REPO / "harvestcli"
 MAX_LINES = 500
 LONG_FILE_MARKER = "Longer than 500 lines because"
 CORE_MUST_NOT_IMPORT = ("harvestcli.commands", "harvestcli.cli", "typer", "rich")
+RELATIVE_HINT = re.compile(r"^\s*from\s+\.", re.MULTILINE)
 
 
 def _module_name(path: Path) -> str:
@@ -44,11 +46,12 @@ MODULES: dict[str, Path] = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.
 TREES: dict[str, ast.Module] = {m: ast.parse(p.read_text(encoding="utf-8"), str(p)) for m, p in MODULES.items()}
 
 
-def _imported_names(mod: str, tree: ast.Module) -> list[tuple[int, str]]:
+@functools.cache
+def _imported_names(mod: str) -> list[tuple[int, str]]:
     """(line, dotted name) of every import anywhere in the module; relative ones resolved against `mod`."""
     is_pkg = MODULES[mod].name == "__init__.py"
     out = []
-    for node in ast.walk(tree):
+    for node in ast.walk(TREES[mod]):
         if isinstance(node, ast.Import):
             out += [(node.lineno, a.name) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -74,8 +77,8 @@ def _own_module(name: str) -> str | None:
 @functools.cache
 def _module_graph() -> dict[str, set[str]]:
     graph: dict[str, set[str]] = collections.defaultdict(set)
-    for mod, tree in TREES.items():
-        for _, name in _imported_names(mod, tree):
+    for mod in TREES:
+        for _, name in _imported_names(mod):
             target = _own_module(name)
             if target and target != mod:
                 graph[mod].add(target)
@@ -186,10 +189,10 @@ def test_no_import_circle_between_core_stage_packages():
 
 def test_core_never_imports_commands_cli_typer_or_rich():
     found = []
-    for mod, tree in TREES.items():
+    for mod in TREES:
         if not (mod == "harvestcli.core" or mod.startswith("harvestcli.core.")):
             continue
-        for line, name in _imported_names(mod, tree):
+        for line, name in _imported_names(mod):
             if any(name == bad or name.startswith(bad + ".") for bad in CORE_MUST_NOT_IMPORT):
                 found.append(f"{MODULES[mod].relative_to(REPO)}:{line}: imports {name}")
     assert not found, "core must not import the CLI layer:\n" + "\n".join(found)
@@ -212,7 +215,11 @@ def test_no_file_over_500_lines_without_a_reason():
 def test_no_relative_imports(folder):
     found = []
     for path in sorted((REPO / folder).rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        text = path.read_text(encoding="utf-8")
+        if not RELATIVE_HINT.search(text):  # parse only the files that may have one: a third of a second saved
+            continue
+        tree = TREES.get(_module_name(path)) if folder == "harvestcli" else None
+        for node in ast.walk(tree or ast.parse(text, str(path))):
             if isinstance(node, ast.ImportFrom) and node.level:
                 found.append(f"{path.relative_to(REPO)}:{node.lineno}: from {'.' * node.level}{node.module or ''}")
     assert not found, "relative imports (the house plan has absolute ones only):\n" + "\n".join(found)

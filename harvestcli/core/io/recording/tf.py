@@ -160,6 +160,14 @@ class TfBuffer:
             path.append(prev[path[-1]])  # type: ignore[arg-type]
         return path  # target … source
 
+    def connected(self, target: str, source: str) -> bool:
+        """Whether both frames are known and linked by a chain of transforms."""
+        try:
+            self._path(_strip(target), _strip(source))
+        except GeometryError:
+            return False
+        return True
+
     def lookup(self, target: str, source: str, stamp_ns: int) -> np.ndarray:
         """T_target_source at `stamp_ns` (maps points in `source` into `target`), (4, 4)."""
         target, source = _strip(target), _strip(source)

@@ -22,6 +22,11 @@ def _is_recording(source: Any) -> bool:
     return hasattr(source, "_open") and hasattr(source, "topics")
 
 
+def _needs_recording(source: Any) -> InputError:
+    return InputError(getattr(source, "path", None), "transforms from /tf need a recording (bag or MCAP) as SOURCE; "
+                                                     "give --poses robot.yaml with frames instead")
+
+
 class RobotPoses:
     """T_base_camera = T_base_ee · T_ee_camera from robot.yaml (the plan's reader and pose source)."""
 
@@ -32,8 +37,11 @@ class RobotPoses:
         self.robot = load_robot(path)
         self.frame_id = self.robot.base_frame
         recording = None
-        if self.robot.tf_topic is not None and _is_recording(source):
-            recording = Path(source.path)  # the frames' own recording: their stamps are its stamps
+        if self.robot.tf_topic is not None:
+            if _is_recording(source):
+                recording = Path(source.path)  # the frames' own recording: their stamps are its stamps
+            elif self.robot.recording is None:
+                raise _needs_recording(source)
         self.poses = PoseSource(self.robot, recording=recording)
         self._prepared = False
 
@@ -53,19 +61,21 @@ class TfPoses:
         from harvestcli.core.io.recording.tf import read_tf
 
         if not _is_recording(source):
-            raise InputError(getattr(source, "path", None), "transforms from /tf need a recording (bag or MCAP) "
-                                                            "as SOURCE; give --poses robot.yaml with frames instead")
+            raise _needs_recording(source)
         if not any(t.name.lstrip("/") in ("tf", "tf_static") for t in source.topics):
             raise InputError(source.path, "the recording has no /tf or /tf_static topic")
         self.tf = read_tf(source.path)
         self.frame_id = base_frame
 
     def T_ref_camera(self, key: str, stamp_ns: int, *, camera_frame: str) -> np.ndarray:  # noqa: N802
+        base, camera = self.frame_id.lstrip("/"), camera_frame.lstrip("/")
+        if not self.tf.connected(base, camera):
+            raise InputError(self.tf.source, f"/tf holds no chain from {base!r} to {camera!r} (frames: "
+                                             f"{', '.join(self.tf.frames)})")
         try:
-            return self.tf.lookup(self.frame_id, camera_frame, stamp_ns)
+            return self.tf.lookup(base, camera, stamp_ns)
         except GeometryError as err:
-            raise InputError(self.tf.source, f"T_{self.frame_id}_{camera_frame} of frame {key} at stamp "
-                                             f"{stamp_ns}: {err}") from None
+            raise InputError(self.tf.source, f"T_{base}_{camera} of frame {key} at stamp {stamp_ns}: {err}") from None
 
 
 def camera_poses(poses: str, *, source: Any, base_frame: str = "base") -> RobotPoses | TfPoses:

@@ -8,8 +8,18 @@ from typing import Annotated, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, SourceArg, SourceParams
-from harvestcli.commands._options import finite, many_sources, positive, source_params
+from harvestcli.commands._options import (
+    JsonFlag,
+    NoProgress,
+    OutDir,
+    Overwrite,
+    SourceArg,
+    SourceParams,
+    finite,
+    many_sources,
+    positive,
+    source_params,
+)
 
 app = typer.Typer()
 
@@ -45,9 +55,8 @@ def build_octree(
     Example: harvest build-octree samples/synth/annotations.json --predictions samples/synth/annotations.json
     --depth-dir samples/synth/depth --intrinsics samples/synth/camera.yaml --limit 1 --out ws
     """
+    from harvestcli.core.octree.workspace import WorkspaceConfig, run_build_octree
     from harvestcli.core.paths import claim_output_dir, claim_output_file
-    from harvestcli.core.octree.workspace import run_build_octree
-    from harvestcli.core.octree.workspace import WorkspaceConfig
 
     claim_output_dir(out, "build-octree", overwrite=overwrite)  # a wrong-kind or used output fails now, not later
     if mcap_out is not None:

@@ -8,7 +8,8 @@ ROS messages use (x, y, z, w).
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

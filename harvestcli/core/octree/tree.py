@@ -13,14 +13,21 @@ boxes), `workspace/` (the build-octree stage that uses all of them).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
 import numpy as np
 
 from harvestcli.core.errors import GeometryError
 from harvestcli.core.octree import bt
-from harvestcli.core.octree.keys import TREE_DEPTH, TREE_MAX_VAL, centers_from_keys, keys_from_morton, keys_from_points, morton_from_keys
+from harvestcli.core.octree.keys import (
+    TREE_DEPTH,
+    TREE_MAX_VAL,
+    centers_from_keys,
+    keys_from_morton,
+    keys_from_points,
+    morton_from_keys,
+)
 
 CLASS_NAMES: tuple[str, ...] = ("branch", "leaf", "other")
 FREE_CLASS = 255  # class id of free leaves (log-odds mode)
@@ -117,7 +124,7 @@ class Octree:
     @classmethod
     def from_keys(cls, keys: np.ndarray, *, resolution_m: float, occupied: np.ndarray | None = None,
                   counts: np.ndarray | None = None, class_ids: np.ndarray | None = None,
-                  log_odds: np.ndarray | None = None) -> "Octree":
+                  log_odds: np.ndarray | None = None) -> Octree:
         """Leaves given by (M, 3) unique keys (any order) and optional per-leaf values."""
         keys = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
         codes = morton_from_keys(keys)
@@ -145,13 +152,13 @@ class Octree:
     def centers_m(self) -> np.ndarray:
         return centers_from_keys(self.keys, resolution_m=self.resolution_m)
 
-    def subset(self, keep: np.ndarray) -> "Octree":
+    def subset(self, keep: np.ndarray) -> Octree:
         keep = np.asarray(keep)
         return Octree(resolution_m=self.resolution_m, codes=self.codes[keep], occupied=self.occupied[keep],
                       counts=self.counts[keep], class_ids=self.class_ids[keep],
                       log_odds=None if self.log_odds is None else self.log_odds[keep])
 
-    def occupied_only(self) -> "Octree":
+    def occupied_only(self) -> Octree:
         return self.subset(self.occupied)
 
     # hierarchy -----------------------------------------------------------------------------------------------

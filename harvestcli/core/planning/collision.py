@@ -40,10 +40,10 @@ class Obstacles:
         return len(self.ids)
 
     @staticmethod
-    def empty() -> "Obstacles":
+    def empty() -> Obstacles:
         return Obstacles((), (), np.zeros((0, 3)), np.zeros((0, 3)))
 
-    def concat(self, other: "Obstacles") -> "Obstacles":
+    def concat(self, other: Obstacles) -> Obstacles:
         return Obstacles(self.ids + other.ids, self.classes + other.classes,
                          np.vstack([self.min_m, other.min_m]), np.vstack([self.max_m, other.max_m]))
 

@@ -19,11 +19,10 @@ import numpy as np
 
 from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import rotation_from_angles, transform_from_any
-from harvestcli.core.records import MAX_MAGNITUDE, sane_number
-
 from harvestcli.core.planning.collision import Obstacles, transform_boxes
 from harvestcli.core.planning.planner import FruitTarget, camera_pose
 from harvestcli.core.planning.robot import RobotConfig
+from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 
 @dataclass(frozen=True, kw_only=True)

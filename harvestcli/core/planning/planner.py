@@ -44,7 +44,6 @@ from typing import Any
 import numpy as np
 
 from harvestcli.core.errors import GeometryError
-
 from harvestcli.core.planning import ur5
 from harvestcli.core.planning.collision import Obstacles, capsule_hits
 from harvestcli.core.planning.order import path_cost, plan_order

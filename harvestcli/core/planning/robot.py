@@ -43,9 +43,8 @@ import numpy as np
 
 from harvestcli.core.errors import GeometryError, InputError
 from harvestcli.core.geometry.transforms import transform_from_any
-from harvestcli.core.records import MAX_MAGNITUDE, sane_number
-
 from harvestcli.core.planning.ur5 import DEFAULT_JOINT_LIMITS_RAD
+from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 UR5_HOME_JOINTS_RAD = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
 ARMS = ("ur5", "none")

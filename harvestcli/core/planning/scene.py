@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from harvestcli.core.geometry.transforms import quat_xyzw_from_matrix, transform_from
-
 from harvestcli.core.planning.collision import Obstacles
 
 TOPIC = "/plan/scene"

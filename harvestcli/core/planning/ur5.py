@@ -76,7 +76,7 @@ def inverse_all(T_base_tool0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # n
     single = T.ndim == 2
     T = T.reshape(-1, 4, 4)  # noqa: N806
     n = T.shape[0]
-    d1, d4, d5, d6 = D[0], D[3], D[4], D[5]
+    d4, d6 = D[3], D[5]
     a2, a3 = A[1], A[2]
 
     # θ1: the wrist centre P05 lies d6 behind the flange along its z axis.

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from harvestcli.core import octree as ot
-from harvestcli.core.octree import tree as tree_module
 from harvestcli.core.geometry.transforms import apply, invert, rot_y, rot_z, transform_from
+from harvestcli.core.octree import tree as tree_module
 from harvestcli.core.octree.workspace import BRANCH, LEAF, FramePoints, FruitSphere, WorkspaceBuilder, WorkspaceConfig
 
 RES = 0.05

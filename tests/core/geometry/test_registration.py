@@ -8,7 +8,10 @@ import pytest
 
 from harvestcli.core.errors import GeometryError
 from harvestcli.core.geometry.registration import (
-    normalized_from_pixels, pixels_from_normalized, register_depth, same_camera,
+    normalized_from_pixels,
+    pixels_from_normalized,
+    register_depth,
+    same_camera,
 )
 from harvestcli.core.geometry.transforms import rot_x, rot_y, transform_from
 from harvestcli.core.records import CameraIntrinsics

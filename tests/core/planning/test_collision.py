@@ -4,7 +4,12 @@ import numpy as np
 
 from harvestcli.core.geometry.transforms import rot_z, transform_from
 from harvestcli.core.planning.collision import (
-    Obstacles, capsule_hits, corners, point_box_sq_distance, segment_box_distance, transform_boxes,
+    Obstacles,
+    capsule_hits,
+    corners,
+    point_box_sq_distance,
+    segment_box_distance,
+    transform_boxes,
 )
 
 

@@ -6,7 +6,14 @@ import pytest
 from harvestcli.core.errors import InputError
 from harvestcli.core.geometry.transforms import rot_y, rot_z, transform_from
 from harvestcli.core.planning import (
-    FruitTarget, Obstacles, camera_pose, finish_plan, obstacles_from_doc, plan_frame, plan_fruit, robot_from_dict,
+    FruitTarget,
+    Obstacles,
+    camera_pose,
+    finish_plan,
+    obstacles_from_doc,
+    plan_frame,
+    plan_fruit,
+    robot_from_dict,
 )
 from harvestcli.core.planning.order import nearest_neighbour, path_cost, plan_order, two_opt
 from harvestcli.core.planning.planner import home_tip

@@ -77,8 +77,7 @@ def test_no_pose_at_all_and_unknown_key(tmp_path):
 
 
 def test_synth_robot_yaml_loads(tmp_path):
-    from harvestcli.core.synth.robot import robot_yaml
-    from harvestcli.core.synth.robot import T_EE_GRIPPER
+    from harvestcli.core.synth.robot import T_EE_GRIPPER, robot_yaml
 
     p = tmp_path / "robot.yaml"
     p.write_text(yaml.safe_dump(robot_yaml({"color/000000.png": np.eye(4)})), encoding="utf-8")

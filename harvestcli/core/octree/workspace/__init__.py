@@ -11,10 +11,39 @@ One responsibility per module, in the order the data flows:
 """
 
 from harvestcli.core.octree.workspace.builder import Workspace, WorkspaceBuilder
-from harvestcli.core.octree.workspace.inputs import PredictionEntry, Predictions, load_fruits, spheres_from_doc, spheres_from_frames
-from harvestcli.core.octree.workspace.points import BRANCH, FRUIT, LEAF, MIN_CANOPY_PIXELS, MODES, OTHER, POINT_CLASS_NAMES, FramePoints, FruitSphere, WorkspaceConfig, frame_points, sphere_from_points
+from harvestcli.core.octree.workspace.inputs import (
+           PredictionEntry,
+           Predictions,
+           load_fruits,
+           spheres_from_doc,
+           spheres_from_frames,
+)
+from harvestcli.core.octree.workspace.points import (
+           BRANCH,
+           FRUIT,
+           LEAF,
+           MIN_CANOPY_PIXELS,
+           MODES,
+           OTHER,
+           POINT_CLASS_NAMES,
+           FramePoints,
+           FruitSphere,
+           WorkspaceConfig,
+           frame_points,
+           sphere_from_points,
+)
 from harvestcli.core.octree.workspace.run import BuildOctreeSummary, run_build_octree
-from harvestcli.core.octree.workspace.writers import CLASS_COLORS, SCENE_UPDATE_SCHEMA, cloud_colors, fruit_palette, octree_json, ply_bytes, scene_update, write_outputs, write_scene_mcap
+from harvestcli.core.octree.workspace.writers import (
+           CLASS_COLORS,
+           SCENE_UPDATE_SCHEMA,
+           cloud_colors,
+           fruit_palette,
+           octree_json,
+           ply_bytes,
+           scene_update,
+           write_outputs,
+           write_scene_mcap,
+)
 
 __all__ = ["BRANCH", "BuildOctreeSummary", "CLASS_COLORS", "FRUIT", "FramePoints", "FruitSphere", "LEAF", "MIN_CANOPY_PIXELS", "MODES",
            "OTHER", "POINT_CLASS_NAMES", "PredictionEntry", "Predictions", "SCENE_UPDATE_SCHEMA", "Workspace",

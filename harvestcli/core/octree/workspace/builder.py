@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from harvestcli.core.geometry.transforms import apply, check_transform
-from harvestcli.core.octree import boxes, tree as ot
+from harvestcli.core.octree import boxes
+from harvestcli.core.octree import tree as ot
 from harvestcli.core.octree.keys import centers_from_keys, keys_from_points
 from harvestcli.core.octree.sensor import LogOddsMap
 from harvestcli.core.octree.workspace.points import FRUIT, FramePoints, FruitSphere, WorkspaceConfig

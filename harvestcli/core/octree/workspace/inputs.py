@@ -8,9 +8,10 @@ spheres). The file itself is read as before (`formats.coco.read_json`), so its r
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 

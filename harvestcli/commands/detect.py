@@ -12,17 +12,16 @@ from typing import Annotated, Optional
 
 import typer
 
+from harvestcli.commands import _options as opt
+from harvestcli.commands import _predict_loop as shared
 from harvestcli.commands._console import stderr_console
-from harvestcli.commands._predict_loop import Batch, ImgSz, Iou, claim_outputs, conf_option, images_progress, max_det_option, prefer_passive_openmp
-from harvestcli.commands._predict_loop import render_summary, source_args, weights_option
-from harvestcli.commands._options import Device, JsonFlag, NoProgress, OutDir, Overwrite, Resume, SourceArg, SourceParams, source_params
-from harvestcli.commands._options import ValFlag, many_sources, conf_and_max_det, finite
+from harvestcli.commands._options import SourceParams
 
 app = typer.Typer()
 
-Weights = weights_option("A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).")
-Conf = conf_option("boxes")
-MaxDet = max_det_option("boxes")
+Weights = shared.weights_option("A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).")
+Conf = shared.conf_option("boxes")
+MaxDet = shared.max_det_option("boxes")
 
 
 def default_weights() -> Path:
@@ -33,30 +32,30 @@ def default_weights() -> Path:
 
 
 @app.command("detect")
-@many_sources("detect", per_source_files=("mcap_out",))
-@source_params("color_topic", "recursive", "every", "start", "end", "limit")
+@opt.many_sources("detect", per_source_files=("mcap_out",))
+@opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def detect(
-    source: SourceArg,
-    out: OutDir,
+    source: opt.SourceArg,
+    out: opt.OutDir,
     weights: Weights = None,
     conf: Conf = None,
-    iou: Iou = 0.45,
-    imgsz: ImgSz = None,
-    batch: Batch = 4,
+    iou: shared.Iou = 0.45,
+    imgsz: shared.ImgSz = None,
+    batch: shared.Batch = 4,
     max_det: MaxDet = None,
-    val: ValFlag = False,
+    val: opt.ValFlag = False,
     tile: Annotated[Optional[int], typer.Option("--tile", min=32, max=16384, help="Cut frames larger than this many pixels into overlapping tiles (e.g. 640 for full-resolution photos), merged with NMS.")] = None,
-    tile_overlap: Annotated[float, typer.Option("--tile-overlap", min=0.0, max=0.9, callback=finite, help="Fraction of a tile its neighbours share.")] = 0.25,
+    tile_overlap: Annotated[float, typer.Option("--tile-overlap", min=0.0, max=0.9, callback=opt.finite, help="Fraction of a tile its neighbours share.")] = 0.25,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw boxes and scores into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + foxglove.ImageAnnotations.")] = None,
     mcap_images: Annotated[str, typer.Option("--mcap-images", help="Image messages in --mcap-out: jpeg, png (CompressedImage) or raw (RawImage rgb8).")] = "jpeg",
-    device: Device = "auto",
+    device: opt.Device = "auto",
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA): faster, slightly different scores.")] = False,
-    resume: Resume = False,
-    overwrite: Overwrite = False,
+    resume: opt.Resume = False,
+    overwrite: opt.Overwrite = False,
     src_params: SourceParams = SourceParams(),
-    no_progress: NoProgress = False,
-    json_out: JsonFlag = False,
+    no_progress: opt.NoProgress = False,
+    json_out: opt.JsonFlag = False,
 ) -> None:
     """Detect apples in every frame of SOURCE; boxes → DIR/predictions.json (COCO, with scores).
 
@@ -68,22 +67,22 @@ def detect(
 
         harvest detect photos/ --out runs/photos --tile 640
     """
-    omp_wait = prefer_passive_openmp()
+    omp_wait = shared.prefer_passive_openmp()
     from harvestcli.core.detect.predictor import PredictConfig
     from harvestcli.core.detect.run import MCAP_IMAGE_FORMATS, run_detect
     from harvestcli.core.errors import UsageError
 
     if mcap_images not in MCAP_IMAGE_FORMATS:
         raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
-    out = claim_outputs(out, "detect", subdirs=["overlays"] if overlays else [], resume=resume, overwrite=overwrite,
-                        mcap_out=mcap_out)
-    conf, max_det = conf_and_max_det(conf, max_det, val=val)
+    out = shared.claim_outputs(out, "detect", subdirs=["overlays"] if overlays else [], resume=resume,
+                               overwrite=overwrite, mcap_out=mcap_out)
+    conf, max_det = opt.conf_and_max_det(conf, max_det, val=val)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det, tile=tile, tile_overlap=tile_overlap)
     summary = run_detect(
         source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=weights,
         bundled=default_weights(), resume=resume, overlays=overlays, mcap_out=mcap_out, mcap_images=mcap_images,
-        args={"omp_wait_policy": omp_wait, **source_args(src_params)},
-        progress=images_progress(enabled=not no_progress),
+        args={"omp_wait_policy": omp_wait, **shared.source_args(src_params)},
+        progress=shared.images_progress(enabled=not no_progress),
         warn=lambda note: stderr_console().print(f"warning: {note}", markup=False))
-    render_summary(summary, verb="detected", json_out=json_out)
+    shared.render_summary(summary, verb="detected", json_out=json_out)

@@ -8,8 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, stdout_console
-from harvestcli.commands._options import JsonFlag, Overwrite
-from harvestcli.commands._options import MAX_IMGSZ, stride32
+from harvestcli.commands._options import MAX_IMGSZ, JsonFlag, Overwrite, stride32
 
 app = typer.Typer()
 

@@ -13,16 +13,15 @@ from typing import Annotated, Optional
 
 import typer
 
-from harvestcli.commands._predict_loop import Batch, ImgSz, Iou, claim_outputs, conf_option, images_progress, max_det_option, prefer_passive_openmp
-from harvestcli.commands._predict_loop import render_summary, source_args, weights_option
-from harvestcli.commands._options import Device, JsonFlag, NoProgress, OutDir, Overwrite, Resume, SourceArg, SourceParams, source_params
-from harvestcli.commands._options import ValFlag, many_sources, conf_and_max_det
+from harvestcli.commands import _options as opt
+from harvestcli.commands import _predict_loop as shared
+from harvestcli.commands._options import SourceParams
 
 app = typer.Typer()
 
-Weights = weights_option("A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")
-Conf = conf_option("apples")
-MaxDet = max_det_option("apples")
+Weights = shared.weights_option("A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")
+Conf = shared.conf_option("apples")
+MaxDet = shared.max_det_option("apples")
 
 
 def default_weights() -> Path:
@@ -34,27 +33,27 @@ def default_weights() -> Path:
 
 
 @app.command("segment")
-@many_sources("segment", per_source_files=("mcap_out",))
-@source_params("color_topic", "recursive", "every", "start", "end", "limit")
+@opt.many_sources("segment", per_source_files=("mcap_out",))
+@opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def segment(
-    source: SourceArg,
-    out: OutDir,
+    source: opt.SourceArg,
+    out: opt.OutDir,
     weights: Weights = None,
     conf: Conf = None,
-    iou: Iou = 0.45,
-    imgsz: ImgSz = None,
-    batch: Batch = 4,
+    iou: shared.Iou = 0.45,
+    imgsz: shared.ImgSz = None,
+    batch: shared.Batch = 4,
     max_det: MaxDet = None,
-    val: ValFlag = False,
+    val: opt.ValFlag = False,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw masks into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + masks as foxglove.ImageAnnotations.")] = None,
-    device: Device = "auto",
+    device: opt.Device = "auto",
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,
-    resume: Resume = False,
-    overwrite: Overwrite = False,
+    resume: opt.Resume = False,
+    overwrite: opt.Overwrite = False,
     src_params: SourceParams = SourceParams(),
-    no_progress: NoProgress = False,
-    json_out: JsonFlag = False,
+    no_progress: opt.NoProgress = False,
+    json_out: opt.JsonFlag = False,
 ) -> None:
     """Segment apples (boxes + instance masks) and branches in every frame of SOURCE → DIR/predictions.json
     (COCO with RLE masks) and DIR/semantic/*.png.
@@ -65,18 +64,18 @@ def segment(
 
         harvest segment samples/synth_ros1/recording.bag --out runs/bag --mcap-out runs/bag/masks.mcap
     """
-    omp_wait = prefer_passive_openmp()  # before torch loads, as harvest detect
+    omp_wait = shared.prefer_passive_openmp()  # before torch loads, as harvest detect
     from harvestcli.core.detect.predictor import PredictConfig
     from harvestcli.core.segment.run import run_segment
 
-    out = claim_outputs(out, "segment", subdirs=["semantic", "overlays"] if overlays else ["semantic"],
-                        resume=resume, overwrite=overwrite, mcap_out=mcap_out)
-    conf, max_det = conf_and_max_det(conf, max_det, val=val)
+    out = shared.claim_outputs(out, "segment", subdirs=["semantic", "overlays"] if overlays else ["semantic"],
+                               resume=resume, overwrite=overwrite, mcap_out=mcap_out)
+    conf, max_det = opt.conf_and_max_det(conf, max_det, val=val)
     config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
                            max_det=max_det)
     summary = run_segment(
         source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=weights,
         bundled=default_weights(), resume=resume, overlays=overlays, mcap_out=mcap_out,
-        args={**source_args(src_params), "omp_wait_policy": omp_wait},
-        progress=images_progress(enabled=not no_progress))
-    render_summary(summary, verb="segmented", json_out=json_out)
+        args={**shared.source_args(src_params), "omp_wait_policy": omp_wait},
+        progress=shared.images_progress(enabled=not no_progress))
+    shared.render_summary(summary, verb="segmented", json_out=json_out)

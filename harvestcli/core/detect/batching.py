@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 
 def shape_groups(items: list, *, key, size: int) -> Iterator[list]:
@@ -55,7 +56,7 @@ class Prefetched:
         except BaseException as err:  # noqa: BLE001 - handed to the consumer, which re-raises it
             self._put((False, err))
 
-    def __iter__(self) -> "Prefetched":
+    def __iter__(self) -> Prefetched:
         return self
 
     def __next__(self):

@@ -38,8 +38,8 @@ def export_onnx(weights: str | Path, out: str | Path, *, imgsz: int | None = Non
     import torch
 
     from harvestcli.core.atomic import atomic_path
-    from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint
     from harvestcli.core.detect.predictor import DEFAULT_IMGSZ, checkpoint_imgsz
+    from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint
 
     if imgsz is not None and (imgsz < 32 or imgsz % 32):
         raise UsageError(f"--imgsz must be a positive multiple of 32, got {imgsz}")

@@ -1,4 +1,4 @@
-"""Streaming batch detection over any SOURCE with a harvestcli checkpoint, and the predictions file it writes.
+"""Streaming batch detection over any SOURCE with a harvestcli checkpoint.
 
     detector = Detector.load("weights.pt", config=PredictConfig(conf_thr=0.5))
     for det in detector.stream(open_source("frames/").frames()):
@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -168,7 +169,7 @@ class Detector:
             self.amp_dtype = None
 
     @classmethod
-    def load(cls, weights: str | Path, *, config: PredictConfig | None = None) -> "Detector":
+    def load(cls, weights: str | Path, *, config: PredictConfig | None = None) -> Detector:
         """Load a harvestcli checkpoint (InputError naming the file if it is not one) onto config.device."""
         from harvestcli.core.nn.checkpoint import load_checkpoint, model_from_checkpoint
         from harvestcli.core.nn.device import resolve_device

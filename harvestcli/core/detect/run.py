@@ -13,11 +13,14 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from harvestcli.core.detect.predictor import PredictConfig
 from harvestcli.core.errors import InputError
 from harvestcli.core.progress import ProgressFn
+
+if TYPE_CHECKING:
+    from harvestcli.core.io.sources import SourceOptions
 
 BUNDLED_WEIGHTS_NAME = "lednet_lwnet.pt"
 MCAP_IMAGE_FORMATS = ("jpeg", "png", "raw")
@@ -87,8 +90,8 @@ def summarise(command: str, *, done, writer, predictor, weights: Path, config: P
         mcap=str(mcap_out) if mcap_out else None, semantic_dir=str(semantic_dir) if semantic_dir else None)
 
 
-def run_detect(source: str | Path, *, out: Path, config: PredictConfig, options, weights: Path | None = None,
-               bundled: Path | None = None, resume: bool = False, overlays: bool = False,
+def run_detect(source: str | Path, *, out: Path, config: PredictConfig, options: SourceOptions,
+               weights: Path | None = None, bundled: Path | None = None, resume: bool = False, overlays: bool = False,
                mcap_out: Path | None = None, mcap_images: str = "jpeg", args: Mapping[str, Any] | None = None,
                progress: ProgressFn | None = None, warn: Callable[[str], None] | None = None) -> PredictSummary:
     """Detect on every frame of `source` (opened with the SourceOptions `options`) into `out`; `weights` None:

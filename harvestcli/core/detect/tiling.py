@@ -4,8 +4,8 @@ merge back with class-aware NMS (`PredictConfig(tile=...)`, `Detector.detect_til
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -10,7 +10,7 @@ Scores are sigmoid(objectness) * sigmoid(class logit); boxes are xyxy in input p
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

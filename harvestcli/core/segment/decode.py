@@ -20,8 +20,8 @@ the forward's thread; `decode_outputs` runs both.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -11,9 +11,10 @@ letterbox, batching, prefetching and streaming. The stream also RLE-encodes the 
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -77,7 +78,7 @@ class Segmenter(Detector):
     """A loaded DaSNet: `detect(images)` -> Segmentation per image, `stream(frames)` -> FrameSegmentation."""
 
     @classmethod
-    def load(cls, weights: str | Path, *, config: PredictConfig | None = None) -> "Segmenter":
+    def load(cls, weights: str | Path, *, config: PredictConfig | None = None) -> Segmenter:
         from harvestcli.core.nn.checkpoint import load_checkpoint
 
         ckpt = load_checkpoint(weights)

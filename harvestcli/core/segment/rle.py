@@ -3,7 +3,8 @@ segment writer stores and the model labeller reports)."""
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

@@ -9,17 +9,20 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from harvestcli.core.detect.predictor import PredictConfig
 from harvestcli.core.detect.run import PredictSummary, bundled_weights, summarise, weights_or_bundled
 from harvestcli.core.progress import ProgressFn
 
+if TYPE_CHECKING:
+    from harvestcli.core.io.sources import SourceOptions
+
 BUNDLED_WEIGHTS_NAME = "dasnet_v2_lwnet.pt"
 
 
-def run_segment(source: str | Path, *, out: Path, config: PredictConfig, options, weights: Path | None = None,
-                bundled: Path | None = None, resume: bool = False, overlays: bool = False,
+def run_segment(source: str | Path, *, out: Path, config: PredictConfig, options: SourceOptions,
+                weights: Path | None = None, bundled: Path | None = None, resume: bool = False, overlays: bool = False,
                 mcap_out: Path | None = None, args: Mapping[str, Any] | None = None,
                 progress: ProgressFn | None = None) -> PredictSummary:
     """Segment every frame of `source` (opened with the SourceOptions `options`) into `out`; `weights` None:

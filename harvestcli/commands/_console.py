@@ -47,9 +47,15 @@ def progress(
         return
     err = stderr_console()
     if err.is_terminal:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-        from rich.progress import ProgressColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            ProgressColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
         from rich.text import Text
 
         class _Rate(ProgressColumn):
@@ -87,7 +93,7 @@ def progress_fn(description: str, *, enabled: bool = True, unit: str = "frames",
     `progress` above as `description`, or as 'description (stage)' with `stages` (a core function with several
     per-item loops, each named by its stage)."""
 
-    def show(items, total, stage=None):  # stage=None: core callers not yet passing one (see core/progress.py)
+    def show(items, total, stage):
         text = f"{description} ({stage})" if stages else description
         return progress(items, total=total, description=text, enabled=enabled, unit=unit)
 

@@ -249,7 +249,6 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
 
         def unit(*, source: Path, out: Path, resume: bool, overwrite: bool, options: dict):
             from harvestcli.commands._console import capture_json
-
             from harvestcli.core.many import MANIFEST_NAME
 
             kw = dict(options, source=source, json_out=True)
@@ -311,10 +310,9 @@ def _dir_ok(ann):
 
 
 def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, out_param, InputError):
+    from harvestcli.commands._console import print_json_line, stdout_console
     from harvestcli.core import many
     from harvestcli.core.paths import check_output_dir
-
-    from harvestcli.commands._console import print_json_line, stdout_console
 
     out = check_output_dir(kwargs[out_param])
     resume, overwrite, json_out = kwargs.get("resume", False), kwargs.get("overwrite", False), kwargs["json_out"]

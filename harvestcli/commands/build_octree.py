@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
 from harvestcli.commands._options import (
     JsonFlag,
     NoProgress,
@@ -68,9 +68,7 @@ def build_octree(
             "out": str(out), **config.to_dict(), "poses": poses, "base_frame": base_frame, "per_frame": per_frame,
             "mcap_out": str(mcap_out) if mcap_out else None}
 
-    def wrap(it, total):
-        return progress(it, total=total, description="build-octree", enabled=not no_progress)
-
+    wrap = progress_fn("build-octree", enabled=not no_progress)
     summary = run_build_octree(source=source, options=opts, predictions=predictions, fruits=fruits, out=out,
                                config=config, poses=poses, base_frame=base_frame, per_frame=per_frame,
                                mcap_out=mcap_out, args=args, progress=wrap)

@@ -13,8 +13,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
-from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite
-from harvestcli.commands._options import finite, positive
+from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, finite, positive
 
 app = typer.Typer()
 

@@ -14,8 +14,17 @@ from pathlib import Path
 import typer
 
 from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
-from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume, SourceArg, SourceParams
-from harvestcli.commands._options import many_sources, source_params
+from harvestcli.commands._options import (
+    JsonFlag,
+    NoProgress,
+    OutDir,
+    Overwrite,
+    Resume,
+    SourceArg,
+    SourceParams,
+    many_sources,
+    source_params,
+)
 
 app = typer.Typer()
 

@@ -8,9 +8,18 @@ from typing import Annotated, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
-from harvestcli.commands._options import JsonFlag, NoProgress, Overwrite, Resume, SourceArg, SourceParams
-from harvestcli.commands._options import many_sources, source_params
-from harvestcli.commands._options import finite, positive
+from harvestcli.commands._options import (
+    JsonFlag,
+    NoProgress,
+    Overwrite,
+    Resume,
+    SourceArg,
+    SourceParams,
+    finite,
+    many_sources,
+    positive,
+    source_params,
+)
 
 app = typer.Typer()
 

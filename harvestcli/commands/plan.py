@@ -7,7 +7,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
 from harvestcli.commands._options import JsonFlag, NoProgress, Overwrite
 
 app = typer.Typer()
@@ -45,9 +45,7 @@ def plan(
     if mcap_out is not None:
         claim_output_file(mcap_out, overwrite=overwrite, option="--mcap-out")
 
-    def wrap(it, total):
-        return progress(it, total=total, description="plan", enabled=not no_progress)
-
+    wrap = progress_fn("plan", enabled=not no_progress)
     run = run_plan(fruits=fruits, robot=robot, out=out, obstacles=obstacles, recording=recording, mcap_out=mcap_out,
                    progress=wrap)
     if json_out:

@@ -3,15 +3,30 @@ with a self-contained HTML report."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Callable, Optional
 
 import typer
 
-from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import ColorTopic, DepthDir, DepthScale, DepthTopic, Device, End, Every, InfoTopic, IntrinsicsFile, JsonFlag, Limit, MaxDt, NoProgress, OutDir, Overwrite, Recursive, Resume, SourceArg, Start, source_options
-from harvestcli.commands._options import ExtrinsicsFile, many_sources
-from harvestcli.commands._options import MAX_IMGSZ, finite, positive, stride32
+from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
+from harvestcli.commands._options import (
+    MAX_IMGSZ,
+    Device,
+    JsonFlag,
+    NoProgress,
+    OutDir,
+    Overwrite,
+    Resume,
+    SourceArg,
+    SourceParams,
+    finite,
+    many_sources,
+    positive,
+    source_options,
+    source_params,
+    stride32,
+)
 
 if TYPE_CHECKING:
     from harvestcli.core.detect import PredictConfig
@@ -23,6 +38,7 @@ app = typer.Typer()
 
 @app.command("run")
 @many_sources("run")
+@source_params()
 def run(
     source: SourceArg,
     robot: Annotated[Path, typer.Option("--robot", help="robot.yaml: camera mounting, flange pose per frame (or "
@@ -40,19 +56,7 @@ def run(
     half: Annotated[bool, typer.Option("--half", help="bf16 autocast on CPU (fp16 on CUDA).")] = False,
     resume: Resume = False,
     overwrite: Overwrite = False,
-    color_topic: ColorTopic = None,
-    depth_topic: DepthTopic = None,
-    info_topic: InfoTopic = None,
-    max_dt: MaxDt = 0.02,
-    depth_dir: DepthDir = None,
-    intrinsics: IntrinsicsFile = None,
-    extrinsics: ExtrinsicsFile = None,
-    depth_scale: DepthScale = 0.001,
-    recursive: Recursive = False,
-    every: Every = 1,
-    start: Start = None,
-    end: End = None,
-    limit: Limit = None,
+    src_params: SourceParams = SourceParams(),
     no_progress: NoProgress = False,
     json_out: JsonFlag = False,
 ) -> None:
@@ -70,10 +74,7 @@ def run(
     summary = run_command(source=source, robot=robot, out=out, weights=weights, conf=conf, iou=iou, imgsz=imgsz,
                           method=method, voxel=voxel, clearance=clearance, fuse=fuse, device=device, half=half,
                           resume=resume, overwrite=overwrite, no_progress=no_progress,
-                          options=dict(color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic,
-                                       max_dt=max_dt, depth_dir=depth_dir, intrinsics=intrinsics, extrinsics=extrinsics,
-                                       depth_scale=depth_scale, recursive=recursive, every=every, start=start,
-                                       end=end, limit=limit))
+                          options=dataclasses.asdict(src_params))
     if json_out:
         print_json_line(json_summary(summary))
         return
@@ -96,10 +97,10 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
     from harvestcli.core.nn.allocator import retain_freed_memory
 
     retain_freed_memory()  # frame after frame the same buffers: keep them mapped
-    from harvestcli.core.fruits import FruitConfig
-    from harvestcli.core.pipeline.run import RunConfig, run_pipeline
     from harvestcli.core.detect import PredictConfig
+    from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.octree.workspace import WorkspaceConfig
+    from harvestcli.core.pipeline.run import RunConfig, run_pipeline
 
     weights = resolve_weights(weights)
     config = RunConfig(predict=PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, half=half, device=device),
@@ -111,18 +112,15 @@ def run_command(*, source: Path, robot: Path, out: Path, weights: Path | None, c
             "fuse": fuse, "device": device, "half": half, "resume": resume,
             **{k: (str(v) if isinstance(v, Path) else v) for k, v in (options or {}).items()}}
 
-    def wrap(it, total):
-        return progress(it, total=total, description="run", enabled=not no_progress)
-
+    wrap = progress_fn("run", enabled=not no_progress)
     return run_pipeline(source, out_dir=out, segmenter=segmenter_loader(weights, config.predict), robot_path=robot,
                         config=config, source_options=opts, resume=resume, progress=wrap, args=args)
 
 
 def resolve_weights(weights: Path | None) -> Path:
     """The checkpoint to load: `weights`, else the bundled default (InputError when that is not installed)."""
-    from harvestcli.core.errors import InputError
-
     from harvestcli.commands.segment import default_weights
+    from harvestcli.core.errors import InputError
 
     if weights is None:
         weights = default_weights()

@@ -8,8 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from harvestcli.commands._console import print_json_line, progress_fn, stdout_console
-from harvestcli.commands._options import JsonFlag, NoProgress, OutDir, Overwrite, Resume
-from harvestcli.commands._options import MAX_SEED, MAX_WORKERS
+from harvestcli.commands._options import MAX_SEED, MAX_WORKERS, JsonFlag, NoProgress, OutDir, Overwrite, Resume
 from harvestcli.core.cores import DEFAULT_WORKERS
 
 app = typer.Typer()
@@ -40,8 +39,8 @@ def synth(
 
     Example: harvest synth --out synth --frames 20 --seed 1 --format ros2 --occlusion high --workers 2
     """
-    from harvestcli.core.paths import claim_output_dir
     from harvestcli.core.cores import usable_cores
+    from harvestcli.core.paths import claim_output_dir
     from harvestcli.core.synth import SynthConfig, parse_range, parse_size, run_synth
 
     out = claim_output_dir(out, "synth", resume=resume, overwrite=overwrite, resumable=True)

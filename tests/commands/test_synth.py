@@ -87,7 +87,7 @@ def test_interrupted_run_resumes_from_its_parts(tmp_path, workers):
 
     config = SynthConfig(frames=4, seed=3, width=96, height=72, distance_m=(0.4, 0.9))
 
-    def stop_after_one(it, total):
+    def stop_after_one(it, total, stage):  # core.progress.ProgressFn
         for k, item in enumerate(it):
             if k == 1:
                 raise KeyboardInterrupt

@@ -17,9 +17,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from harvestcli.core.atomic import write_bytes
-from harvestcli.core.geometry.transforms import quat_xyzw_from_matrix, rot_y
-
 from harvestcli.core.fruits.model import FruitResult
+from harvestcli.core.geometry.transforms import quat_xyzw_from_matrix, rot_y
 
 PALETTE = np.array([
     [230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180], [70, 240, 240],

@@ -10,13 +10,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from harvestcli.core.errors import GeometryError, UsageError
-from harvestcli.core.geometry.transforms import to_list
-from harvestcli.core.records import Annotation, CameraIntrinsics
-
 from harvestcli.core.fruits.orientation import CLAMP_MODES, MAP_MODES, MAX_ANGLE_RAD, approach_axis, fruit_pose
 from harvestcli.core.fruits.points import background_rays, denoise, instance_pixels, voxel_downsample
 from harvestcli.core.fruits.sphere import METHODS, POLISH_MODES, fit_sphere
-
+from harvestcli.core.geometry.transforms import to_list
+from harvestcli.core.records import Annotation, CameraIntrinsics
 
 ORIENT_SURFACES = ("auto", "mask", "depth")
 

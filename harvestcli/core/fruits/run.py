@@ -18,16 +18,16 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from harvestcli.core.atomic import write_json
 from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.fruits.model import FruitConfig, FruitResult, model_instances
+from harvestcli.core.progress import ProgressFn
 from harvestcli.core.records import Annotation, Dataset, Frame, ImageEntry
 from harvestcli.core.runs import settings_differ
-
-from harvestcli.core.fruits.model import FruitConfig, FruitResult, model_instances
 
 CHECKPOINT_S = 10.0
 
@@ -157,16 +157,15 @@ def run_model_fruits(
     source_path: str | os.PathLike[str], *, predictions_path: str | os.PathLike[str], out_path: str | os.PathLike[str],
     config: FruitConfig, source_options: Any = None, ply_dir: str | os.PathLike[str] | None = None,
     mcap_out: str | os.PathLike[str] | None = None, resume: bool = False, min_score: float = 0.5,
-    progress: Callable[[Iterator[Frame], int | None], Iterator[Frame]] | None = None,
+    progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
     """Model the fruits of every frame of SOURCE that the predictions list; write fruits.json; return a summary."""
     from dataclasses import replace
 
+    from harvestcli.core.fruits.export import SceneWriter, write_frame_ply
     from harvestcli.core.io.formats.coco import load_coco
     from harvestcli.core.io.sources import SourceOptions, open_source
     from harvestcli.core.names import file_safe
-
-    from harvestcli.core.fruits.export import SceneWriter, write_frame_ply
 
     predictions_path, out_path = Path(predictions_path), Path(out_path)
     ds = load_coco(predictions_path)
@@ -186,14 +185,14 @@ def run_model_fruits(
     counts = {"frames": 0, "resumed": 0, "unmatched": 0, "fruits": 0, "ok": 0, "rejected": 0, "clamped": 0}
     fit_s = fit_cpu_s = 0.0
     last_save = time.monotonic()
-    wrap = progress or (lambda it, total: it)
+    wrap = progress or (lambda it, total, stage: it)
 
     def save() -> None:
         rest = [fr for k, fr in previous.items() if k not in seen]
         write_json(out_path, {"frames": records + rest, "config": config.to_dict(), "inputs": inputs})
 
     try:
-        for n, frame in enumerate(wrap(source.frames(), source.count_hint())):
+        for n, frame in enumerate(wrap(source.frames(), source.count_hint(), "model-fruits")):
             im = index.find(frame, base=base)
             if im is None:
                 counts["unmatched"] += 1

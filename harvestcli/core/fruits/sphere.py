@@ -30,7 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from harvestcli.core.errors import GeometryError
-
 from harvestcli.core.fruits.polish import depth_sigma, radial_polish, ray_polish
 
 METHODS = ("hough", "ransac", "lsq")

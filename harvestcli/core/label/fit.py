@@ -30,13 +30,12 @@ from typing import Any
 import numpy as np
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.records import CATEGORY_IDS
-
 from harvestcli.core.label.features import FEATURE_DIM, pyramid_features
 from harvestcli.core.label.model import LabellerModel, LabellerParams
 from harvestcli.core.label.pixels import PixelModel, fit_mixture, fit_pca
 from harvestcli.core.label.refine import build_template
 from harvestcli.core.label.scoring import best_threshold, box_iou
+from harvestcli.core.records import CATEGORY_IDS
 
 
 @dataclass(kw_only=True)

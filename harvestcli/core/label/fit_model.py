@@ -21,7 +21,6 @@ validation split (the last epoch is kept). The schedule is chosen for 5-40 image
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import time
@@ -32,7 +31,6 @@ from typing import Any, Callable
 import numpy as np
 
 from harvestcli.core.errors import InputError
-
 from harvestcli.core.label.model_labeller import SIDECAR_NAME, WEIGHTS_NAME, resolve_model_path
 
 IMAGE_STEPS = 480  # image presentations per training (each seed image ~IMAGE_STEPS / n times)
@@ -135,9 +133,8 @@ def _predict(weights: Path, ds, *, imgsz: int, device: str):
     import cv2
 
     from harvestcli.core.io.formats._common import image_source_path
-    from harvestcli.core.records import Annotation, Dataset
-
     from harvestcli.core.label.model_labeller import ModelLabeller
+    from harvestcli.core.records import Annotation, Dataset
 
     lab = ModelLabeller.load(weights, threshold=0.01, imgsz=imgsz, device=device, margin=0.0)
     anns = []

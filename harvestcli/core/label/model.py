@@ -13,7 +13,6 @@ import numpy as np
 
 from harvestcli.core.atomic import atomic_path, write_json
 from harvestcli.core.errors import InputError
-
 from harvestcli.core.label.features import LEVEL_SCALES
 from harvestcli.core.label.pixels import PixelModel
 

@@ -24,9 +24,8 @@ from typing import Any
 import numpy as np
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.records import Frame
-
 from harvestcli.core.label.review import ImageReview, review_image
+from harvestcli.core.records import Frame
 
 WEIGHTS_NAME = "labeller.pt"
 SIDECAR_NAME = "labeller.pt.json"
@@ -110,8 +109,8 @@ class ModelLabeller:
              device: str = "cpu", margin: float = REVIEW_MARGIN) -> "ModelLabeller":
         """The labeller at `path` (see resolve_model_path); `threshold` None: the sidecar's, else 0.5. Not a
         harvest checkpoint (or a pickle that would run code): InputError naming the file."""
-        from harvestcli.core.nn.checkpoint import load_checkpoint
         from harvestcli.core.detect.predictor import Detector, PredictConfig
+        from harvestcli.core.nn.checkpoint import load_checkpoint
 
         weights, sidecar = resolve_model_path(path)
         ckpt = load_checkpoint(weights)  # refuses what is not ours before anything is built

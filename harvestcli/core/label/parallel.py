@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from harvestcli.core.records import Frame
-
 from harvestcli.core.label.pipeline import Label, Labeller
+from harvestcli.core.records import Frame
 
 _WORKER: dict[str, Any] = {}
 

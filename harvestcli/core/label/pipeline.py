@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from harvestcli.core.errors import InputError
-
 from harvestcli.core.label.centres import Candidate, find_candidates, nms
 from harvestcli.core.label.features import pyramid_features
 from harvestcli.core.label.model import FILTER_NAME, LabellerModel

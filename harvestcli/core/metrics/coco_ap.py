@@ -9,9 +9,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from harvestcli.core.records import Dataset
-
 from harvestcli.core.metrics.matching import rle_bytes
+from harvestcli.core.records import Dataset
 
 
 def max_dets_list(max_dets: int) -> list[int]:

@@ -36,10 +36,9 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from harvestcli.core.progress import ProgressFn, tracked
-
 from harvestcli.core.metrics.coco_ap import ap_from_precision, coco_ap, coco_dicts, coco_precision, max_dets_list
 from harvestcli.core.metrics.matching import ImageMatches, box_iou_xywh, greedy_match, mask_iou, match_images, rle_bytes
+from harvestcli.core.progress import ProgressFn, tracked
 
 CONF_GRID = np.round(np.linspace(0.0, 1.0, 101), 10)
 

@@ -46,12 +46,20 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.pipeline.config import FUSED_CLOUD_POINTS_PER_FRAME, OVERLAY_DIR, PART_NAME, REPORT_NAME, SUMMARY_NAME, RunConfig
+from harvestcli.core.pipeline.config import (
+    FUSED_CLOUD_POINTS_PER_FRAME,
+    OVERLAY_DIR,
+    PART_NAME,
+    REPORT_NAME,
+    SUMMARY_NAME,
+    RunConfig,
+)
 from harvestcli.core.pipeline.resume import fix_annotation_ids, open_part, previous_records
 from harvestcli.core.pipeline.stages import RunState, SegmenterArg, SegmentModel, finish_octree, first_frame, write_plan
+from harvestcli.core.progress import ProgressFn
 
 if TYPE_CHECKING:
     from harvestcli.core.io.sources import SourceOptions
@@ -61,7 +69,7 @@ if TYPE_CHECKING:
 def run_pipeline(
     source_path: str | os.PathLike[str], *, out_dir: str | os.PathLike[str], segmenter: SegmenterArg,
     robot_path: str | os.PathLike[str], config: RunConfig | None = None, source_options: SourceOptions | None = None,
-    resume: bool = False, progress: Callable[[Iterator[Any], int | None], Iterator[Any]] | None = None,
+    resume: bool = False, progress: ProgressFn | None = None,
     args: dict[str, Any] | None = None,
 ) -> RunSummary:
     """Run every stage on every frame of SOURCE into `out_dir`; returns the summary (DIR/summary.json's content).
@@ -119,7 +127,7 @@ def run_pipeline(
     t = model.timings
     last = t.pre + t.forward + t.post
     stream = model.stream(frames, skip=writer.previous if resume else None)
-    wrapped = progress(stream, src.count_hint()) if progress is not None else stream
+    wrapped = progress(stream, src.count_hint(), "run") if progress is not None else stream
     try:
         for seg in wrapped:
             frame = seg.frame

@@ -13,7 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from harvestcli.core.pipeline.config import OCTREE_DIR, OVERLAY_DIR, REPORT_NAME, SCENE_NAME, STAGES, SUMMARY_NAME, VIEW_DIR
+from harvestcli.core.pipeline.config import (
+    OCTREE_DIR,
+    OVERLAY_DIR,
+    REPORT_NAME,
+    SCENE_NAME,
+    STAGES,
+    SUMMARY_NAME,
+    VIEW_DIR,
+)
 
 if TYPE_CHECKING:
     from harvestcli.core.pipeline.stages import RunState, SegmentModel

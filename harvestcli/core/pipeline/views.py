@@ -20,8 +20,8 @@ from harvestcli.core.pipeline.report import image_indices
 
 if TYPE_CHECKING:
     from harvestcli.core.octree.workspace import Workspace
-    from harvestcli.core.planning import Obstacles
     from harvestcli.core.pipeline.stages import RunState
+    from harvestcli.core.planning import Obstacles
     from harvestcli.core.render.workspace_view import WorkspaceScene
 
 MAX_VIEW_CAMERAS = 24  # frustums drawn in the fused view (evenly spread over the frames beyond that)

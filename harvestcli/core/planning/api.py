@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ from harvestcli.core.planning.collision import Obstacles
 from harvestcli.core.planning.inputs import FruitFrame, PoseSource, load_fruits, load_obstacles, obstacles_in_base
 from harvestcli.core.planning.planner import Pick, camera_pose, finish_plan, plan_frame
 from harvestcli.core.planning.robot import RobotConfig, load_robot
+from harvestcli.core.progress import ProgressFn
 
 
 @dataclass
@@ -46,7 +46,7 @@ def frame_doc(cfg: RobotConfig, *, key: str, stamp_ns: int, T_base_ee: np.ndarra
 
 def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
                obstacles: str | os.PathLike[str] | None = None, recording: str | os.PathLike[str] | None = None,
-               progress: Callable[[Iterable[FruitFrame], int], Iterator[FruitFrame]] | None = None) -> PlanResult:
+               progress: ProgressFn | None = None) -> PlanResult:
     """Plan every fruit of a fruits.json against an octree.json's obstacles with a robot.yaml."""
     cfg = load_robot(robot)
     frames = load_fruits(fruits)
@@ -59,8 +59,8 @@ def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
     picks: list[Pick] = []
     frame_docs = []
     first_ee: np.ndarray | None = None
-    wrap = progress or (lambda it, total: iter(it))
-    for fr in wrap(frames, len(frames)):
+    wrap = progress or (lambda it, total, stage: iter(it))
+    for fr in wrap(frames, len(frames), "plan"):
         T_base_ee = poses.T_base_ee(fr.key, fr.stamp_ns)  # noqa: N806
         if first_ee is None:
             first_ee = T_base_ee
@@ -95,7 +95,7 @@ class PlanRun:
 def run_plan(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str], out: str | os.PathLike[str],
              obstacles: str | os.PathLike[str] | None = None, recording: str | os.PathLike[str] | None = None,
              mcap_out: str | os.PathLike[str] | None = None,
-             progress: Callable[[Iterable[FruitFrame], int], Iterator[FruitFrame]] | None = None) -> PlanRun:
+             progress: ProgressFn | None = None) -> PlanRun:
     """`plan_files`, then plan.json at `out` (atomic) and, with `mcap_out`, the plan as a Foxglove SceneUpdate."""
     from harvestcli.core.atomic import write_json
 

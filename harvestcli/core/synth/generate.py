@@ -35,18 +35,26 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 
 from harvestcli.core.atomic import atomic_path, write_json, write_text, write_yaml
 from harvestcli.core.errors import HarvestError, InputError, UsageError
-from harvestcli.core.records import CATEGORIES, Annotation, Dataset, Frame, ImageEntry
 from harvestcli.core.names import file_safe
-
+from harvestcli.core.progress import ProgressFn
+from harvestcli.core.records import CATEGORIES, Annotation, Dataset, Frame, ImageEntry
 from harvestcli.core.synth.config import CAMERA_FRAME_ID, MAX_RANGE_M, SynthConfig
 from harvestcli.core.synth.render import Rendered, render
-from harvestcli.core.synth.robot import BASE_FRAME, EE_FRAME, GRIPPER_FRAME, T_EE_GRIPPER, T_GRIPPER_CAMERA, robot_yaml, sample_T_base_ee
+from harvestcli.core.synth.robot import (
+    BASE_FRAME,
+    EE_FRAME,
+    GRIPPER_FRAME,
+    T_EE_GRIPPER,
+    T_GRIPPER_CAMERA,
+    robot_yaml,
+    sample_T_base_ee,
+)
 from harvestcli.core.synth.scene import Scene, sample_scene
 from harvestcli.core.synth.sensor import sense_depth
 from harvestcli.core.synth.truth import VOXEL_M, apple_truth, fruit_record, occupancy_truth
@@ -352,7 +360,7 @@ def _transforms(T_base_ee: np.ndarray):
 
 
 def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: int = 1,
-              progress: Callable[[Iterator[Any], int], Iterator[Any]] | None = None) -> dict[str, Any]:
+              progress: ProgressFn | None = None) -> dict[str, Any]:
     """Generate the data set into `out` with `workers` processes; returns a JSON-able summary. `progress` wraps the
     iterator of finished frames (one item per frame, in order). The files do not depend on `workers`."""
     import shutil
@@ -367,7 +375,7 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: 
     cached = _cached_parts(out, config) if resume else {}
     out.mkdir(parents=True, exist_ok=True)
     write_yaml(out / "args.yaml", config.to_args())
-    wrap = progress or (lambda it, total: it)
+    wrap = progress or (lambda it, total, stage: it)
     parts: list[dict[str, Any]] = []
     skipped = 0
     recording = RECORDING_NAMES.get(config.format)
@@ -385,7 +393,7 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: 
                 yield cached[i] if i in reuse else next(made).part
 
         try:
-            for part in wrap(all_frames(), config.frames):
+            for part in wrap(all_frames(), config.frames, "synth"):
                 parts.append(part)
         finally:
             made.close()  # stops the pool if the loop ends early
@@ -401,7 +409,7 @@ def run_synth(config: SynthConfig, out: Path, *, resume: bool = False, workers: 
             poses: list[np.ndarray] = []
 
             def frames() -> Iterator[Frame]:
-                for m in wrap(_made_in_order(config, out, list(range(config.frames)), workers), config.frames):
+                for m in wrap(_made_in_order(config, out, list(range(config.frames)), workers), config.frames, "synth"):
                     parts.append(m.part)
                     poses.append(m.T_base_ee)
                     yield Frame(key=m.part["key"], stamp_ns=m.part["stamp_ns"], color=m.color,

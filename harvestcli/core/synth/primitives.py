@@ -10,9 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from harvestcli.core.records import CameraIntrinsics
-
 from harvestcli.core.synth.fragments import expand_rows, expand_spans, int_spans, pixel_ranges, real_spans
-
 
 # -- spheres ----------------------------------------------------------------------------------------------------------
 

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from harvestcli.core.records import CameraIntrinsics
-
 from harvestcli.core.synth.primitives import hit_spheres, sphere_bounds
 from harvestcli.core.synth.raster import GROUND, ROW, SKY, rasterize
 from harvestcli.core.synth.scene import CLASS_APPLE, CLASS_BACKGROUND, CLASS_BRANCH, Scene

@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 
 from harvestcli.core.records import CameraIntrinsics
-
 from harvestcli.core.synth.fragments import circle_row_spans, expand_rows, expand_spans, pixel_ranges
 from harvestcli.core.synth.primitives import leaf_coords
 from harvestcli.core.synth.raster import GROUND, ROW, SKY

@@ -31,7 +31,6 @@ import numpy as np
 
 from harvestcli.core.geometry.transforms import angles_from_axis
 from harvestcli.core.records import CameraIntrinsics
-
 from harvestcli.core.synth.config import MAX_RANGE_M
 from harvestcli.core.synth.render import Rendered
 from harvestcli.core.synth.scene import CLASS_BRANCH, Scene

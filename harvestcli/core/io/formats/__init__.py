@@ -15,10 +15,18 @@ from dataclasses import replace
 from pathlib import Path
 
 from harvestcli.core.errors import InputError, UsageError
+from harvestcli.core.io.formats._common import (
+    IMAGE_MODES,
+    SaveResult,
+    check_images_exist,
+    is_recording_frame,
+    output_names,
+    place_image,
+    place_images,
+    safe_relpath,
+)
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Dataset
-
-from harvestcli.core.io.formats._common import IMAGE_MODES, SaveResult, check_images_exist, is_recording_frame, output_names, place_image, place_images, safe_relpath
 
 FORMATS = ("coco", "yolo", "voc", "labelme", "cvat")
 COCO_FILE_NAME = "labels.json"

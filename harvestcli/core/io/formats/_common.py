@@ -11,11 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Iterable, Mapping, Sequence
 
-
 from harvestcli.core.errors import InputError
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import CATEGORIES, Dataset, ImageEntry
-
 
 # -- categories ---------------------------------------------------------------------------------------------------
 

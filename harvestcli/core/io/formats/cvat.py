@@ -28,12 +28,20 @@ import numpy as np
 from harvestcli.core.atomic import write_text
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.documents import read_text
+from harvestcli.core.io.formats._common import (
+    CategoryMap,
+    SaveResult,
+    category_names,
+    fmt_num,
+    lost_notes,
+    output_names,
+    parse_xml,
+    place_images,
+)
+from harvestcli.core.io.formats.coco import rle_from_mask
+from harvestcli.core.io.formats.masks import bbox_of_mask, mask_from_polygons, mask_of, xywh_of_mask
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
-
-from harvestcli.core.io.formats._common import CategoryMap, SaveResult, category_names, fmt_num, lost_notes, output_names, parse_xml, place_images
-from harvestcli.core.io.formats.masks import bbox_of_mask, mask_from_polygons, mask_of, xywh_of_mask
-from harvestcli.core.io.formats.coco import rle_from_mask
 
 _COLOURS = ("#ff2000", "#8c5a2b", "#33ddff", "#fa7dbb", "#3df53d", "#ffcc33")
 _SKIPPED = ("points", "polyline", "ellipse", "cuboid", "skeleton", "tag")

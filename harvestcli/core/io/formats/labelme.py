@@ -23,12 +23,25 @@ import numpy as np
 
 from harvestcli.core.atomic import write_json
 from harvestcli.core.errors import InputError
+from harvestcli.core.io.formats._common import (
+    CategoryMap,
+    SaveResult,
+    category_names,
+    image_size_wh,
+    lost_notes,
+    output_names,
+    place_images,
+)
+from harvestcli.core.io.formats.coco import read_json, rle_from_mask
+from harvestcli.core.io.formats.masks import (
+    bbox_of_mask,
+    mask_from_png_bytes,
+    mask_of,
+    png_bytes_from_mask,
+    xywh_of_mask,
+)
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
-
-from harvestcli.core.io.formats._common import CategoryMap, SaveResult, category_names, image_size_wh, lost_notes, output_names, place_images
-from harvestcli.core.io.formats.masks import bbox_of_mask, mask_from_png_bytes, mask_of, png_bytes_from_mask, xywh_of_mask
-from harvestcli.core.io.formats.coco import read_json, rle_from_mask
 
 LABELME_VERSION = "5.5.0"
 _MASK_TYPES = ("mask", "polygon", "circle")

@@ -17,7 +17,6 @@ import numpy as np
 from harvestcli.core.errors import InputError
 from harvestcli.core.records import Annotation
 
-
 # -- masks --------------------------------------------------------------------------------------------------------
 
 def mask_of(ann: Annotation) -> np.ndarray | None:

@@ -30,12 +30,21 @@ import numpy as np
 from harvestcli.core.atomic import write_bytes, write_text
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.documents import read_text
+from harvestcli.core.io.formats._common import (
+    CategoryMap,
+    SaveResult,
+    category_names,
+    fmt_num,
+    image_size_wh,
+    lost_notes,
+    output_names,
+    parse_xml,
+    place_images,
+)
+from harvestcli.core.io.formats.coco import rle_from_mask
+from harvestcli.core.io.formats.masks import mask_of
 from harvestcli.core.progress import ProgressFn, tracked
 from harvestcli.core.records import Annotation, Dataset, ImageEntry
-
-from harvestcli.core.io.formats._common import CategoryMap, SaveResult, category_names, fmt_num, image_size_wh, lost_notes, output_names, parse_xml, place_images
-from harvestcli.core.io.formats.masks import mask_of
-from harvestcli.core.io.formats.coco import rle_from_mask
 
 _FLAGS = ("truncated", "difficult", "occluded")
 MAX_OBJECTS_IN_PNG = 254

@@ -35,13 +35,21 @@ import numpy as np
 from harvestcli.core.atomic import write_text
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.documents import read_text
-from harvestcli.core.progress import ProgressFn, tracked
-from harvestcli.core.io.images import IMAGE_SUFFIXES
-from harvestcli.core.records import Annotation, Dataset, ImageEntry
-
-from harvestcli.core.io.formats._common import CategoryMap, SaveResult, category_names, fmt_num, image_size_wh, lost_notes, output_names, place_images
-from harvestcli.core.io.formats.masks import mask_from_polygons, mask_of, polygon_from_mask, xywh_of_mask
+from harvestcli.core.io.formats._common import (
+    CategoryMap,
+    SaveResult,
+    category_names,
+    fmt_num,
+    image_size_wh,
+    lost_notes,
+    output_names,
+    place_images,
+)
 from harvestcli.core.io.formats.coco import rle_from_mask
+from harvestcli.core.io.formats.masks import mask_from_polygons, mask_of, polygon_from_mask, xywh_of_mask
+from harvestcli.core.io.images import IMAGE_SUFFIXES
+from harvestcli.core.progress import ProgressFn, tracked
+from harvestcli.core.records import Annotation, Dataset, ImageEntry
 
 _TOL = 1e-6
 _DECIMALS = 8

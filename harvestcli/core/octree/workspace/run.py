@@ -13,6 +13,7 @@ from harvestcli.core.octree.workspace.inputs import Predictions, load_fruits, ma
 from harvestcli.core.octree.workspace.points import WorkspaceConfig, frame_points
 from harvestcli.core.octree.workspace.poses import RobotPoses, TfPoses, camera_poses
 from harvestcli.core.octree.workspace.writers import write_outputs, write_scene_mcap
+from harvestcli.core.progress import ProgressFn
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -38,7 +39,7 @@ class BuildOctreeSummary:
 def run_build_octree(*, source: Path, options: Any, predictions: Path, out: Path, config: WorkspaceConfig,
                      fruits: Path | None = None, poses: str | None = None, base_frame: str = "base",
                      per_frame: bool = False, mcap_out: Path | None = None, args: dict | None = None,
-                     progress: Any = None) -> BuildOctreeSummary:
+                     progress: ProgressFn | None = None) -> BuildOctreeSummary:
     """Read SOURCE's frames, classify their points, build the model(s) and write every output into `out`.
 
     Without `poses` a single frame gives a model in its camera frame; several frames need `poses` (fused in
@@ -62,7 +63,7 @@ def run_build_octree(*, source: Path, options: Any, predictions: Path, out: Path
                          "--per-frame for one model per frame, or --limit 1")
     frames_iter = src.frames()
     if progress is not None:
-        frames_iter = progress(frames_iter, total)
+        frames_iter = progress(frames_iter, total, "build-octree")
     builder: WorkspaceBuilder | None = None
     results: list[dict[str, Any]] = []
     scenes: list[tuple[int, Workspace]] = []

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -145,33 +145,34 @@ SOURCE_OPTIONS = {  # SourceParams field -> its typer option (the aliases above,
 }
 
 
-def source_params(*names: str):
-    """Give a command the SOURCE options `names` (default: all of SourceParams' fields) in place of its one
-    parameter annotated `SourceParams`; the command gets them as that parameter (see the module docstring)."""
+def option_group(group: type, options: dict[str, Any], *names: str):
+    """Give a command the options of dataclass `group` (`names`, default: all its fields; each field's typer option
+    from `options`) in place of its one parameter annotated `group`; the command gets them as that parameter. The
+    options take that parameter's place in the signature, so --help lists them where it stood."""
     import inspect
     import typing
 
-    fields = [f for f in dataclasses.fields(SourceParams) if not names or f.name in names]
+    fields = [f for f in dataclasses.fields(group) if not names or f.name in names]
     unknown = set(names) - {f.name for f in fields}
     if unknown:
-        raise TypeError(f"not SourceParams fields: {sorted(unknown)}")
+        raise TypeError(f"not {group.__name__} fields: {sorted(unknown)}")
 
     def deco(fn):
         hints = typing.get_type_hints(fn, include_extras=True)
         sig = inspect.signature(fn)
-        target = next((p.name for p in sig.parameters.values() if hints.get(p.name) is SourceParams), None)
+        target = next((p.name for p in sig.parameters.values() if hints.get(p.name) is group), None)
         if target is None:
-            raise TypeError(f"{fn.__name__} has no parameter annotated SourceParams")
+            raise TypeError(f"{fn.__name__} has no parameter annotated {group.__name__}")
         params = []
         for p in sig.parameters.values():
             if p.name != target:
                 params.append(p.replace(annotation=hints.get(p.name, p.annotation)))
                 continue
             params += [inspect.Parameter(f.name, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=f.default,
-                                         annotation=SOURCE_OPTIONS[f.name]) for f in fields]
+                                         annotation=options[f.name]) for f in fields]
 
         def wrapper(**kwargs):
-            kwargs[target] = SourceParams(**{f.name: kwargs.pop(f.name) for f in fields if f.name in kwargs})
+            kwargs[target] = group(**{f.name: kwargs.pop(f.name) for f in fields if f.name in kwargs})
             return fn(**kwargs)
 
         wrapper.__signature__ = sig.replace(parameters=params)
@@ -181,6 +182,12 @@ def source_params(*names: str):
         return wrapper
 
     return deco
+
+
+def source_params(*names: str):
+    """Give a command the SOURCE options `names` (default: all of SourceParams' fields) in place of its one
+    parameter annotated `SourceParams`; the command gets them as that parameter (see the module docstring)."""
+    return option_group(SourceParams, SOURCE_OPTIONS, *names)
 
 
 def source_options(*, require_depth: bool = False, **given):

@@ -5,13 +5,14 @@ OpenMP wait policy they (and `run`) set before torch loads."""
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
 
 from harvestcli.commands._console import print_json_line, progress, stdout_console
-from harvestcli.commands._options import MAX_IMGSZ, finite, positive, stride32
+from harvestcli.commands._options import MAX_IMGSZ, ValFlag, finite, option_group, positive, stride32
 from harvestcli.core.progress import ProgressFn
 
 if TYPE_CHECKING:
@@ -35,6 +36,27 @@ def conf_option(found: str):
 
 def max_det_option(found: str):
     return Annotated[Optional[int], typer.Option("--max-det", min=1, max=100000, show_default=False, help=f"At most this many {found} per frame [default: 300].")]
+
+
+@dataclass(frozen=True)
+class NetworkParams:
+    """The network options detect and segment share, as given (--weights --conf --iou --imgsz --batch --max-det
+    --val); a command takes them as one parameter through `network_params`."""
+
+    weights: Path | None = None
+    conf: float | None = None
+    iou: float = 0.45
+    imgsz: int | None = None
+    batch: int = 4
+    max_det: int | None = None
+    val: bool = False
+
+
+def network_params(*, weights_help: str, found: str):
+    """The `NetworkParams` block for a command; `found` names what it finds (boxes, apples) in the help."""
+    options = {"weights": weights_option(weights_help), "conf": conf_option(found), "iou": Iou, "imgsz": ImgSz,
+               "batch": Batch, "max_det": max_det_option(found), "val": ValFlag}
+    return option_group(NetworkParams, options)
 
 
 def claim_outputs(out: Path, command: str, *, subdirs: Sequence[str], resume: bool, overwrite: bool,

@@ -16,12 +16,10 @@ from harvestcli.commands import _options as opt
 from harvestcli.commands import _predict_loop as shared
 from harvestcli.commands._console import stderr_console
 from harvestcli.commands._options import SourceParams
+from harvestcli.commands._predict_loop import NetworkParams
 
 app = typer.Typer()
 
-Weights = shared.weights_option("A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).")
-Conf = shared.conf_option("boxes")
-MaxDet = shared.max_det_option("boxes")
 
 
 def default_weights() -> Path:
@@ -33,17 +31,12 @@ def default_weights() -> Path:
 
 @app.command("detect")
 @opt.many_sources("detect", per_source_files=("mcap_out",))
+@shared.network_params(weights_help="A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).", found="boxes")
 @opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def detect(
     source: opt.SourceArg,
     out: opt.OutDir,
-    weights: Weights = None,
-    conf: Conf = None,
-    iou: shared.Iou = 0.45,
-    imgsz: shared.ImgSz = None,
-    batch: shared.Batch = 4,
-    max_det: MaxDet = None,
-    val: opt.ValFlag = False,
+    net: NetworkParams = NetworkParams(),
     tile: Annotated[Optional[int], typer.Option("--tile", min=32, max=16384, help="Cut frames larger than this many pixels into overlapping tiles (e.g. 640 for full-resolution photos), merged with NMS.")] = None,
     tile_overlap: Annotated[float, typer.Option("--tile-overlap", min=0.0, max=0.9, callback=opt.finite, help="Fraction of a tile its neighbours share.")] = 0.25,
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw boxes and scores into DIR/overlays/*.jpg.")] = False,
@@ -76,11 +69,11 @@ def detect(
         raise UsageError(f"--mcap-images must be one of {', '.join(MCAP_IMAGE_FORMATS)}, got {mcap_images!r}")
     out = shared.claim_outputs(out, "detect", subdirs=["overlays"] if overlays else [], resume=resume,
                                overwrite=overwrite, mcap_out=mcap_out)
-    conf, max_det = opt.conf_and_max_det(conf, max_det, val=val)
-    config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
+    conf, max_det = opt.conf_and_max_det(net.conf, net.max_det, val=net.val)
+    config = PredictConfig(conf_thr=conf, iou_thr=net.iou, imgsz=net.imgsz, batch=net.batch, half=half, device=device,
                            max_det=max_det, tile=tile, tile_overlap=tile_overlap)
     summary = run_detect(
-        source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=weights,
+        source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=net.weights,
         bundled=default_weights(), resume=resume, overlays=overlays, mcap_out=mcap_out, mcap_images=mcap_images,
         args={"omp_wait_policy": omp_wait, **shared.source_args(src_params)},
         progress=shared.images_progress(enabled=not no_progress),

@@ -16,12 +16,10 @@ import typer
 from harvestcli.commands import _options as opt
 from harvestcli.commands import _predict_loop as shared
 from harvestcli.commands._options import SourceParams
+from harvestcli.commands._predict_loop import NetworkParams
 
 app = typer.Typer()
 
-Weights = shared.weights_option("A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).")
-Conf = shared.conf_option("apples")
-MaxDet = shared.max_det_option("apples")
 
 
 def default_weights() -> Path:
@@ -34,17 +32,12 @@ def default_weights() -> Path:
 
 @app.command("segment")
 @opt.many_sources("segment", per_source_files=("mcap_out",))
+@shared.network_params(weights_help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).", found="apples")
 @opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def segment(
     source: opt.SourceArg,
     out: opt.OutDir,
-    weights: Weights = None,
-    conf: Conf = None,
-    iou: shared.Iou = 0.45,
-    imgsz: shared.ImgSz = None,
-    batch: shared.Batch = 4,
-    max_det: MaxDet = None,
-    val: opt.ValFlag = False,
+    net: NetworkParams = NetworkParams(),
     overlays: Annotated[bool, typer.Option("--overlays", help="Draw masks into DIR/overlays/*.jpg.")] = False,
     mcap_out: Annotated[Optional[Path], typer.Option("--mcap-out", help="Write an MCAP log: source images + masks as foxglove.ImageAnnotations.")] = None,
     device: opt.Device = "auto",
@@ -70,11 +63,11 @@ def segment(
 
     out = shared.claim_outputs(out, "segment", subdirs=["semantic", "overlays"] if overlays else ["semantic"],
                                resume=resume, overwrite=overwrite, mcap_out=mcap_out)
-    conf, max_det = opt.conf_and_max_det(conf, max_det, val=val)
-    config = PredictConfig(conf_thr=conf, iou_thr=iou, imgsz=imgsz, batch=batch, half=half, device=device,
+    conf, max_det = opt.conf_and_max_det(net.conf, net.max_det, val=net.val)
+    config = PredictConfig(conf_thr=conf, iou_thr=net.iou, imgsz=net.imgsz, batch=net.batch, half=half, device=device,
                            max_det=max_det)
     summary = run_segment(
-        source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=weights,
+        source, out=out, config=config, options=src_params.options(depth_topic="none"), weights=net.weights,
         bundled=default_weights(), resume=resume, overlays=overlays, mcap_out=mcap_out,
         args={**shared.source_args(src_params), "omp_wait_policy": omp_wait},
         progress=shared.images_progress(enabled=not no_progress))

@@ -114,9 +114,9 @@ def main() -> None:
         os.environ["OMP_WAIT_POLICY"] = args.omp_wait.upper()
     import torch
 
+    from harvestcli.core.detect.predictor import Detector, PredictConfig
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
-    from harvestcli.core.detect.predictor import Detector, PredictConfig
 
     torch.set_num_threads(args.threads)
     malloc = "default" if args.default_malloc else f"raised:{retain_freed_memory()}"  # as harvest detect

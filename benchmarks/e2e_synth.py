@@ -59,7 +59,7 @@ def harvest(*args: str, env: dict[str, str], log: Path) -> dict:
     cmd = [sys.executable, "-m", "harvestcli", *args, *quiet, "--json"]
     with log.open("a") as fh:
         fh.write("$ harvest " + " ".join(args) + "\n")
-        r = subprocess.run(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
         fh.write(r.stdout + r.stderr)
     if r.returncode != 0:
         raise SystemExit(f"harvest {' '.join(args)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
@@ -245,8 +245,8 @@ def main() -> None:
         ids = run_ids[key]
         m = match_fruits(g_ok, p_ok, match_dist_m=MATCH_M)
         n_matched += len(m)
-        T_base_cam = camera_pose(robot, poses.T_base_ee(key, stamps[key]))  # noqa: N806
-        T_cam_base = np.linalg.inv(T_base_cam)  # noqa: N806
+        T_base_cam = camera_pose(robot, poses.T_base_ee(key, stamps[key]))
+        T_cam_base = np.linalg.inv(T_base_cam)
         vox = occ.get(key, [])
         c = np.array([v["center_m"] for v in vox], dtype=np.float64).reshape(-1, 3)
         h = np.array([v["size_m"] for v in vox], dtype=np.float64).reshape(-1, 1) / 2

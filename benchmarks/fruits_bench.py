@@ -66,8 +66,8 @@ def limited(data: dict, mode: str) -> dict:
         for f in fr["fruits"]:
             if f.get("status", "ok") != "ok":
                 continue
-            T = np.asarray(f["T_camera_fruit"], dtype=np.float64)  # noqa: N806
-            theta, phi, T2, _ = fruit_pose(T[:3, 3], T[:3, 2], clamp=mode)  # noqa: N806
+            T = np.asarray(f["T_camera_fruit"], dtype=np.float64)
+            theta, phi, T2, _ = fruit_pose(T[:3, 3], T[:3, 2], clamp=mode)
             f["theta_rad"], f["phi_rad"], f["T_camera_fruit"] = theta, phi, T2.tolist()
     return out
 

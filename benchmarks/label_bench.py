@@ -175,8 +175,8 @@ def run_f1(args: argparse.Namespace) -> None:
           f"AP50={m.get('ap50') or 0:.3f}; oracle best_conf={m['best_conf']} f1={m['best_f1'] or 0:.3f}; "
           f"{dt / len(ims):.3f} s/image)")
     if args.out:
-        from harvestcli.core.label.scoring import boxes_dataset
         from harvestcli.core.io.formats.coco import save_coco
+        from harvestcli.core.label.scoring import boxes_dataset
 
         ds = boxes_dataset(preds, scores=scores, sizes_wh=sizes, file_names=[im["file_name"] for im in ims])
         save_coco(Path(args.out), ds)

@@ -25,10 +25,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from harvestcli.core.octree import tree as ot
 from harvestcli.core.io.sources import SourceOptions, open_source  # noqa: E402
+from harvestcli.core.octree import tree as ot
+from harvestcli.core.octree.workspace import Predictions, WorkspaceBuilder, WorkspaceConfig, frame_points  # noqa: E402
 from harvestcli.core.synth import SynthConfig, run_synth  # noqa: E402
-from harvestcli.core.octree.workspace import FRUIT, Predictions, WorkspaceBuilder, WorkspaceConfig, frame_points  # noqa: E402
 
 BINS = ((0.3, 0.5), (0.5, 0.7), (0.7, 1.0), (1.0, 1.5))
 VOXEL_BINS = (("0.3-0.5m", 0.3, 0.5), ("0.5-0.7m", 0.5, 0.7), (">0.7m", 0.7, float("inf")))

@@ -226,9 +226,9 @@ def spread(xs: list[float]) -> str:
 def bench_detect(args: argparse.Namespace, py: Path, frames: Path, tiles: str) -> None:
     import torch
 
+    from harvestcli.core.detect.predictor import Detector, PredictConfig
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
-    from harvestcli.core.detect.predictor import Detector, PredictConfig
 
     torch.set_num_threads(args.threads)
     malloc = retain_freed_memory()

@@ -38,12 +38,19 @@ def main() -> None:
     ap.add_argument("--distance", default="0.4-0.8")
     args = ap.parse_args()
 
+    from harvestcli.core.names import file_safe
     from harvestcli.core.planning import (
-        Obstacles, PoseSource, finish_plan, load_fruits, load_obstacles, load_robot, obstacles_in_base, plan_frame,
+        Obstacles,
+        PoseSource,
+        finish_plan,
+        load_fruits,
+        load_obstacles,
+        load_robot,
+        obstacles_in_base,
+        plan_frame,
     )
     from harvestcli.core.planning.collision import capsule_hits, segment_box_distance, transform_boxes
     from harvestcli.core.planning.planner import camera_pose
-    from harvestcli.core.names import file_safe
 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp) / "synth"
@@ -63,7 +70,7 @@ def main() -> None:
         n_fruits = n_planned = free_truth = own_free_truth = n_boxes = oracle_planned = strict_free = 0
         t_plan = 0.0
         for fr in frames:
-            T_base_ee = poses.T_base_ee(fr.key, fr.stamp_ns)  # noqa: N806
+            T_base_ee = poses.T_base_ee(fr.key, fr.stamp_ns)
             ob_file = load_obstacles(ws / "frames" / file_safe(fr.key) / "octree.json")
             ob, _ = obstacles_in_base(ob_file, robot=robot, poses=poses, frames=[fr])
             n_boxes += len(ob)

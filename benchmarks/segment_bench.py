@@ -129,11 +129,11 @@ def main() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as harvest segment runs (both sides of the ratio)
     import torch
 
+    from harvestcli.core.detect.predictor import PredictConfig
     from harvestcli.core.io.sources import open_source
     from harvestcli.core.nn.allocator import retain_freed_memory
     from harvestcli.core.nn.checkpoint import save_checkpoint
     from harvestcli.core.nn.modeling.model import build_model, count_parameters
-    from harvestcli.core.detect.predictor import PredictConfig
     from harvestcli.core.segment import Segmenter, rles_from_masks
 
     torch.set_num_threads(args.threads)

@@ -102,7 +102,7 @@ class _Signals:
         self.interrupted = True
         signal.default_int_handler(signum, frame)
 
-    def __enter__(self) -> "_Signals":
+    def __enter__(self) -> _Signals:
         try:
             if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
                 self._saved[signal.SIGINT] = signal.signal(signal.SIGINT, self._on_sigint)

@@ -90,7 +90,7 @@ def test_label_overlays_drawn_and_named_as_detect(run_cli, tmp_path):
         plain = cv2.imread(str(tmp_path / "imgs" / im["file_name"]))[..., ::-1].astype(int)
         boxes = [a["bbox"] for a in labels["annotations"] if a["image_id"] == im["id"]]
         assert boxes
-        for x, y, w, h in boxes:  # each label's outline is drawn: the box's left edge differs from the photo
+        for x, y, _w, h in boxes:  # each label's outline is drawn: the box's left edge differs from the photo
             col = int(round(x))
             rows = slice(int(y + h * 0.3), int(y + h * 0.7))
             assert np.abs(drawn[rows, col] - plain[rows, col]).mean() > 40

@@ -76,7 +76,7 @@ def expand_sources(args: Sequence[str | os.PathLike[str]]) -> list[Path]:
             try:
                 lines = listing.read_text(encoding="utf-8").splitlines()
             except (OSError, UnicodeDecodeError) as err:
-                raise InputError(listing, f"cannot read the source list ({getattr(err, 'strerror', None) or err})")
+                raise InputError(listing, f"cannot read the source list ({getattr(err, 'strerror', None) or err})") from err
             entries = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
             if not entries:
                 raise InputError(listing, "lists no source")
@@ -219,7 +219,7 @@ def read_manifest(out: Path) -> dict[str, Any] | None:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as err:
-        raise InputError(path, f"is not a readable manifest ({err})")
+        raise InputError(path, f"is not a readable manifest ({err})") from err
     return data if isinstance(data, dict) else None
 
 

@@ -14,8 +14,8 @@ from __future__ import annotations
 import os
 import shutil
 import stat
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 from harvestcli.core.errors import InputError, UsageError
 

@@ -10,7 +10,8 @@ directly as `progress(items, total, stage)` when it is not None).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable, Sized, TypeVar
+from collections.abc import Callable, Iterable, Sized
+from typing import Any, TypeVar
 
 T = TypeVar("T")
 

@@ -12,9 +12,10 @@ from `Dataset`; the stages exchange `Frame`s.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -77,11 +78,11 @@ class CameraIntrinsics:
         object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802 - the conventional name
+    def K(self) -> np.ndarray:  # the conventional name
         """The 3x3 camera matrix, shape (3, 3)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, *, width: int, height: int) -> "CameraIntrinsics":
+    def scaled(self, *, width: int, height: int) -> CameraIntrinsics:
         """The same camera for an image resized to width x height."""
         sx, sy = width / self.width, height / self.height
         return CameraIntrinsics(

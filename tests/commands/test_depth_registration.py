@@ -85,7 +85,7 @@ def write_two_camera_bag(path: Path, *, tf_static: bool = False) -> Path:
 
 def true_color_depth() -> np.ndarray:
     """The wall's z in the colour camera, per colour pixel: the plane z = PLANE_Z of the depth camera, moved."""
-    R, t = T_COLOR_DEPTH[:3, :3], T_COLOR_DEPTH[:3, 3]  # noqa: N806
+    R, t = T_COLOR_DEPTH[:3, :3], T_COLOR_DEPTH[:3, 3]
     n = R @ np.array([0.0, 0.0, 1.0])
     c = PLANE_Z + n @ t
     fx, fy, cx, cy = COLOR_K

@@ -30,7 +30,7 @@ def _mask(box, h=60, w=80):
 def files(tmp_path):
     images = [{"id": i, "file_name": f"f{i}.png", "width": 80, "height": 60} for i in (1, 2, 3)]
     boxes = {1: [[0, 0, 10, 10], [30, 30, 20, 20]], 2: [[5, 5, 40, 40]], 3: []}
-    gt_anns, preds = [], []
+    gt_anns, _preds = [], []
     k = 1
     for im, bs in boxes.items():
         for b in bs:

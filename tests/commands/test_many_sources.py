@@ -8,7 +8,6 @@ import json
 import sys
 from pathlib import Path
 
-
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 FOLDER = SAMPLES / "synth"
 ROS1 = SAMPLES / "synth_ros1" / "recording.bag"

@@ -84,7 +84,7 @@ def test_coco_source_and_resume(run_cli, synth_dir, tmp_path):
     # a resume with another method, source or predictions file would keep results that do not match them
     other = tmp_path / "other.json"
     other.write_text((synth_dir / "annotations.json").read_text())
-    for i, swap in enumerate([("--method", "ransac"), ("--predictions", other)]):
+    for _i, swap in enumerate([("--method", "ransac"), ("--predictions", other)]):
         changed = list(args)
         changed[changed.index(swap[0]) + 1] = swap[1]
         code, _, stderr = run_cli("model-fruits", *changed, "--resume")

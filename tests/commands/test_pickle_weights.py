@@ -53,8 +53,7 @@ def test_a_pickle_checkpoint_is_refused_and_never_run(run_cli, evil, tmp_path, c
 def test_pickled_backbone_and_roi_filter_weights_are_refused_too(evil):
     from harvestcli.core.errors import InputError
     from harvestcli.core.label.roi_filter import RoiFilter
-    from harvestcli.core.nn.modeling.backbone import build_backbone
-    from harvestcli.core.nn.modeling.backbone import load_pretrained
+    from harvestcli.core.nn.modeling.backbone import build_backbone, load_pretrained
 
     path, marker = evil
     with pytest.raises(InputError) as err:

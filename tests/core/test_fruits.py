@@ -8,8 +8,19 @@ import math
 import numpy as np
 import pytest
 
-from harvestcli.core.fruits import (FruitConfig, angles_from_approach, approach_axis, axis_from_angles, clamp_angles,
-                                    clamp_axis, fit_hough, fit_lsq, fit_ransac, fruit_pose, model_points)
+from harvestcli.core.fruits import (
+    FruitConfig,
+    angles_from_approach,
+    approach_axis,
+    axis_from_angles,
+    clamp_angles,
+    clamp_axis,
+    fit_hough,
+    fit_lsq,
+    fit_ransac,
+    fruit_pose,
+    model_points,
+)
 from harvestcli.core.fruits.orientation import clamp_cone, is_allowed, surface_from_rays
 from harvestcli.core.fruits.points import denoise, instance_pixels, voxel_downsample
 from harvestcli.core.records import CameraIntrinsics

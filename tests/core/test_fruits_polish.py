@@ -34,7 +34,7 @@ def test_ray_residual_jacobian_matches_finite_differences():
     sigma, lateral = np.full(400, 0.003), np.full(400, 0.001)
     b = u @ c
     hit = r * r - (c @ c - b * b) > (0.3 * r) ** 2  # clear of the switch to the silhouette residual
-    e, J = _ray_residuals(t, u, sigma, lateral, c, r)  # noqa: N806
+    e, J = _ray_residuals(t, u, sigma, lateral, c, r)
     x, eps = np.append(c, r), 1e-8
     for k in range(4):
         xk = x + eps * np.eye(4)[k]
@@ -199,8 +199,8 @@ def test_the_outline_pins_a_far_half_hidden_fruit():
 
 
 def test_scored_predictions_get_the_looser_outline():
-    from harvestcli.core.fruits import model_instances
     from harvestcli.core.fruits import model as model_mod
+    from harvestcli.core.fruits import model_instances
     from harvestcli.core.records import Annotation
     from tests.core.test_fruits import K
 

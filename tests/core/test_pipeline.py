@@ -76,8 +76,8 @@ def _options(d: Path):
 
 
 def _config(**kw):
-    from harvestcli.core.pipeline.run import RunConfig
     from harvestcli.core.detect.predictor import PredictConfig
+    from harvestcli.core.pipeline.run import RunConfig
 
     # min_points 10: 160x120 frames put fewer points in a 5 cm voxel than 640x480 ones
     return RunConfig(predict=PredictConfig(device="cpu"), workspace=_workspace(), **kw)
@@ -103,8 +103,8 @@ def test_outputs_present_and_schema_valid(run_dir):
     import cv2
 
     from harvestcli.core.io.formats.coco import load_coco
-    from harvestcli.core.planning import fruits_from_doc, obstacles_from_doc
     from harvestcli.core.octree.workspace import spheres_from_doc
+    from harvestcli.core.planning import fruits_from_doc, obstacles_from_doc
 
     ds = load_coco(run_dir / "predictions.json")
     keys = [im.file_name for im in ds.images]
@@ -204,8 +204,8 @@ def test_same_files_as_the_stage_commands(run_dir, synth, tmp_path):
     a frame's picks equal harvest plan's on that frame's fruits and octree."""
     from harvestcli.core.fruits import FruitConfig
     from harvestcli.core.fruits.run import run_model_fruits
-    from harvestcli.core.planning import plan_files
     from harvestcli.core.octree.workspace import run_build_octree
+    from harvestcli.core.planning import plan_files
 
     preds = run_dir / "predictions.json"
     run_model_fruits(synth / "color", predictions_path=preds, out_path=tmp_path / "fruits.json", config=FruitConfig(),

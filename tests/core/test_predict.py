@@ -148,8 +148,8 @@ def _fd(key: str, n: int, *, topic: str = ""):
 
 
 def test_writer_writes_coco_dataset_form(tmp_path):
-    from harvestcli.core.io.formats.coco import load_coco
     from harvestcli.core.detect.writer import PredictionsWriter
+    from harvestcli.core.io.formats.coco import load_coco
 
     w = PredictionsWriter(tmp_path, settings={"conf": 0.5})
     w.add(_fd("a.png", 2))

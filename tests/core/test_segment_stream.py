@@ -118,8 +118,8 @@ def test_pipelined_stream_gives_the_same_frames_in_order(weights, batch):
 
 
 def test_pipelined_stream_passes_resumed_frames_through_and_reraises(weights):
-    from harvestcli.core.errors import InputError
     from harvestcli.core.detect.predictor import FrameDetections
+    from harvestcli.core.errors import InputError
 
     frames = _frames([(96, 128)] * 5)
     stored = FrameDetections(frame=frames[2], boxes_xyxy=np.zeros((0, 4), np.float32),

@@ -46,12 +46,12 @@ def test_build_octree_and_plan_place_a_stamped_frame_identically(tmp_path):
          "phi_rad": 0.0}]}]}))
 
     plan = plan_files(fruits=fruits, robot=robot, recording=rec).doc
-    T_plan = np.array(plan["frames"][0]["T_base_camera"])  # noqa: N806 - rounded to 9 decimals in plan.json
+    T_plan = np.array(plan["frames"][0]["T_base_camera"])  # rounded to 9 decimals in plan.json
     src = open_source(rec)
-    T_tf = camera_poses("tf", source=src, base_frame="base").T_ref_camera("mid", STAMP_NS, camera_frame="camera")  # noqa: N806
-    T_yaml = camera_poses(str(robot), source=src).T_ref_camera("mid", STAMP_NS, camera_frame="camera")  # noqa: N806
+    T_tf = camera_poses("tf", source=src, base_frame="base").T_ref_camera("mid", STAMP_NS, camera_frame="camera")
+    T_yaml = camera_poses(str(robot), source=src).T_ref_camera("mid", STAMP_NS, camera_frame="camera")
 
-    T_ee = transform_from(rot_z(0.1), [0.05, 0.0, 0.5])  # noqa: N806 - slerp and lerp a quarter of the way
+    T_ee = transform_from(rot_z(0.1), [0.05, 0.0, 0.5])  # slerp and lerp a quarter of the way
     expected = T_ee @ transform_from(np.eye(3), [0.0, 0.0, 0.15]) @ transform_from(rot_x(0.3), [0.0, -0.07, -0.06])
     assert np.allclose(T_tf, expected, atol=1e-12)
     assert np.allclose(T_yaml, T_tf, atol=1e-12)

@@ -14,14 +14,14 @@ Importing the package is light (numpy); torch loads when a model does.
 """
 
 from harvestcli.core.detect.predictor import (
-                                              DEFAULT_IMGSZ,
-                                              Detections,
-                                              Detector,
-                                              FrameDetections,
-                                              PredictConfig,
-                                              Timings,
-                                              checkpoint_imgsz,
-                                              model_summary,
+    DEFAULT_IMGSZ,
+    Detections,
+    Detector,
+    FrameDetections,
+    PredictConfig,
+    Timings,
+    checkpoint_imgsz,
+    model_summary,
 )
 from harvestcli.core.detect.writer import PredictionsWriter, detections_rows, image_record
 

@@ -12,12 +12,12 @@ RGB-D and instance masks. Start at `run.run_model_fruits` (the command's one cal
 
 from harvestcli.core.fruits.model import FruitConfig, FruitResult, model_instances, model_points
 from harvestcli.core.fruits.orientation import (
-           angles_from_approach,
-           approach_axis,
-           axis_from_angles,
-           clamp_angles,
-           clamp_axis,
-           fruit_pose,
+    angles_from_approach,
+    approach_axis,
+    axis_from_angles,
+    clamp_angles,
+    clamp_axis,
+    fruit_pose,
 )
 from harvestcli.core.fruits.sphere import METHODS, SphereFit, fit_hough, fit_lsq, fit_ransac, fit_sphere
 

@@ -12,7 +12,8 @@ ends at the centre (the gripper's path), in the camera's optical frame.
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +76,7 @@ def _vec(x: float, y: float, z: float) -> dict[str, float]:
     return {"x": float(x), "y": float(y), "z": float(z)}
 
 
-def _pose(position: np.ndarray, R: np.ndarray) -> dict[str, Any]:  # noqa: N803
+def _pose(position: np.ndarray, R: np.ndarray) -> dict[str, Any]:
     qx, qy, qz, qw = (float(v) for v in quat_xyzw_from_matrix(R))
     return {"position": _vec(*position), "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
 
@@ -88,9 +89,9 @@ def scene_update(fruits: Sequence[FruitResult], *, stamp_ns: int, frame_id: str,
         if f.status != "ok":
             continue
         r, g, b = (int(v) / 255.0 for v in PALETTE[(f.id - 1) % len(PALETTE)])
-        R = f.T_camera_fruit[:3, :3]  # noqa: N806
+        R = f.T_camera_fruit[:3, :3]
         axis = R[:, 2]
-        R_arrow = R @ rot_y(-np.pi / 2)  # noqa: N806 - the arrow points along its pose's +x: map x onto the axis
+        R_arrow = R @ rot_y(-np.pi / 2)  # the arrow points along its pose's +x: map x onto the axis
         start = f.center - ARROW_LENGTH_M * axis
         entities.append({
             "timestamp": stamp, "frame_id": frame_id, "id": f"fruit-{f.id}", "lifetime": {"sec": 0, "nsec": 0},

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -141,7 +142,7 @@ class FruitResult:
     radius: float | None = None
     theta: float = 0.0
     phi: float = 0.0
-    T_camera_fruit: np.ndarray | None = None  # noqa: N815
+    T_camera_fruit: np.ndarray | None = None
     n_points: int = 0
     votes: int = 0
     clamped: bool = False
@@ -212,7 +213,7 @@ def model_points(points: np.ndarray, *, config: FruitConfig, fruit_id: int = 1, 
                            reason="fit failed: non-finite sphere", n_points=len(pts), points=pts)
     axis = approach_axis(work, fit.center, fit.radius, rays=rays if config.use_rays else None,
                          max_miss_m=0.0 if config.orient_map == "ray" else tol, map_points=config.orient_map)
-    theta, phi, T, clamped = fruit_pose(fit.center, axis, clamp=config.clamp, limit_rad=config.max_angle_rad)  # noqa: N806
+    theta, phi, T, clamped = fruit_pose(fit.center, axis, clamp=config.clamp, limit_rad=config.max_angle_rad)
     return FruitResult(id=fruit_id, annotation_id=annotation_id, status="ok", center=fit.center, radius=fit.radius,
                        theta=theta, phi=phi, T_camera_fruit=T, n_points=len(pts), votes=fit.votes, clamped=clamped,
                        points=pts)
@@ -222,7 +223,7 @@ def visible_surface(depth_m: np.ndarray, intrinsics: CameraIntrinsics, center: n
                     tol_m: float) -> np.ndarray:
     """(N, 3) camera-frame points of the pixels inside the sphere's projected disc whose depth lies within
     `tol_m` of where their viewing ray meets the sphere's near surface: the fruit's visible surface."""
-    H, W = depth_m.shape  # noqa: N806
+    H, W = depth_m.shape
     k = intrinsics
     c = np.asarray(center, dtype=np.float64)
     if c[2] <= radius:

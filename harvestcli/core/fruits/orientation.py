@@ -138,7 +138,7 @@ def clamp_axis(axis: np.ndarray, *, limit_rad: float = MAX_ANGLE_RAD) -> tuple[n
     theta, phi = angles_from_approach(a)
     if is_allowed(theta, phi, limit_rad=limit_rad):
         return a, False
-    L = float(limit_rad)  # noqa: N806
+    L = float(limit_rad)
     z = np.array([0.0, 0.0, 1.0])
     candidates = []
     for tb in (-L, L):  # meridian arcs θ = ±L, φ ∈ [-L, L]: the great circle through +z and m
@@ -194,5 +194,5 @@ def fruit_pose(center: np.ndarray, axis: np.ndarray, *, clamp: str = "cone",
     theta, phi = angles_from_approach(a)
     if clamp == "angles":
         theta, phi = min(max(theta, -limit_rad), limit_rad), min(max(phi, -limit_rad), limit_rad)
-    T = transform_from(rotation_from_angles(theta, phi), center)  # noqa: N806
+    T = transform_from(rotation_from_angles(theta, phi), center)
     return theta, phi, T, moved

@@ -18,7 +18,7 @@ def instance_pixels(depth_m: np.ndarray, intrinsics: CameraIntrinsics, mask: np.
 
     `box_xywh` (the annotation's box, grown by 2 px) only narrows the pixels looked at when the mask lies in it.
     """
-    H, W = depth_m.shape  # noqa: N806
+    H, W = depth_m.shape
     x0, y0, x1, y1 = 0, 0, W, H
     if box_xywh is not None:
         x, y, w, h = box_xywh
@@ -59,7 +59,7 @@ def background_rays(depth_m: np.ndarray, intrinsics: CameraIntrinsics, mask: np.
     `box_xywh` narrows the work to the box grown by the window, when the mask lies in it."""
     import cv2
 
-    H, W = depth_m.shape  # noqa: N806
+    H, W = depth_m.shape
     grow = window_px // 2 + 2
     x0, y0, x1, y1 = 0, 0, W, H
     if box_xywh is not None:

@@ -29,7 +29,7 @@ def radial_polish(p: np.ndarray, center: np.ndarray, radius: float, *, tol_m: fl
         dist = np.linalg.norm(diff, axis=1)
         u = diff / np.maximum(dist, 1e-12)[:, None]
         res = dist - r
-        J = np.hstack([-u, -np.ones((len(x), 1))])  # noqa: N806 - d res / d (c, r)
+        J = np.hstack([-u, -np.ones((len(x), 1))])  # d res / d (c, r)
         delta, *_ = np.linalg.lstsq(J, -res, rcond=None)
         c_new, r_new = c + delta[:3], r + delta[3]
         if not (r_min <= r_new <= r_max):  # radius at its bound: refit the centre alone
@@ -64,7 +64,7 @@ def _ray_residuals(t: np.ndarray, u: np.ndarray, sigma: np.ndarray, lateral: np.
     inv_m = 1.0 / (dist * sc)
     alpha = np.where(hit, (b - s) * inv_h, -t * inv_m)
     beta = np.where(hit, -inv_h, inv_m)
-    J = np.empty((len(t), 4))  # noqa: N806
+    J = np.empty((len(t), 4))
     J[:, :3] = alpha[:, None] * u
     J[:, :3] += beta[:, None] * c
     J[:, 3] = np.where(hit, r * inv_h, -1.0 / sc)
@@ -92,7 +92,7 @@ def _silhouette_residuals(rays: np.ndarray, c: np.ndarray, r: float, *, sign: fl
     g = sign * (d - r)
     active = g > 0
     res = np.where(active, g / scale, 0.0)
-    J = np.zeros((len(rays), 4))  # noqa: N806
+    J = np.zeros((len(rays), 4))
     k = np.where(active, sign / (scale * np.maximum(d, 1e-12)), 0.0)
     J[:, :3] = k[:, None] * perp
     J[:, 3] = np.where(active, -sign / scale, 0.0)
@@ -125,7 +125,7 @@ def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m
     scale = pixel_rad * float(np.median(p[:, 2]))
 
     def residuals(c: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-        e, J = _ray_residuals(t, u, sigma, lateral, c, r)  # noqa: N806
+        e, J = _ray_residuals(t, u, sigma, lateral, c, r)
         if not sil:
             return e, J
         parts = [(e, J)] + [_silhouette_residuals(rr, c, r, sign=sign, scale=scale) for rr, sign in sil]
@@ -133,12 +133,12 @@ def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m
 
     c0, r0 = np.asarray(center, dtype=np.float64).copy(), min(max(float(radius), r_min), r_max)
     c, r = c0.copy(), r0
-    e, J = residuals(c, r)  # noqa: N806
+    e, J = residuals(c, r)
     cost = _huber_cost(e, huber_k)
     lam = 1e-3
     for _ in range(iterations):
         w = _huber_weights(e, huber_k)
-        A = (J * w[:, None]).T @ J  # noqa: N806
+        A = (J * w[:, None]).T @ J
         g = (J * w[:, None]).T @ e
         improved = small = False
         for _ in range(6):
@@ -156,12 +156,12 @@ def ray_polish(points: np.ndarray, center: np.ndarray, radius: float, *, sigma_m
                     break
                 delta = np.append(dc, r_new - r)
             c_new = c + delta[:3]
-            e_new, J_new = residuals(c_new, r_new)  # noqa: N806
+            e_new, J_new = residuals(c_new, r_new)
             cost_new = _huber_cost(e_new, huber_k)
             if cost_new < cost:
                 improved = True
                 small = np.linalg.norm(delta[:3]) < step_tol_m and abs(delta[3]) < step_tol_m
-                c, r, e, J, cost = c_new, float(r_new), e_new, J_new, cost_new  # noqa: N806
+                c, r, e, J, cost = c_new, float(r_new), e_new, J_new, cost_new
                 lam = max(lam / 4.0, 1e-7)
                 break
             lam *= 8.0

@@ -86,7 +86,7 @@ def _instances(index: PredictionIndex, im: ImageEntry, frame: Frame, *, predicti
                min_score: float) -> list[tuple[Annotation, np.ndarray]]:
     from harvestcli.core.io.formats.coco import mask_from_rle
 
-    H, W = frame.depth.shape  # noqa: N806
+    H, W = frame.depth.shape
     out = []
     for ann in index.annotations.get(im.id, []):
         if ann.category_id != 1 or (ann.score is not None and ann.score < min_score):

@@ -91,7 +91,7 @@ def _accumulate(q: np.ndarray, rays: np.ndarray, along: np.ndarray, centres: np.
     h = tol / 2.0
     nb = int(math.ceil((r_max - r_min) / h)) + 1
     width = nb + 2
-    G, N = len(centres), len(q)  # noqa: N806
+    G, N = len(centres), len(q)
     inv_h2 = 1.0 / (h * h)
     qm2 = ((-2.0 * inv_h2) * q).T.astype(np.float32)
     qq = ((q * q).sum(axis=1) * inv_h2).astype(np.float32)
@@ -161,7 +161,7 @@ def fit_hough(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m:
     r_min, r_max = radius_range_m
     rng = rng or np.random.default_rng(0)
     m = np.median(p, axis=0)
-    B = _basis(m)  # noqa: N806 - rows e1, e2, viewing ray
+    B = _basis(m)  # rows e1, e2, viewing ray
     q = (p - m) @ B.T  # local frame: the viewing ray of the median is the third axis
     rays = (p / np.linalg.norm(p, axis=1)[:, None]) @ B.T
     along = np.einsum("ij,ij->i", q, rays)
@@ -208,7 +208,7 @@ def _prior(local_centres: np.ndarray, r_max: float, weight: float) -> np.ndarray
 
 
 def _algebraic(q: np.ndarray) -> tuple[np.ndarray, float] | None:
-    A = np.hstack([2.0 * q, np.ones((len(q), 1))])  # noqa: N806
+    A = np.hstack([2.0 * q, np.ones((len(q), 1))])
     b = (q * q).sum(axis=1)
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
     c = sol[:3]
@@ -245,8 +245,8 @@ def fit_ransac(points: np.ndarray, *, radius_range_m: tuple[float, float], tol_m
     q = p - m
     idx = np.stack([rng.choice(len(q), size=4, replace=False) for _ in range(iterations)]) if len(q) < 64 else \
         rng.integers(0, len(q), size=(iterations, 4))
-    P = q[idx]  # noqa: N806 - (K, 4, 3)
-    A = np.concatenate([2.0 * P, np.ones((iterations, 4, 1))], axis=2)  # noqa: N806
+    P = q[idx]  # (K, 4, 3)
+    A = np.concatenate([2.0 * P, np.ones((iterations, 4, 1))], axis=2)
     b = (P * P).sum(axis=2)
     scale = float(np.ptp(q, axis=0).max()) or 1.0
     det = np.linalg.det(A)

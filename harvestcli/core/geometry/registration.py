@@ -91,16 +91,16 @@ def pixels_from_normalized(x: np.ndarray, y: np.ndarray, intr: CameraIntrinsics)
 
 
 def register_depth(depth_m: np.ndarray, depth_intr: CameraIntrinsics, color_intr: CameraIntrinsics,
-                   T_color_depth: np.ndarray, *, max_splat_px: int = MAX_SPLAT_PX) -> np.ndarray:  # noqa: N803
+                   T_color_depth: np.ndarray, *, max_splat_px: int = MAX_SPLAT_PX) -> np.ndarray:
     """(h, w) depth in metres from the depth camera → (H, W) float32 depth in metres in the colour camera's pixels
     (H, W = color_intr's size); 0 where no depth lands. Invalid input depth is 0 or NaN."""
     depth = np.asarray(depth_m)
     if depth.shape != (depth_intr.height, depth_intr.width):
         raise GeometryError(f"depth is {depth.shape[1]}x{depth.shape[0]} but its intrinsics are for "
                             f"{depth_intr.width}x{depth_intr.height}")
-    T = np.asarray(T_color_depth, dtype=np.float64)  # noqa: N806
-    R, t = T[:3, :3], T[:3, 3]  # noqa: N806
-    H, W = color_intr.height, color_intr.width  # noqa: N806
+    T = np.asarray(T_color_depth, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    H, W = color_intr.height, color_intr.width
     valid = np.isfinite(depth) & (depth > 0)
     v, u = np.nonzero(valid)
     z = depth[v, u].astype(np.float64)

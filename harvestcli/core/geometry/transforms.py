@@ -17,7 +17,7 @@ from harvestcli.core.errors import GeometryError
 from harvestcli.core.records import MAX_MAGNITUDE, sane_number
 
 
-def check_transform(T: Any, *, name: str = "transform") -> np.ndarray:  # noqa: N803
+def check_transform(T: Any, *, name: str = "transform") -> np.ndarray:
     """Return T as a (4, 4) float64 rigid transform, or raise GeometryError quoting what is wrong."""
     arr = np.asarray(T, dtype=np.float64)
     if arr.shape == (16,):
@@ -30,30 +30,30 @@ def check_transform(T: Any, *, name: str = "transform") -> np.ndarray:  # noqa: 
         raise GeometryError(f"{name} holds a value beyond ±{MAX_MAGNITUDE:g} (metres, or a rotation's entries)")
     if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise GeometryError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
-    R = arr[:3, :3]  # noqa: N806
+    R = arr[:3, :3]
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
         raise GeometryError(f"{name} rotation is not orthonormal with determinant +1")
     return arr
 
 
-def transform_from(R: Any, t: Any) -> np.ndarray:  # noqa: N803
+def transform_from(R: Any, t: Any) -> np.ndarray:
     """(3, 3) rotation and (3,) translation → (4, 4) transform."""
-    T = np.eye(4)  # noqa: N806
+    T = np.eye(4)
     T[:3, :3] = np.asarray(R, dtype=np.float64)
     T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
     return T
 
 
-def invert(T: np.ndarray) -> np.ndarray:  # noqa: N803
+def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform: `invert(T_a_b) == T_b_a`."""
-    R = T[:3, :3]  # noqa: N806
+    R = T[:3, :3]
     out = np.eye(4)
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ T[:3, 3]
     return out
 
 
-def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:  # noqa: N803
+def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map (N, 3) points (or one (3,) point) from frame b into frame a with `T_a_b`."""
     pts = np.asarray(points, dtype=np.float64)
     return pts @ T[:3, :3].T + T[:3, 3]
@@ -85,7 +85,7 @@ def matrix_from_quat_xyzw(q: Sequence[float]) -> np.ndarray:
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:  # noqa: N803
+def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation → unit quaternion (x, y, z, w) with w >= 0."""
     m = np.asarray(R, dtype=np.float64)
     tr = np.trace(m)
@@ -124,7 +124,7 @@ def transform_from_any(value: Any, *, name: str = "transform") -> np.ndarray:
     return check_transform(value, name=name)
 
 
-def to_list(T: np.ndarray) -> list[list[float]]:  # noqa: N803
+def to_list(T: np.ndarray) -> list[list[float]]:
     """(4, 4) → row-major nested list for JSON/YAML."""
     return [[float(v) for v in row] for row in np.asarray(T)]
 

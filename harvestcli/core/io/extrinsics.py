@@ -29,7 +29,7 @@ _REALSENSE_STREAM = re.compile(r"^/?(device_\d+/sensor_\d+/[A-Za-z]+_\d+)/")
 
 
 class Extrinsics(NamedTuple):
-    T_color_depth: np.ndarray  # noqa: N815
+    T_color_depth: np.ndarray
     origin: str  # where it came from, for messages and `harvest info`
 
 
@@ -44,7 +44,7 @@ def load_extrinsics(path: str | os.PathLike[str]) -> Extrinsics:
                             "mapping depth-camera points into the colour camera")
     key = "T_color_depth" if "T_color_depth" in data else "T_depth_color"
     try:
-        T = transform_from_any(data[key], name=key)  # noqa: N806
+        T = transform_from_any(data[key], name=key)
     except (GeometryError, TypeError, ValueError) as err:
         raise InputError(p, str(err)) from None
     return Extrinsics(T if key == "T_color_depth" else invert(T), str(p))
@@ -87,7 +87,7 @@ def realsense_extrinsics(reader: Any, topic_types: dict[str, str], color: str, d
     if any(m is None for m in msgs):
         return None
     try:
-        T_color_ref, T_depth_ref = (_transform_msg(m) for m in msgs)  # noqa: N806
+        T_color_ref, T_depth_ref = (_transform_msg(m) for m in msgs)
     except (GeometryError, AttributeError):
         return None
     return Extrinsics(T_color_ref @ invert(T_depth_ref), f"{streams[0][ref]} and {streams[1][ref]}")
@@ -111,7 +111,7 @@ def tf_static_extrinsics(reader: Any, topic_types: dict[str, str], color_frame: 
         except GeometryError:
             continue
     try:
-        T = buffer.lookup(color_frame, depth_frame, 0)  # noqa: N806
+        T = buffer.lookup(color_frame, depth_frame, 0)
     except GeometryError:
         return None
     return Extrinsics(T, f"{topic} ({color_frame} ← {depth_frame})")

@@ -40,7 +40,7 @@ class LabellerParams:
                 "merge_iou": self.merge_iou, "final_iou": self.final_iou, "filter_min_prob": self.filter_min_prob}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "LabellerParams":
+    def from_dict(cls, d: dict[str, Any]) -> LabellerParams:
         return cls(window_px=int(d["window_px"]), scales=tuple(int(s) for s in d["scales"]),
                    patch_area_px=(float(d["patch_area_px"][0]), float(d["patch_area_px"][1])),
                    merge_iou=float(d["merge_iou"]), final_iou=float(d["final_iou"]),

@@ -106,7 +106,7 @@ class ModelLabeller:
 
     @classmethod
     def load(cls, path: str | Path | None = None, *, threshold: float | None = None, imgsz: int | None = None,
-             device: str = "cpu", margin: float = REVIEW_MARGIN) -> "ModelLabeller":
+             device: str = "cpu", margin: float = REVIEW_MARGIN) -> ModelLabeller:
         """The labeller at `path` (see resolve_model_path); `threshold` None: the sidecar's, else 0.5. Not a
         harvest checkpoint (or a pickle that would run code): InputError naming the file."""
         from harvestcli.core.detect.predictor import Detector, PredictConfig

@@ -94,7 +94,7 @@ class Labeller:
         self.times.add("refine", time.perf_counter() - t0)
         return out
 
-    def rois(self, image_rgb: np.ndarray, fg_maps: list[np.ndarray], cands: list[Candidate]) -> "Rois":
+    def rois(self, image_rgb: np.ndarray, fg_maps: list[np.ndarray], cands: list[Candidate]) -> Rois:
         """Every candidate NCC-refined and, with the head, regressed and scored (nothing dropped yet)."""
         p = self.model.params
         t0 = time.perf_counter()
@@ -116,7 +116,7 @@ class Labeller:
             self.times.add("filter", time.perf_counter() - t1)
         return rois
 
-    def finish(self, rois: "Rois", *, image_size_wh: tuple[int, int],
+    def finish(self, rois: Rois, *, image_size_wh: tuple[int, int],
                filter_min_prob: float | None = None) -> list[Label]:
         """The labels of `rois`: head probability >= the threshold, boxes clipped to the image, NMS by score."""
         p = self.model.params

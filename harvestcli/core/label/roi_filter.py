@@ -18,9 +18,9 @@ previous box.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -200,7 +200,7 @@ class RoiFilter:
         self.threads = threads
 
     @classmethod
-    def load(cls, path: Path, *, threads: int = 1) -> "RoiFilter":
+    def load(cls, path: Path, *, threads: int = 1) -> RoiFilter:
         try:
             import warnings
 

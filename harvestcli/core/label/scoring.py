@@ -6,7 +6,8 @@ Used by `--fit` (the score threshold that maximises the mean per-image F1 on the
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

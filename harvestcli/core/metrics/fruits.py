@@ -22,9 +22,10 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -308,7 +309,7 @@ def evaluate_fruits(gt: Sequence[FruitFrame], pred: Sequence[FruitFrame], *, pre
     by_rows = []
     if by in ("distance", "occlusion"):
         bins = DISTANCE_BINS if by == "distance" else OCCLUSION_BINS
-        for label, low, high in bins:
+        for label, _low, _high in bins:
             sel = [o for o in outcomes if bin_of(o.distance_m if by == "distance" else o.occlusion, bins) == label]
             if not sel:
                 continue

@@ -8,8 +8,8 @@ InputError naming both files: guessing would score one image's predictions again
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 
 def _norm(key: str) -> str:

@@ -5,7 +5,7 @@ Each function returns an (H, W, 3) uint8 RGB image; the caller writes it.
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 

@@ -13,13 +13,13 @@ This package re-exports the tree API below; `workspace` is imported on its own (
 
 from harvestcli.core.octree.boxes import boxes_by_class, merge_boxes, near_spheres
 from harvestcli.core.octree.keys import (
-           KEY_LIMIT,
-           TREE_DEPTH,
-           TREE_MAX_VAL,
-           centers_from_keys,
-           keys_from_morton,
-           keys_from_points,
-           morton_from_keys,
+    KEY_LIMIT,
+    TREE_DEPTH,
+    TREE_MAX_VAL,
+    centers_from_keys,
+    keys_from_morton,
+    keys_from_points,
+    morton_from_keys,
 )
 from harvestcli.core.octree.sensor import LogOddsMap, SensorModel, logodds
 from harvestcli.core.octree.tree import CLASS_NAMES, FREE_CLASS, Octree, read_bt, union_counts, voxel_class, voxelize

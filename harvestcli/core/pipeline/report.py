@@ -15,8 +15,9 @@ import base64
 import datetime as _dt
 import html
 import shlex
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

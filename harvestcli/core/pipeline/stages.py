@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Protocol, Union
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -47,7 +48,7 @@ class SegmentModel(Protocol):
 
 # a loaded model, or the function that loads it (called once SOURCE and robot.yaml have passed their checks, so a
 # wrong input fails before the network loads, as it did when the pipeline loaded it itself)
-SegmenterArg = Union[SegmentModel, Callable[[], SegmentModel]]
+SegmenterArg = SegmentModel | Callable[[], SegmentModel]
 
 
 # -- read ----------------------------------------------------------------------------------------------------------
@@ -116,10 +117,10 @@ class RunState:
 
     # -- poses and plan --
 
-    def T_base_ee(self, key: str, stamp_ns: int) -> np.ndarray:  # noqa: N802
+    def T_base_ee(self, key: str, stamp_ns: int) -> np.ndarray:
         return self.poses.T_base_ee(key, stamp_ns)
 
-    def camera(self, T_base_ee: np.ndarray) -> np.ndarray:  # noqa: N803
+    def camera(self, T_base_ee: np.ndarray) -> np.ndarray:
         from harvestcli.core.planning import camera_pose
 
         return camera_pose(self.robot, T_base_ee)
@@ -128,7 +129,7 @@ class RunState:
         """The frame's flange pose, its entry in plan.json's `frames` added (the first one is the home pose)."""
         from harvestcli.core.planning.api import frame_doc
 
-        T = self.T_base_ee(frec["key"], int(frec["stamp_ns"]))  # noqa: N806
+        T = self.T_base_ee(frec["key"], int(frec["stamp_ns"]))
         if self.first_ee is None:
             self.first_ee = T
         self.frame_docs.append(frame_doc(self.robot, key=frec["key"], stamp_ns=int(frec["stamp_ns"]), T_base_ee=T))
@@ -139,7 +140,7 @@ class RunState:
         from harvestcli.core.planning import fruits_from_doc, plan_frame
 
         fr = fruits_from_doc({"frames": [frec]})[0]
-        T = self.T_base_ee(fr.key, fr.stamp_ns)  # noqa: N806
+        T = self.T_base_ee(fr.key, fr.stamp_ns)
         return plan_frame(self.robot, targets=fr.targets, T_base_ee=T, obstacles=obstacles_base)
 
     def per_frame_obstacles(self, rec: dict[str, Any], ws_obstacles: list[dict] | None) -> Obstacles:
@@ -151,7 +152,7 @@ class RunState:
             ob = obstacles_from_doc({"obstacles": ws_obstacles})
         else:
             ob = load_obstacles(self.out / OCTREE_DIR / rec["octree"]["dir"] / "octree.json")
-        T = self.T_base_ee(rec["key"], int(rec["stamp_ns"]))  # noqa: N806
+        T = self.T_base_ee(rec["key"], int(rec["stamp_ns"]))
         return transform_boxes(ob.obstacles, camera_pose(self.robot, T))
 
     def plan_in_own_view(self, rec: dict[str, Any], frec: dict[str, Any], ws_obstacles: list[dict] | None) -> None:
@@ -185,7 +186,7 @@ class RunState:
 
     def resumed_frame(self, seg: FrameSegmentation, rec: dict[str, Any]) -> None:
         """A frame an earlier run finished: its pose, and its plan (per frame) or its points (fused) again."""
-        T = self.register_frame(rec["fruits"])  # noqa: N806
+        T = self.register_frame(rec["fruits"])
         if self.config.fuse:  # the fused model needs the frame's points again (masks from predictions.json)
             anns = [Annotation(id=int(rec.get("ann_base") or 0) + i + 1, image_id=0, category_id=int(c),
                                bbox_xywh=(0, 0, 0, 0)) for i, c in enumerate(seg.category_ids)]
@@ -220,7 +221,7 @@ class RunState:
 
         t0 = time.perf_counter()
         fp = self.frame_points(frame, anns=anns, masks=seg.masks, semantic=seg.semantic, frec=frec)
-        T = self.register_frame(frec)  # noqa: N806
+        T = self.register_frame(frec)
         octree_rec: dict[str, Any] = {"points": int(len(fp.points_m))}
         ws = None
         if config.fuse:

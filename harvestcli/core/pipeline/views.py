@@ -10,8 +10,9 @@ DIR/workspace/fused.png for a fused octree (base frame, every frame). `workspace
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,13 +48,13 @@ def workspace_scene(*, frame: str, frame_name: str, title: str, T_view_base: np.
     identity). Fruit status: rejected (by model-fruits), else its pick's status."""
     from harvestcli.core.render import workspace_view as wv
 
-    T_vb = np.asarray(T_view_base, np.float64)  # noqa: N806
-    T_vo = np.eye(4) if T_view_octree is None else np.asarray(T_view_octree, np.float64)  # noqa: N806
+    T_vb = np.asarray(T_view_base, np.float64)
+    T_vo = np.eye(4) if T_view_octree is None else np.asarray(T_view_octree, np.float64)
     keys = {fr["key"] for fr, _ in frames}
     by_fruit = {(p["key"], p["fruit_id"]): p for p in picks if p.get("key") in keys}
     fruits, cameras = [], []
-    for fr, T_bc in frames:  # noqa: N806
-        T_vc = T_vb @ np.asarray(T_bc, np.float64)  # noqa: N806
+    for fr, T_bc in frames:
+        T_vc = T_vb @ np.asarray(T_bc, np.float64)
         if fr.get("intrinsics"):
             cameras.append(wv.Camera(T=T_vc, intrinsics=fr["intrinsics"]))
         for f in fr.get("fruits", []):
@@ -99,7 +100,7 @@ def workspace_views(st: RunState, records: list[dict[str, Any]], doc: dict[str, 
 
     out = st.out
     write_scene_mcap(out / SCENE_NAME, doc, all_obs, stamp_ns=int(records[0]["stamp_ns"]) if records else 0)
-    T_bc = {f["key"]: np.asarray(f["T_base_camera"], np.float64) for f in doc["frames"]}  # noqa: N806
+    T_bc = {f["key"]: np.asarray(f["T_base_camera"], np.float64) for f in doc["frames"]}
     picks: dict[str, list[dict[str, Any]]] = {}
     for p in doc["picks"]:
         picks.setdefault(p["key"], []).append(p)
@@ -111,12 +112,12 @@ def workspace_views(st: RunState, records: list[dict[str, Any]], doc: dict[str, 
         key = rec["key"]
         if i not in shown or key not in T_bc:
             continue
-        T_cb = np.linalg.inv(T_bc[key])  # noqa: N806
+        T_cb = np.linalg.inv(T_bc[key])
         if fused is None:
             oc = json.loads((out / OCTREE_DIR / rec["octree"]["dir"] / "octree.json").read_text(encoding="utf-8"))
-            obs, vox, size, T_vo = oc["obstacles"], [v["center_m"] for v in oc["voxels"]], oc["voxel_size_m"], None  # noqa: N806
+            obs, vox, size, T_vo = oc["obstacles"], [v["center_m"] for v in oc["voxels"]], oc["voxel_size_m"], None
         else:
-            obs, vox, size, T_vo = f_obs, f_vox, f_size, T_cb  # noqa: N806
+            obs, vox, size, T_vo = f_obs, f_vox, f_size, T_cb
         scene = workspace_scene(frame="camera", frame_name=rec["fruits"].get("frame_id") or "", title=f"{key}: camera frame",
                                 T_view_base=T_cb, frames=[(rec["fruits"], T_bc[key])], picks=picks.get(key, []),
                                 obstacles=obs, voxels_m=np.asarray(vox, np.float64), voxel_size_m=size, T_view_octree=T_vo)

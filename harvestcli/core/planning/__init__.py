@@ -7,13 +7,13 @@
 from harvestcli.core.planning.api import PlanResult, PlanRun, PlanSummary, plan_files, run_plan
 from harvestcli.core.planning.collision import Obstacles, capsule_hits, segment_box_distance, transform_boxes
 from harvestcli.core.planning.inputs import (
-           FruitFrame,
-           PoseSource,
-           fruits_from_doc,
-           load_fruits,
-           load_obstacles,
-           obstacles_from_doc,
-           obstacles_in_base,
+    FruitFrame,
+    PoseSource,
+    fruits_from_doc,
+    load_fruits,
+    load_obstacles,
+    obstacles_from_doc,
+    obstacles_in_base,
 )
 from harvestcli.core.planning.planner import FruitTarget, Pick, camera_pose, finish_plan, plan_frame, plan_fruit
 from harvestcli.core.planning.robot import RobotConfig, load_robot, robot_from_dict

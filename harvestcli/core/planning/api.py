@@ -29,7 +29,7 @@ def prepare_robot(cfg: RobotConfig, poses: PoseSource, *, stamp_ns: int, frame_i
     """Fill what robot.yaml may leave to the data: T_ee_gripper / T_gripper_camera from the tf topic (they are
     fixed; read at `stamp_ns`), camera_frame from the fruits' frame_id. Updates `poses.robot` too."""
     if cfg.T_ee_gripper is None or cfg.T_gripper_camera is None:  # from the tf topic; they are fixed
-        T_eg, T_gc = poses.fixed_transforms(stamp_ns)  # noqa: N806
+        T_eg, T_gc = poses.fixed_transforms(stamp_ns)
         cfg = dataclasses.replace(cfg, T_ee_gripper=T_eg, T_gripper_camera=T_gc)
         poses.robot = cfg
     if cfg.camera_frame is None and frame_id:
@@ -38,7 +38,7 @@ def prepare_robot(cfg: RobotConfig, poses: PoseSource, *, stamp_ns: int, frame_i
     return cfg
 
 
-def frame_doc(cfg: RobotConfig, *, key: str, stamp_ns: int, T_base_ee: np.ndarray) -> dict[str, Any]:  # noqa: N803
+def frame_doc(cfg: RobotConfig, *, key: str, stamp_ns: int, T_base_ee: np.ndarray) -> dict[str, Any]:
     """plan.json's entry for one frame: its flange and camera poses."""
     return {"key": key, "stamp_ns": stamp_ns, "T_base_ee": [[round(float(v), 9) for v in row] for row in T_base_ee],
             "T_base_camera": [[round(float(v), 9) for v in row] for row in camera_pose(cfg, T_base_ee)]}
@@ -61,7 +61,7 @@ def plan_files(*, fruits: str | os.PathLike[str], robot: str | os.PathLike[str],
     first_ee: np.ndarray | None = None
     wrap = progress or (lambda it, total, stage: iter(it))
     for fr in wrap(frames, len(frames), "plan"):
-        T_base_ee = poses.T_base_ee(fr.key, fr.stamp_ns)  # noqa: N806
+        T_base_ee = poses.T_base_ee(fr.key, fr.stamp_ns)
         if first_ee is None:
             first_ee = T_base_ee
         picks.extend(plan_frame(cfg, targets=fr.targets, T_base_ee=T_base_ee, obstacles=obs_base))

@@ -55,7 +55,7 @@ def corners(min_m: np.ndarray, max_m: np.ndarray) -> np.ndarray:
     return np.where(bits[None], hi[:, None, :], lo[:, None, :])
 
 
-def transform_boxes(obstacles: Obstacles, T_to_from: np.ndarray) -> Obstacles:  # noqa: N803
+def transform_boxes(obstacles: Obstacles, T_to_from: np.ndarray) -> Obstacles:
     """Boxes given in frame `from` as axis-aligned boxes in frame `to`: the 8 corners are mapped with
     `T_to_from` and their bounding box is taken. That box contains the rotated one (it is larger unless the
     rotation is a multiple of 90° about the axes), so the collision checks err on the safe side."""
@@ -78,7 +78,7 @@ def segment_box_distance(p0: np.ndarray, p1: np.ndarray, min_m: np.ndarray, max_
     p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 3)[:, None, :]
     lo = np.asarray(min_m, dtype=np.float64).reshape(-1, 3)[None]  # (1, B, 3)
     hi = np.asarray(max_m, dtype=np.float64).reshape(-1, 3)[None]
-    S, B = p0.shape[0], lo.shape[1]  # noqa: N806
+    S, B = p0.shape[0], lo.shape[1]
     if S == 0 or B == 0:
         return np.zeros((S, B))
     d = p1 - p0  # (S, 1, 3)

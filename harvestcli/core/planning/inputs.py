@@ -92,11 +92,11 @@ def fruits_from_doc(doc: Any, *, path: Path | None = None) -> list[FruitFrame]:
                     raise InputError(path, f"{fw}: radius_m must be a positive number up to {MAX_MAGNITUDE:g}, "
                                            f"got {radius!r}")
                 radius = 0.0
-            T = None  # noqa: N806
+            T = None
             centre = _finite(f.get("center_m"), 3)
             if f.get("T_camera_fruit") is not None:
                 try:
-                    T = transform_from_any(f["T_camera_fruit"], name="T_camera_fruit")  # noqa: N806
+                    T = transform_from_any(f["T_camera_fruit"], name="T_camera_fruit")
                 except GeometryError as err:
                     raise InputError(path, f"{fw}: {err}") from None
                 if centre is None:
@@ -108,7 +108,7 @@ def fruits_from_doc(doc: Any, *, path: Path | None = None) -> list[FruitFrame]:
                         raise InputError(path, f"{fw}: needs T_camera_fruit, or center_m [x, y, z] with theta_rad "
                                                f"and phi_rad (finite numbers within ±{MAX_MAGNITUDE:g})")
                     centre, theta, phi = np.zeros(3), 0.0, 0.0
-                T = np.eye(4)  # noqa: N806
+                T = np.eye(4)
                 T[:3, :3] = rotation_from_angles(float(theta), float(phi))
                 T[:3, 3] = centre
             targets.append(FruitTarget(key=fr["key"], stamp_ns=int(stamp), fruit_id=f.get("id", j + 1),
@@ -186,15 +186,15 @@ class PoseSource:
     def fixed_transforms(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(T_ee_gripper, T_gripper_camera): robot.yaml's, or looked up on the tf topic."""
         r = self.robot
-        T_eg, T_gc = r.T_ee_gripper, r.T_gripper_camera  # noqa: N806
+        T_eg, T_gc = r.T_ee_gripper, r.T_gripper_camera
         if (T_eg is None or T_gc is None) and self.tf is not None:
             cam = r.camera_frame
             if T_eg is None:
-                T_eg = self._lookup(r.ee_frame, r.gripper_frame, stamp_ns, "T_ee_gripper")  # noqa: N806
+                T_eg = self._lookup(r.ee_frame, r.gripper_frame, stamp_ns, "T_ee_gripper")
             if T_gc is None:
                 if cam is None:
                     raise InputError(r.path, "key camera_frame: needed to read T_gripper_camera from the tf topic")
-                T_gc = self._lookup(r.gripper_frame, cam, stamp_ns, "T_gripper_camera")  # noqa: N806
+                T_gc = self._lookup(r.gripper_frame, cam, stamp_ns, "T_gripper_camera")
         return T_eg, T_gc  # type: ignore[return-value]
 
     def _lookup(self, target: str, source: str, stamp_ns: int, what: str) -> np.ndarray:
@@ -204,7 +204,7 @@ class PoseSource:
             raise InputError(self.tf.source if self.tf is not None else None,  # type: ignore[union-attr]
                              f"{what} at stamp {stamp_ns}: {err}") from None
 
-    def T_base_ee(self, key: str, stamp_ns: int) -> np.ndarray:  # noqa: N802
+    def T_base_ee(self, key: str, stamp_ns: int) -> np.ndarray:
         r = self.robot
         if self.tf is not None:
             return self._lookup(r.base_frame, r.ee_frame, stamp_ns, f"T_base_ee of frame {key}")
@@ -232,7 +232,7 @@ def obstacles_in_base(ob: ObstacleFile, *, robot: RobotConfig, poses: PoseSource
         return ob.obstacles, f"{robot.base_frame} (as given)"
     if ob.frame_id and poses.tf is not None and ob.stamp_ns is not None:
         try:
-            T = poses.tf.lookup(robot.base_frame, ob.frame_id, ob.stamp_ns)  # noqa: N806
+            T = poses.tf.lookup(robot.base_frame, ob.frame_id, ob.stamp_ns)
         except GeometryError as err:
             raise InputError(ob.path, f"frame_id {ob.frame_id} at stamp_ns {ob.stamp_ns}: {err}") from None
         return transform_boxes(ob.obstacles, T), f"{ob.frame_id} at {ob.stamp_ns} (tf)"
@@ -241,15 +241,15 @@ def obstacles_in_base(ob: ObstacleFile, *, robot: RobotConfig, poses: PoseSource
         frame = next((f for f in frames if f.key == ob.key), None)
         if frame is None:
             stamp = ob.stamp_ns if ob.stamp_ns is not None else 0
-            T_eg, T_gc = poses.fixed_transforms(stamp)  # noqa: N806
-            T = poses.T_base_ee(ob.key, stamp) @ T_eg @ T_gc  # noqa: N806
+            T_eg, T_gc = poses.fixed_transforms(stamp)
+            T = poses.T_base_ee(ob.key, stamp) @ T_eg @ T_gc
             return transform_boxes(ob.obstacles, T), f"camera of frame {ob.key}"
     elif len(frames) == 1:
         frame = frames[0]
     else:
         cams = []
         for f in frames:
-            T_eg, T_gc = poses.fixed_transforms(f.stamp_ns)  # noqa: N806
+            T_eg, T_gc = poses.fixed_transforms(f.stamp_ns)
             cams.append(poses.T_base_ee(f.key, f.stamp_ns) @ T_eg @ T_gc)
         if cams and all(np.allclose(c, cams[0], atol=1e-9) for c in cams):
             frame = frames[0]
@@ -258,8 +258,8 @@ def obstacles_in_base(ob: ObstacleFile, *, robot: RobotConfig, poses: PoseSource
                                       f"{robot.base_frame}, and the file names no frame key; the fruits file holds "
                                       f"{len(frames)} frames with different camera poses, so which camera they were "
                                       "seen from is unknown (add \"key\": FRAME_KEY to octree.json)")
-    T_eg, T_gc = poses.fixed_transforms(frame.stamp_ns)  # noqa: N806
-    T = poses.T_base_ee(frame.key, frame.stamp_ns) @ T_eg @ T_gc  # noqa: N806
+    T_eg, T_gc = poses.fixed_transforms(frame.stamp_ns)
+    T = poses.T_base_ee(frame.key, frame.stamp_ns) @ T_eg @ T_gc
     return transform_boxes(ob.obstacles, T), f"camera of frame {frame.key}"
 
 

@@ -50,8 +50,8 @@ def two_opt(order: list[int], *, start: np.ndarray, between: np.ndarray, end: np
         p = np.array(path)
         fwd = between[p[:-1], p[1:]]
         bwd = between[p[1:], p[:-1]]
-        F = np.concatenate([[0.0], np.cumsum(fwd)])  # noqa: N806  F[k] = Σ fwd[:k]
-        Bk = np.concatenate([[0.0], np.cumsum(bwd)])  # noqa: N806
+        F = np.concatenate([[0.0], np.cumsum(fwd)])  # F[k] = Σ fwd[:k]
+        Bk = np.concatenate([[0.0], np.cumsum(bwd)])
         best_delta, best = -1e-12, None
         for i in range(n - 1):
             into_i = start[p[i]] if i == 0 else between[p[i - 1], p[i]]

@@ -66,7 +66,7 @@ class FruitTarget:
     annotation_id: Any = None
     status: str = "ok"
     reason: str = ""
-    T_camera_fruit: np.ndarray  # noqa: N815
+    T_camera_fruit: np.ndarray
     radius_m: float
     center_m: np.ndarray | None = None  # fruits.json's center_m as written (build-octree's clearance spheres)
 
@@ -80,14 +80,14 @@ class Pick:
     fruit_id: Any
     annotation_id: Any
     radius_m: float
-    T_base_fruit: np.ndarray  # noqa: N815
+    T_base_fruit: np.ndarray
     status: str = "skipped"
     reason: str = ""
     detail: str = ""
     order: int | None = None
-    T_base_observe: np.ndarray | None = None  # noqa: N815  camera optical frame at the observation pose
-    T_base_approach: np.ndarray | None = None  # noqa: N815  gripper tip frame at the pre-grasp pose
-    T_base_grasp: np.ndarray | None = None  # noqa: N815  gripper tip frame at the grasp
+    T_base_observe: np.ndarray | None = None  # camera optical frame at the observation pose
+    T_base_approach: np.ndarray | None = None  # gripper tip frame at the pre-grasp pose
+    T_base_grasp: np.ndarray | None = None  # gripper tip frame at the grasp
     joints_observe: np.ndarray | None = None
     joints_approach: np.ndarray | None = None
     joints_grasp: np.ndarray | None = None
@@ -107,7 +107,7 @@ class Pick:
     tip_points: np.ndarray | None = None  # (3, 3): observe, pre-grasp, grasp gripper-tip positions
 
     def to_json(self) -> dict[str, Any]:
-        def mat(T: np.ndarray | None) -> list[list[float]] | None:  # noqa: N803
+        def mat(T: np.ndarray | None) -> list[list[float]] | None:
             return None if T is None else [[round(float(v), ROUND) for v in row] for row in T]
 
         def vec(v: np.ndarray | None) -> list[float] | None:
@@ -136,7 +136,7 @@ def _ids(obstacles: Obstacles, mask: np.ndarray) -> list[Any]:
     return [obstacles.ids[i] for i in np.flatnonzero(mask)]
 
 
-def camera_pose(robot: RobotConfig, T_base_ee: np.ndarray) -> np.ndarray:  # noqa: N803
+def camera_pose(robot: RobotConfig, T_base_ee: np.ndarray) -> np.ndarray:
     """T_base_camera = T_base_ee · T_ee_gripper · T_gripper_camera."""
     return np.asarray(T_base_ee, dtype=np.float64) @ robot.T_ee_gripper @ robot.T_gripper_camera
 
@@ -151,20 +151,20 @@ class _Evaluation:
     """All checks for K candidate axes of one fruit (arrays indexed by candidate)."""
 
     def __init__(self, robot: RobotConfig, *, centre: np.ndarray, radius: float, axes: np.ndarray,
-                 T_base_gripper0: np.ndarray, T_base_camera0: np.ndarray, obstacles: Obstacles) -> None:  # noqa: N803
+                 T_base_gripper0: np.ndarray, T_base_camera0: np.ndarray, obstacles: Obstacles) -> None:
         r = robot
         k = len(axes)
         self.axes = axes
         grasp_tip = centre - axes * r.grasp_offset_m
         pre_tip = centre - axes * (radius + r.approach_distance_m)
         observe_cam = centre - axes * r.observe_distance_m
-        self.T_grasp = frames_along(axes, grasp_tip, T_base_gripper0[:3, 0])  # noqa: N806
-        self.T_approach = frames_along(axes, pre_tip, T_base_gripper0[:3, 0])  # noqa: N806
-        self.T_observe = frames_along(axes, observe_cam, T_base_camera0[:3, 0])  # noqa: N806
+        self.T_grasp = frames_along(axes, grasp_tip, T_base_gripper0[:3, 0])
+        self.T_approach = frames_along(axes, pre_tip, T_base_gripper0[:3, 0])
+        self.T_observe = frames_along(axes, observe_cam, T_base_camera0[:3, 0])
         inv_ee_gripper = np.linalg.inv(r.T_ee_gripper)
-        self.E_grasp = self.T_grasp @ inv_ee_gripper  # noqa: N806  flange poses
-        self.E_approach = self.T_approach @ inv_ee_gripper  # noqa: N806
-        self.E_observe = self.T_observe @ np.linalg.inv(r.T_ee_camera)  # noqa: N806
+        self.E_grasp = self.T_grasp @ inv_ee_gripper  # flange poses
+        self.E_approach = self.T_approach @ inv_ee_gripper
+        self.E_observe = self.T_observe @ np.linalg.inv(r.T_ee_camera)
         observe_tip = (self.E_observe @ r.T_ee_gripper)[:, :3, 3]
         self.tips = np.stack([observe_tip, pre_tip, grasp_tip], axis=1)  # (K, 3, 3)
         if len(obstacles):
@@ -188,7 +188,7 @@ class _Evaluation:
         if len(idx) == 0:
             return
         r = robot
-        T_arm_base = np.linalg.inv(r.T_base_arm)  # noqa: N806
+        T_arm_base = np.linalg.inv(r.T_base_arm)
         if r.arm == "none":
             flanges = np.stack([self.E_observe[idx], self.E_approach[idx], self.E_grasp[idx]], axis=1)
             pos = np.einsum("ij,...j->...i", T_arm_base[:3, :3], flanges[..., :3, 3]) + T_arm_base[:3, 3]
@@ -243,7 +243,7 @@ def _tip_travel(tips: np.ndarray, home_tip: np.ndarray) -> float:
                  + np.linalg.norm(home_tip - pre))
 
 
-def home_tip(robot: RobotConfig, T_base_ee: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+def home_tip(robot: RobotConfig, T_base_ee: np.ndarray | None = None) -> np.ndarray:
     """The gripper tip at home: FK(home_joints) for ur5; for arm none the tip at the given (capture) pose."""
     if robot.arm == "ur5":
         return (robot.T_base_arm @ ur5.forward(robot.home_joints) @ robot.T_ee_gripper)[:3, 3]
@@ -252,11 +252,11 @@ def home_tip(robot: RobotConfig, T_base_ee: np.ndarray | None = None) -> np.ndar
     return (np.asarray(T_base_ee) @ robot.T_ee_gripper)[:3, 3]
 
 
-def plan_fruit(robot: RobotConfig, *, target: FruitTarget, T_base_ee: np.ndarray,  # noqa: N803
+def plan_fruit(robot: RobotConfig, *, target: FruitTarget, T_base_ee: np.ndarray,
                obstacles: Obstacles) -> Pick:
     """Plan one fruit against obstacles already in the base frame."""
-    T_base_camera = camera_pose(robot, T_base_ee)  # noqa: N806
-    T_base_fruit = T_base_camera @ target.T_camera_fruit  # noqa: N806
+    T_base_camera = camera_pose(robot, T_base_ee)
+    T_base_fruit = T_base_camera @ target.T_camera_fruit
     pick = Pick(key=target.key, stamp_ns=target.stamp_ns, fruit_id=target.fruit_id,
                 annotation_id=target.annotation_id, radius_m=target.radius_m, T_base_fruit=T_base_fruit)
     if target.status != "ok":
@@ -270,7 +270,7 @@ def plan_fruit(robot: RobotConfig, *, target: FruitTarget, T_base_ee: np.ndarray
     view_ray /= max(np.linalg.norm(view_ray), 1e-12)
     keep = np.r_[True, axes[1:] @ view_ray > 1e-9]
     axes, deviation = axes[keep], deviation[keep]
-    T_base_gripper0 = T_base_ee @ robot.T_ee_gripper  # noqa: N806
+    T_base_gripper0 = T_base_ee @ robot.T_ee_gripper
     ev = _Evaluation(robot, centre=centre, radius=target.radius_m, axes=axes, T_base_gripper0=T_base_gripper0,
                      T_base_camera0=T_base_camera, obstacles=obstacles)
     ev.check_reach(robot, np.array([0]))
@@ -338,7 +338,7 @@ def _why(ev: _Evaluation, i: int, obstacles: Obstacles) -> str:
     return "passes a singularity on the straight line to the grasp"
 
 
-def plan_frame(robot: RobotConfig, *, targets: list[FruitTarget], T_base_ee: np.ndarray,  # noqa: N803
+def plan_frame(robot: RobotConfig, *, targets: list[FruitTarget], T_base_ee: np.ndarray,
                obstacles: Obstacles) -> list[Pick]:
     """Plan the fruits of one frame (obstacles in the base frame). Order comes later, in `finish_plan`."""
     if robot.T_ee_gripper is None or robot.T_gripper_camera is None:
@@ -362,7 +362,7 @@ def _dedupe(picks: list[Pick]) -> None:
 
 
 def finish_plan(robot: RobotConfig, picks: list[Pick], *, obstacles: Obstacles | None = None,
-                frames: list[dict[str, Any]] | None = None, home_T_base_ee: np.ndarray | None = None,  # noqa: N803
+                frames: list[dict[str, Any]] | None = None, home_T_base_ee: np.ndarray | None = None,
                 dedupe: bool = True) -> dict[str, Any]:
     """Drop duplicates, order the planned picks and build the plan.json document. `dedupe=False` when the frames
     are independent scenes (a fruit cannot be seen twice; coinciding base-frame centres are different fruits)."""

@@ -30,7 +30,7 @@ def frames_along(axes: np.ndarray, origins: np.ndarray, x_hint: np.ndarray) -> n
         x[bad] = alt - np.sum(alt * z[bad], axis=1, keepdims=True) * z[bad]
     x = x / np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
-    T = np.zeros((len(z), 4, 4))  # noqa: N806
+    T = np.zeros((len(z), 4, 4))
     T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3] = x, y, z, origins
     T[:, 3, 3] = 1.0
     return T

@@ -66,13 +66,13 @@ class RobotConfig:
     ee_frame: str = "tool0"
     gripper_frame: str = "gripper"
     camera_frame: str | None = None
-    T_base_ee: np.ndarray | None = None  # noqa: N815
+    T_base_ee: np.ndarray | None = None
     frame_poses: dict[str, np.ndarray] = field(default_factory=dict)
     tf_topic: str | None = None
     recording: Path | None = None
-    T_ee_gripper: np.ndarray | None = None  # noqa: N815
-    T_gripper_camera: np.ndarray | None = None  # noqa: N815
-    T_base_arm: np.ndarray = field(default_factory=lambda: np.eye(4))  # noqa: N815
+    T_ee_gripper: np.ndarray | None = None
+    T_gripper_camera: np.ndarray | None = None
+    T_base_arm: np.ndarray = field(default_factory=lambda: np.eye(4))
     observe_distance_m: float = 0.4
     approach_distance_m: float = 0.1
     grasp_offset_m: float = 0.0
@@ -87,7 +87,7 @@ class RobotConfig:
     return_home: bool = True
 
     @property
-    def T_ee_camera(self) -> np.ndarray:  # noqa: N802
+    def T_ee_camera(self) -> np.ndarray:
         if self.T_ee_gripper is None or self.T_gripper_camera is None:
             raise GeometryError("T_ee_gripper and T_gripper_camera are not known yet")
         return self.T_ee_gripper @ self.T_gripper_camera
@@ -191,12 +191,12 @@ def robot_from_dict(data: dict[str, Any], *, path: Path | None = None) -> RobotC
         rec_path = Path(recording)
         if not rec_path.is_absolute() and path is not None:
             rec_path = path.parent / rec_path
-    T_base_ee = r.transform("T_base_ee")  # noqa: N806
+    T_base_ee = r.transform("T_base_ee")
     if T_base_ee is None and not frame_poses and tf_topic is None:
         raise r.fail("T_base_ee", "missing: give T_base_ee, frames: {KEY: {T_base_ee}} or tf_topic (+ recording) "
                                   "so the camera pose of each frame is known")
-    T_ee_gripper = r.transform("T_ee_gripper")  # noqa: N806
-    T_gripper_camera = r.transform("T_gripper_camera")  # noqa: N806
+    T_ee_gripper = r.transform("T_ee_gripper")
+    T_gripper_camera = r.transform("T_gripper_camera")
     if tf_topic is None:
         for key, value in (("T_ee_gripper", T_ee_gripper), ("T_gripper_camera", T_gripper_camera)):
             if value is None:
@@ -226,7 +226,7 @@ def robot_from_dict(data: dict[str, Any], *, path: Path | None = None) -> RobotC
         if np.any(ws_min >= ws_max):
             raise r.fail("workspace", f"min_m {ws_min.tolist()} must be below max_m {ws_max.tolist()} on every axis")
 
-    T_base_arm = r.transform("T_base_arm")  # noqa: N806
+    T_base_arm = r.transform("T_base_arm")
     default_length = float(np.linalg.norm(T_ee_gripper[:3, 3])) if T_ee_gripper is not None else 0.15
     return_home = data.get("return_home", True)
     if not isinstance(return_home, bool):

@@ -74,7 +74,7 @@ def _v(p: Any) -> dict[str, float]:
     return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
 
 
-def _pose(T: np.ndarray) -> dict[str, Any]:  # noqa: N803
+def _pose(T: np.ndarray) -> dict[str, Any]:
     x, y, z, w = quat_xyzw_from_matrix(T[:3, :3])
     return {"position": _v(T[:3, 3]), "orientation": {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}}
 
@@ -123,7 +123,7 @@ def scene_update(doc: dict[str, Any], obstacles: Obstacles, *, stamp_ns: int = 0
     spheres, arrows, axes, texts, path = [], [], [], [], []
     planned = sorted((p for p in doc["picks"] if p["status"] == "planned"), key=lambda p: p["order"])
     for p in doc["picks"]:
-        T = np.array(p["T_base_fruit"])  # noqa: N806
+        T = np.array(p["T_base_fruit"])
         colour = STATUS_COLORS.get(p["status"], _color(0.5, 0.5, 0.5, 0.6))
         if p["reason"] == "rejected":
             colour = _color(0.5, 0.5, 0.5, 0.5)
@@ -138,7 +138,7 @@ def scene_update(doc: dict[str, Any], obstacles: Obstacles, *, stamp_ns: int = 0
                 arrows.append(_arrow(T[:3, 3] - own * (np.linalg.norm(head - tail) + 0.02), T[:3, 3],
                                      _color(0.6, 0.6, 0.6, 0.7), diameter=0.004))
     for p in planned:
-        O = np.array(p["T_base_observe"])  # noqa: N806
+        O = np.array(p["T_base_observe"])
         for k, c in enumerate((_color(1, 0, 0), _color(0, 1, 0), _color(0, 0, 1))):
             axes.append(_arrow(O[:3, 3], O[:3, 3] + 0.06 * O[:3, k], c, diameter=0.004))
         g = np.array(p["T_base_grasp"])[:3, 3]

@@ -40,10 +40,10 @@ def _dh(theta: np.ndarray, i: int) -> np.ndarray:
     return out
 
 
-def _inv(T: np.ndarray) -> np.ndarray:  # noqa: N803
+def _inv(T: np.ndarray) -> np.ndarray:
     """Batched rigid inverse, shape (..., 4, 4)."""
     out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)  # noqa: N806
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     out[..., :3, :3] = Rt
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
     out[..., 3, 3] = 1.0
@@ -55,9 +55,9 @@ def forward(joints_rad: np.ndarray) -> np.ndarray:
     q = np.asarray(joints_rad, dtype=np.float64)
     if q.shape[-1] != 6:
         raise ValueError(f"UR5 joints must have 6 values, got shape {q.shape}")
-    T = _dh(q[..., 0], 0)  # noqa: N806
+    T = _dh(q[..., 0], 0)
     for i in range(1, 6):
-        T = T @ _dh(q[..., i], i)  # noqa: N806
+        T = T @ _dh(q[..., i], i)
     return T
 
 
@@ -66,15 +66,15 @@ def _acos_checked(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arccos(np.clip(x, -1.0, 1.0)), ok
 
 
-def inverse_all(T_base_tool0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+def inverse_all(T_base_tool0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All 8 analytic solutions for poses of shape (4, 4) or (N, 4, 4).
 
     Returns `(joints, valid)`: joints (N, 8, 6) wrapped to (-π, π], valid (N, 8) bool (the solution exists and
     reproduces the pose by forward kinematics). Joint limits are not applied here.
     """
-    T = np.asarray(T_base_tool0, dtype=np.float64)  # noqa: N806
+    T = np.asarray(T_base_tool0, dtype=np.float64)
     single = T.ndim == 2
-    T = T.reshape(-1, 4, 4)  # noqa: N806
+    T = T.reshape(-1, 4, 4)
     n = T.shape[0]
     d4, d6 = D[3], D[5]
     a2, a3 = A[1], A[2]
@@ -106,10 +106,10 @@ def inverse_all(T_base_tool0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # n
 
     # The planar 3-link problem (θ2, θ3, θ4) in frame 1.
     th1b = np.broadcast_to(th1[:, :, None], th5.shape)
-    T01 = _dh(th1b, 0)  # noqa: N806
-    T45 = _dh(th5, 4)  # noqa: N806
-    T56 = _dh(th6, 5)  # noqa: N806
-    T14 = _inv(T01) @ T[:, None, None] @ _inv(T45 @ T56)  # noqa: N806  (N, 2, 2, 4, 4)
+    T01 = _dh(th1b, 0)
+    T45 = _dh(th5, 4)
+    T56 = _dh(th6, 5)
+    T14 = _inv(T01) @ T[:, None, None] @ _inv(T45 @ T56)  # (N, 2, 2, 4, 4)
     # frame 4's origin in frame 1: (a2 c2 + a3 c23, a2 s2 + a3 s23, d4), joints 2-4 turning about z1
     p14x, p14y = T14[..., 0, 3], T14[..., 1, 3]
     r14 = np.hypot(p14x, p14y)
@@ -117,9 +117,9 @@ def inverse_all(T_base_tool0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # n
     th3 = np.stack([acos3, -acos3], axis=3)  # (N, 2, 2, 2)
     valid = valid[..., None] & ok3[..., None]
     th2 = np.arctan2(p14y, p14x)[..., None] - np.arctan2(a3 * np.sin(th3), a2 + a3 * np.cos(th3))
-    T12 = _dh(th2, 1)  # noqa: N806
-    T23 = _dh(th3, 2)  # noqa: N806
-    T34 = _inv(T12 @ T23) @ T14[:, :, :, None]  # noqa: N806
+    T12 = _dh(th2, 1)
+    T23 = _dh(th3, 2)
+    T34 = _inv(T12 @ T23) @ T14[:, :, :, None]
     th4 = np.arctan2(T34[..., 1, 0], T34[..., 0, 0])
 
     shape = (n, 2, 2, 2)

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +54,7 @@ class Box:
     blocking: bool = False  # blocks a fruit's approach: outlined in red
 
     @staticmethod
-    def from_min_max(lo: Sequence[float], hi: Sequence[float], *, T: np.ndarray | None = None, **kw: Any) -> "Box":
+    def from_min_max(lo: Sequence[float], hi: Sequence[float], *, T: np.ndarray | None = None, **kw: Any) -> Box:
         """The box [lo, hi], moved by the 4x4 `T` (its frame → the scene frame) when given."""
         lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         c = np.array([[(hi if i & 1 else lo)[0], (hi if i & 2 else lo)[1], (hi if i & 4 else lo)[2]] for i in range(8)])

@@ -25,9 +25,9 @@ PLANE = (np.array([0.1, -0.05, 1.0]) / np.linalg.norm([0.1, -0.05, 1.0]), 2.0)
 SPHERES = [(np.array([0.10, 0.05, 1.2]), 0.15), (np.array([-0.25, -0.10, 1.5]), 0.20)]
 
 
-def render(intr: CameraIntrinsics, T_cam_scene: np.ndarray) -> np.ndarray:  # noqa: N803
+def render(intr: CameraIntrinsics, T_cam_scene: np.ndarray) -> np.ndarray:
     """True z depth (m) of every pixel of `intr`, the scene seen from a camera at T_cam_scene."""
-    R, t = T_cam_scene[:3, :3], T_cam_scene[:3, 3]  # noqa: N806
+    R, t = T_cam_scene[:3, :3], T_cam_scene[:3, 3]
     u, v = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
     d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1)  # rays with z = 1
     n, c = R @ PLANE[0], PLANE[1] + (R @ PLANE[0]) @ t
@@ -72,7 +72,7 @@ def test_nearest_depth_wins_where_two_surfaces_land_on_one_pixel():
     color_cam = CameraIntrinsics(fx=100.0, fy=100.0, cx=1.5, cy=0.0, width=4, height=1)
     depth = np.array([[1.0, 2.0, 2.0, 2.0]], np.float32)
     # the colour camera 1 cm to the depth camera's left: the far pixels shift by 0.5 px, the near one by 1 px
-    T = transform_from(np.eye(3), [0.01, 0.0, 0.0])  # noqa: N806
+    T = transform_from(np.eye(3), [0.01, 0.0, 0.0])
     reg = register_depth(depth, depth_cam, color_cam, T)
     assert reg[0, 1] == pytest.approx(1.0)  # the near pixel covers colour pixel 1, the far one would too
 

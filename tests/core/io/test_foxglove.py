@@ -43,7 +43,7 @@ def test_writer_round_trip_registry_and_explicit_schemas(tmp_path):
     assert {c.topic for c in summary.channels.values()} == {"/cam", "/thing", "/empty"}
     assert all(c.message_encoding == "json" for c in summary.channels.values())
     by_topic = {}
-    for schema, channel, message in msgs:
+    for _schema, channel, message in msgs:
         by_topic.setdefault(channel.topic, []).append(message)
     cam, thing = by_topic["/cam"], by_topic["/thing"]
     assert [m.sequence for m in cam] == [0, 1] and [m.log_time for m in thing] == [1_000_000_007, 2_000_000_007]
@@ -54,8 +54,8 @@ def test_writer_round_trip_registry_and_explicit_schemas(tmp_path):
 
 
 def test_images_read_back_through_our_sources(tmp_path):
-    from harvestcli.core.io.writers import foxglove as fx
     from harvestcli.core.io.sources import open_source
+    from harvestcli.core.io.writers import foxglove as fx
 
     frames = [np.full((4, 6, 3), 40 * k, np.uint8) for k in range(3)]
     path = tmp_path / "images.mcap"
@@ -88,8 +88,8 @@ def test_nan_refused_on_request_and_aborted_log_leaves_nothing(tmp_path):
 
 
 def test_scene_writers_use_their_own_schemas(tmp_path):
-    from harvestcli.core.octree import workspace
     from harvestcli.core.fruits import export
+    from harvestcli.core.octree import workspace
     from harvestcli.core.planning import scene
     from harvestcli.core.planning.collision import Obstacles
 

@@ -10,7 +10,13 @@ import pytest
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.recording.image_msgs import (
-    ImageView, decode_color, decode_depth, image_view, intrinsics_from_info, is_depth_encoding, mm_to_metres,
+    ImageView,
+    decode_color,
+    decode_depth,
+    image_view,
+    intrinsics_from_info,
+    is_depth_encoding,
+    mm_to_metres,
     normalize_type,
 )
 

@@ -492,7 +492,7 @@ def test_realsense_rgbd_frame(shared_data):
     with AnyReader([path]) as reader:
         conn = next(c for c in reader.connections if c.topic == "/device_0/sensor_0/Depth_0/info/camera_info")
         depth_intr = intrinsics_from_info(reader.deserialize(next(reader.messages([conn]))[2], conn.msgtype))
-    T = transform_from_pq_xyzw([0.01431131362915039, 0.000602306448854506, 0.000610804301686585],  # noqa: N806
+    T = transform_from_pq_xyzw([0.01431131362915039, 0.000602306448854506, 0.000610804301686585],
                                [-5.319880231421298e-05, 0.0064634308469817235, 0.005154853722821664, 0.9999658465385437])
     expected = register_depth(mm.astype(np.float32) * np.float32(0.001), depth_intr, frame.intrinsics, T)
     assert np.allclose(frame.depth, expected, atol=1e-6)

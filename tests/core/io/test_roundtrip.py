@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from harvestcli.core.errors import InputError
+from harvestcli.core.io.sources import SourceOptions, open_source
 from harvestcli.core.io.writers.encoders import (
     COLOR_ENCODINGS,
     bayer_mosaic,
@@ -18,7 +19,6 @@ from harvestcli.core.io.writers.encoders import (
     encode_depth,
 )
 from harvestcli.core.io.writers.recording import write_recording
-from harvestcli.core.io.sources import SourceOptions, open_source
 from harvestcli.core.records import CameraIntrinsics, Frame
 
 W, H = 32, 24

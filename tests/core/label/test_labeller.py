@@ -6,15 +6,15 @@ import zipfile
 import numpy as np
 import pytest
 
-from tests.core.label.conftest import disc_image, write_seed  # noqa: E402
 from harvestcli.core.errors import InputError
 from harvestcli.core.label import Labeller, default_model_path, load_model, save_model
 from harvestcli.core.label.centres import find_candidates, level_candidates
 from harvestcli.core.label.features import FEATURE_DIM, pyramid_features
 from harvestcli.core.label.fit import load_seed
-from harvestcli.core.label.scoring import box_iou
 from harvestcli.core.label.model import FILTER_NAME
 from harvestcli.core.label.refine import disc_template, ncc_at, refine_box
+from harvestcli.core.label.scoring import box_iou
+from tests.core.label.conftest import disc_image, write_seed  # noqa: E402
 
 
 def _disc_map(size: int, discs: list[tuple[float, float, float]]) -> np.ndarray:

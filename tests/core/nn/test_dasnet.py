@@ -186,8 +186,8 @@ def test_runs_before_mask_box_scale_keep_ground_truth_boxes(monkeypatch):
     one made since on its own boxes, whatever the loss config says."""
     from types import SimpleNamespace
 
-    from harvestcli.core.train import segmenter as seg_train
     from harvestcli.core.nn.losses.segmentation import SegLossConfig
+    from harvestcli.core.train import segmenter as seg_train
 
     seen = []
     monkeypatch.setattr(seg_train, "dasnet_loss", lambda *a, config, **k: seen.append(config.mask_on_predicted_boxes))
@@ -395,8 +395,8 @@ def test_losses_only_where_labels_exist(model):
 
 
 def test_v2_detection_loss_is_the_focal_form():
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
 
     c = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v2")).loss_config()
     assert (c.det.alpha, c.det.beta, c.det.gamma, c.det.neg_form) == (8.0, 0.5, 2.0, "focal") and c.branch_only
@@ -423,8 +423,8 @@ def _frozen(modules) -> bool:
 
 
 def test_m2_schedule_freezes_in_two_phases():
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
 
     net = build_model(_cfg("dasnet-v1", variant="B"))
     task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
@@ -442,8 +442,8 @@ def test_m2_schedule_freezes_in_two_phases():
 
 
 def test_v2_backbone_frozen_for_the_first_epochs():
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
 
     net = build_model(_cfg("dasnet-v2"))
     cfg = TrainConfig(data=["x.json"], out="o", model="dasnet-v2", epochs=6, pretrained="bb.pt")
@@ -493,8 +493,8 @@ def test_semantic_decode_undoes_the_letterbox():
 
 
 def test_v2_semantic_composes_branches_and_apple_masks():
-    from harvestcli.core.segment.decode import decode_outputs
     from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
+    from harvestcli.core.segment.decode import decode_outputs
 
     torch.manual_seed(0)
     cfg = _cfg("dasnet-v2")
@@ -555,8 +555,8 @@ def test_tiny_v2_overfits_masks(tmp_path, box_channels, box_scale, min_iou_mask)
     box-reading one, and that one decoding in the scaled box)."""
     from harvestcli.core.io.formats import load_dataset
     from harvestcli.core.nn.data.segmentation import SegTrainDataset, seg_collate, seg_samples_from_dataset
-    from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
     from harvestcli.core.nn.losses.detection import LossConfig
+    from harvestcli.core.nn.losses.segmentation import SegLossConfig, dasnet_loss
     from harvestcli.core.train.segmenter import validate_segmentation
 
     ds = load_dataset(make_seg_dataset(tmp_path / "d", n=3, size=64, seed=1))
@@ -603,9 +603,9 @@ def test_train_loop_on_mixed_labels(tmp_path):
 def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
     """M2 freezes detection after freeze_epochs, so box F1 cannot improve then; best.pt must still be an epoch
     whose segmentation heads have trained, not the last detection-only epoch."""
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
     from harvestcli.core.train.detector import train
+    from harvestcli.core.train.segmenter import SegTask
 
     task = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=3, freeze_epochs=2))
     assert [task.best_eligible(e) for e in (1, 2, 3)] == [False, False, True]
@@ -619,9 +619,9 @@ def test_m2_best_epoch_comes_from_the_segmentation_phase(tmp_path):
 
 
 def test_best_epoch_rule_for_m2_and_plain_runs():
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
     from harvestcli.core.train.detector import _improves
+    from harvestcli.core.train.segmenter import SegTask
 
     m2 = SegTask(TrainConfig(data=["x.json"], out="o", model="dasnet-v1", schedule="M2", epochs=4, freeze_epochs=2))
     rows = [{"epoch": 1, "f1": 0.5, "miou": 0.1}, {"epoch": 2, "f1": 0.6, "miou": 0.1},
@@ -720,9 +720,9 @@ def test_mask_only_training_leaves_boxes_scores_and_branches_bit_identical(tmp_p
     """--mask-only from a trained run: only the mask path's tensors change, every other tensor (batch-norm
     statistics included) is --init's, so the predictions' boxes and scores are too; best epoch by mask IoU."""
     from harvestcli.core.nn.checkpoint import load_model
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
     from harvestcli.core.train.detector import _improves, train
+    from harvestcli.core.train.segmenter import SegTask
 
     synth = make_seg_dataset(tmp_path / "s", n=3)
     tiles = make_seg_dataset(tmp_path / "t", n=2, seed=4, with_masks=False)  # box-only frames: left out
@@ -779,8 +779,8 @@ def test_min_visible_decides_which_cut_box_only_objects_stay_targets(tmp_path):
 
     from harvestcli.core.errors import UsageError
     from harvestcli.core.nn.data.segmentation import SegAugmentConfig, SegSample, make_training_example
-    from harvestcli.core.train.segmenter import SegTask
     from harvestcli.core.train.config import TrainConfig
+    from harvestcli.core.train.segmenter import SegTask
 
     cv2.imwrite(str(tmp_path / "t.png"), np.full((128, 128, 3), 90, np.uint8))
     xs = np.arange(4) * 32.0 + 1

@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from harvestcli.core.io.formats import load_dataset
-from harvestcli.core.nn.data.detection import (AugmentConfig, TrainDataset, augment, epoch_order, inference_shape, letterbox,
-                                     samples_from_dataset, split_by_photo)
+from harvestcli.core.nn.data.detection import (
+    AugmentConfig,
+    TrainDataset,
+    augment,
+    epoch_order,
+    inference_shape,
+    letterbox,
+    samples_from_dataset,
+    split_by_photo,
+)
 
 
 def _image_with_box():

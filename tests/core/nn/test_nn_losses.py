@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from harvestcli.core.nn.modeling.anchors import anchors_per_level, kmeans_anchors
 from harvestcli.core.nn.losses.detection import LossConfig, assign_targets, focal_objectness, giou, yolo_loss
+from harvestcli.core.nn.modeling.anchors import anchors_per_level, kmeans_anchors
 from harvestcli.core.nn.postprocess import box_iou, decode, decode_level, encode_boxes, nms, postprocess, split_level
 
 ANCHORS = [[[10.0, 10.0], [20.0, 20.0]], [[30.0, 30.0], [45.0, 45.0]], [[60.0, 60.0], [90.0, 90.0]]]

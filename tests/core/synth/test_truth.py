@@ -11,7 +11,13 @@ from harvestcli.core.synth import SynthConfig, make_frame
 from harvestcli.core.synth.render import sphere_bounds
 from harvestcli.core.synth.scene import CLASS_APPLE
 from harvestcli.core.synth.sensor import depth_sigma_m, sense_depth
-from harvestcli.core.synth.truth import MIN_VISIBLE_PX, VOXEL_M, angles_from_approach, occupancy_truth, rotation_from_angles
+from harvestcli.core.synth.truth import (
+    MIN_VISIBLE_PX,
+    VOXEL_M,
+    angles_from_approach,
+    occupancy_truth,
+    rotation_from_angles,
+)
 
 CONFIG = SynthConfig(frames=3, seed=7, width=160, height=120, distance_m=(0.35, 1.0), occlusion="high")
 

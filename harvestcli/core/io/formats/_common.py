@@ -7,9 +7,10 @@ from __future__ import annotations
 import os
 import re
 import shutil
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 from harvestcli.core.errors import InputError
 from harvestcli.core.progress import ProgressFn, tracked

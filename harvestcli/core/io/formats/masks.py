@@ -10,7 +10,7 @@ mask and `mask_from_polygons` samples pixel centres with the even-odd rule, whic
 from __future__ import annotations
 
 import io
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

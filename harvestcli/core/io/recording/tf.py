@@ -85,7 +85,7 @@ class _Edge:
 
 
 def _matrix(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    T = np.eye(4)  # noqa: N806
+    T = np.eye(4)
     T[:3, :3] = matrix_from_quat_xyzw(quat_xyzw)
     T[:3, 3] = xyz
     return T
@@ -111,14 +111,14 @@ class TfBuffer:
     def frames(self) -> list[str]:
         return sorted(self._neighbours)
 
-    def add(self, *, parent: str, child: str, stamp_ns: int, T_parent_child: np.ndarray | None = None,  # noqa: N803
+    def add(self, *, parent: str, child: str, stamp_ns: int, T_parent_child: np.ndarray | None = None,
             xyz: Any = None, quat_xyzw: Any = None, static: bool = False) -> None:
         """Add one sample, as a (4, 4) matrix or as translation + (x, y, z, w) quaternion."""
         parent, child = _strip(parent), _strip(child)
         if not parent or not child or parent == child:
             raise GeometryError(f"a transform needs two different frame names, got {parent!r} → {child!r}")
         if T_parent_child is not None:
-            T = np.asarray(T_parent_child, dtype=np.float64)  # noqa: N806
+            T = np.asarray(T_parent_child, dtype=np.float64)
             xyz_arr, q = T[:3, 3].copy(), quat_xyzw_from_matrix(T[:3, :3])
         else:
             xyz_arr, q = np.asarray(xyz, dtype=np.float64).reshape(3), np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
@@ -175,17 +175,17 @@ class TfBuffer:
         if target == source:
             return np.eye(4)
         path = self._path(target, source)
-        T = np.eye(4)  # noqa: N806
+        T = np.eye(4)
         for a, b in zip(path[:-1], path[1:]):  # T_target_source = Π T_a_b along the path
             edge = self._edges.get((a, b))
             if edge is not None:
-                T = T @ edge.at(stamp_ns, self.max_extrapolation_ns)  # noqa: N806
+                T = T @ edge.at(stamp_ns, self.max_extrapolation_ns)
             else:
-                Tba = self._edges[(b, a)].at(stamp_ns, self.max_extrapolation_ns)  # noqa: N806
-                Ti = np.eye(4)  # noqa: N806
+                Tba = self._edges[(b, a)].at(stamp_ns, self.max_extrapolation_ns)
+                Ti = np.eye(4)
                 Ti[:3, :3] = Tba[:3, :3].T
                 Ti[:3, 3] = -Tba[:3, :3].T @ Tba[:3, 3]
-                T = T @ Ti  # noqa: N806
+                T = T @ Ti
         return T
 
 
@@ -295,7 +295,7 @@ def read_tf(path: str | os.PathLike[str], *, tf_topic: str = "/tf", static_topic
 def buffer_from_samples(samples: Iterable[tuple[str, str, int, np.ndarray]], **kwargs: Any) -> TfBuffer:
     """A TfBuffer from (parent, child, stamp_ns, T_parent_child) tuples (tests, synthetic poses)."""
     buffer = TfBuffer(**kwargs)
-    for parent, child, stamp, T in samples:  # noqa: N806
+    for parent, child, stamp, T in samples:
         buffer.add(parent=parent, child=child, stamp_ns=stamp, T_parent_child=T)
     return buffer
 

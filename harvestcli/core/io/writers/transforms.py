@@ -17,7 +17,7 @@ class StampedTransform:
 
     parent_frame_id: str
     child_frame_id: str
-    T_parent_child: np.ndarray  # noqa: N815 - the project's transform naming
+    T_parent_child: np.ndarray  # the project's transform naming
     stamp_ns: int | None = None
 
     def __post_init__(self) -> None:

@@ -60,7 +60,7 @@ class WorkspaceBuilder:
         self.cloud_max_points = cloud_max_points
         self.cloud_max_per_frame = cloud_max_per_frame  # long fusions: keep an even subsample of each frame's cloud
 
-    def add(self, fp: FramePoints, *, T_ref_camera: np.ndarray | None = None) -> None:  # noqa: N803
+    def add(self, fp: FramePoints, *, T_ref_camera: np.ndarray | None = None) -> None:
         c = self.config
         T = np.eye(4) if T_ref_camera is None else check_transform(T_ref_camera, name=f"pose of {fp.key}")
         pts = fp.points_m if T_ref_camera is None else apply(T, fp.points_m).astype(np.float32)

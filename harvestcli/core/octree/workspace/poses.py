@@ -45,7 +45,7 @@ class RobotPoses:
         self.poses = PoseSource(self.robot, recording=recording)
         self._prepared = False
 
-    def T_ref_camera(self, key: str, stamp_ns: int, *, camera_frame: str) -> np.ndarray:  # noqa: N802
+    def T_ref_camera(self, key: str, stamp_ns: int, *, camera_frame: str) -> np.ndarray:
         if not self._prepared:  # T_ee_gripper / T_gripper_camera from the tf topic when robot.yaml leaves them out
             from harvestcli.core.planning.api import prepare_robot
 
@@ -67,7 +67,7 @@ class TfPoses:
         self.tf = read_tf(source.path)
         self.frame_id = base_frame
 
-    def T_ref_camera(self, key: str, stamp_ns: int, *, camera_frame: str) -> np.ndarray:  # noqa: N802
+    def T_ref_camera(self, key: str, stamp_ns: int, *, camera_frame: str) -> np.ndarray:
         base, camera = self.frame_id.lstrip("/"), camera_frame.lstrip("/")
         if not self.tf.connected(base, camera):
             raise InputError(self.tf.source, f"/tf holds no chain from {base!r} to {camera!r} (frames: "

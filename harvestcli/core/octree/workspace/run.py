@@ -107,7 +107,7 @@ def run_build_octree(*, source: Path, options: Any, predictions: Path, out: Path
             if builder is None:
                 builder = WorkspaceBuilder(config, frame_id=pose_table.frame_id)
                 stamp0 = frame.stamp_ns
-            T = pose_table.T_ref_camera(frame.key, frame.stamp_ns, camera_frame=fp.frame_id)  # noqa: N806
+            T = pose_table.T_ref_camera(frame.key, frame.stamp_ns, camera_frame=fp.frame_id)
             builder.add(fp, T_ref_camera=T)
     if n_frames == 0:
         raise InputError(predictions, f"none of the frames of {source} has an entry here (image file_name = frame "

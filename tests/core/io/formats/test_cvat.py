@@ -4,8 +4,12 @@ import pytest
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.formats import load_dataset, save_dataset
 from harvestcli.core.io.formats.coco import load_coco, mask_from_rle
-from harvestcli.core.io.formats.cvat import cvat_rle_from_mask, cvat_xml_to_dataset, dataset_to_cvat_xml, \
-    mask_from_cvat_rle
+from harvestcli.core.io.formats.cvat import (
+    cvat_rle_from_mask,
+    cvat_xml_to_dataset,
+    dataset_to_cvat_xml,
+    mask_from_cvat_rle,
+)
 
 
 @pytest.mark.parametrize(

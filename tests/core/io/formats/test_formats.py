@@ -6,8 +6,8 @@ import pytest
 from harvestcli.core.errors import InputError, UsageError
 from harvestcli.core.io.formats import FORMATS, detect_format, load_dataset, save_dataset
 from harvestcli.core.io.formats._common import output_names, safe_relpath
-from harvestcli.core.io.formats.masks import mask_from_polygons, polygon_from_mask
 from harvestcli.core.io.formats.coco import load_coco
+from harvestcli.core.io.formats.masks import mask_from_polygons, polygon_from_mask
 from harvestcli.core.records import Dataset, ImageEntry
 
 

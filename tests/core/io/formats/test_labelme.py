@@ -7,9 +7,9 @@ import pytest
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.formats import load_dataset, save_dataset
 from harvestcli.core.io.formats._common import CategoryMap
-from harvestcli.core.io.formats.masks import png_bytes_from_mask
 from harvestcli.core.io.formats.coco import load_coco, mask_from_rle, rle_from_mask
 from harvestcli.core.io.formats.labelme import annotations_to_labelme, labelme_to_annotations
+from harvestcli.core.io.formats.masks import png_bytes_from_mask
 from harvestcli.core.records import Annotation, ImageEntry
 
 

@@ -45,6 +45,22 @@ NUMERICS_EXCLUDE = (
     "core/nn/test_nn_train.py::test_torchrun_two_cpu_processes",
     "core/nn/test_nn_train.py::test_resume_is_bit_exact",
     "core/nn/test_nn_modules.py::",
+    # resume, read-back and same-run comparisons (measured 27 s of each repeat, CI was at 10 min)
+    "commands/test_chain.py::test_not_found_names_the_folders_searched_and_images_dir_fixes_it",
+    "commands/test_chain.py::test_label_output_converts_to_cvat_as_it_is",
+    "commands/test_train_start_resume.py::test_resume_keeps_the_run_settings",
+    "commands/test_train_start_resume.py::test_train_at_the_crop_minimum_size",
+    "core/nn/test_nn_train.py::test_keep_epochs_keeps_every_epochs_weights",
+    "core/nn/test_nn_train.py::test_resume_of_an_init_run_needs_no_init_file",
+    "commands/test_synth.py::test_recordings_read_back",
+    "commands/test_synth.py::test_same_seed_same_bytes_and_resume",
+    "commands/test_synth.py::test_finished_recording_resumes_without_rendering",
+    "core/test_pipeline.py::test_resume_skips_done_frames_and_gives_the_same_files",
+    "core/test_segment_stream.py::test_pipelined_stream_passes_resumed_frames_through_and_reraises",
+    "commands/test_detect.py::test_resume_skips_done_frames_and_equals_a_full_run",
+    "commands/test_detect.py::test_recording_source_keys_and_stamps",
+    "commands/test_segment.py::test_resume_skips_done_frames_and_redoes_missing_pngs",
+    "commands/test_run.py::test_resume_skips_frames_already_done",
 )
 
 

@@ -98,6 +98,8 @@ def label(
         console.print(f"fitted the labeller on {f.images} images ({f.boxes} boxes) in {f.seconds:.1f} s → "
                       f"{f.weights}; score threshold {f.threshold:.2f}"
                       + (f" (cross-validated per-image F1 {f.cv_f1:.3f})" if f.cv_f1 is not None else ""))
+        if f.kept:
+            console.print(f"kept the {f.kept}")
 
     summary = run_label(source, src_params.options(depth_topic="none"), out, config, resume=resume,
                         progress=progress_fn("label", enabled=not no_progress),

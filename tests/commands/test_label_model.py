@@ -5,11 +5,13 @@ from __future__ import annotations
 import csv
 import json
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from tests.commands.test_label import DISCS, _write_disc_folder
+from tests.conftest import SAMPLES
 
 
 def _summary(stdout: str) -> dict:
@@ -182,6 +184,35 @@ def test_fit_raises_f1_on_held_back_images(tmp_path):
     assert fitted.threshold == sidecar["threshold"]
     after = _f1(fitted, held)
     assert after >= before + 0.1, (before, after)
+    assert not (tmp_path / "out" / ".fit").exists()
+
+
+
+def test_fit_keeps_the_start_weights_when_fine_tuning_does_not_beat_them_on_the_held_out_folds(tmp_path):
+    """A seed of apples the bundled network already finds, and a schedule that wrecks it (a huge learning rate):
+    the held-out folds say so, and labeller.pt is the start weights with the threshold calibrated on the seed."""
+    import torch
+
+    from harvestcli.core.io.formats.coco import load_coco, save_coco
+    from harvestcli.core.label.fit_model import ModelFitConfig, fit_labeller
+    from harvestcli.core.label.model_labeller import resolve_model_path
+    from harvestcli.core.nn.checkpoint import load_checkpoint
+
+    ds = load_coco(SAMPLES / "orchard" / "annotations.json")
+    ids = {im.id for im in ds.images[:4]}
+    seed = tmp_path / "seed.json"
+    save_coco(seed, replace(ds, images=[replace(im, file_name=str((SAMPLES / "orchard" / im.file_name).resolve()))
+                                        for im in ds.images if im.id in ids],
+                            annotations=[a for a in ds.annotations if a.image_id in ids], root=None))
+    info = fit_labeller(seed, tmp_path / "out", config=ModelFitConfig(epochs=1, repeat=1, imgsz=160, folds=2,
+                                                                       lr=50.0))
+    assert info["kept"] == "start", info["kept_why"]
+    assert info["cv_start"]["f1"] >= info["cv"]["f1"] and info["cv_start"]["f1"] > 0.5
+    assert info["threshold"] == info["cv_start"]["threshold"]
+    assert "start weights" in info["kept_why"]
+    start = load_checkpoint(resolve_model_path(None)[0])["model"]
+    kept = load_checkpoint(tmp_path / "out" / "labeller.pt")["model"]
+    assert all(torch.equal(start[k], kept[k]) for k in start)
     assert not (tmp_path / "out" / ".fit").exists()
 
 

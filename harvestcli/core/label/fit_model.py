@@ -4,13 +4,23 @@
 
 1. The seed (COCO or any format harvest reads: apple boxes, masks optional) is checked: it must box at least one
    apple, and every image file must be found (InputError naming the file otherwise).
-2. The threshold is calibrated by k-fold cross-validation across the seed images: for each fold the network is
-   fine-tuned from the start weights on the other folds, the fold's images are predicted, and the threshold that
-   maximises the mean per-image F1 (IoU 0.5) over all held-out images is the labeller's. The images being
-   labelled are never used.
-3. The network is fine-tuned on every seed image with the same schedule and saved as DIR/labeller.pt (a harvest
-   checkpoint, loaded without pickle code), beside DIR/labeller.pt.json: what it was fitted on, the threshold,
-   the cross-validated figures, the schedule.
+2. k-fold cross-validation across the seed images: for each fold the network is fine-tuned from the start
+   weights on the other folds and the fold's images are predicted, so every seed image is predicted by a
+   network that never saw it. The start weights predict every seed image too (they never trained on any).
+3. A seed of 5-40 images measures F1 coarsely, so each choice keeps the default unless the seed shows a gain
+   beyond noise: more than SIGNIFICANCE (2) standard errors of the paired per-image F1 difference.
+   - The threshold of each set of predictions: the one maximising mean per-image F1 (IoU 0.5), where it beats
+     the start's operating point (its sidecar's threshold, else 0.5, the bundled models' calibrated point) by
+     that much, else the start's.
+   - The weights: the fine-tuned ones where their held-out F1 beats the start weights' by that much, else the
+     start weights with their threshold. On a seed from an orchard the network already knows, fine-tuning and
+     moving the threshold both pull it towards ten images (measured on applebbch81: the start weights score
+     0.967 on the ten seed tiles at 0.56 and 0.956 at their own 0.5, the fine-tunes 0.954 cross-validated; on
+     the test photos 0.872 at 0.5, 0.856 at 0.56, 0.829 fine-tuned). `ModelFitConfig.keep_start=False` always
+     fine-tunes. The images being labelled are never used.
+4. Where fine-tuning wins, the network is fine-tuned on every seed image with the same schedule. Either way
+   DIR/labeller.pt (a harvest checkpoint, loaded without pickle code) is saved beside DIR/labeller.pt.json: what
+   it was fitted on, which weights were kept and why, the threshold, both sets of held-out figures, the schedule.
 
 Training is harvest's own (`core.nn.train.train`): from the bundled DaSNet-v2 (or the --model checkpoint), the
 training augmentation (crop at 50-150 %, flips, rotation, colour), each seed image repeated within an epoch, a
@@ -32,7 +42,12 @@ from typing import Any
 import numpy as np
 
 from harvestcli.core.errors import InputError
-from harvestcli.core.label.model_labeller import SIDECAR_NAME, WEIGHTS_NAME, resolve_model_path
+from harvestcli.core.label.model_labeller import (
+    DEFAULT_THRESHOLD,
+    SIDECAR_NAME,
+    WEIGHTS_NAME,
+    resolve_model_path,
+)
 
 IMAGE_STEPS = 480  # image presentations per training (each seed image ~IMAGE_STEPS / n times)
 WORK_DIR = ".fit"  # DIR/.fit/: the fold runs, removed when the fit is done
@@ -50,6 +65,7 @@ class ModelFitConfig:
     seed: int = 0
     device: str = "cpu"
     image_steps: int = IMAGE_STEPS
+    keep_start: bool = True  # keep the start weights where fine-tuning does not beat them on the held-out folds
 
     def schedule(self, n_images: int) -> tuple[int, int]:
         """(epochs, repeat) for `n_images` training images: given epochs are passes over the seed (repeat 1
@@ -143,32 +159,69 @@ def _predict(weights: Path, ds, *, imgsz: int, device: str):
         bgr = cv2.imread(str(image_source_path(ds, im)), cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(image_source_path(ds, im), "cannot be read as an image")
-        batch, params = lab.detector.preprocess([np.ascontiguousarray(bgr[..., ::-1])])
-        raw = lab.detector.forward(batch)
         from harvestcli.core.detect.predictor import Detector
 
-        boxes, scores, _ = Detector.postprocess(lab.detector, getattr(raw, "det", raw), params=params,
-                                                sizes_hw=[bgr.shape[:2]])[0]
+        batch, params = lab.detector.preprocess([np.ascontiguousarray(bgr[..., ::-1])])
+        raw = Detector.forward(lab.detector, batch)  # boxes only: the detection path alone
+        boxes, scores, _ = Detector.postprocess(lab.detector, raw, params=params, sizes_hw=[bgr.shape[:2]])[0]
         for b, s in zip(np.asarray(boxes, np.float64), np.asarray(scores, np.float64)):
             anns.append(Annotation(id=len(anns) + 1, image_id=im.id, category_id=1,
                                    bbox_xywh=(b[0], b[1], b[2] - b[0], b[3] - b[1]), score=float(s)))
     return Dataset(images=list(ds.images), annotations=anns, categories=list(ds.categories), root=ds.root)
 
 
+SIGNIFICANCE = 2.0  # standard errors of the paired per-image F1 difference a change must gain to be taken
+
+
+def _matches(gt, pred):
+    from harvestcli.core.metrics.detection import match_images
+
+    return match_images(replace(gt, annotations=[a for a in gt.annotations if a.category_id == 1]), pred,
+                        iou_thr=0.5)
+
+
+def _figures(matches, threshold: float) -> tuple[np.ndarray, dict[str, Any]]:
+    """Per-image F1 (NaN where an image has neither apples nor labels) and the summary figures at `threshold`."""
+    from harvestcli.core.metrics.detection import counts_at, summarise_counts
+
+    rows = counts_at(matches, conf_thr=float(threshold))
+    s = summarise_counts(rows)
+    per_image = np.array([np.nan if r.f1 is None else r.f1 for r in rows], np.float64)
+    return per_image, {k: s.get(k) for k in ("f1", "precision", "recall", "f1_pooled")}
+
+
+def significantly_better(a: np.ndarray, b: np.ndarray, *, k: float = SIGNIFICANCE) -> bool:
+    """Whether per-image scores `a` beat `b` on the same images by more than k standard errors of their paired
+    difference (a seed of a few images measures F1 coarsely: a change that gains less is noise)."""
+    d = (a - b)[~(np.isnan(a) | np.isnan(b))]
+    if len(d) < 2 or d.mean() <= 0:
+        return False
+    return bool(d.mean() > k * d.std(ddof=1) / np.sqrt(len(d)))
+
+
 def best_threshold(gt, pred, *, grid: np.ndarray | None = None) -> tuple[float, dict[str, Any]]:
     """The score threshold maximising mean per-image F1 (IoU 0.5) of `pred` against `gt`, and its figures."""
-    from harvestcli.core.metrics.detection import counts_at, match_images, summarise_counts
-
     grid = np.round(np.arange(0.05, 0.951, 0.01), 2) if grid is None else grid
-    apples = replace(gt, annotations=[a for a in gt.annotations if a.category_id == 1])
-    matches = match_images(apples, pred, iou_thr=0.5)
+    matches = _matches(gt, pred)
     best_t, best = 0.5, None
     for t in grid:
-        s = summarise_counts(counts_at(matches, conf_thr=float(t)))
-        if s.get("f1") is not None and (best is None or s["f1"] > best["f1"] + 1e-12):
-            best_t, best = float(t), s
-    best = best or {}
-    return best_t, {k: best.get(k) for k in ("f1", "precision", "recall", "f1_pooled")}
+        _, f = _figures(matches, float(t))
+        if f.get("f1") is not None and (best is None or f["f1"] > best["f1"] + 1e-12):
+            best_t, best = float(t), f
+    return best_t, best or {k: None for k in ("f1", "precision", "recall", "f1_pooled")}
+
+
+def calibrate(gt, pred, *, start: float) -> tuple[float, np.ndarray, dict[str, Any]]:
+    """The threshold for `pred` on held-out `gt`: the best one where it beats `start` significantly (see
+    significantly_better), else `start` (the network's own operating point, set on far more images than a seed).
+    Returns (threshold, per-image F1, figures with `best_threshold`)."""
+    matches = _matches(gt, pred)
+    best_t, _ = best_threshold(gt, pred)
+    at_start, _ = _figures(matches, start)
+    at_best, _ = _figures(matches, best_t)
+    t = best_t if significantly_better(at_best, at_start) else float(start)
+    per_image, figures = _figures(matches, t)
+    return t, per_image, {**figures, "best_threshold": best_t}
 
 
 def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None = None,
@@ -212,18 +265,32 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
                         n_images=len(train_ds.images), on_event=tracker(k, f"cross-validation {k + 1}/{len(folds)}"))
         held_preds.append(_predict(w, _subset(ds, test_ids), imgsz=config.imgsz * 2, device=config.device))
         held_ids.append(test_ids)
+    start = float((init_sidecar or {}).get("threshold", DEFAULT_THRESHOLD))
     if folds:
         from harvestcli.core.records import Dataset
 
         anns = [a for p in held_preds for a in p.annotations]
         pred = Dataset(images=list(ds.images), annotations=[replace(a, id=i + 1) for i, a in enumerate(anns)],
                        categories=list(ds.categories), root=ds.root)
-        threshold, cv = best_threshold(ds, pred)
+        threshold, per_tuned, cv = calibrate(ds, pred, start=start)
+        start_threshold, per_start, cv_start = calibrate(
+            ds, _predict(init_path, ds, imgsz=config.imgsz * 2, device=config.device), start=start)
+        tuned_wins = significantly_better(per_tuned, per_start)
     else:
-        threshold, cv = 0.5, {"f1": None, "precision": None, "recall": None, "f1_pooled": None}
-    data = _write(ds, work / "all" / "seed.json")
-    w = _train_once(data, work / "all" / "run", init=init_path, config=config, n_images=n,
-                    on_event=tracker(len(folds), "fit"))
+        threshold, cv = start, {"f1": None, "precision": None, "recall": None, "f1_pooled": None}
+        start_threshold, cv_start, tuned_wins = start, dict(cv), True
+    keep_start = config.keep_start and not tuned_wins
+    if keep_start:
+        w, threshold = init_path, start_threshold
+        kept = (f"start weights: on the held-out seed folds fine-tuning scores per-image F1 {cv['f1']:.3f}, the "
+                f"start weights {cv_start['f1']:.3f} (fine-tuning must gain {SIGNIFICANCE:g} standard errors)")
+    else:
+        data = _write(ds, work / "all" / "seed.json")
+        w = _train_once(data, work / "all" / "run", init=init_path, config=config, n_images=n,
+                        on_event=tracker(len(folds), "fit"))
+        kept = ("fine-tuned weights: no held-out folds to compare with the start weights" if cv["f1"] is None else
+                f"fine-tuned weights: per-image F1 {cv['f1']:.3f} on the held-out seed folds, the start weights "
+                f"{cv_start['f1']:.3f}")
     out.mkdir(parents=True, exist_ok=True)
     weights = out / WEIGHTS_NAME
     from harvestcli.core.atomic import atomic_path
@@ -239,7 +306,9 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
         "seed_files": [im.file_name for im in ds.images],
         "init": str(init_path), "init_threshold": (init_sidecar or {}).get("threshold"),
         "threshold": threshold, "imgsz": config.imgsz * 2,
+        "kept": "start" if keep_start else "fine-tuned", "kept_why": kept,
         "cv": {"folds": len(folds), "iou": 0.5, **cv},
+        "cv_start": {"threshold": start_threshold, **cv_start},
         "schedule": {**{k: v for k, v in asdict(config).items() if k not in ("device",)}, "epochs": schedule_epochs,
                      "repeat": repeat},
         "fit_s": round(time.perf_counter() - t0, 1),
@@ -251,4 +320,5 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
     return {**info, "weights": str(weights)}
 
 
-__all__ = ["ModelFitConfig", "best_threshold", "fit_labeller", "folds_of", "load_seed"]
+__all__ = ["ModelFitConfig", "best_threshold", "calibrate", "fit_labeller", "folds_of", "load_seed",
+           "significantly_better"]

@@ -48,7 +48,8 @@ class FitDone:
     seconds: float
     weights: Any  # where the fitted labeller was saved
     threshold: float
-    cv_f1: float | None = None  # --method model: the cross-validated per-image F1
+    cv_f1: float | None = None  # --method model: the kept weights' per-image F1 on the held-out seed folds
+    kept: str = ""  # --method model: which weights the labeller kept (start or fine-tuned) and why
 
 
 @dataclass(frozen=True)
@@ -136,7 +137,8 @@ def run_label(source: Path, source_options: Any, out: Path, config: LabelConfig,
             if on_fit is not None:
                 on_fit(FitDone(images=fit_info["seed_images"], boxes=fit_info["seed_boxes"], seconds=t_fit,
                                weights=fit_info["weights"], threshold=fit_info["threshold"],
-                               cv_f1=fit_info["cv"]["f1"]))
+                               cv_f1=fit_info["cv_start" if fit_info["kept"] == "start" else "cv"]["f1"],
+                               kept=fit_info["kept_why"]))
             model = out
         _set_threads(workers)
         from harvestcli.core.many import shared

@@ -213,23 +213,25 @@ class Detector:
             params[i] = (k, px, py)
         return batch, params
 
-    def _model_outputs(self, batch_nhwc: np.ndarray):
+    def _model_outputs(self, batch_nhwc: np.ndarray, *, boxes_only: bool = False):
         """The model's outputs, as it returns them, for a (B, H, W, 3) uint8 batch (under `torch.inference_mode`,
-        with the configured autocast)."""
+        with the configured autocast). `boxes_only`: a DaSNet runs its detection path alone (`detect`)."""
         import torch
 
         x = torch.from_numpy(batch_nhwc).permute(0, 3, 1, 2)  # a channels_last view: no copy
         x = x.to(self.device, non_blocking=True).float()
+        run = getattr(self.model, "detect", self.model) if boxes_only else self.model
         with torch.inference_mode():
             if self.amp_dtype is not None:
                 with torch.autocast(self.device.type, dtype=self.amp_dtype):
-                    return self.model(x)
-            return self.model(x)
+                    return run(x)
+            return run(x)
 
     def forward(self, batch_nhwc: np.ndarray):
-        """Raw head outputs (float32, on the model's device) for a (B, H, W, 3) uint8 batch."""
-        raw = self._model_outputs(batch_nhwc)
-        raw = getattr(raw, "det", raw)  # a DaSNet's outputs: its detection levels
+        """Raw head outputs (float32, on the model's device) for a (B, H, W, 3) uint8 batch; a DaSNet's detection
+        levels alone (its mask and branch paths are not run)."""
+        raw = self._model_outputs(batch_nhwc, boxes_only=True)
+        raw = getattr(raw, "det", raw)
         return [r.float() for r in raw]
 
     def postprocess(self, raw, *, params: np.ndarray,

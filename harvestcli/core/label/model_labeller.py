@@ -135,8 +135,7 @@ class ModelLabeller:
         det = self.detector
         flipped = np.ascontiguousarray(image[:, ::-1])
         batch, params = det.preprocess([flipped])
-        raw = det.forward(batch)
-        raw = getattr(raw, "det", raw)
+        raw = Detector.forward(det, batch)  # the detection path alone, also for a segmenter
         boxes, scores, _ = Detector.postprocess(det, raw, params=params, sizes_hw=[image.shape[:2]])[0]
         w = image.shape[1]
         boxes = boxes.astype(np.float64).reshape(-1, 4)

@@ -88,6 +88,18 @@ def test_output_shapes(model, variant, hw):
         assert tuple(out.semantic.shape) == (1, 3, h, w)
 
 
+
+@pytest.mark.parametrize("model,variant", [("dasnet-v1", "A"), ("dasnet-v1", "C"), ("dasnet-v2", "")])
+def test_detect_is_the_detection_levels_of_forward(model, variant):
+    """`detect` (box-only callers: `harvest detect` with DaSNet weights, the labeller's mirrored view) runs the
+    detection path alone and gives forward's `det` bit for bit."""
+    torch.manual_seed(0)
+    net = build_model(_cfg(model, variant=variant)).eval()
+    x = torch.rand(1, 3, 64, 96) * 255
+    with torch.inference_mode():
+        full, alone = net(x).det, net.detect(x)
+    assert len(full) == len(alone) and all(torch.equal(a, b) for a, b in zip(full, alone))
+
 def test_variants_share_what_they_say():
     nets = {v: build_model(_cfg("dasnet-v1", variant=v)) for v in "ABC"}
     assert nets["A"].seg_fpn is None and nets["A"].seg_aspp is None

@@ -143,6 +143,12 @@ class DaSNetV1(nn.Module):
         """What only segmentation uses."""
         return [m for m in (self.seg_fpn, self.seg_aspp, self.semantic_head) if m is not None]
 
+    def detect(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """The detection levels alone (the `det` of `forward`, computed by the same layers, without the
+        segmentation path): what box-only callers need."""
+        x = (images - self.pixel_mean) / self.pixel_std
+        return self.head(tuple(m(f) for m, f in zip(self.det_aspp, self.det_fpn(self.backbone(x)))))
+
     def forward(self, images: torch.Tensor) -> DaSNetOutput:
         x = (images - self.pixel_mean) / self.pixel_std
         c = self.backbone(x)
@@ -201,6 +207,12 @@ class DaSNetV2(nn.Module):
 
     def segmentation_modules(self) -> list[nn.Module]:
         return [m for m in (self.mask_embed, self.mask_proj, self.mask_decoder, self.branch_head) if m is not None]
+
+    def detect(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """The detection levels alone (the `det` of `forward`, computed by the same layers, without the mask and
+        branch paths): what box-only callers need."""
+        x = (images - self.pixel_mean) / self.pixel_std
+        return self.head(tuple(m(f) for m, f in zip(self.aspp, self.neck(self.backbone(x)))))
 
     def forward(self, images: torch.Tensor) -> DaSNetOutput:
         x = (images - self.pixel_mean) / self.pixel_std

@@ -209,7 +209,7 @@ SourcesArg = Annotated[
     ),
 ]
 EngineOpt = Annotated[str, typer.Option("--engine", help="Several sources: local (one after another, here) or ray "
-                                        "(over a Ray cluster: pip install 'harvestcli[cluster]').",
+                                        "(over a Ray cluster: pip install 'harvestcli\\[cluster]').",
                                         rich_help_panel=MANY_PANEL)]
 RayAddress = Annotated[Optional[str], typer.Option("--ray-address", help="--engine ray: a cluster to join (auto, "
                                                    "ray://HOST:10001); default: a local Ray on this machine's cores.",

@@ -36,3 +36,15 @@ def test_source_params_puts_the_block_in_place_of_its_parameter():
     assert seen == {"a": 1, "src": SourceParams(color_topic="/c", every=3), "b": 4}
     with pytest.raises(TypeError):
         source_params("no_such_option")
+
+
+@pytest.mark.parametrize("command", ["extract", "label", "detect", "segment", "model-fruits", "build-octree", "run",
+                                     "export"])
+def test_install_hints_keep_their_extra_in_help(run_cli, monkeypatch, command):
+    # rich reads "[cluster]" as markup and drops it unless escaped: the hint must still name the extra
+    monkeypatch.setenv("COLUMNS", "400")
+    code, out, _ = run_cli(command, "--help")
+    assert code == 0
+    text = " ".join(out.split())
+    assert "pip install 'harvestcli'" not in text
+    assert "'.'" not in text

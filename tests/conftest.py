@@ -11,8 +11,8 @@ SAMPLES = REPO / "samples"
 SHARED_DATA = Path(os.environ.get("HARVEST_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 # Tests whose figures hang on the CPU's kernels: they train, render, or run a network and compare with a threshold.
-# `.ci/run` runs them again under other kernel choices (ATEN_CPU_CAPABILITY=default; oneDNN at SSE4.1 with OpenCV's
-# AVX paths off), so a margin that only one CPU gives fails on every machine. Whole folders and modules are listed
+# `.ci/run` runs them again under an SSE4-only CPU's kernels (ATEN_CPU_CAPABILITY=default, oneDNN at SSE4.1 and
+# OpenCV's AVX paths off, all at once), so a margin that only one CPU gives fails on every machine. Whole folders and modules are listed
 # here; a test elsewhere opts in with @pytest.mark.numerics.
 NUMERICS_PATHS = (
     "core/nn/",

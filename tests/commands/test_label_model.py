@@ -177,7 +177,7 @@ def test_fit_raises_f1_on_held_back_images(tmp_path):
     held = _blue_discs(tmp_path / "held", 3, 100)
     before = _f1(ModelLabeller.load(None, imgsz=128), held)
     info = fit_labeller(seed, tmp_path / "out", config=ModelFitConfig(epochs=1, repeat=4, imgsz=96, folds=2,
-                                                                       lr=2e-3))
+                                                                       lr=2e-3, infer_imgsz=192))
     sidecar = json.loads((tmp_path / "out" / "labeller.pt.json").read_text())
     assert sidecar["threshold"] == info["threshold"] and sidecar["cv"]["folds"] == 2 and sidecar["seed_images"] == 4
     fitted = ModelLabeller.load(tmp_path / "out", imgsz=128)
@@ -205,7 +205,8 @@ def test_fit_keeps_the_start_weights_when_fine_tuning_does_not_beat_them_on_the_
                                         for im in ds.images if im.id in ids],
                             annotations=[a for a in ds.annotations if a.image_id in ids], root=None))
     info = fit_labeller(seed, tmp_path / "out", config=ModelFitConfig(epochs=1, repeat=1, imgsz=160, folds=2,
-                                                                       lr=50.0))
+                                                                       lr=50.0, infer_imgsz=320))
+    assert info["imgsz"] == 320
     assert info["kept"] == "start", info["kept_why"]
     assert info["cv_start"]["f1"] >= info["cv"]["f1"] and info["cv_start"]["f1"] > 0.5
     assert info["threshold"] == info["cv_start"]["threshold"]
@@ -263,3 +264,17 @@ def test_fit_bad_input_is_exit_3_one_line(run_cli, tmp_path, capsys, case):
     _one_line_exit_3(code, err, name)
     assert "this pickle ran code" not in stdout + err + capsys.readouterr().out
     assert not (tmp_path / "o").exists()
+
+
+def test_fit_labels_at_the_start_models_own_size(tmp_path):
+    """The fitted labeller (and its cross-validation) works at the size the start checkpoint was validated at, not
+    at a size tied to the training crops: a LedNet validated at 384 is compared and reused at 384."""
+    from harvestcli.core.label.fit_model import ModelFitConfig, fit_labeller
+    from harvestcli.core.label.model_labeller import ModelLabeller
+    from harvestcli.core.nn.checkpoint import bundled_weights
+
+    seed = _blue_discs(tmp_path / "seed", 2, 0, size=96)
+    lednet = bundled_weights("lednet_lwnet.pt")
+    info = fit_labeller(seed, tmp_path / "out", init=lednet, config=ModelFitConfig(epochs=1, imgsz=64, folds=2))
+    assert info["imgsz"] == 384 == ModelLabeller.load(lednet).detector.imgsz
+    assert ModelLabeller.load(tmp_path / "out").detector.imgsz == 384

@@ -57,7 +57,10 @@ WORK_DIR = ".fit"  # DIR/.fit/: the fold runs, removed when the fit is done
 class ModelFitConfig:
     epochs: int | None = None  # None: 8 (see schedule)
     repeat: int | None = None  # each seed image this many times per epoch (None: see schedule)
-    imgsz: int = 320
+    imgsz: int = 320  # the training crops' size
+    infer_imgsz: int | None = None  # labelling size; None: the start model's own (its sidecar's, else the size its
+    # checkpoint was validated at, else 2 x imgsz), so the start and the fine-tunes are compared, and then label,
+    # at the size the start model works at
     batch: int = 4
     lr: float = 3e-4
     folds: int = 3
@@ -236,7 +239,11 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
     config = config or ModelFitConfig()
     out = Path(out)
     init_path, init_sidecar = resolve_model_path(init)
-    load_checkpoint(init_path)  # not a harvest checkpoint (or code in a pickle): refused before any work
+    ckpt = load_checkpoint(init_path)  # not a harvest checkpoint (or code in a pickle): refused before any work
+    from harvestcli.core.detect.predictor import checkpoint_imgsz
+
+    infer_imgsz = int(config.infer_imgsz or (init_sidecar or {}).get("imgsz") or checkpoint_imgsz(ckpt)
+                      or config.imgsz * 2)
     ds = load_seed(seed)
     n = len(ds.images)
     work = out / WORK_DIR
@@ -263,7 +270,7 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
         data = _write(train_ds, work / f"fold{k + 1}" / "seed.json")
         w = _train_once(data, work / f"fold{k + 1}" / "run", init=init_path, config=config,
                         n_images=len(train_ds.images), on_event=tracker(k, f"cross-validation {k + 1}/{len(folds)}"))
-        held_preds.append(_predict(w, _subset(ds, test_ids), imgsz=config.imgsz * 2, device=config.device))
+        held_preds.append(_predict(w, _subset(ds, test_ids), imgsz=infer_imgsz, device=config.device))
         held_ids.append(test_ids)
     start = float((init_sidecar or {}).get("threshold", DEFAULT_THRESHOLD))
     if folds:
@@ -274,7 +281,7 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
                        categories=list(ds.categories), root=ds.root)
         threshold, per_tuned, cv = calibrate(ds, pred, start=start)
         start_threshold, per_start, cv_start = calibrate(
-            ds, _predict(init_path, ds, imgsz=config.imgsz * 2, device=config.device), start=start)
+            ds, _predict(init_path, ds, imgsz=infer_imgsz, device=config.device), start=start)
         tuned_wins = significantly_better(per_tuned, per_start)
     else:
         threshold, cv = start, {"f1": None, "precision": None, "recall": None, "f1_pooled": None}
@@ -305,7 +312,7 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
         "seed_masks": sum(1 for a in ds.annotations if a.category_id == 1 and a.rle is not None),
         "seed_files": [im.file_name for im in ds.images],
         "init": str(init_path), "init_threshold": (init_sidecar or {}).get("threshold"),
-        "threshold": threshold, "imgsz": config.imgsz * 2,
+        "threshold": threshold, "imgsz": infer_imgsz,
         "kept": "start" if keep_start else "fine-tuned", "kept_why": kept,
         "cv": {"folds": len(folds), "iou": 0.5, **cv},
         "cv_start": {"threshold": start_threshold, **cv_start},

@@ -30,9 +30,11 @@ def label(
                                                   "from a network (the bundled DaSNet-v2, or --model); crcnn: the "
                                                   "thesis's classical labeller (chosen by itself for --no-filter or "
                                                   "a labeller.npz --model).")] = None,
-    fit_seed: Annotated[Optional[Path], typer.Option("--fit", help="Adapt the labeller to this COCO file of a few "
-                                                    "images with their apples boxed (masks optional); saves "
-                                                    "DIR/labeller.pt (crcnn: DIR/labeller.npz).")] = None,
+    fit_seed: Annotated[Optional[Path], typer.Option("--fit", help="Adapt the labeller to a few images of your "
+                                                    "orchard with their apples boxed (masks optional): a COCO file, "
+                                                    "or (model) any labels harvest reads, e.g. a person's corrections "
+                                                    "exported from CVAT, LabelMe, LabelImg/VOC or YOLO; saves "
+                                                    "DIR/labeller.pt (crcnn: a COCO file; DIR/labeller.npz).")] = None,
     model: Annotated[Optional[Path], typer.Option("--model", help="A harvest checkpoint, or the folder of an "
                                                  "earlier --fit (labeller.pt; crcnn: labeller.npz). Default: the "
                                                  "bundled model.")] = None,
@@ -87,8 +89,9 @@ def label(
         raise UsageError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fit_seed is not None and model is not None and method == "crcnn":
         raise UsageError("give either --fit SEED.json (learn a new model) or --model M (reuse one), not both")
-    if fit_seed is not None and not fit_seed.is_file():
-        raise InputError(fit_seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
+    if fit_seed is not None and not fit_seed.exists():
+        raise InputError(fit_seed, "no such seed file or folder (--fit wants a few images' apple boxes: COCO, CVAT, "
+                         "LabelMe, VOC or YOLO)")
     config = LabelConfig(method=method, fmt=fmt, fit_seed=fit_seed, model=model, use_filter=not no_filter, conf=conf,
                          epochs=epochs, fit_imgsz=fit_imgsz, workers=workers, overlays=overlays)
     check_inputs(config, out, resume=resume, overwrite=overwrite)

@@ -278,3 +278,19 @@ def test_fit_labels_at_the_start_models_own_size(tmp_path):
     info = fit_labeller(seed, tmp_path / "out", init=lednet, config=ModelFitConfig(epochs=1, imgsz=64, folds=2))
     assert info["imgsz"] == 384 == ModelLabeller.load(lednet).detector.imgsz
     assert ModelLabeller.load(tmp_path / "out").detector.imgsz == 384
+
+
+def test_corrections_exported_from_a_labelling_tool_go_back_in_as_fit_data(run_cli, tmp_path):
+    """The labelling team's loop: labels corrected in LabelMe (a folder of per-image JSON) are a --fit seed as they
+    are; the classical method, which reads COCO seeds only, says so in one line."""
+    seed = _blue_discs(tmp_path / "imgs", 2, 0)
+    code, _, err = run_cli("convert", seed, "--to", "labelme", "--out", tmp_path / "corrected")
+    assert code == 0, err
+    code, stdout, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "out", "--fit", tmp_path / "corrected",
+                                "--epochs", "1", "--fit-imgsz", "64", "--no-progress")
+    assert code == 0, err
+    sidecar = json.loads((tmp_path / "out" / "labeller.pt.json").read_text())
+    assert sidecar["seed_images"] == 2 and sidecar["seed_boxes"] == 6
+    code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "crcnn", "--method", "crcnn", "--fit",
+                           tmp_path / "corrected", "--no-filter", "--no-progress")
+    assert code == 3 and len([ln for ln in err.splitlines() if ln.strip()]) == 1, err

@@ -86,8 +86,9 @@ def load_seed(seed: str | Path):
     from harvestcli.core.train.data import _check_images, merge_datasets
 
     seed = Path(seed)
-    if not seed.is_file():
-        raise InputError(seed, "no such seed file (--fit wants a COCO JSON with a few images' apple boxes)")
+    if not seed.exists():
+        raise InputError(seed, "no such seed file or folder (--fit wants a few images' apple boxes: COCO, CVAT, "
+                         "LabelMe, VOC or YOLO)")
     ds = load_dataset(seed)
     if not ds.images:
         raise InputError(seed, "lists no images")

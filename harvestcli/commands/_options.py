@@ -219,19 +219,26 @@ RayWorkers = Annotated[Optional[int], typer.Option("--ray-workers", min=1, max=M
                                                    rich_help_panel=MANY_PANEL)]
 ThreadsPerWorker = Annotated[int, typer.Option("--threads-per-worker", min=1, max=MAX_WORKERS, help="--engine ray: "
                                                "CPU threads (and Ray CPUs) per worker.", rich_help_panel=MANY_PANEL)]
+WindowOpt = Annotated[Optional[float], typer.Option("--window", callback=positive, metavar="SECONDS", help="--engine "
+                                                  "ray: cut each recording into windows this long (half-open, from "
+                                                  "its stamps), spread over the workers and merged in frame order "
+                                                  "into DIR/<source name>/ (not with --every or --limit).",
+                                                  rich_help_panel=MANY_PANEL)]
 FailFast = Annotated[bool, typer.Option("--fail-fast", help="Several sources: stop at the first that fails (the rest "
                                         "are marked skipped).", rich_help_panel=MANY_PANEL)]
 
 
 def many_sources(command: str, *, out_param: str = "out", per_source_files: tuple[str, ...] = (),
-                 per_source_inputs: dict[str, str] | None = None, out_file: str | None = None):
+                 per_source_inputs: dict[str, str] | None = None, out_file: str | None = None,
+                 window_merge: str | None = None):
     """Turn a one-SOURCE command into one taking several (see core/many.py). One source runs the command exactly
     as before; two or more run it once per source into DIR/<name>/ (file options in `per_source_files`, e.g.
     --mcap-out, go into that folder under their own file name), with the manifest, --engine and --fail-fast.
     `per_source_inputs` {option: file name}: an input option naming an earlier many-source run's DIR (it holds
     manifest.json) reads DIR/<name>/<file name> for each source (model-fruits --predictions runs/detect).
     `out_file`: the command's --out is a file; with several sources --out is the folder and each source writes
-    DIR/<name>/<out_file>."""
+    DIR/<name>/<out_file>. `window_merge` ("module:function", see core/many_windows.py): the command takes
+    --window, cutting recordings into windows of frames as Ray work units, joined by that function."""
     import inspect
     import typing
 
@@ -249,7 +256,9 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
                           else p.replace(annotation=ann))
         for name, ann, default in (("engine", EngineOpt, "local"), ("ray_address", RayAddress, None),
                                    ("ray_workers", RayWorkers, None), ("threads_per_worker", ThreadsPerWorker, 1),
-                                   ("fail_fast", FailFast, False)):
+                                   ("fail_fast", FailFast, False), ("window", WindowOpt, None)):
+            if name == "window" and window_merge is None:
+                continue
             params.append(inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=default,
                                             annotation=ann))
         resumable = "resume" in sig.parameters
@@ -276,6 +285,10 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
             return got[-1] if got else {}
 
         many.register(command, unit)
+        if window_merge is not None:
+            from harvestcli.core import many_windows
+
+            many_windows.register_merge(command, window_merge)
 
         def wrapper(**kwargs):
             sources = kwargs.pop("sources")
@@ -283,17 +296,20 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
             ray_opts = many.RayOptions(address=kwargs.pop("ray_address"), workers=kwargs.pop("ray_workers"),
                                        threads_per_worker=kwargs.pop("threads_per_worker"))
             fail_fast = kwargs.pop("fail_fast")
+            window = kwargs.pop("window", None)
             from harvestcli.core.errors import InputError, UsageError
+            from harvestcli.core.many_windows import check_window_options
 
             if engine not in many.ENGINES:
                 raise UsageError(f"--engine must be one of {', '.join(many.ENGINES)}, got {engine!r}")
+            check_window_options(command, window, engine=engine, options=kwargs)
             if engine == "ray":
                 many.import_ray()  # exit 2 with the install hint, before any work
             paths = many.expand_sources(sources)
-            if len(paths) == 1:
+            if len(paths) == 1 and window is None:  # with --window one recording spreads too: DIR/<name>/
                 return fn(source=paths[0], **kwargs)
             return _run_many(command, fn.__module__, paths, kwargs, engine=engine, ray_opts=ray_opts,
-                             fail_fast=fail_fast, out_param=out_param, InputError=InputError)
+                             fail_fast=fail_fast, out_param=out_param, InputError=InputError, window=window)
 
         wrapper.__signature__ = sig.replace(parameters=params)
         wrapper.__annotations__ = {p.name: p.annotation for p in params}
@@ -316,7 +332,7 @@ def _dir_ok(ann):
     return Annotated[(base, *extras)] if extras else ann
 
 
-def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, out_param, InputError):
+def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, out_param, InputError, window=None):
     from harvestcli.commands._console import print_json_line, stdout_console
     from harvestcli.core import many
     from harvestcli.core.paths import check_output_dir
@@ -325,7 +341,8 @@ def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, ou
     resume, overwrite, json_out = kwargs.get("resume", False), kwargs.get("overwrite", False), kwargs["json_out"]
     units = many.plan_units(paths, out, command=command, resume=resume, overwrite=overwrite)
     options = {k: v for k, v in kwargs.items() if k not in (out_param, "resume", "overwrite", "json_out")}
-    job = many.Job(command=command, module=module, out=str(out), options=options, overwrite=overwrite)
+    job = many.Job(command=command, module=module, out=str(out), options=options, overwrite=overwrite,
+                   window_s=window)
 
     def on_unit(u):
         if json_out:

@@ -30,7 +30,7 @@ def default_weights() -> Path:
 
 
 @app.command("detect")
-@opt.many_sources("detect", per_source_files=("mcap_out",))
+@opt.many_sources("detect", per_source_files=("mcap_out",), window_merge="harvestcli.core.detect.merge:merge_parts")
 @shared.network_params(weights_help="A harvestcli checkpoint (default: the bundled LedNet(LW-net) detector).", found="boxes")
 @opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def detect(

@@ -11,6 +11,9 @@ The work unit is one source. `run_many` runs the units with an engine:
   commands' own frame-level --resume), so no frame is lost or written twice. Ray is imported only here, only
   for this engine.
 
+A long recording can be cut into windows of frames (`Job.window_s`, --window): each window is a unit of its own
+for the engine, and the driver merges a source's windows into its folder (core/many_windows.py).
+
 The manifest is written by the driver alone, atomically, each time a unit finishes. Statuses: `done`, `failed`
 (with the one-line reason), `skipped` (not run: --fail-fast stopped the run first), `pending` (not yet run; an
 interrupted run's manifest shows which to resume).
@@ -30,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from harvestcli.core.errors import HarvestError, InputError, UsageError
+from harvestcli.core.many_windows import WINDOWS_DIR, Collector, Task, plan_tasks, window_out
 
 MANIFEST_NAME = "manifest.json"
 MARKS_DIR = ".many"  # DIR/.many/<name>.started: a unit that began in this run (a Ray retry resumes it)
@@ -106,7 +110,7 @@ def unique_names(sources: Sequence[Path]) -> list[str]:
     for source in sources:
         base = file_safe(source_name(source))
         stem, n = base, 1
-        while stem.lower() in taken or stem.lower() == MARKS_DIR:
+        while stem.lower() in taken or stem.lower() in (MARKS_DIR, WINDOWS_DIR):
             n += 1
             stem = f"{base}_{n}"
         taken.add(stem.lower())
@@ -155,6 +159,7 @@ class Job:
     overwrite: bool = False
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     die_once: str | None = None
+    window_s: float | None = None  # cut recordings into windows this long (--window, --engine ray)
 
 
 _UNIT_FUNCTIONS: dict[str, Callable[..., dict[str, Any]]] = {}
@@ -166,13 +171,21 @@ def register(command: str, fn: Callable[..., dict[str, Any]]) -> None:
     _UNIT_FUNCTIONS[command] = fn
 
 
-def run_unit(job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
-    """Run one unit; returns {"status", "reason", "counts", "seconds"}. A bad source is a `failed` result, not an
-    exception (Ctrl-C and exits still propagate)."""
+def run_unit(job: Job, name: str, source: str, resume: bool,
+             window: tuple[int, float | None, float | None] | None = None) -> dict[str, Any]:
+    """Run one unit (`window` (k, start, end): window k of it, into its private folder with --start/--end);
+    returns {"status", "reason", "counts", "seconds"}. A bad source is a `failed` result, not an exception
+    (Ctrl-C and exits still propagate)."""
     importlib.import_module(job.module)
     fn = _UNIT_FUNCTIONS[job.command]
-    out = Path(job.out) / name
-    mark = Path(job.out) / MARKS_DIR / f"{name}.started"
+    options = dict(job.options)
+    if window is None:
+        out = Path(job.out) / name
+        mark = Path(job.out) / MARKS_DIR / f"{name}.started"
+    else:
+        out = window_out(Path(job.out), name, window[0])
+        mark = Path(job.out) / MARKS_DIR / f"{name}.{window[0]}.started"
+        options.update(start=window[1], end=window[2])
     # a retry (Ray restarted a dead worker) resumes what the lost attempt wrote; one that wrote nothing starts fresh
     retry = (mark.is_file() and mark.read_text(encoding="utf-8").strip() == job.run_id
              and out.is_dir() and any(out.iterdir()))
@@ -185,7 +198,7 @@ def run_unit(job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
         summary = fn(source=Path(source), out=out, resume=resume or retry, overwrite=job.overwrite and not retry,
-                     options=dict(job.options))
+                     options=options)
     except HarvestError as err:
         return {"status": "failed", "reason": _one_line(err), "counts": {}, "seconds": _secs(t0)}
     except OSError as err:
@@ -254,6 +267,7 @@ def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool
             if entry.get("out") and d.is_dir() and d.parent == out:
                 shutil.rmtree(d)
         (out / MANIFEST_NAME).unlink(missing_ok=True)
+        shutil.rmtree(out / WINDOWS_DIR, ignore_errors=True)
     if old is not None and resume:
         before = {(e.get("name"), e.get("source")): e for e in old.get("units", [])}
         for u in units:
@@ -283,6 +297,8 @@ def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: b
     manifest's totals. `on_unit(unit)` is told each finished unit (the command prints a line)."""
     if engine not in ENGINES:
         raise UsageError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if job.window_s is not None and engine != "ray":
+        raise UsageError("--window needs --engine ray")
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     job.die_once = os.environ.get(DIE_ONCE_ENV) or None
@@ -299,11 +315,13 @@ def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: b
             on_unit(u)
         return fail_fast and u.status == "failed"
 
+    tasks = plan_tasks(todo, out, window_s=job.window_s, options=job.options)
+    collect = Collector(out=out, command=job.command, tasks=tasks, finished=finished)
     try:
         if engine == "local":
-            _run_local(job, todo, finished)
+            _run_local(job, tasks, collect)
         else:
-            _run_ray(job, todo, finished, ray_options or RayOptions())
+            _run_ray(job, tasks, collect, ray_options or RayOptions())
     finally:
         if fail_fast and any(u.status == "failed" for u in units):
             for u in units:
@@ -314,16 +332,17 @@ def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: b
         import shutil
 
         shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
+        shutil.rmtree(out / WINDOWS_DIR, ignore_errors=True)
     return {s: sum(u.status == s for u in units) for s in ("done", "failed", "skipped", "pending")} | {
         "sources": len(units), "manifest": str(out / MANIFEST_NAME)}
 
 
-def _run_local(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any]], bool]) -> None:
+def _run_local(job: Job, tasks: list[Task], collect: Collector) -> None:
     global _SHARED
     saved, _SHARED = _SHARED, ({} if _SHARED is None else _SHARED)
     try:
-        for u in todo:
-            if finished(u, run_unit(job, u.name, u.source, u.resume)):
+        for t in tasks:
+            if collect.wanted(t) and collect.done(t, run_unit(job, t.unit.name, t.unit.source, t.resume, t.window)):
                 return
     finally:
         _SHARED = saved
@@ -348,12 +367,13 @@ class _Worker:
         os.environ["OMP_NUM_THREADS"] = str(threads)  # torch, when a unit imports it, starts with these
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-    def run(self, job: Job, name: str, source: str, resume: bool) -> dict[str, Any]:
+    def run(self, job: Job, name: str, source: str, resume: bool,
+            window: tuple[int, float | None, float | None] | None = None) -> dict[str, Any]:
         import sys
 
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(self.threads)
-        return run_unit(job, name, source, resume)
+        return run_unit(job, name, source, resume, window)
 
 
 def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
@@ -371,8 +391,7 @@ def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
         raise HarvestError(f"cannot reach Ray at {address}: {getattr(err, 'strerror', None) or err}") from None
 
 
-def _run_ray(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any]], bool],
-             opts: RayOptions) -> None:
+def _run_ray(job: Job, todo: list[Task], collect: Collector, opts: RayOptions) -> None:
     import logging
 
     ray = import_ray()
@@ -403,28 +422,30 @@ def _run_ray(job: Job, todo: list[Unit], finished: Callable[[Unit, dict[str, Any
         Worker = ray.remote(num_cpus=threads, max_restarts=3, max_task_retries=3)(_Worker)
         actors = [Worker.remote(threads) for _ in range(n_workers)]
         queue = list(todo)
-        running: dict[Any, tuple[Unit, Any]] = {}
+        running: dict[Any, tuple[Task, Any]] = {}
 
         def submit(actor: Any) -> None:
-            u = queue.pop(0)
-            running[actor.run.remote(job, u.name, u.source, u.resume)] = (u, actor)
+            while queue and not collect.wanted(queue[0]):
+                queue.pop(0)  # a window of a source that already failed
+            if queue:
+                t = queue.pop(0)
+                running[actor.run.remote(job, t.unit.name, t.unit.source, t.resume, t.window)] = (t, actor)
 
         for actor in actors:
-            if queue:
-                submit(actor)
+            submit(actor)
         stop = False
         while running:
             ready, _ = ray.wait(list(running), num_returns=1)
             ref = ready[0]
-            u, actor = running.pop(ref)
+            t, actor = running.pop(ref)
             try:
                 result = ray.get(ref)
             except Exception as err:  # noqa: BLE001 - a worker lost for good: the unit failed
                 result = {"status": "failed", "reason": _one_line(f"Ray worker lost: {err}")[:300], "counts": {},
                           "seconds": None}
-            if finished(u, result):
+            if collect.done(t, result):
                 stop = True
-            if queue and not stop:
+            if not stop:
                 submit(actor)
         for actor in actors:
             ray.kill(actor)

@@ -1,0 +1,160 @@
+"""--window (issue #26): long recordings cut into half-open time windows, each a work unit of its own, merged into
+DIR/<source name>/ with the bytes of a whole-source run. The cut and the merge are checked without Ray (the merge
+of windows run one by one with --start/--end); the Ray tests (a worker killed on its first window, a --start/--end
+selection) are skipped where the `cluster` extra is not installed. The synthetic recordings hold 4 frames 0.1 s
+apart, so --window 0.2 --batch 2 cuts each into two windows of two frames (edges fall on batch starts: float sums
+depend on what the network batches together, which the MCAP's unrounded boxes show)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from harvestcli.core.many_windows import WINDOWS_DIR, cut, plan_tasks
+
+SAMPLES = Path(__file__).resolve().parents[2] / "samples"
+FOLDER = SAMPLES / "synth"
+ROS1 = SAMPLES / "synth_ros1" / "recording.bag"
+ROS2 = SAMPLES / "synth_ros2" / "recording"
+OUTPUTS = ("--overlays", "--mcap-out", "detections.mcap")
+
+
+def tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def units(out: Path) -> list[dict]:
+    return [{k: v for k, v in u.items() if k != "seconds"}
+            for u in json.loads((out / "manifest.json").read_text())["units"]]
+
+
+TIMES = [0, 100_000_000, 200_000_000, 300_000_000]  # the samples' colour log times, ns from the first stamp
+
+
+def test_windows_are_half_open_on_batch_starts_and_keep_the_runs_own_start_and_end():
+    assert cut(TIMES, 0.2, start=None, end=None, batch=2) == [(None, 0.2), (0.2, None)]
+    assert cut(TIMES, 0.15, start=None, end=None) == [(None, 0.2), (0.2, 0.3), (0.3, None)]
+    assert cut(TIMES, 0.1, start=None, end=None, batch=3) == [(None, 0.3), (0.3, None)]
+    assert cut(TIMES[1:], 0.1, start=0.05, end=0.35) == [(0.05, 0.2), (0.2, 0.3), (0.3, 0.35)]
+    assert cut(TIMES, 0.2, start=None, end=None, batch=4) == [(None, None)]  # one batch: whole
+    assert cut([0, 0, 0, 0], 0.001, start=None, end=None) == [(None, None)]  # one stamp: no edge between
+    times = list(range(0, 7_200 * 10**9, 10**8))  # 2 hours at 10 frames/s: every edge back to the same ns
+    edges = cut(times, 0.1, start=None, end=None)
+    assert len(edges) == 72_000
+    assert all(int(round(s * 1e9)) == k * 100_000_000 for k, (s, _) in enumerate(edges) if s is not None)
+
+
+def test_image_folders_stay_whole_and_recordings_are_cut(tmp_path):
+    from harvestcli.core.many import Unit
+
+    us = [Unit(name="synth", source=str(FOLDER)), Unit(name="recording", source=str(ROS1))]
+    tasks = plan_tasks(us, tmp_path, window_s=0.2, options={"batch": 2})
+    assert [(t.unit.name, t.window) for t in tasks] == [
+        ("synth", None), ("recording", (0, None, 0.2)), ("recording", (1, 0.2, None))]
+    assert (tmp_path / WINDOWS_DIR / "recording" / "windows.json").is_file()
+
+
+def test_window_refuses_what_it_cannot_do(run_cli, tmp_path):
+    code, _, err = run_cli("detect", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1")
+    assert code == 2 and "--engine ray" in err
+    code, _, err = run_cli("detect", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1", "--engine", "ray",
+                           "--every", "2")
+    assert code == 2 and "--every or --limit" in err
+    code, _, err = run_cli("extract", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1")
+    assert code == 2  # only detect cuts recordings into windows
+    assert not (tmp_path / "o").exists()
+
+
+def test_windows_run_one_by_one_merge_into_the_bytes_of_the_whole_source(run_cli, tmp_path):
+    from harvestcli.core.detect.merge import merge_parts
+
+    whole = tmp_path / "whole"
+    assert run_cli("detect", ROS2, "--out", whole, "--no-progress", *OUTPUTS[:1], "--mcap-out",
+                   whole / "detections.mcap", "--batch", "2")[0] == 0
+    parts = []
+    for k, (start, end) in enumerate(cut(TIMES, 0.2, start=None, end=None, batch=2)):
+        part = tmp_path / "parts" / str(k)
+        window = [*(["--start", str(start)] if start is not None else []),
+                  *(["--end", str(end)] if end is not None else [])]
+        assert run_cli("detect", ROS2, "--out", part, "--no-progress", *OUTPUTS[:1], "--mcap-out",
+                       part / "detections.mcap", "--batch", "2", *window)[0] == 0
+        assert len(json.loads((part / "predictions.json").read_text())["images"]) == 2
+        parts.append(part)
+    merged = tmp_path / "merged"
+    counts = merge_parts(parts=parts, out=merged, replace={"start": None, "end": None, "resume": False})
+    assert counts["images"] == 4
+    got, want = tree(merged), tree(whole)
+    got["args.yaml"] = got["args.yaml"].replace(str(merged).encode(), str(whole).encode())
+    assert got == want
+
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
+    yield ray
+    ray.shutdown()
+
+
+def _local(base: Path, *extra: str, code: int = 0) -> Path:
+    """--engine local's outputs at base/o (args.yaml names it), on one thread as each Ray worker runs, moved to
+    base/local."""
+    import torch
+
+    from harvestcli.cli import main
+
+    threads, policy = torch.get_num_threads(), os.environ.get("OMP_WAIT_POLICY")
+    torch.set_num_threads(1)
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    try:
+        assert main(["detect", str(ROS1), str(ROS2), str(FOLDER), "--out", str(base / "o"), "--no-progress",
+                     "--json", *OUTPUTS, *extra]) == code
+    finally:
+        torch.set_num_threads(threads)
+        if policy is None:
+            os.environ.pop("OMP_WAIT_POLICY")
+        else:
+            os.environ["OMP_WAIT_POLICY"] = policy
+    shutil.move(base / "o", base / "local")
+    return base / "local"
+
+
+def test_a_worker_killed_on_its_first_window_still_gives_the_bytes_of_local(local_ray, run_cli, tmp_path,
+                                                                           monkeypatch):
+    local = _local(tmp_path, "--batch", "2")
+    marker = tmp_path / "died"
+    monkeypatch.setenv("HARVEST_TEST_RAY_DIE_ONCE", str(marker))
+    from harvestcli.core import many_windows
+
+    merged = []
+    real = many_windows.merge_function
+    monkeypatch.setattr(many_windows, "merge_function", lambda command: merged.append(command) or real(command))
+    out = tmp_path / "o"
+    code, _, err = run_cli("detect", ROS1, ROS2, FOLDER, "--out", out, "--no-progress", *OUTPUTS, "--engine", "ray",
+                           "--ray-workers", "2", "--threads-per-worker", "1", "--window", "0.2", "--batch", "2")
+    assert code == 0, err
+    assert marker.read_text().strip() == "recording"  # a worker did die, on a window of the first recording
+    assert merged == ["detect", "detect"]  # both recordings were cut into windows and merged
+    for name in ("synth", "recording", "recording_2"):
+        assert tree(out / name) == tree(local / name)
+    assert units(out) == units(local)
+    assert not (out / WINDOWS_DIR).exists() and not (out / ".many").exists()
+
+
+def test_one_recording_spreads_too_with_a_start_end_selection(local_ray, run_cli, tmp_path):
+    # --engine local: the image folder refuses --start/--end (exit 3); the recordings are done
+    local = _local(tmp_path, "--start", "0.05", "--end", "0.35", "--batch", "1", code=3)
+    out = tmp_path / "o"
+    code, _, err = run_cli("detect", ROS1, "--out", out, "--no-progress", *OUTPUTS, "--engine", "ray",
+                           "--ray-workers", "2", "--window", "0.1", "--start", "0.05", "--end", "0.35", "--batch", "1")
+    assert code == 0, err  # one source with --window: 3 windows, merged into DIR/recording/ with the manifest
+    assert units(out) == units(local)[:1]
+    assert tree(out / "recording") == tree(local / "recording")

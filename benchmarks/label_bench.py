@@ -23,6 +23,21 @@ classical --method crcnn (speed on one core against a plain cv2.HoughCircles pas
     harvest label /tmp/lbm81/seed.json --fit /tmp/lbm81/seed.json --out /tmp/lbm81/fit
     python3 benchmarks/label_bench.py model --set applebbch81 --model /tmp/lbm81/fit
 
+    python3 benchmarks/label_bench.py review --set applebbch81 --out /tmp/rev81
+        point 3 of #22: `harvest label` on the test photos (labels.json + review.csv), then a simulated person
+        corrects the first 10% of review.csv's images (their labels replaced by the ground truth): the errors
+        (false positives + misses at IoU 0.5) that fixes, against 10% random images (mean of 5 draws), and the ratio.
+    python3 benchmarks/label_bench.py curve --set applebbch76 --model RUN/weights/best.pt --out /tmp/curve76
+        point 2 of #22 (a new orchard): a network trained WITHOUT --set's photos, `harvest label TEST --fit
+        seed_N.json` for N = 0, 5, 10, 20, 40 tiles of --set's training photos (one tile per photo, nested draws),
+        per-image F1 on --set's test photos, fit seconds; the same for `--method crcnn`; OUT/label_curve.png and
+        OUT/label_curve.json. A LedNet trained on applebbch81 alone (the default detector's split and recipe, 81
+        only, float32 on this CPU: bf16 autocast is ~5x slower without AVX-512-bf16):
+        harvest train SPLITS/applebbch81-dev-train.json --val SPLITS/applebbch81-dev-val.json --out RUN \
+            --model lednet --backbone lwnet --epochs 20 --batch 8 --imgsz 320 --val-imgsz 384 --lr 1e-3 --seed 0 \
+            --workers 1 --threads 1 --init none
+        (SPLITS: step 1 of scripts/train_default_detector.sh.)
+
 --method crcnn:
 
     python3 benchmarks/label_bench.py split --out /tmp/lb
@@ -302,6 +317,201 @@ def run_model(args: argparse.Namespace) -> None:
           f"ratio label/forward = {per_image / forward:.2f}; stage shares: {shares}")
 
 
+
+def _abs_split(name: str, part: str, out: Path) -> Path:
+    """SET's split PART (the bundled models' photo split) as a COCO file with absolute image paths."""
+    from dataclasses import replace
+
+    from harvestcli.core.io.formats._common import image_source_path
+    from harvestcli.core.io.formats.coco import save_coco
+    from harvestcli.core.records import Dataset
+
+    ds = _test_split(name)[part]
+    images = [replace(im, file_name=str(image_source_path(ds, im).resolve())) for im in ds.images]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_coco(out, Dataset(images=images, annotations=list(ds.annotations), categories=list(ds.categories)))
+    return out
+
+
+def _harvest(*args: object) -> tuple[float, dict]:
+    """Run `harvest ARGS --json` (a subprocess, as a user would); its wall seconds and JSON summary. Exits on
+    failure."""
+    import subprocess
+
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "harvestcli", *map(str, args), "--no-progress", "--json"],
+                       capture_output=True, text=True)
+    if r.returncode:
+        sys.exit(f"harvest {' '.join(map(str, args))} failed ({r.returncode}): {r.stderr.strip()[-800:]}")
+    return time.perf_counter() - t0, json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _per_image_errors(gt_path: Path, labels_path: Path) -> tuple[dict[str, int], dict]:
+    """File name -> false positives + misses (IoU 0.5) of a label folder's labels.json against the GT, and the
+    per-image F1 figures (core.metrics, every label in the file: they are already thresholded)."""
+    from harvestcli.core.io.formats.coco import load_coco
+    from harvestcli.core.metrics.detection import counts_at, match_images, summarise_counts
+    from harvestcli.core.records import Dataset
+
+    gt, lab = load_coco(gt_path), load_coco(labels_path)
+    by_name = {Path(im.file_name).name: im.id for im in gt.images}
+    assert len(by_name) == len(gt.images), "tile names must be unique within a split"
+    remap = {im.id: by_name[Path(im.file_name).name] for im in lab.images}
+    from dataclasses import replace
+
+    pred = Dataset(images=gt.images, categories=gt.categories,
+                   annotations=[replace(a, image_id=remap[a.image_id], score=1.0 if a.score is None else a.score)
+                                for a in lab.annotations if a.category_id == 1])
+    apples = Dataset(images=gt.images, categories=gt.categories,
+                     annotations=[a for a in gt.annotations if a.category_id == 1])
+    rows = counts_at(match_images(apples, pred, iou_thr=0.5), conf_thr=0.0)
+    names = {im.id: Path(im.file_name).name for im in gt.images}
+    errors = {names[r.image_id]: (r.n_pred - r.tp) + (r.n_gt - r.tp) for r in rows}
+    return errors, summarise_counts(rows)
+
+
+def run_review(args: argparse.Namespace) -> None:
+    """Issue #22 point 3: a simulated person corrects the first k = --share of review.csv's images (their labels
+    replaced by the ground truth); errors fixed (false positives + misses) against k random images (mean of
+    --draws draws)."""
+    import csv
+
+    out = Path(args.out)
+    gt = _abs_split(args.set, "test", out / "test.json")
+    labels = out / "labels"
+    if not (labels / "labels.json").is_file():
+        extra = ["--model", args.model] if args.model else []
+        dt, _ = _harvest("label", gt, "--out", labels, *extra, "--workers", args.threads)
+        print(f"harvest label {gt.name} ({args.set} test photos): {dt:.0f} s")
+    errors, figures = _per_image_errors(gt, labels / "labels.json")
+    with (labels / "review.csv").open() as f:
+        order = [Path(row["file_name"]).name for row in csv.DictReader(f)]
+    assert sorted(order) == sorted(errors), "review.csv must list every labelled image once"
+    n = len(order)
+    k = max(1, round(args.share * n))
+    total = sum(errors.values())
+    fixed_review = sum(errors[name] for name in order[:k])
+    rng = np.random.default_rng(args.seed)
+    draws = [sum(errors[order[i]] for i in rng.choice(n, k, replace=False)) for _ in range(args.draws)]
+    fixed_random = float(np.mean(draws))
+    ratio = fixed_review / fixed_random if fixed_random else float("inf")
+    print(f"label review {args.set} test photos: {n} images, per-image F1 {figures['f1']:.3f}, {total} errors "
+          f"(false positives + misses at IoU 0.5)")
+    print(f"label review k={k} ({args.share:.0%}): review.csv's first k fix {fixed_review} errors "
+          f"({fixed_review / max(1, total):.0%}), random k fix {fixed_random:.1f} (draws {draws}): "
+          f"ratio {ratio:.2f} (target >= 1.5)")
+
+
+def _nested_seeds(name: str, ns: list[int], out: Path, *, seed: int) -> dict[int, Path]:
+    """seed_N.json for each N: N tiles, one from each of N training photos of SET, nested (seed_5 within seed_10
+    ...), so the curve moves by the added tiles and not by a new draw. The tile of a photo is its most-boxed one."""
+    from dataclasses import replace
+
+    from harvestcli.core.io.formats._common import image_source_path
+    from harvestcli.core.io.formats.coco import save_coco
+    from harvestcli.core.records import Dataset
+
+    train = _test_split(name)["train"]
+    count: dict[int, int] = {}
+    for a in train.annotations:
+        count[a.image_id] = count.get(a.image_id, 0) + 1
+    by_photo: dict[str, list] = {}
+    for im in train.images:
+        by_photo.setdefault(str(im.extra.get("photo", im.file_name)), []).append(im)
+    photos = list(np.random.default_rng(seed).permutation(sorted(by_photo)))
+    if max(ns) > len(photos):
+        sys.exit(f"{name} has {len(photos)} training photos, fewer than N = {max(ns)}")
+    picks = [max(by_photo[p], key=lambda im: (count.get(im.id, 0), im.file_name)) for p in photos[: max(ns)]]
+    files = {}
+    for n in ns:
+        ids = {im.id for im in picks[:n]}
+        images = [replace(im, file_name=str(image_source_path(train, im).resolve())) for im in picks[:n]]
+        files[n] = out / f"seed_{n}.json"
+        save_coco(files[n], Dataset(images=images, annotations=[a for a in train.annotations if a.image_id in ids],
+                                    categories=list(train.categories)))
+    return files
+
+
+def run_curve(args: argparse.Namespace) -> None:
+    """Issue #22 point 2: a model trained without SET, `--fit` on N = --ns seed tiles of SET's training photos,
+    labels of SET's test photos scored per image (IoU 0.5); one line per method (model from --model, crcnn from
+    its untouched classical fit), printed and drawn as OUT/label_curve.png."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    gt = _abs_split(args.set, "test", out / "test.json")
+    ns = sorted({int(x) for x in args.ns.split(",")})
+    seeds = _nested_seeds(args.set, ns, out, seed=args.seed)
+    results: dict[str, list[dict]] = {}
+    methods = [m for m in args.methods.split(",") if m]
+    for method in methods:
+        rows = results.setdefault(method, [])
+        # crcnn has no N = 0 of this orchard's own: its built-in model was fitted on seed tiles of both sets
+        for n in ([0] if method == "model" else []) + ns:
+            d = out / method / f"n{n}"
+            extra = ["--method", method]
+            if method == "model":
+                extra += ["--model", args.model] if args.model else []
+            if n:
+                extra += ["--fit", seeds[n]]
+            side = d / ("labeller.pt.json" if method == "model" else "labeller.json")
+            if not (d / "labels.json").is_file():
+                wall, summary = _harvest("label", gt, "--out", d, *extra, "--workers", args.threads)
+                (d / "bench.json").write_text(json.dumps({"wall_s": wall, "summary": summary}))
+                print(f"  {method} N={n}: {wall:.0f} s", flush=True)
+            info = json.loads(side.read_text()) if n and side.is_file() else {}
+            ran = json.loads((d / "bench.json").read_text()) if (d / "bench.json").is_file() else {}
+            fit_s, kept = ran.get("summary", {}).get("fit_s"), info.get("kept")
+            _, fig = _per_image_errors(gt, d / "labels.json")
+            rows.append({"n": n, "f1": fig["f1"], "precision": fig["precision"], "recall": fig["recall"],
+                         "fit_s": fit_s, "kept": kept, "threshold": info.get("threshold")})
+    print(f"label curve: {args.set} test photos ({gt}), seeds from its training photos; model="
+          f"{args.model or 'bundled'}")
+    print("method  " + "  ".join(f"N={n:>3}" for n in [0, *ns]))
+    for method, rows in results.items():
+        by_n = {r["n"]: r for r in rows}
+        print(f"{method:<7} " + "  ".join(f"{by_n[n]['f1']:.3f}" if n in by_n else "    -" for n in [0, *ns])
+              + "   fit s: " + " ".join(str(by_n[n]["fit_s"]) for n in ns if n in by_n))
+    (out / "label_curve.json").write_text(json.dumps({"set": args.set, "model": args.model, "results": results},
+                                                     indent=1))
+    _draw_curve(out / "label_curve.png", results, ns=[0, *ns], set_name=args.set)
+    print(f"drawn: {out / 'label_curve.png'}")
+
+
+def _draw_curve(path: Path, results: dict[str, list[dict]], *, ns: list[int], set_name: str) -> None:
+    """F1 against N, one line per method (cv2: the project draws its charts without matplotlib)."""
+    import cv2
+
+    w, h, left, right, top, bottom = 720, 480, 70, 50, 50, 60
+    img = np.full((h, w, 3), 255, np.uint8)
+    x_of = lambda n: int(left + (w - left - right) * n / max(ns))  # noqa: E731
+    y_of = lambda f: int(h - bottom - (h - top - bottom) * f)  # noqa: E731
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for f in np.arange(0, 1.01, 0.2):
+        cv2.line(img, (left, y_of(f)), (w - right, y_of(f)), (225, 225, 225), 1)
+        cv2.putText(img, f"{f:.1f}", (left - 40, y_of(f) + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    for n in ns:
+        cv2.line(img, (x_of(n), h - bottom), (x_of(n), h - bottom + 5), (60, 60, 60), 1)
+        cv2.putText(img, str(n), (x_of(n) - 8, h - bottom + 22), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (w - right, h - bottom), (60, 60, 60), 1)
+    cv2.putText(img, "seed tiles labelled by hand (--fit N)", (left + 150, h - 12), font, 0.5, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    cv2.putText(img, f"harvest label on a new orchard: per-image F1 on {set_name} test photos", (left, 30), font,
+                0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    colours = {"model": (180, 100, 30), "crcnn": (40, 120, 230)}
+    names = {"model": "--method model (network fine-tuned)", "crcnn": "--method crcnn (thesis)"}
+    for k, (method, rows) in enumerate(results.items()):
+        c = colours.get(method, (90, 90, 90))
+        pts = np.array([(x_of(r["n"]), y_of(r["f1"])) for r in rows], np.int32)
+        cv2.polylines(img, [pts], False, c, 2, cv2.LINE_AA)
+        for (x, y), r in zip(pts, rows):
+            cv2.circle(img, (int(x), int(y)), 4, c, -1, cv2.LINE_AA)
+            cv2.putText(img, f"{r['f1']:.2f}", (int(x) + 5, int(y) - 8), font, 0.4, c, 1, cv2.LINE_AA)
+        ly = h - bottom - 20 - 22 * k
+        cv2.line(img, (w - right - 300, ly), (w - right - 270, ly), c, 2)
+        cv2.putText(img, names.get(method, method), (w - right - 262, ly + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), img)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -332,8 +542,28 @@ def main() -> None:
     m.add_argument("--out", required=True)
     m.add_argument("--n", type=int, default=10)
     m.add_argument("--seed", type=int, default=0)
+    r = sub.add_parser("review")
+    r.add_argument("--set", choices=SETS, default="applebbch81")
+    r.add_argument("--model", default=None)
+    r.add_argument("--out", required=True, help="work folder (labels kept: a rerun only re-scores)")
+    r.add_argument("--share", type=float, default=0.10)
+    r.add_argument("--draws", type=int, default=5)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--threads", type=int, default=2)
+    c = sub.add_parser("curve")
+    c.add_argument("--set", choices=SETS, default="applebbch76")
+    c.add_argument("--model", default=None, help="a checkpoint trained WITHOUT --set's photos")
+    c.add_argument("--out", required=True, help="work folder (finished points are kept: a rerun continues)")
+    c.add_argument("--ns", default="5,10,20,40")
+    c.add_argument("--methods", default="model,crcnn")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    if args.cmd == "model":
+    if args.cmd == "review":
+        run_review(args)
+    elif args.cmd == "curve":
+        run_curve(args)
+    elif args.cmd == "model":
         run_model(args)
     elif args.cmd == "model-seed":
         run_model_seed(args)

@@ -68,8 +68,8 @@ def check_window_options(command: str, window: float | None, *, engine: str, opt
 
 def colour_times(source: str | Path, options: dict[str, Any]) -> list[int] | None:
     """Log times (ns from the recording's first stamp, the origin of --start/--end) of the colour messages the
-    run selects, in order; None for image folders, COCO files and a source that cannot be opened or planned (the
-    unit then runs whole, and says what is wrong). Reads the colour topic's messages, without decoding them."""
+    run selects, in order; None for image folders, COCO files, a source that cannot be opened or planned (the
+    unit then runs whole, and says what is wrong) and one whose frames come out of log-time order. Reads the colour topic's messages, without decoding them."""
     from harvestcli.core.io.recording.source import RecordingSource
     from harvestcli.core.io.sources import SourceOptions, open_source
 
@@ -87,9 +87,11 @@ def colour_times(source: str | Path, options: dict[str, Any]) -> list[int] | Non
         hi = src.start_ns + int(round(end * 1e9)) if end is not None else None
         reader = src._open().__enter__()  # noqa: SLF001 - the same reader the frames come from
         try:
-            return [log_ns - src.start_ns for _, log_ns, _ in reader.messages([color], start_ns=lo, stop_ns=hi)]
+            times = [log_ns - src.start_ns for _, log_ns, _ in reader.messages([color], start_ns=lo, stop_ns=hi)]
         finally:
             reader.__exit__(None, None, None)
+        # an unindexed MCAP streams in file order: where log times go back, windows would reorder frames
+        return times if all(a <= b for a, b in zip(times, times[1:])) else None
     except (HarvestError, OSError):
         return None
     finally:

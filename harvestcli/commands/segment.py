@@ -30,8 +30,17 @@ def default_weights() -> Path:
     return bundled_weights(BUNDLED_WEIGHTS_NAME)
 
 
+def merge_windows(*, parts: list[Path], out: Path, replace: dict) -> dict:
+    """--window: the windows' folders of one recording joined into `out` (core/detect/merge.py, with segment's
+    writer and its semantic/ PNGs)."""
+    from harvestcli.core.detect.merge import merge_parts
+    from harvestcli.core.segment.writer import SEMANTIC_DIR, SegmentationWriter
+
+    return merge_parts(parts=parts, out=out, replace=replace, writer=SegmentationWriter, frame_dir=SEMANTIC_DIR)
+
+
 @app.command("segment")
-@opt.many_sources("segment", per_source_files=("mcap_out",))
+@opt.many_sources("segment", per_source_files=("mcap_out",), window_merge="harvestcli.commands.segment:merge_windows")
 @shared.network_params(weights_help="A DaSNet checkpoint (default: the bundled DaSNet-v2(LW-net)).", found="apples")
 @opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def segment(

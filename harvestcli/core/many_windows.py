@@ -8,7 +8,8 @@ last its own --end (none: to the end), so together they read what the whole sour
 command with --start/--end into a private folder, DIR/.windows/<name>/<k>/, as a unit of its own (a Ray worker
 that dies retries it, resuming that folder); when all windows of a source are done the driver merges them, in
 window order (which is frame order), into DIR/<name>/ with the command's merge (`register_merge`), e.g.
-`core.detect.merge.merge_parts`, and the source is one manifest entry as a whole-source unit would be.
+`core.detect.merge.merge_parts` (detect; segment hands it its writer), and the source is one manifest entry as
+a whole-source unit would be.
 
 Image folders and COCO sources stay whole units (they have no stamps), and so does a recording shorter than one
 window. --every and --limit count over the whole recording, which a window cannot know, so the command refuses

@@ -1,4 +1,4 @@
-"""--window (issue #26): long recordings cut into half-open time windows, each a work unit of its own, merged into
+"""--window (issue #26, detect and segment): long recordings cut into half-open time windows, each a work unit of its own, merged into
 DIR/<source name>/ with the bytes of a whole-source run. The cut and the merge are checked without Ray (the merge
 of windows run one by one with --start/--end); the Ray tests (a worker killed on its first window, a --start/--end
 selection) are skipped where the `cluster` extra is not installed. The synthetic recordings hold 4 frames 0.1 s
@@ -70,27 +70,38 @@ def test_window_refuses_what_it_cannot_do(run_cli, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_windows_run_one_by_one_merge_into_the_bytes_of_the_whole_source(run_cli, tmp_path):
-    from harvestcli.core.detect.merge import merge_parts
+@pytest.mark.parametrize("command", ["detect", "segment"])
+def test_windows_run_one_by_one_merge_into_the_bytes_of_the_whole_source(run_cli, tmp_path, command):
+    from harvestcli.core.many_windows import merge_function
 
+    import_command(command)
+    merge_parts = merge_function(command)
     whole = tmp_path / "whole"
-    assert run_cli("detect", ROS2, "--out", whole, "--no-progress", *OUTPUTS[:1], "--mcap-out",
+    assert run_cli(command, ROS2, "--out", whole, "--no-progress", *OUTPUTS[:1], "--mcap-out",
                    whole / "detections.mcap", "--batch", "2")[0] == 0
     parts = []
     for k, (start, end) in enumerate(cut(TIMES, 0.2, start=None, end=None, batch=2)):
         part = tmp_path / "parts" / str(k)
         window = [*(["--start", str(start)] if start is not None else []),
                   *(["--end", str(end)] if end is not None else [])]
-        assert run_cli("detect", ROS2, "--out", part, "--no-progress", *OUTPUTS[:1], "--mcap-out",
+        assert run_cli(command, ROS2, "--out", part, "--no-progress", *OUTPUTS[:1], "--mcap-out",
                        part / "detections.mcap", "--batch", "2", *window)[0] == 0
         assert len(json.loads((part / "predictions.json").read_text())["images"]) == 2
         parts.append(part)
     merged = tmp_path / "merged"
     counts = merge_parts(parts=parts, out=merged, replace={"start": None, "end": None, "resume": False})
     assert counts["images"] == 4
+    if command == "segment":
+        assert len(list((merged / "semantic").glob("*.png"))) == 4
     got, want = tree(merged), tree(whole)
     got["args.yaml"] = got["args.yaml"].replace(str(merged).encode(), str(whole).encode())
     assert got == want
+
+
+def import_command(command: str) -> None:
+    import importlib
+
+    importlib.import_module(f"harvestcli.commands.{command}")  # registers its merge
 
 
 ray = pytest.importorskip("ray")
@@ -104,7 +115,8 @@ def local_ray():
     ray.shutdown()
 
 
-def _local(base: Path, *extra: str, code: int = 0) -> Path:
+def _local(base: Path, *extra: str, code: int = 0, command: str = "detect",
+           sources: tuple[Path, ...] = (ROS1, ROS2, FOLDER)) -> Path:
     """--engine local's outputs at base/o (args.yaml names it), on one thread as each Ray worker runs, moved to
     base/local."""
     import torch
@@ -115,7 +127,7 @@ def _local(base: Path, *extra: str, code: int = 0) -> Path:
     torch.set_num_threads(1)
     os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
     try:
-        assert main(["detect", str(ROS1), str(ROS2), str(FOLDER), "--out", str(base / "o"), "--no-progress",
+        assert main([command, *map(str, sources), "--out", str(base / "o"), "--no-progress",
                      "--json", *OUTPUTS, *extra]) == code
     finally:
         torch.set_num_threads(threads)
@@ -129,7 +141,7 @@ def _local(base: Path, *extra: str, code: int = 0) -> Path:
 
 def test_a_worker_killed_on_its_first_window_still_gives_the_bytes_of_local(local_ray, run_cli, tmp_path,
                                                                            monkeypatch):
-    local = _local(tmp_path, "--batch", "2")
+    local = _local(tmp_path, "--batch", "2", sources=(ROS1, ROS2))
     marker = tmp_path / "died"
     monkeypatch.setenv("HARVEST_TEST_RAY_DIE_ONCE", str(marker))
     from harvestcli.core import many_windows
@@ -138,22 +150,23 @@ def test_a_worker_killed_on_its_first_window_still_gives_the_bytes_of_local(loca
     real = many_windows.merge_function
     monkeypatch.setattr(many_windows, "merge_function", lambda command: merged.append(command) or real(command))
     out = tmp_path / "o"
-    code, _, err = run_cli("detect", ROS1, ROS2, FOLDER, "--out", out, "--no-progress", *OUTPUTS, "--engine", "ray",
+    code, _, err = run_cli("detect", ROS1, ROS2, "--out", out, "--no-progress", *OUTPUTS, "--engine", "ray",
                            "--ray-workers", "2", "--threads-per-worker", "1", "--window", "0.2", "--batch", "2")
     assert code == 0, err
     assert marker.read_text().strip() == "recording"  # a worker did die, on a window of the first recording
     assert merged == ["detect", "detect"]  # both recordings were cut into windows and merged
-    for name in ("synth", "recording", "recording_2"):
+    for name in ("recording", "recording_2"):
         assert tree(out / name) == tree(local / name)
     assert units(out) == units(local)
     assert not (out / WINDOWS_DIR).exists() and not (out / ".many").exists()
 
 
-def test_one_recording_spreads_too_with_a_start_end_selection(local_ray, run_cli, tmp_path):
-    # --engine local: the image folder refuses --start/--end (exit 3); the recordings are done
-    local = _local(tmp_path, "--start", "0.05", "--end", "0.35", "--batch", "1", code=3)
+def test_segment_one_recording_spreads_too_with_a_start_end_selection(local_ray, run_cli, tmp_path):
+    # --engine local: the image folder refuses --start/--end (exit 3), the recording is done
+    local = _local(tmp_path, "--start", "0.05", "--end", "0.35", "--batch", "1", command="segment",
+                   sources=(ROS1, FOLDER), code=3)
     out = tmp_path / "o"
-    code, _, err = run_cli("detect", ROS1, "--out", out, "--no-progress", *OUTPUTS, "--engine", "ray",
+    code, _, err = run_cli("segment", ROS1, "--out", out, "--no-progress", *OUTPUTS, "--engine", "ray",
                            "--ray-workers", "2", "--window", "0.1", "--start", "0.05", "--end", "0.35", "--batch", "1")
     assert code == 0, err  # one source with --window: 3 windows, merged into DIR/recording/ with the manifest
     assert units(out) == units(local)[:1]

@@ -3,6 +3,9 @@ whole-source run writes, byte for byte: DIR/predictions.json through one `Predic
 windows' frames in window order, ids numbered afresh), DIR/overlays/ renamed by the whole run's naming rule, each
 MCAP log (--mcap-out) re-written through one `FoxgloveMcapWriter` (its messages in the order the windows wrote
 them, which is log-time order, with one sequence count per topic), and DIR/args.yaml as the whole run writes it.
+`harvest segment`'s windows merge the same way with its writer class (`writer`: `SegmentationWriter`, whose rows
+carry the masks) and its per-frame files (`frame_dir`: semantic/, each image entry's `semantic_file`), which the
+command hands in (this module imports nothing of core/segment, which builds on core/detect).
 """
 
 from __future__ import annotations
@@ -19,8 +22,11 @@ ARGS_NAME = "args.yaml"
 OVERLAYS = "overlays"
 
 
-def merge_parts(*, parts: list[Path], out: Path, replace: dict[str, Any]) -> dict[str, int]:
-    """Merge the window folders `parts` (in frame order) into `out`; returns {"images", "annotations"}."""
+def merge_parts(*, parts: list[Path], out: Path, replace: dict[str, Any], writer: type = PredictionsWriter,
+                frame_dir: str | None = None) -> dict[str, int]:
+    """Merge the window folders `parts` (in frame order) into `out`; returns {"images", "annotations"}.
+    `writer`: the command's PredictionsWriter class; `frame_dir`: a folder of per-frame files named by each
+    image entry's `<frame_dir>_file` ("semantic" -> semantic_file: semantic/<stem>.png), renamed as overlays."""
     from harvestcli.core.io.formats.coco import IMAGE_ROOT_KEY
 
     if not parts:
@@ -38,13 +44,14 @@ def merge_parts(*, parts: list[Path], out: Path, replace: dict[str, Any]) -> dic
         if settings is None:
             settings = dict(head.get("settings") or {})
             info = {k: v for k, v in head.items() if k not in ("settings", IMAGE_ROOT_KEY)}
-        loaded = PredictionsWriter(part, settings=settings, resume=True)  # checks the settings agree
+        loaded = writer(part, settings=settings, resume=True)  # checks the settings agree
         loaded.close()
         (part / loaded.part.name).unlink(missing_ok=True)
         records += loaded.records
         keys.append([r.image["file_name"] for r in loaded.records])
-    writer = PredictionsWriter(out, settings=settings or {}, records=records)
-    counts = writer.finish(info=info)
+    if frame_dir is not None:
+        _merge_frame_files(parts, out, keys, records, frame_dir)
+    counts = writer(out, settings=settings or {}, records=records).finish(info=info)
     _merge_overlays(parts, out, keys)
     for log in sorted(p.name for p in parts[0].glob("*.mcap")):
         _merge_mcap([p / log for p in parts], out / log)
@@ -68,6 +75,29 @@ def _merge_overlays(parts: list[Path], out: Path, keys: list[list[str]]) -> None
             dst = out / OVERLAYS / f"{whole.stem(key)}.jpg"
             if src.is_file():
                 os.replace(src, dst)
+
+
+def _merge_frame_files(parts: list[Path], out: Path, keys: list[list[str]], records: list[Any], folder: str) -> None:
+    """Each frame's file in `folder` (its image entry's `<folder>_file`) moved to the name the whole run gives it
+    (first come first served over all frames), the entry updated."""
+    from harvestcli.core.names import FrameNames
+
+    field = f"{folder}_file"
+    whole = FrameNames()
+    (out / folder).mkdir(parents=True, exist_ok=True)
+    at = 0
+    for part, part_keys in zip(parts, keys):
+        for key in part_keys:
+            rec = records[at]
+            at += 1
+            rel = rec.image.get(field)
+            if not isinstance(rel, str):
+                continue
+            new = f"{folder}/{whole.stem(key)}{Path(rel).suffix}"
+            if not (part / rel).is_file():
+                raise InputError(part / rel, "a window's frame file is missing")
+            os.replace(part / rel, out / new)
+            rec.image = {**rec.image, field: new}
 
 
 def _merge_mcap(logs: list[Path], target: Path) -> None:

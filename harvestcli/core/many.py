@@ -275,7 +275,7 @@ def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool
             if e is not None and e.get("status") == "done":
                 u.status, u.counts, u.seconds = "done", dict(e.get("counts") or {}), e.get("seconds")
             else:
-                u.resume = (out / u.name).is_dir()
+                u.resume = (out / u.name).is_dir() or (out / WINDOWS_DIR / u.name).is_dir()  # or its windows
     shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
     return units
 

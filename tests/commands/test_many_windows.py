@@ -59,6 +59,28 @@ def test_image_folders_stay_whole_and_recordings_are_cut(tmp_path):
     assert (tmp_path / WINDOWS_DIR / "recording" / "windows.json").is_file()
 
 
+def test_resume_keeps_the_parts_of_the_same_cut_only(run_cli, tmp_path):
+    from harvestcli.core.many import plan_units
+
+    out = tmp_path / "o"
+    assert run_cli("extract", ROS1, FOLDER, "--out", out, "--no-progress", "--limit", "1")[0] == 0  # a manifest
+    shutil.rmtree(out / "recording")  # as if the recording had been stopped before its merge
+    m = json.loads((out / "manifest.json").read_text())
+    m["units"][0]["status"] = "pending"
+    (out / "manifest.json").write_text(json.dumps(m))
+    todo = [u for u in plan_units([ROS1, FOLDER], out, command="extract", resume=True, overwrite=False)
+            if u.status != "done"]
+    first = plan_tasks(todo, out, window_s=0.2, options={"batch": 2})
+    assert [t.resume for t in first] == [False, False]  # a unit with no folder yet: windows from scratch
+    (out / WINDOWS_DIR / "recording" / "0").mkdir()  # window 0 began
+    again = plan_units([ROS1, FOLDER], out, command="extract", resume=True, overwrite=False)
+    assert again[0].resume and again[1].status == "done"
+    assert [t.resume for t in plan_tasks(again[:1], out, window_s=0.2, options={"batch": 2})] == [True, False]
+    other = plan_tasks(again[:1], out, window_s=0.1, options={"batch": 1})  # another cut: its parts start afresh
+    assert len(other) == 4 and not any(t.resume for t in other)
+    assert not (out / WINDOWS_DIR / "recording" / "0").exists()
+
+
 def test_window_refuses_what_it_cannot_do(run_cli, tmp_path):
     code, _, err = run_cli("detect", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1")
     assert code == 2 and "--engine ray" in err

@@ -229,8 +229,13 @@ class Collector:
             if target.exists():
                 shutil.rmtree(target)  # a merge that stopped half-way: the parts are all still there
             merged = merge_function(self.command)(parts=parts, out=target, replace=replace)
-        except (HarvestError, OSError, ValueError) as err:
-            return {"status": "failed", "reason": " ".join(f"merging the windows: {err}".split()), "counts": {},
+        except Exception as err:  # noqa: BLE001 - one bad source must not stop the others; named in the manifest
+            import os
+
+            if os.environ.get("HARVEST_DEBUG", "") not in ("", "0"):
+                raise  # the traceback, as run_unit gives it
+            what = str(err) if isinstance(err, (HarvestError, OSError)) else f"{type(err).__name__}: {err}"
+            return {"status": "failed", "reason": " ".join(f"merging the windows: {what}".split()), "counts": {},
                     "seconds": None}
         counts: dict[str, Any] = {}
         for r in results:

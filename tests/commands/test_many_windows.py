@@ -81,6 +81,29 @@ def test_resume_keeps_the_parts_of_the_same_cut_only(run_cli, tmp_path):
     assert not (out / WINDOWS_DIR / "recording" / "0").exists()
 
 
+def broken_merge(**_):
+    raise KeyError("images")
+
+
+def test_a_failed_window_or_merge_fails_its_source_alone(tmp_path):
+    from harvestcli.core.many import Unit
+    from harvestcli.core.many_windows import Collector, Task, register_merge
+
+    register_merge("broken", f"{__name__}:broken_merge")
+    a, b = Unit(name="a", source="a.bag"), Unit(name="b", source="b.bag")
+    tasks = [Task(a, (0, None, 1.0)), Task(a, (1, 1.0, None)), Task(b, (0, None, 1.0)), Task(b, (1, 1.0, None))]
+    told = []
+    collect = Collector(out=tmp_path, command="broken", tasks=tasks,
+                        finished=lambda u, r: told.append((u.name, r["status"], r["reason"])) or False)
+    ok = {"status": "done", "reason": None, "counts": {"images": 2}, "seconds": 0.1}
+    assert not collect.done(tasks[0], {**ok, "status": "failed", "reason": "corrupt data"})
+    assert not collect.wanted(tasks[1])  # the source's other windows need not run
+    assert told == [("a", "failed", "window 0 (0-1 s): corrupt data")]
+    collect.done(tasks[2], ok)
+    collect.done(tasks[3], ok)
+    assert told[1] == ("b", "failed", "merging the windows: KeyError: 'images'")
+
+
 def test_window_refuses_what_it_cannot_do(run_cli, tmp_path):
     code, _, err = run_cli("detect", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1")
     assert code == 2 and "--engine ray" in err

@@ -9,11 +9,12 @@
    network that never saw it. The start weights predict every seed image too (they never trained on any).
 3. A seed of 5-40 images measures F1 coarsely, so each choice keeps the default unless the seed shows a gain
    beyond noise: more than SIGNIFICANCE (2) standard errors of the paired per-image F1 difference.
-   - The threshold of each set of predictions: the one maximising mean per-image F1 (IoU 0.5), where it beats
-     the start's operating point (its sidecar's threshold, else 0.5, the bundled models' calibrated point) by
-     that much, else the start's.
-   - The weights: the fine-tuned ones where their held-out F1 beats the start weights' by that much, else the
-     start weights with their threshold. On a seed from an orchard the network already knows, fine-tuning and
+   - The start weights' threshold: the one maximising mean per-image F1 (IoU 0.5) on the seed, where it beats
+     their own operating point (their sidecar's threshold, else 0.5, the bundled models' calibrated point) by
+     that much, else their own. The fine-tunes' threshold: the one maximising their held-out F1 (fine-tuning
+     moves the scores' calibration, so the start's point is no default for them).
+   - The weights: the fine-tuned ones where their held-out F1 beats the start weights' by that much (which also
+     covers the fine-tunes' threshold being picked on the same images), else the start weights with theirs. On a seed from an orchard the network already knows, fine-tuning and
      moving the threshold both pull it towards ten images (measured on applebbch81: the start weights score
      0.967 on the ten seed tiles at 0.56 and 0.956 at their own 0.5, the fine-tunes 0.954 cross-validated; on
      the test photos 0.872 at 0.5, 0.856 at 0.56, 0.829 fine-tuned). `ModelFitConfig.keep_start=False` always
@@ -280,7 +281,10 @@ def fit_labeller(seed: str | Path, out: str | Path, *, init: str | Path | None =
         anns = [a for p in held_preds for a in p.annotations]
         pred = Dataset(images=list(ds.images), annotations=[replace(a, id=i + 1) for i, a in enumerate(anns)],
                        categories=list(ds.categories), root=ds.root)
-        threshold, per_tuned, cv = calibrate(ds, pred, start=start)
+        # the fine-tunes' scores are calibrated anew by the fine-tuning (their best threshold on the 76 seed moved
+        # to 0.78): the start's operating point means nothing to them, so they take their best one
+        threshold, cv = best_threshold(ds, pred)
+        per_tuned, _ = _figures(_matches(ds, pred), threshold)
         start_threshold, per_start, cv_start = calibrate(
             ds, _predict(init_path, ds, imgsz=infer_imgsz, device=config.device), start=start)
         tuned_wins = significantly_better(per_tuned, per_start)

@@ -9,8 +9,14 @@ classical --method crcnn (speed on one core against a plain cv2.HoughCircles pas
         selected on) with core/label/model_labeller.py as `harvest label` does (both views, masks, at the
         labeller's threshold: 0.5 for the bundled model, a --fit folder's calibrated one) and prints per-image F1
         at IoU 0.5 (core.metrics, the figures of `harvest evaluate`), pooled P/R, seconds per 640x640 image on
-        --threads torch threads, the stage shares (pre, forward, post = decoding + masks + RLE, flip = the
-        mirrored view for review.csv), and the ratio to the bare forward pass timed in the same run.
+        --threads torch threads, the stage shares (pre, forward = the network without its branch head, post =
+        decoding + the labels' masks + RLE, flip = the mirrored 3/4-size view for review.csv), and the ratio to
+        the bare full forward pass (`harvest segment`'s, branch head included) timed in the same run.
+    Measured 2026-12-23, unloaded (load average ~1.5, this script alone): applebbch81 123 test tiles F1 0.872
+    (P 0.928 R 0.836), 0.170 s/image at 2 threads, 1.66x the bare full forward (0.103 s); shares forward 56%,
+    post 9%, flip 35%. Before the branch head was left out and the mirrored view shrunk (same day, same machine):
+    0.256 s/image (forward 48%, flip 44%). The machine's speed drifts by up to 1.4x between runs minutes apart
+    (the bare forward measured 0.103-0.157 s); read the ratio.
     Measured 2026-12-23 (bundled DaSNet-v2, threshold 0.5, no --fit; a 2-core machine shared with other jobs,
     load average ~7, so only the ratio is meaningful): applebbch81 123 test tiles per-image F1 0.872 (P 0.928,
     R 0.836); applebbch76 54 test tiles F1 0.734 (P 0.797, R 0.756); 4.4 s/image at 2 threads under that load,

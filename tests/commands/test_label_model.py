@@ -294,3 +294,27 @@ def test_corrections_exported_from_a_labelling_tool_go_back_in_as_fit_data(run_c
     code, _, err = run_cli("label", tmp_path / "imgs", "--out", tmp_path / "crcnn", "--method", "crcnn", "--fit",
                            tmp_path / "corrected", "--no-filter", "--no-progress")
     assert code == 3 and len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
+
+
+def test_labels_are_the_segmenters_own_boxes_and_masks(tmp_path):
+    """The labeller runs DaSNet-v2 without its branch head and decodes masks for its labels alone (speed); the
+    labels are what the full forward and `harvest segment`'s decoding give, mask for mask."""
+    import cv2
+
+    from harvestcli.core.label.model_labeller import ModelLabeller
+    from harvestcli.core.segment.rle import rles_from_masks
+
+    lab = ModelLabeller.load(None, imgsz=320)
+    _write_disc_folder(tmp_path / "imgs", DISCS)
+    image = np.ascontiguousarray(cv2.imread(str(tmp_path / "imgs" / "img_0.png"))[:, :, ::-1])
+    got = lab.label(image).labels
+    det = lab.detector
+    batch, params = det.preprocess([image])
+    boxes, scores, _, masks, semantic = det.postprocess(det.forward(batch), params=params,
+                                                        sizes_hw=[image.shape[:2]])[0]
+    keep = np.flatnonzero(scores >= lab.threshold)
+    assert semantic is not None and len(got) == len(keep) >= 3
+    assert [g.score for g in got] == [float(scores[i]) for i in keep]
+    assert [g.box_xyxy for g in got] == [tuple(float(v) for v in boxes[i]) for i in keep]
+    assert [g.rle for g in got] == rles_from_masks(masks[keep])
+

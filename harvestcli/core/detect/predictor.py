@@ -213,14 +213,15 @@ class Detector:
             params[i] = (k, px, py)
         return batch, params
 
-    def _model_outputs(self, batch_nhwc: np.ndarray, *, boxes_only: bool = False):
+    def _model_outputs(self, batch_nhwc: np.ndarray, *, part: str | None = None):
         """The model's outputs, as it returns them, for a (B, H, W, 3) uint8 batch (under `torch.inference_mode`,
-        with the configured autocast). `boxes_only`: a DaSNet runs its detection path alone (`detect`)."""
+        with the configured autocast). `part`: a method of the model that runs part of it where it has one (a
+        DaSNet's `detect`: its detection path alone; DaSNet-v2's `instances`: all but the branch head)."""
         import torch
 
         x = torch.from_numpy(batch_nhwc).permute(0, 3, 1, 2)  # a channels_last view: no copy
         x = x.to(self.device, non_blocking=True).float()
-        run = getattr(self.model, "detect", self.model) if boxes_only else self.model
+        run = getattr(self.model, part, self.model) if part else self.model
         with torch.inference_mode():
             if self.amp_dtype is not None:
                 with torch.autocast(self.device.type, dtype=self.amp_dtype):
@@ -230,7 +231,7 @@ class Detector:
     def forward(self, batch_nhwc: np.ndarray):
         """Raw head outputs (float32, on the model's device) for a (B, H, W, 3) uint8 batch; a DaSNet's detection
         levels alone (its mask and branch paths are not run)."""
-        raw = self._model_outputs(batch_nhwc, boxes_only=True)
+        raw = self._model_outputs(batch_nhwc, part="detect")
         raw = getattr(raw, "det", raw)
         return [r.float() for r in raw]
 

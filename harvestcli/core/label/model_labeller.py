@@ -7,7 +7,7 @@
         result.labels  (score >= threshold, best first), result.review  (review.ImageReview)
 
 Each frame runs twice through the network: as it is (boxes, masks, the segmenter's own `core.segment` decoding)
-and mirrored left-right (boxes only), a cheap test-time check whose disagreement with the first view feeds the
+and mirrored left-right at 3/4 of the size (boxes only), a cheap test-time check whose disagreement with the first view feeds the
 review list (review.py). Candidates down to `threshold - margin` are decoded too, so the review sees the labels
 that sit just under the threshold; only those at or above it are labels.
 """
@@ -32,6 +32,9 @@ SIDECAR_NAME = "labeller.pt.json"
 DEFAULT_THRESHOLD = 0.5
 REVIEW_MARGIN = 0.15  # scores within this of the threshold count as "near" (and are decoded, for the review)
 STAGES = ("pre", "forward", "post", "flip")
+# The review's second view is mirrored AND smaller: a label that holds under one change of orientation and one of
+# scale is a safer one, and at 3/4 of the side the view costs ~0.56 of a forward (the labeller's time budget).
+REVIEW_VIEW_SCALE = 0.75
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -129,12 +132,16 @@ class ModelLabeller:
         return cls(detector, threshold=float(threshold), weights=weights, sidecar=sidecar, margin=margin)
 
     def _flipped_boxes(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes (in the unflipped image's pixels) and scores of the image mirrored left-right."""
+        """Boxes (in the unflipped image's pixels) and scores of the image mirrored left-right and shrunk to
+        REVIEW_VIEW_SCALE of the network size."""
         from harvestcli.core.detect.predictor import Detector
+        from harvestcli.core.nn.data.detection import inference_shape, letterbox
 
         det = self.detector
         flipped = np.ascontiguousarray(image[:, ::-1])
-        batch, params = det.preprocess([flipped])
+        size = max(32, int(round(det.imgsz * REVIEW_VIEW_SCALE / 32)) * 32)
+        lb, k, (px, py) = letterbox(flipped, size_hw=inference_shape(*image.shape[:2], imgsz=size))
+        batch, params = lb[None], np.array([(k, px, py)], np.float32)
         raw = Detector.forward(det, batch)  # the detection path alone, also for a segmenter
         boxes, scores, _ = Detector.postprocess(det, raw, params=params, sizes_hw=[image.shape[:2]])[0]
         w = image.shape[1]
@@ -152,15 +159,19 @@ class ModelLabeller:
         t0 = time.perf_counter()
         batch, params = det.preprocess([image])
         t1 = time.perf_counter()
-        raw = det.forward(batch)
+        # a segmenter: no branch head (labels are apples) and masks only for the labels, not the near-misses
+        raw = det.forward_instances(batch) if self.masks else det.forward(batch)
         t2 = time.perf_counter()
-        out = det.postprocess(raw, params=params, sizes_hw=[image.shape[:2]])[0]
+        sizes = [image.shape[:2]]
+        out = (det.postprocess(raw, params=params, sizes_hw=sizes, masks_from=self.threshold) if self.masks
+               else det.postprocess(raw, params=params, sizes_hw=sizes))[0]
         boxes, scores = np.asarray(out[0], np.float64).reshape(-1, 4), np.asarray(out[1], np.float64)
+        keep = scores >= self.threshold
         rles = fills = None
         if self.masks:
-            masks = out[3]
+            masks = out[3][keep]
             rles = rles_from_masks(masks) if len(masks) else []
-            areas = np.maximum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), 1.0)
+            areas = np.maximum((boxes[keep, 2] - boxes[keep, 0]) * (boxes[keep, 3] - boxes[keep, 1]), 1.0)
             fills = masks.reshape(len(masks), -1).sum(1) / areas if len(masks) else np.zeros(0)
         t3 = time.perf_counter()
         fboxes, fscores = self._flipped_boxes(image)
@@ -170,12 +181,10 @@ class ModelLabeller:
         t["post"] += t3 - t2
         t["flip"] += t4 - t3
         self.times.images += 1
-        keep = scores >= self.threshold
         labels = [ModelLabel(box_xyxy=tuple(float(v) for v in boxes[i]), score=float(scores[i]),
-                             rle=rles[i] if rles is not None else None) for i in np.flatnonzero(keep)]
+                             rle=rles[j] if rles is not None else None) for j, i in enumerate(np.flatnonzero(keep))]
         review = review_image(boxes=boxes, scores=scores, threshold=self.threshold, margin=self.margin,
-                              flip_boxes=fboxes, flip_scores=fscores,
-                              fills=fills[keep] if fills is not None else None)
+                              flip_boxes=fboxes, flip_scores=fscores, fills=fills)
         return ModelResult(labels=labels, review=review)
 
     def stream(self, frames: Iterable[Frame]) -> Iterator[tuple[Frame, ModelResult]]:

@@ -110,7 +110,7 @@ class _NetDecoded:
     # by the model's mask_box_scale: `mask_boxes`)
     scores: np.ndarray  # (N,) float32
     labels: np.ndarray  # (N,) int64, 0-based
-    semantic: np.ndarray  # (H, W) uint8: v1 its classes, v2 the branch head's 0/1
+    semantic: np.ndarray | None  # (H, W) uint8: v1 its classes, v2 the branch head's 0/1; None: not computed
     with_mask: np.ndarray  # (N,) bool: the boxes that get a mask
     probs: np.ndarray | None  # v2: (with_mask.sum(), m, m) float32 mask probabilities
     v2: bool
@@ -139,7 +139,8 @@ def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
         b = (b - np.array([px, py, px, py])) / float(k)  # unclipped: the mask is relative to this box (scaled)
         sc = scores[i][keep].cpu().numpy().astype(np.float32)
         lab = labels[i][keep].cpu().numpy().astype(np.int64)
-        sem = semantic_from_logits(out.semantic[i], params=(k, px, py), size_hw=(h, w))
+        sem = None if out.semantic is None else semantic_from_logits(out.semantic[i], params=(k, px, py),
+                                                                    size_hw=(h, w))
         with_mask = np.ones(len(sc), bool) if masks_from is None else sc >= masks_from
         probs = mb = None
         if v2 and with_mask.any():
@@ -158,9 +159,10 @@ def decode_network(out, *, model, model_config, params: np.ndarray, sizes_hw: Se
 
 
 def decode_host(d: _NetDecoded, *, size_hw: tuple[int, int],
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, list]:
     """The numpy part of `decode_outputs` for one image: masks pasted into their boxes, the semantic map composed;
-    (boxes clipped float32, scores, labels, masks (N, H, W) bool, semantic (H, W) uint8, per mask the region
+    (boxes clipped float32, scores, labels, masks (N, H, W) bool, semantic (H, W) uint8 or None where the
+    network ran without its branch head (`DaSNetV2.instances`), per mask the region
     outside of which it is False, or None)."""
     from harvestcli.core.nn.modeling.mask_head import empty_masks, paste_masks_into
 
@@ -174,26 +176,30 @@ def decode_host(d: _NetDecoded, *, size_hw: tuple[int, int],
             pasted = b[rows] if d.mask_boxes is None else d.mask_boxes
             for j, r in zip(rows.tolist(), paste_masks_into(masks, d.probs, pasted, rows=rows.tolist())):
                 regions[j] = r
-        sem = np.where(d.semantic == 1, np.uint8(2), np.uint8(0))
-        for j, r in enumerate(regions):  # apple on the union of the masks, box region by box region
-            if r is not None:
-                x0, y0, x1, y1 = r
-                np.copyto(sem[y0:y1, x0:x1], np.uint8(1), where=masks[j, y0:y1, x0:x1])
+        sem: np.ndarray | None = None
+        if d.semantic is not None:
+            sem = np.where(d.semantic == 1, np.uint8(2), np.uint8(0))
+            for j, r in enumerate(regions):  # apple on the union of the masks, box region by box region
+                if r is not None:
+                    x0, y0, x1, y1 = r
+                    np.copyto(sem[y0:y1, x0:x1], np.uint8(1), where=masks[j, y0:y1, x0:x1])
     else:
+        if d.semantic is None:
+            raise ValueError("decode_host: DaSNet-v1's masks need its semantic map")
         sem = d.semantic
         masks = v1_instance_masks(sem, b)
         masks[~with_mask] = False
         regions = None
     bc = b.astype(np.float32)
     np.clip(bc, 0.0, np.array([w, h, w, h], np.float32), out=bc)
-    return bc, sc, d.labels, masks, sem.astype(np.uint8), regions
+    return bc, sc, d.labels, masks, None if sem is None else sem.astype(np.uint8), regions
 
 
 def decode_outputs(out, *, model, model_config, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
                    conf_thr: float, iou_thr: float, max_det: int, masks_from: float | None = None,
-                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]]:
     """Raw `DaSNetOutput` of a letterboxed batch -> per image (boxes (N, 4) xyxy image px, scores (N,), 0-based
-    labels (N,), masks (N, H, W) bool, semantic (H, W) uint8). `masks_from`: masks only for scores at least this
+    labels (N,), masks (N, H, W) bool, semantic (H, W) uint8, None for `DaSNetV2.instances`'s outputs). `masks_from`: masks only for scores at least this
     (the others get empty masks; validation keeps low-score boxes for AP without pasting their masks).
     `decode_network` (torch) then `decode_host` (numpy) per image."""
     net = decode_network(out, model=model, model_config=model_config, params=params, sizes_hw=sizes_hw,

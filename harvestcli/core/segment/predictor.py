@@ -110,10 +110,24 @@ class Segmenter(Detector):
         return DaSNetOutput(det=[r.float() for r in out.det], mask_embed=[e.float() for e in out.mask_embed],
                             semantic=out.semantic.float(), mask_maps=tuple(m.float() for m in out.mask_maps))
 
-    def postprocess_network(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]) -> list:
+    def forward_instances(self, batch_nhwc: np.ndarray):
+        """`forward` without the semantic map where the model can leave it out (DaSNet-v2: `instances`, no
+        branch head; v1's masks come from its semantic map, so it runs whole); postprocessing then gives a
+        semantic of None."""
+        from harvestcli.core.nn.modeling.dasnet import DaSNetOutput
+
+        if not hasattr(self.model, "instances"):
+            return self.forward(batch_nhwc)
+        out = self._model_outputs(batch_nhwc, part="instances")
+        return DaSNetOutput(det=[r.float() for r in out.det], mask_embed=[e.float() for e in out.mask_embed],
+                            semantic=None, mask_maps=tuple(m.float() for m in out.mask_maps))
+
+    def postprocess_network(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
+                            masks_from: float | None = None) -> list:
         cfg = self.config
         return decode_network(raw, model=self.model, model_config=self.model_config, params=params,
-                              sizes_hw=sizes_hw, conf_thr=cfg.conf_thr, iou_thr=cfg.iou_thr, max_det=cfg.max_det)
+                              sizes_hw=sizes_hw, conf_thr=cfg.conf_thr, iou_thr=cfg.iou_thr, max_det=cfg.max_det,
+                              masks_from=masks_from)
 
     def postprocess_host(self, net: list, *, sizes_hw: Sequence[tuple[int, int]]) -> list:
         out = []
@@ -122,8 +136,11 @@ class Segmenter(Detector):
             out.append((b, s, self.category_ids[lab], m, sem, regions))
         return out
 
-    def postprocess(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]]):
-        net = self.postprocess_network(raw, params=params, sizes_hw=sizes_hw)
+    def postprocess(self, raw, *, params: np.ndarray, sizes_hw: Sequence[tuple[int, int]],
+                    masks_from: float | None = None):
+        """Per image (boxes, scores, category ids, masks, semantic). `masks_from`: masks only for scores at least
+        this (the others' masks are empty)."""
+        net = self.postprocess_network(raw, params=params, sizes_hw=sizes_hw, masks_from=masks_from)
         return [det[:5] for det in self.postprocess_host(net, sizes_hw=sizes_hw)]
 
     def _detections(self, det: tuple) -> Segmentation:

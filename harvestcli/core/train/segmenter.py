@@ -243,7 +243,7 @@ def validate_segmentation(model: torch.nn.Module, *, gt: Dataset, model_config, 
                         anns.append(Annotation(id=len(anns) + 1, image_id=smp.image_id, category_id=int(cats[int(lab[k])]),
                                                bbox_xywh=(x1, y1, max(x2 - x1, 0.0), max(y2 - y1, 0.0)), score=float(s[k]),
                                                rle=rle_from_mask(masks[k]) if s[k] >= conf_thr else None))
-                    if smp.semantic_path is not None:
+                    if smp.semantic_path is not None and sem is not None:  # always, from a full forward
                         cm += confusion(read_semantic(smp.semantic_path, size_hw=sem.shape), sem)
             if callback:
                 callback({"event": "val_batch", "batch": bi + 1, "batches": n_batches})

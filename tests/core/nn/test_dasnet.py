@@ -100,6 +100,19 @@ def test_detect_is_the_detection_levels_of_forward(model, variant):
         full, alone = net(x).det, net.detect(x)
     assert len(full) == len(alone) and all(torch.equal(a, b) for a, b in zip(full, alone))
 
+def test_instances_is_forward_without_the_branch_head():
+    """`instances` (the labeller: apples alone) gives forward's detection levels, mask embeddings and mask maps
+    bit for bit, and no semantic logits."""
+    torch.manual_seed(0)
+    net = build_model(_cfg("dasnet-v2")).eval()
+    x = torch.rand(1, 3, 64, 96) * 255
+    with torch.inference_mode():
+        full, inst = net(x), net.instances(x)
+    assert inst.semantic is None
+    for a, b in ((full.det, inst.det), (full.mask_embed, inst.mask_embed), (full.mask_maps, inst.mask_maps)):
+        assert len(a) == len(b) and all(torch.equal(u, v) for u, v in zip(a, b))
+
+
 def test_variants_share_what_they_say():
     nets = {v: build_model(_cfg("dasnet-v1", variant=v)) for v in "ABC"}
     assert nets["A"].seg_fpn is None and nets["A"].seg_aspp is None

@@ -50,7 +50,7 @@ V2_CLASSES = ("background", "branch")  # branch head of v2
 class DaSNetOutput(NamedTuple):
     det: list[torch.Tensor]
     mask_embed: list[torch.Tensor]
-    semantic: torch.Tensor
+    semantic: torch.Tensor | None  # None: DaSNetV2.instances (the branch head not run)
     mask_maps: tuple[torch.Tensor, ...] = ()  # v2 with a box-reading decoder: (normalised input, stride-8 map)
 
 
@@ -214,13 +214,19 @@ class DaSNetV2(nn.Module):
         x = (images - self.pixel_mean) / self.pixel_std
         return self.head(tuple(m(f) for m, f in zip(self.aspp, self.neck(self.backbone(x)))))
 
-    def forward(self, images: torch.Tensor) -> DaSNetOutput:
+    def forward(self, images: torch.Tensor, *, semantic: bool = True) -> DaSNetOutput:
+        """`semantic=False`: the branch head is not run (`semantic` None), for callers that need the apples alone."""
         x = (images - self.pixel_mean) / self.pixel_std
         c = self.backbone(x)
         feats = tuple(m(f) for m, f in zip(self.aspp, self.neck(c)))
         maps = (x, self.mask_proj(feats[0])) if self.mask_proj is not None else ()
-        return DaSNetOutput(det=self.head(feats), mask_embed=self.mask_embed(feats),
-                            semantic=self.branch_head(c, out_hw=tuple(images.shape[-2:])), mask_maps=maps)
+        sem = self.branch_head(c, out_hw=tuple(images.shape[-2:])) if semantic else None
+        return DaSNetOutput(det=self.head(feats), mask_embed=self.mask_embed(feats), semantic=sem, mask_maps=maps)
+
+    def instances(self, images: torch.Tensor) -> DaSNetOutput:
+        """Boxes and mask embeddings without the branch head (about a quarter of a forward at 640 on a CPU):
+        what `harvest label` needs; `det`, `mask_embed` and `mask_maps` are forward's bit for bit."""
+        return self.forward(images, semantic=False)
 
 
 # -- building -----------------------------------------------------------------------------------------------------

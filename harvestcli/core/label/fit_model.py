@@ -50,7 +50,12 @@ from harvestcli.core.label.model_labeller import (
     resolve_model_path,
 )
 
-IMAGE_STEPS = 480  # image presentations per training (each seed image ~IMAGE_STEPS / n times)
+# Image presentations per training (each seed image ~IMAGE_STEPS / n times). Chosen on a new orchard's validation
+# photos (a LedNet trained on applebbch81 alone, fitted on 10 applebbch76 training tiles, scored on the 76
+# validation photos, never the test ones; 2026-12-23): 480 steps F1 0.515 (threshold 0.33 from the folds, the
+# folds' nets too unsure to set the final net's), 960 steps 0.568 (0.40; the photos' best 0.579 at 0.39), lr 1e-3
+# instead of 3e-4 0.446 / 0.463. The start net scored 0.363. 960 fits 10 tiles in ~6.5 min on 2 cores.
+IMAGE_STEPS = 960
 WORK_DIR = ".fit"  # DIR/.fit/: the fold runs, removed when the fit is done
 
 

@@ -42,7 +42,14 @@ classical --method crcnn (speed on one core against a plain cv2.HoughCircles pas
         harvest train SPLITS/applebbch81-dev-train.json --val SPLITS/applebbch81-dev-val.json --out RUN \
             --model lednet --backbone lwnet --epochs 20 --batch 8 --imgsz 320 --val-imgsz 384 --lr 1e-3 --seed 0 \
             --workers 1 --threads 1 --init none
-        (SPLITS: step 1 of scripts/train_default_detector.sh.)
+        (SPLITS: step 1 of scripts/train_default_detector.sh.) Then calibrated as the recipe's step 3 does, on the
+        81 validation photos alone (objectness offset 0.447): val81 F1 0.779, test81 0.784, test76 0.443.
+    Measured 2026-12-23 (that net as RUN/weights/best_calibrated.pt, a quiet 2-core machine, --threads 2):
+        method  N=  0  N=  5  N= 10  N= 20  N= 40
+        model   0.443  0.443  0.571  0.580  0.601   fit s: 145 361 369 349  (N=5: start kept; others fine-tuned,
+                                                                           thresholds 0.42, 0.36, 0.42)
+        crcnn       -  0.410  0.451  0.499  0.496   fit s: 45 105 216 465
+        (docs/label_curve.png). N = 10 gains +0.128 over N = 0 (target +0.10), fitted in 361 s (target <= 600).
 
 --method crcnn:
 

@@ -10,6 +10,28 @@ from pathlib import Path
 
 import pytest
 
+
+def as_a_ray_worker(argv: list[str]) -> int:
+    """`harvest ARGV` in this process on one torch thread with OMP_WAIT_POLICY=PASSIVE, as a fresh `harvest`
+    process (and each Ray worker) runs: float sums depend on the thread count, so the bytes are then a worker's."""
+    import os
+
+    import torch
+
+    from harvestcli.cli import main
+
+    threads, policy = torch.get_num_threads(), os.environ.get("OMP_WAIT_POLICY")
+    torch.set_num_threads(1)
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    try:
+        return main(argv)
+    finally:
+        torch.set_num_threads(threads)
+        if policy is None:
+            os.environ.pop("OMP_WAIT_POLICY")
+        else:
+            os.environ["OMP_WAIT_POLICY"] = policy
+
 ray = pytest.importorskip("ray")
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
@@ -40,25 +62,9 @@ def local_run(tmp_path_factory):
     Ray worker runs (float sums depend on the thread count: the bytes are the same for the same threads)."""
     import shutil
 
-    import torch
-
-    from harvestcli.cli import main
-
     base = tmp_path_factory.mktemp("many")
-    import os
-
-    threads, policy = torch.get_num_threads(), os.environ.get("OMP_WAIT_POLICY")
-    torch.set_num_threads(1)
-    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # as a fresh `harvest` process (and each Ray worker) sets it
-    try:
-        assert main(["detect", *map(str, SOURCES), "--out", str(base / "o"), "--no-progress", "--limit", "2",
-                     "--json"]) == 0
-    finally:
-        torch.set_num_threads(threads)
-        if policy is None:
-            os.environ.pop("OMP_WAIT_POLICY")
-        else:
-            os.environ["OMP_WAIT_POLICY"] = policy
+    assert as_a_ray_worker(["detect", *map(str, SOURCES), "--out", str(base / "o"), "--no-progress", "--limit", "2",
+                            "--json"]) == 0
     shutil.move(base / "o", base / "local")
     return base
 

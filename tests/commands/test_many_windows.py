@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 from pathlib import Path
 
 import pytest
 
 from harvestcli.core.many_windows import WINDOWS_DIR, cut, plan_tasks
+from tests.commands.test_many_ray import as_a_ray_worker
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 FOLDER = SAMPLES / "synth"
@@ -164,22 +164,8 @@ def _local(base: Path, *extra: str, code: int = 0, command: str = "detect",
            sources: tuple[Path, ...] = (ROS1, ROS2, FOLDER)) -> Path:
     """--engine local's outputs at base/o (args.yaml names it), on one thread as each Ray worker runs, moved to
     base/local."""
-    import torch
-
-    from harvestcli.cli import main
-
-    threads, policy = torch.get_num_threads(), os.environ.get("OMP_WAIT_POLICY")
-    torch.set_num_threads(1)
-    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-    try:
-        assert main([command, *map(str, sources), "--out", str(base / "o"), "--no-progress",
-                     "--json", *OUTPUTS, *extra]) == code
-    finally:
-        torch.set_num_threads(threads)
-        if policy is None:
-            os.environ.pop("OMP_WAIT_POLICY")
-        else:
-            os.environ["OMP_WAIT_POLICY"] = policy
+    assert as_a_ray_worker([command, *map(str, sources), "--out", str(base / "o"), "--no-progress", "--json",
+                            *OUTPUTS, *extra]) == code
     shutil.move(base / "o", base / "local")
     return base / "local"
 

@@ -10,27 +10,7 @@ from pathlib import Path
 
 import pytest
 
-
-def as_a_ray_worker(argv: list[str]) -> int:
-    """`harvest ARGV` in this process on one torch thread with OMP_WAIT_POLICY=PASSIVE, as a fresh `harvest`
-    process (and each Ray worker) runs: float sums depend on the thread count, so the bytes are then a worker's."""
-    import os
-
-    import torch
-
-    from harvestcli.cli import main
-
-    threads, policy = torch.get_num_threads(), os.environ.get("OMP_WAIT_POLICY")
-    torch.set_num_threads(1)
-    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-    try:
-        return main(argv)
-    finally:
-        torch.set_num_threads(threads)
-        if policy is None:
-            os.environ.pop("OMP_WAIT_POLICY")
-        else:
-            os.environ["OMP_WAIT_POLICY"] = policy
+from tests.conftest import as_a_ray_worker
 
 ray = pytest.importorskip("ray")
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from harvestcli.core.many_windows import WINDOWS_DIR, cut, plan_tasks
-from tests.commands.test_many_ray import as_a_ray_worker
+from tests.conftest import as_a_ray_worker
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 FOLDER = SAMPLES / "synth"

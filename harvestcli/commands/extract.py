@@ -30,7 +30,7 @@ app = typer.Typer()
 
 
 @app.command("extract")
-@many_sources("extract")
+@many_sources("extract", window_merge="harvestcli.core.io.extract:merge_windows")
 @source_params()
 def extract(
     source: SourceArg,

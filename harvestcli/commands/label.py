@@ -21,7 +21,7 @@ METHODS = ("model", "crcnn")
 
 
 @app.command("label")
-@opt.many_sources("label")
+@opt.many_sources("label", window_merge="harvestcli.core.label.merge:merge_windows")
 @opt.source_params("color_topic", "recursive", "every", "start", "end", "limit")
 def label(
     source: opt.SourceArg,

@@ -14,7 +14,8 @@ a whole-source unit would be.
 Image folders and COCO sources stay whole units (they have no stamps), and so does a recording shorter than one
 window. --every and --limit count over the whole recording, which a window cannot know, so the command refuses
 them with --window (see `check_window_options`); the commands whose later frames depend on earlier ones
-(model-fruits, build-octree, run) offer no --window.
+(model-fruits, build-octree, run) offer no --window, nor does `label --fit` (it would fit once per window). Merges:
+detect and segment (core/detect/merge.py), extract (core/io/extract.py), label (core/label/merge.py).
 
 This module imports nothing of core/many.py (which imports it) nor of the stage packages (their merges are
 registered by name and imported when a merge runs).
@@ -63,6 +64,9 @@ def check_window_options(command: str, window: float | None, *, engine: str, opt
     if options.get("every", 1) != 1 or options.get("limit") is not None:
         raise UsageError("--window cannot be combined with --every or --limit: they count frames over the whole "
                          "recording, which a window does not see; drop --window (or --every/--limit)")
+    if options.get("fit_seed") is not None:  # label --fit
+        raise UsageError("--window cannot be combined with --fit: each window would fit a labeller of its own; fit "
+                         "once (harvest label SEED --fit SEED --out FIT), then label with --model FIT --window")
     if command not in _MERGES:
         raise UsageError(f"--window: {command} cannot cut a recording into windows")
 

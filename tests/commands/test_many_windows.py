@@ -1,4 +1,4 @@
-"""--window (issue #26, detect and segment): long recordings cut into half-open time windows, each a work unit of its own, merged into
+"""--window (issue #26, detect, segment and extract): long recordings cut into half-open time windows, each a work unit of its own, merged into
 DIR/<source name>/ with the bytes of a whole-source run. The cut and the merge are checked without Ray (the merge
 of windows run one by one with --start/--end); the Ray tests (a worker killed on its first window, a --start/--end
 selection) are skipped where the `cluster` extra is not installed. The synthetic recordings hold 4 frames 0.1 s
@@ -110,8 +110,11 @@ def test_window_refuses_what_it_cannot_do(run_cli, tmp_path):
     code, _, err = run_cli("detect", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1", "--engine", "ray",
                            "--every", "2")
     assert code == 2 and "--every or --limit" in err
-    code, _, err = run_cli("extract", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1")
-    assert code == 2  # only detect cuts recordings into windows
+    code, _, err = run_cli("model-fruits", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1")
+    assert code == 2  # a frame's fruit ids depend on earlier frames: no windows
+    code, _, err = run_cli("label", ROS1, ROS2, "--out", tmp_path / "o", "--window", "0.1", "--engine", "ray",
+                           "--fit", ROS1)
+    assert code == 2 and "--fit" in err
     assert not (tmp_path / "o").exists()
 
 
@@ -141,6 +144,27 @@ def test_windows_run_one_by_one_merge_into_the_bytes_of_the_whole_source(run_cli
     got, want = tree(merged), tree(whole)
     got["args.yaml"] = got["args.yaml"].replace(str(merged).encode(), str(whole).encode())
     assert got == want
+
+
+def test_extract_windows_merge_into_the_files_of_the_whole_source(run_cli, tmp_path):
+    """extract's windows (no network, no batches: edges on any colour frame) joined into the files a whole run
+    writes: color/, depth/, camera.yaml, images.json numbered afresh."""
+    from harvestcli.core.io.extract import merge_windows
+
+    whole = tmp_path / "whole"
+    assert run_cli("extract", ROS1, "--out", whole, "--no-progress")[0] == 0
+    parts = []
+    for k, (start, end) in enumerate(cut(TIMES, 0.1, start=None, end=None)):
+        part = tmp_path / "parts" / str(k)
+        window = [*(["--start", str(start)] if start is not None else []),
+                  *(["--end", str(end)] if end is not None else [])]
+        assert run_cli("extract", ROS1, "--out", part, "--no-progress", *window)[0] == 0
+        parts.append(part)
+    assert len(parts) == 4
+    counts = merge_windows(parts=parts, out=tmp_path / "merged", replace={})
+    assert counts["images"] == 4
+    assert tree(tmp_path / "merged") == tree(whole)
+    assert all((p / "images.json").is_file() and any(p.glob("color/*.png")) for p in parts)  # linked: intact
 
 
 def import_command(command: str) -> None:
@@ -202,3 +226,46 @@ def test_segment_one_recording_spreads_too_with_a_start_end_selection(local_ray,
     assert code == 0, err  # one source with --window: 3 windows, merged into DIR/recording/ with the manifest
     assert units(out) == units(local)[:1]
     assert tree(out / "recording") == tree(local / "recording")
+
+
+def test_extract_spreads_a_recording_over_ray_workers_into_the_files_of_local(local_ray, run_cli, tmp_path,
+                                                                              monkeypatch):
+    from harvestcli.core import many_windows
+
+    local = tmp_path / "local"
+    assert run_cli("extract", ROS1, ROS2, "--out", local, "--no-progress", "--json")[0] == 0
+    merged = []
+    real = many_windows.merge_function
+    monkeypatch.setattr(many_windows, "merge_function", lambda command: merged.append(command) or real(command))
+    out = tmp_path / "o"
+    code, _, err = run_cli("extract", ROS1, ROS2, "--out", out, "--no-progress", "--json", "--engine", "ray",
+                           "--ray-workers", "2", "--window", "0.15")
+    assert code == 0, err
+    assert merged == ["extract", "extract"]  # both recordings were cut into windows and merged
+    for name in ("recording", "recording_2"):
+        assert tree(out / name) == tree(local / name)
+    assert units(out) == units(local)
+    assert not (out / WINDOWS_DIR).exists()
+
+
+def test_label_spreads_a_recording_over_ray_workers_into_the_labels_and_review_of_local(local_ray, run_cli,
+                                                                                       tmp_path, monkeypatch):
+    from harvestcli.core import many_windows
+
+    extra = ("--overlays", "--format", "yolo", "--workers", "1")
+    local = tmp_path / "local"
+    assert as_a_ray_worker(["label", str(ROS1), str(ROS2), "--out", str(local / "o"), "--no-progress", "--json",
+                            *extra]) == 0
+    merged = []
+    real = many_windows.merge_function
+    monkeypatch.setattr(many_windows, "merge_function", lambda command: merged.append(command) or real(command))
+    out = local / "o"  # the same path: args.yaml names it
+    shutil.move(out, tmp_path / "want")
+    code, _, err = run_cli("label", ROS1, ROS2, "--out", out, "--no-progress", "--json", *extra, "--engine", "ray",
+                           "--ray-workers", "2", "--window", "0.15")
+    assert code == 0, err
+    assert merged == ["label", "label"]  # both recordings were cut into windows and merged
+    for name in ("recording", "recording_2"):
+        assert tree(out / name) == tree(tmp_path / "want" / name)
+    assert units(out) == units(tmp_path / "want")
+    assert not (out / WINDOWS_DIR).exists()

@@ -52,14 +52,14 @@ def merge_parts(*, parts: list[Path], out: Path, replace: dict[str, Any], writer
     if frame_dir is not None:
         _merge_frame_files(parts, out, keys, records, frame_dir)
     counts = writer(out, settings=settings or {}, records=records).finish(info=info)
-    _merge_overlays(parts, out, keys)
+    merge_overlays(parts, out, keys)
     for log in sorted(p.name for p in parts[0].glob("*.mcap")):
         _merge_mcap([p / log for p in parts], out / log)
-    _merge_args(parts, out, replace)
+    merge_args(parts, out, replace)
     return counts
 
 
-def _merge_overlays(parts: list[Path], out: Path, keys: list[list[str]]) -> None:
+def merge_overlays(parts: list[Path], out: Path, keys: list[list[str]]) -> None:
     """Each window's overlays/<stem>.jpg under the stem the whole run gives its frame (first come first served
     over all frames, so a name clash between windows resolves as in one run)."""
     from harvestcli.core.names import FrameNames
@@ -119,7 +119,7 @@ def _merge_mcap(logs: list[Path], target: Path) -> None:
                                  stamp_ns=message.log_time, schema=json.loads(schema.data))
 
 
-def _merge_args(parts: list[Path], out: Path, replace: dict[str, Any]) -> None:
+def merge_args(parts: list[Path], out: Path, replace: dict[str, Any]) -> None:
     """The first window's args.yaml with the whole source's settings: `replace`'s, and every path under the
     window's folder moved to `out`."""
     import yaml
@@ -141,4 +141,4 @@ def _merge_args(parts: list[Path], out: Path, replace: dict[str, Any]) -> None:
     write_yaml(out / ARGS_NAME, args)
 
 
-__all__ = ["merge_parts"]
+__all__ = ["merge_args", "merge_overlays", "merge_parts"]

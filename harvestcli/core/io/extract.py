@@ -27,6 +27,17 @@ def frame_file_stem(key: str) -> str:
     return "/".join(_UNSAFE.sub("_", p).strip("_") or "_" for p in parts) or "frame"
 
 
+def unique_name(stem: str, taken: set[str]) -> str:
+    """`stem`, or `stem_2`, `stem_3` ... where an earlier frame took it (case-insensitively: two keys that differ
+    in case only would share a file on macOS and Windows); adds the name to `taken`."""
+    name, n = stem, 1
+    while name.lower() in taken:
+        n += 1
+        name = f"{stem}_{n}"
+    taken.add(name.lower())
+    return name
+
+
 @dataclass(frozen=True)
 class ExtractSummary:
     """What `extract_frames` wrote; `as_dict()` is the command's `--json` summary, key for key."""
@@ -61,12 +72,7 @@ def extract_frames(src: Any, *, out: Path, resume: bool = False, progress: Progr
     if progress is not None:
         frames = progress(frames, src.count_hint(), "extract")
     for frame in frames:
-        stem = frame_file_stem(frame.key)
-        name, n = stem, 1
-        while name.lower() in taken:
-            n += 1
-            name = f"{stem}_{n}"
-        taken.add(name.lower())
+        name = unique_name(frame_file_stem(frame.key), taken)
         color_rel = f"color/{name}.png"
         depth_rel = f"depth/{name}.png" if frame.depth is not None else None
         done = (out / color_rel).is_file() and (depth_rel is None or (out / depth_rel).is_file())
@@ -99,3 +105,57 @@ def extract_frames(src: Any, *, out: Path, resume: bool = False, progress: Progr
     return ExtractSummary(out=str(out), frames=len(images), written=written, skipped=skipped, with_depth=with_depth,
                           unpaired=int(getattr(src, "unpaired", 0) or 0), camera_yaml=camera is not None,
                           images_json=str(out / "images.json"))
+
+
+def merge_windows(*, parts: list[Path], out: Path, replace: dict[str, Any]) -> dict[str, int]:
+    """--window (core/many_windows.py): the folders `parts` that windows of one recording were extracted into
+    (in frame order) joined into `out` as one whole-source run writes it: the frames' files moved (renamed by
+    the whole run's naming rule, which only a stem taken twice changes; hard links where the file system has them), images.json numbered afresh and written
+    once, the first window's camera.yaml (the whole run's first frame with intrinsics). `replace` is unused:
+    extract writes no args.yaml."""
+    import os
+    import shutil
+
+    from harvestcli.core.errors import InputError
+    from harvestcli.core.io.formats.coco import load_coco, save_coco
+    from harvestcli.core.records import Dataset, ImageEntry
+
+    if not parts:
+        raise InputError(out, "no windows to merge")
+    out.mkdir(parents=True, exist_ok=True)
+    images: list[ImageEntry] = []
+    taken: set[str] = set()
+    camera: Path | None = None
+    moves: list[tuple[Path, Path]] = []
+    for part in parts:
+        path = part / "images.json"
+        try:
+            ds = load_coco(path)
+        except Exception as err:  # noqa: BLE001 - any unreadable part is the same bad input
+            raise InputError(path, f"a window's images.json cannot be read ({err})") from None
+        if camera is None and (part / "camera.yaml").is_file():
+            camera = part / "camera.yaml"
+        for im in ds.images:
+            extra = dict(im.extra)
+            name = unique_name(frame_file_stem(str(extra.get("key", im.file_name))), taken)
+            color_rel = f"color/{name}.png"
+            moves.append((part / im.file_name, out / color_rel))
+            if extra.get("depth_file"):
+                moves.append((part / str(extra["depth_file"]), out / f"depth/{name}.png"))
+                extra["depth_file"] = f"depth/{name}.png"
+            images.append(ImageEntry(id=len(images) + 1, file_name=color_rel, width=im.width, height=im.height,
+                                     extra=extra))
+    for src, _ in moves:
+        if not src.is_file():
+            raise InputError(src, "a window's frame file is missing")
+    for src, dst in moves:  # linked, not moved: a merge cut off half-way starts again from intact parts
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.unlink(missing_ok=True)
+        try:
+            os.link(src, dst)
+        except OSError:  # a file system without hard links
+            shutil.copyfile(src, dst)
+    if camera is not None:
+        shutil.copyfile(camera, out / "camera.yaml")
+    save_coco(out / "images.json", Dataset(images=images, annotations=[], root=out))
+    return {"images": len(images), "frames": len(images)}

@@ -65,3 +65,16 @@ def write_yaml(path: str | os.PathLike[str], obj: Any) -> None:
     import yaml
 
     write_text(path, yaml.safe_dump(obj, sort_keys=False))
+
+
+def link_or_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """`dst` as the bytes of `src`, which stays: a hard link where the file system has them, else a copy (merges
+    of window folders use it, so one cut off half-way starts again from intact parts)."""
+    import shutil
+
+    dst = Path(dst)
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)

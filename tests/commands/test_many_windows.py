@@ -144,6 +144,12 @@ def test_windows_run_one_by_one_merge_into_the_bytes_of_the_whole_source(run_cli
     got, want = tree(merged), tree(whole)
     got["args.yaml"] = got["args.yaml"].replace(str(merged).encode(), str(whole).encode())
     assert got == want
+    # the parts stay whole (files linked, not moved): a merge cut off half-way runs again from them
+    again = tmp_path / "again"
+    merge_parts(parts=parts, out=again, replace={"start": None, "end": None, "resume": False})
+    got = tree(again)
+    got["args.yaml"] = got["args.yaml"].replace(str(again).encode(), str(whole).encode())
+    assert got == want
 
 
 def test_extract_windows_merge_into_the_files_of_the_whole_source(run_cli, tmp_path):

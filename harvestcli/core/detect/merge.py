@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from harvestcli.core.atomic import link_or_copy
 from harvestcli.core.detect.writer import PREDICTIONS_NAME, PredictionsWriter
 from harvestcli.core.errors import InputError
 
@@ -74,7 +75,7 @@ def merge_overlays(parts: list[Path], out: Path, keys: list[list[str]]) -> None:
             src = part / OVERLAYS / f"{own.stem(key)}.jpg"
             dst = out / OVERLAYS / f"{whole.stem(key)}.jpg"
             if src.is_file():
-                os.replace(src, dst)
+                link_or_copy(src, dst)
 
 
 def _merge_frame_files(parts: list[Path], out: Path, keys: list[list[str]], records: list[Any], folder: str) -> None:
@@ -96,7 +97,7 @@ def _merge_frame_files(parts: list[Path], out: Path, keys: list[list[str]], reco
             new = f"{folder}/{whole.stem(key)}{Path(rel).suffix}"
             if not (part / rel).is_file():
                 raise InputError(part / rel, "a window's frame file is missing")
-            os.replace(part / rel, out / new)
+            link_or_copy(part / rel, out / new)
             rec.image = {**rec.image, field: new}
 
 

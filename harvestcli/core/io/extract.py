@@ -113,9 +113,9 @@ def merge_windows(*, parts: list[Path], out: Path, replace: dict[str, Any]) -> d
     the whole run's naming rule, which only a stem taken twice changes; hard links where the file system has them), images.json numbered afresh and written
     once, the first window's camera.yaml (the whole run's first frame with intrinsics). `replace` is unused:
     extract writes no args.yaml."""
-    import os
     import shutil
 
+    from harvestcli.core.atomic import link_or_copy
     from harvestcli.core.errors import InputError
     from harvestcli.core.io.formats.coco import load_coco, save_coco
     from harvestcli.core.records import Dataset, ImageEntry
@@ -150,11 +150,7 @@ def merge_windows(*, parts: list[Path], out: Path, replace: dict[str, Any]) -> d
             raise InputError(src, "a window's frame file is missing")
     for src, dst in moves:  # linked, not moved: a merge cut off half-way starts again from intact parts
         dst.parent.mkdir(parents=True, exist_ok=True)
-        dst.unlink(missing_ok=True)
-        try:
-            os.link(src, dst)
-        except OSError:  # a file system without hard links
-            shutil.copyfile(src, dst)
+        link_or_copy(src, dst)
     if camera is not None:
         shutil.copyfile(camera, out / "camera.yaml")
     save_coco(out / "images.json", Dataset(images=images, annotations=[], root=out))

@@ -5,11 +5,11 @@ Ray for the whole module (starting one costs seconds); skipped where the `cluste
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 import pytest
 
+from tests.commands.conftest import tree, units
 from tests.conftest import as_a_ray_worker
 
 ray = pytest.importorskip("ray")
@@ -17,23 +17,6 @@ ray = pytest.importorskip("ray")
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 SOURCES = (SAMPLES / "synth", SAMPLES / "synth_ros1" / "recording.bag", SAMPLES / "synth_ros2" / "recording")
 NAMES = ("synth", "recording", "recording_2")
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
-    yield ray
-    ray.shutdown()
-
-
-def tree(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-def units(out: Path) -> list[dict]:
-    return [{k: v for k, v in u.items() if k != "seconds"}
-            for u in json.loads((out / "manifest.json").read_text())["units"]]
 
 
 @pytest.fixture(scope="module")

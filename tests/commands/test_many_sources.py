@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from tests.commands.conftest import tree
+
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 FOLDER = SAMPLES / "synth"
 ROS1 = SAMPLES / "synth_ros1" / "recording.bag"
@@ -16,10 +18,6 @@ ROS2 = SAMPLES / "synth_ros2" / "recording"
 
 def manifest(out: Path) -> dict:
     return json.loads((out / "manifest.json").read_text())
-
-
-def tree(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_extract_several_sources_of_every_kind_each_get_a_folder_and_the_manifest(run_cli, tmp_path):

@@ -8,13 +8,13 @@ depend on what the network batches together, which the MCAP's unrounded boxes sh
 from __future__ import annotations
 
 import json
-import logging
 import shutil
 from pathlib import Path
 
 import pytest
 
 from harvestcli.core.many_windows import WINDOWS_DIR, cut, plan_tasks
+from tests.commands.conftest import tree, units
 from tests.conftest import as_a_ray_worker
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
@@ -22,15 +22,6 @@ FOLDER = SAMPLES / "synth"
 ROS1 = SAMPLES / "synth_ros1" / "recording.bag"
 ROS2 = SAMPLES / "synth_ros2" / "recording"
 OUTPUTS = ("--overlays", "--mcap-out", "detections.mcap")
-
-
-def tree(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-def units(out: Path) -> list[dict]:
-    return [{k: v for k, v in u.items() if k != "seconds"}
-            for u in json.loads((out / "manifest.json").read_text())["units"]]
 
 
 TIMES = [0, 100_000_000, 200_000_000, 300_000_000]  # the samples' colour log times, ns from the first stamp
@@ -177,17 +168,6 @@ def import_command(command: str) -> None:
     import importlib
 
     importlib.import_module(f"harvestcli.commands.{command}")  # registers its merge
-
-
-ray = pytest.importorskip("ray")
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
-    yield ray
-    ray.shutdown()
 
 
 def _local(base: Path, *extra: str, code: int = 0, command: str = "detect",

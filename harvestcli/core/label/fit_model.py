@@ -159,6 +159,7 @@ def _predict(weights: Path, ds, *, imgsz: int, device: str):
     """Predictions (a Dataset with `ds`'s image ids, scores down to 0.01) of `weights` on `ds`'s images."""
     import cv2
 
+    from harvestcli.core.detect.predictor import Detector
     from harvestcli.core.io.formats._common import image_source_path
     from harvestcli.core.label.model_labeller import ModelLabeller
     from harvestcli.core.records import Annotation, Dataset
@@ -169,8 +170,6 @@ def _predict(weights: Path, ds, *, imgsz: int, device: str):
         bgr = cv2.imread(str(image_source_path(ds, im)), cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(image_source_path(ds, im), "cannot be read as an image")
-        from harvestcli.core.detect.predictor import Detector
-
         batch, params = lab.detector.preprocess([np.ascontiguousarray(bgr[..., ::-1])])
         raw = Detector.forward(lab.detector, batch)  # boxes only: the detection path alone
         boxes, scores, _ = Detector.postprocess(lab.detector, raw, params=params, sizes_hw=[bgr.shape[:2]])[0]

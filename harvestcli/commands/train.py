@@ -108,6 +108,9 @@ def train(
     out: OutDir,
     val: Annotated[Optional[list[Path]], typer.Option("--val", help="Validation dataset (repeatable). Default: "
                                                       "15% of the training photos, split by photo.")] = None,
+    val_fraction: Annotated[float, typer.Option("--val-fraction", min=0.0, max=0.9, callback=finite, help="Without "
+                                                "--val: this share of the training photos validates; 0 trains "
+                                                "on every image without validation (then use last.pt).")] = 0.15,
     images: Annotated[Optional[Path], typer.Option("--images", file_okay=False, help="Folder holding the datasets' "
                                                    "image files, when their labels do not say where they are.")] = None,
     model: Annotated[str, typer.Option("--model", help="lednet (boxes), dasnet-v1 or dasnet-v2 (boxes, apple masks, "
@@ -148,7 +151,12 @@ def train(
     batch: Annotated[int, typer.Option("--batch", min=1, max=1024, help="Images per step (per process).")] = 8,
     imgsz: Annotated[int, typer.Option("--imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Training size in pixels (square).")] = 320,
     val_imgsz: Annotated[Optional[int], typer.Option("--val-imgsz", min=32, max=MAX_IMGSZ, callback=stride32, help="Validation size (default: --imgsz).")] = None,
-    lr: Annotated[float, typer.Option("--lr", max=1.0, callback=positive, help="Adam learning rate (x0.9 per epoch).")] = 1e-3,
+    lr: Annotated[float, typer.Option("--lr", max=1.0, callback=positive, help="Adam learning rate (x0.9 per epoch; see --lr-schedule).")] = 1e-3,
+    lr_schedule: Annotated[str, typer.Option("--lr-schedule", help="exp: x0.9 per epoch (the thesis's); cos: a half "
+                                             "cosine from --lr to 1% of it at the last epoch.")] = "exp",
+    ema: Annotated[float, typer.Option("--ema", min=0.0, max=0.999999, callback=finite, help="Validate and save a "
+                                       "moving average of the weights with this decay (e.g. 0.998; 0: off); "
+                                       "best.pt and last.pt hold the average.")] = 0.0,
     seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="Random seed: the same seed gives the same run.")] = 0,
     workers: Annotated[Optional[int], typer.Option("--workers", min=0, max=MAX_WORKERS, show_default=DEFAULT_WORKERS,
                                                    help="DataLoader worker processes (0: load in the training "
@@ -190,11 +198,11 @@ def train(
     if mask_only and freeze_epochs is not None:  # checked here, not in core: a saved run's resolved value is fine
         raise UsageError("--freeze-epochs does not apply to --mask-only (everything but the mask path is frozen)")
     settings = dict(data=[str(d) for d in datasets or []], val=[str(v) for v in (val or [])], out=str(out),
-                    images=str(images) if images else None,
+                    images=str(images) if images else None, val_fraction=val_fraction,
                     model=model, backbone=backbone, width=width,
                     pretrained=str(pretrained) if pretrained else None, init=init,
                     epochs=epochs, batch=batch,
-                    imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, seed=seed, workers=workers, device=device,
+                    imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, lr_schedule=lr_schedule, ema=ema, seed=seed, workers=workers, device=device,
                     amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
                     mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible,
                     keep_epochs=keep_epochs)

@@ -35,6 +35,10 @@ def test_train_rejects_bad_input(tmp_path, run_cli):
     assert code == 2 and "--model" in err
     code, _, err = run_cli("train", tmp_path / "missing.json", "--out", tmp_path / "r")
     assert code == 3 and "missing.json" in err
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--lr-schedule", "step")
+    assert code == 2 and "--lr-schedule" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--ema", "1.5")
+    assert code == 2 and "--ema" in err
     (tmp_path / "r2" / "weights").mkdir(parents=True)
     (tmp_path / "r2" / "weights" / "last.pt").write_bytes(b"garbage")
     code, _, err = run_cli("train", data, "--out", tmp_path / "r2", "--resume")

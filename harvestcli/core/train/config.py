@@ -37,6 +37,8 @@ class TrainConfig:
     val_imgsz: int | None = None  # default: imgsz
     lr: float = 1e-3
     lr_decay: float = 0.9
+    lr_schedule: str = "exp"  # "exp": x lr_decay per epoch (the thesis's); "cos": a half cosine (train.schedule)
+    ema: float = 0.0  # > 0: validate and release a moving average of the weights with this decay (train.ema)
     warmup_iters: int = 100
     seed: int = 0
     workers: int = 0
@@ -89,6 +91,12 @@ class TrainConfig:
             raise UsageError(f"unknown --backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         if self.neg_form not in NEG_FORMS:
             raise UsageError(f"neg_form must be one of {', '.join(NEG_FORMS)}")
+        from harvestcli.core.train.schedule import LR_SCHEDULES
+
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise UsageError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise UsageError(f"--ema must lie in [0, 1) (0: off), got {self.ema}")
         if self.amp not in (None, "bf16"):
             raise UsageError(f"--amp must be bf16 (or omitted for fp32), got {self.amp!r}")
         if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):

@@ -2,10 +2,13 @@
 metrics.json and args.yaml (train.run_folder). Resumes bit-for-bit; runs under torchrun as
 DistributedDataParallel (train.distributed).
 
-Each epoch: the learning rate of train.schedule (Adam, `lr` decayed by `lr_decay` per epoch after a linear
-warm-up), the training losses, then on the validation images the metrics of `harvestcli.core.metrics` (train.validate;
-thesis per-image F1, pooled F1, precision, recall at `conf_thr`; AP50/AP; best F1 over thresholds). The best epoch
-by validation `f1` is `weights/best.pt` (for DaSNet-v1's M2, among the epochs after detection-only training).
+Each epoch: the learning rate of train.schedule (Adam, `lr` decayed by `lr_decay` per epoch or by a half cosine,
+after a linear warm-up), the training losses, then on the validation images the metrics of
+`harvestcli.core.metrics` (train.validate; thesis per-image F1, pooled F1, precision, recall at `conf_thr`;
+AP50/AP; best F1 over thresholds). The best epoch by validation `f1` is `weights/best.pt` (for DaSNet-v1's M2,
+among the epochs after detection-only training; without validation, the last epoch). With `ema` the moving average
+of the weights (train.ema) is what is validated and what best.pt/last.pt hold as their model; last.pt keeps the
+optimiser's own weights beside it (`train_weights`) to resume from.
 
 Start (`init`, train.config.resolve_init): None (the default) warm-starts LedNet and DaSNet-v2 with the LW-net
 backbone at width 1 from the bundled detector or segmenter, and trains anything else from scratch; "none" trains
@@ -35,6 +38,7 @@ from harvestcli.core.train import plots
 from harvestcli.core.train.config import TrainConfig, resolve_init, restore_resumed
 from harvestcli.core.train.data import prepare_data
 from harvestcli.core.train.distributed import barrier, destroy_process_group, dist_env, init_process_group, mean_losses
+from harvestcli.core.train.ema import WeightAverage, swapped_in
 from harvestcli.core.train.run_folder import CSV_COLUMNS, write_args, write_epoch
 from harvestcli.core.train.schedule import lr_at, warmup_steps
 from harvestcli.core.train.start import start_model
@@ -82,12 +86,20 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     val_samples = samples_from_dataset(val_ds, category_ids=config.category_ids) if val_ds else []
     aug = AugmentConfig(min_visible=config.min_visible)
 
+    average: WeightAverage | None = None
+    average_state: dict[str, torch.Tensor] | None = None
     if ckpt is not None:
         model_config: ModelConfig = ckpt["model_config"]
         model = model_from_checkpoint(ckpt, path=last_path)
+        if "train_weights" in ckpt:  # with --ema last.pt's model is the average; training goes on from these
+            average_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            model.load_state_dict(ckpt["train_weights"])
     else:
         model_config, model = start_model(config, task=task, train_samples=train_samples, aug=aug, cb=cb)
     model = model.to(device).to(memory_format=torch.channels_last)
+    if config.ema:
+        average = WeightAverage(model, decay=config.ema, state=average_state,
+                                updates=int(ckpt["ema_updates"]) if ckpt is not None and average_state else 0)
     net: torch.nn.Module = model
     if dist:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
@@ -155,6 +167,8 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
             opt.step()
+            if average is not None:
+                average.update(model)
             step += 1
             sums["loss"] += float(loss.detach())
             for k in sums:
@@ -175,13 +189,14 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
         if rank == 0:
             t1 = time.monotonic()
             keep: dict[str, Any] = {}
-            if task:
-                metrics = (task.validate(model, gt=val_ds, model_config=model_config, callback=cb, keep=keep)
-                           if val_samples else {})
-                row.update({k: metrics.get(k) for k in task.metric_keys})
-            else:
-                metrics = validate(model, gt=val_ds, samples=val_samples, model_config=model_config, config=config,
-                                   callback=cb, keep=keep) if val_samples else {}
+            with swapped_in(model, average) as judged:  # with --ema the average is validated and released
+                if task:
+                    metrics = (task.validate(judged, gt=val_ds, model_config=model_config, callback=cb, keep=keep)
+                               if val_samples else {})
+                    row.update({k: metrics.get(k) for k in task.metric_keys})
+                else:
+                    metrics = validate(judged, gt=val_ds, samples=val_samples, model_config=model_config,
+                                       config=config, callback=cb, keep=keep) if val_samples else {}
             row.update({k: metrics.get(k) for k in ("f1", "precision", "recall", "f1_pooled", "ap50", "ap",
                                                     "best_f1", "best_conf", "iou_box")})
             row["val_s"] = round(time.monotonic() - t1, 2)
@@ -192,9 +207,12 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
             if improved:
                 best_f1, best_epoch = (f1 if f1 is not None else -1.0), epoch + 1
                 best_pred = keep.get("pred")
-            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            state = (average.state() if average is not None else
+                     {k: v.detach().clone() for k, v in model.state_dict().items()})
             extra = {"optimizer": opt.state_dict(), "epoch": epoch + 1, "step": step, "rng": rng_state(),
                      "warmup_steps": warmup,
+                     **({"train_weights": {k: v.detach().clone() for k, v in model.state_dict().items()},
+                         "ema_updates": average.updates} if average is not None else {}),
                      "train_config": json.dumps(asdict(config), sort_keys=True),
                      "metrics": json.dumps({"rows": rows, "best_f1": best_f1, "best_epoch": best_epoch})}
             write_epoch(out, config=config, model_config=model_config, state=state, extra=extra, epoch=epoch + 1,
@@ -224,7 +242,7 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
 
 def _improves(row: dict[str, Any], best_row: dict[str, Any] | None, *, task: Any) -> bool:
     """Whether this epoch's row replaces the best one: higher validation F1 (or the task's `best_key`: the mask
-    IoU with --mask-only, whose boxes do not change). With a task that limits which epochs may be best (DaSNet-v1
+    IoU with --mask-only, whose boxes do not change; without validation, every later epoch). With a task that limits which epochs may be best (DaSNet-v1
     M2: only the segmentation phase, where detection is frozen so F1 ties), the first eligible epoch replaces an
     ineligible best, and a tie goes to the task's tie-break (segmentation mIoU)."""
     if best_row is None:
@@ -236,7 +254,7 @@ def _improves(row: dict[str, Any], best_row: dict[str, Any] | None, *, task: Any
     key = getattr(task, "best_key", "f1") if task else "f1"
     f1, best = row.get(key), best_row.get(key)
     if f1 is None:
-        return False
+        return best is None  # a run without validation: best.pt follows the last epoch (nothing to choose by)
     if best is None or f1 > best:
         return True
     tie_break = getattr(task, "tie_break", None)

@@ -167,3 +167,47 @@ def test_model_fruits_reads_each_sources_predictions_from_an_earlier_many_source
                    "--no-progress", "--limit", "1")[0] == 0
     a, b = (json.loads(p.read_text()) for p in (single, fruits / "recording" / "fruits.json"))
     assert a.get("fruits", a) == b.get("fruits", b)
+
+
+def test_a_retried_unit_resumes_what_its_lost_attempt_wrote(run_cli, tmp_path, monkeypatch):
+    """What Ray's retry of a unit whose worker died half-way meets (core/many.run_unit): this run's start mark and
+    a partial folder. The retry resumes it (the frames on disk kept, the rest written: the bytes of an unbroken
+    run); a mark left by another run is no retry, and the folder is not replaced silently."""
+    import shutil
+
+    from harvestcli.core import many
+
+    ref = tmp_path / "ref"
+    assert run_cli("extract", FOLDER, ROS1, "--out", ref, "--no-progress")[0] == 0
+    jobs = []
+    monkeypatch.setattr(many, "run_many", lambda job, units, **kw: jobs.append(job) or {
+        "done": 0, "failed": 0, "skipped": 0, "pending": len(units), "sources": len(units), "manifest": ""})
+    out = tmp_path / "o"
+    run_cli("extract", FOLDER, ROS1, "--out", out, "--no-progress")
+    (job,) = jobs
+    assert Path(job.out) == out
+
+    def lost_attempt(run_id: str) -> list[Path]:
+        """The folder and start mark a worker killed after its first frames leaves."""
+        shutil.rmtree(out / "recording", ignore_errors=True)
+        shutil.copytree(ref / "recording", out / "recording")
+        pngs = sorted((out / "recording" / "color").glob("*.png"))
+        for p in pngs[2:]:
+            p.unlink()
+        (out / "recording" / "images.json").unlink()
+        (out / many.MARKS_DIR).mkdir(parents=True, exist_ok=True)
+        (out / many.MARKS_DIR / "recording.started").write_text(run_id + "\n")
+        return pngs
+
+    pngs = lost_attempt(job.run_id)
+    result = many.run_unit(job, "recording", str(ROS1), False)
+    assert result["status"] == "done", result
+    assert result["counts"]["skipped"] == 2 and result["counts"]["written"] == len(pngs) - 2
+    assert tree(out / "recording") == tree(ref / "recording")
+    assert not (out / many.MARKS_DIR / "recording.started").exists()
+
+    lost_attempt("an-earlier-run")
+    kept = tree(out / "recording")
+    result = many.run_unit(job, "recording", str(ROS1), False)
+    assert result["status"] == "failed" and "--resume" in result["reason"]
+    assert tree(out / "recording") == kept

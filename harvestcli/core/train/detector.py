@@ -242,9 +242,10 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
 
 def _improves(row: dict[str, Any], best_row: dict[str, Any] | None, *, task: Any) -> bool:
     """Whether this epoch's row replaces the best one: higher validation F1 (or the task's `best_key`: the mask
-    IoU with --mask-only, whose boxes do not change; without validation, every later epoch). With a task that limits which epochs may be best (DaSNet-v1
-    M2: only the segmentation phase, where detection is frozen so F1 ties), the first eligible epoch replaces an
-    ineligible best, and a tie goes to the task's tie-break (segmentation mIoU)."""
+    IoU with --mask-only, whose boxes do not change; without validation, every later epoch). With a task that
+    limits which epochs may be best (DaSNet-v1 M2: only the segmentation phase, where detection is frozen so F1
+    ties), the first eligible epoch replaces an ineligible best, and a tie goes to the task's tie-break
+    (segmentation mIoU)."""
     if best_row is None:
         return True
     eligible = task.best_eligible(row["epoch"]) if task else True

@@ -16,6 +16,8 @@ from harvestcli.core.nn.losses.detection import NEG_FORMS
 from harvestcli.core.nn.modeling.backbone import BACKBONES
 from harvestcli.core.nn.modeling.model import MODELS
 
+LR_SCHEDULES = ("exp", "cos")  # train.schedule: the thesis's decay per epoch, a half cosine
+
 
 @dataclass(kw_only=True)
 class TrainConfig:
@@ -91,8 +93,6 @@ class TrainConfig:
             raise UsageError(f"unknown --backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         if self.neg_form not in NEG_FORMS:
             raise UsageError(f"neg_form must be one of {', '.join(NEG_FORMS)}")
-        from harvestcli.core.train.schedule import LR_SCHEDULES
-
         if self.lr_schedule not in LR_SCHEDULES:
             raise UsageError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if not 0.0 <= self.ema < 1.0:

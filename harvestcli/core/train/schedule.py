@@ -14,7 +14,6 @@ if TYPE_CHECKING:
 WARMUP_EPOCHS = 3  # the warm-up spans at most this many epochs' steps (Ultralytics' warmup_epochs) ...
 WARMUP_SHARE = 0.1  # ... and at most this share of the run's steps
 COSINE_FLOOR = 0.01  # "cos": the last epoch's share of `lr` (Ultralytics' lrf)
-LR_SCHEDULES = ("exp", "cos")
 
 
 def warmup_steps(config: TrainConfig, *, batches: int) -> int:

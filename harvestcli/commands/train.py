@@ -133,6 +133,11 @@ def train(
                                                "its box remains (masked objects: while any pixel does). Lower it "
                                                "when the labels box the visible part of fruit cut by the image "
                                                "edge, as tiles cut from larger photos do.")] = 0.4,
+    mosaic: Annotated[float, typer.Option("--mosaic", min=0.0, max=1.0, callback=finite, help="lednet: this share "
+                                          "of training images is a mosaic of four photos' (more scenes per step, "
+                                          "fruit at 0.5-1.5x), except in the last --close-mosaic epochs.")] = 0.0,
+    close_mosaic: Annotated[int, typer.Option("--close-mosaic", min=0, max=10000, help="With --mosaic: the last N "
+                                              "epochs train on single images, as inference sees them.")] = 10,
     keep_epochs: Annotated[bool, typer.Option("--keep-epochs", help="Also keep every epoch's weights as "
                                               "OUT/weights/epochNNN.pt (beside best.pt and last.pt), to choose "
                                               "an epoch afterwards on other data.")] = False,
@@ -204,7 +209,7 @@ def train(
                     epochs=epochs, batch=batch,
                     imgsz=imgsz, val_imgsz=val_imgsz, lr=lr, lr_schedule=lr_schedule, ema=ema, seed=seed, workers=workers, device=device,
                     amp=amp, threads=threads, variant=variant, schedule=schedule, freeze_epochs=freeze_epochs,
-                    mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible,
+                    mask_only=mask_only, mask_lovasz=mask_lovasz, min_visible=min_visible, mosaic=mosaic, close_mosaic=close_mosaic,
                     keep_epochs=keep_epochs)
     # with --resume, the options given again (by name: typer's ParameterSource need not be the installed click's)
     given = {{"datasets": "data"}.get(n, n) for n in ctx.params

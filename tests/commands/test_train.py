@@ -29,6 +29,17 @@ def test_train_one_epoch_writes_run(tmp_path, run_cli):
     assert len((out / "metrics.csv").read_text().splitlines()) == 3
 
 
+def test_train_with_mosaic(tmp_path, run_cli):
+    data = _tiny(tmp_path / "d")
+    out = tmp_path / "run"
+    code, stdout, stderr = run_cli("train", data, "--val", data, "--out", out, "--epochs", "2", "--batch", "2",
+                                   "--imgsz", "64", "--width", "0.25", "--device", "cpu", "--mosaic", "1",
+                                   "--close-mosaic", "1", "--init", "none", "--json", "--no-progress")
+    assert code == 0, stderr
+    assert json.loads(stdout.strip().splitlines()[-1])["epochs"] == 2
+    assert "mosaic: 1.0" in (out / "args.yaml").read_text()
+
+
 def test_train_rejects_bad_input(tmp_path, run_cli):
     data = _tiny(tmp_path / "d", n=2)
     code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v9")
@@ -39,6 +50,8 @@ def test_train_rejects_bad_input(tmp_path, run_cli):
     assert code == 2 and "--lr-schedule" in err and len(err.strip().splitlines()) == 1
     code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--ema", "1.5")
     assert code == 2 and "--ema" in err
+    code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v2", "--mosaic", "0.5")
+    assert code == 2 and "--mosaic" in err and len(err.strip().splitlines()) == 1
     (tmp_path / "r2" / "weights").mkdir(parents=True)
     (tmp_path / "r2" / "weights" / "last.pt").write_bytes(b"garbage")
     code, _, err = run_cli("train", data, "--out", tmp_path / "r2", "--resume")

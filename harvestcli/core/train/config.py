@@ -41,6 +41,10 @@ class TrainConfig:
     lr_decay: float = 0.9
     lr_schedule: str = "exp"  # "exp": x lr_decay per epoch (the thesis's); "cos": a half cosine (train.schedule)
     ema: float = 0.0  # > 0: validate and release a moving average of the weights with this decay (train.ema)
+    # lednet: a training image is a mosaic of four with this probability (nn.data.detection.mosaic), except in
+    # the last close_mosaic epochs, which see single images as validation and inference do (Ultralytics' close_mosaic)
+    mosaic: float = 0.0
+    close_mosaic: int = 10
     warmup_iters: int = 100
     seed: int = 0
     workers: int = 0
@@ -95,6 +99,12 @@ class TrainConfig:
             raise UsageError(f"neg_form must be one of {', '.join(NEG_FORMS)}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise UsageError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if not 0.0 <= self.mosaic <= 1.0:
+            raise UsageError(f"--mosaic must lie in [0, 1], got {self.mosaic}")
+        if self.close_mosaic < 0:
+            raise UsageError(f"--close-mosaic must be 0 or more, got {self.close_mosaic}")
+        if self.mosaic and self.model != "lednet":
+            raise UsageError("--mosaic applies to lednet (box-only training)")
         if not 0.0 <= self.ema < 1.0:
             raise UsageError(f"--ema must lie in [0, 1) (0: off), got {self.ema}")
         if self.amp not in (None, "bf16"):

@@ -84,7 +84,8 @@ def train(config: TrainConfig, *, resume: bool = False, callback: Callback | Non
     if not train_samples:
         raise InputError(config.data[0], "no training images")
     val_samples = samples_from_dataset(val_ds, category_ids=config.category_ids) if val_ds else []
-    aug = AugmentConfig(min_visible=config.min_visible)
+    aug = AugmentConfig(min_visible=config.min_visible, mosaic_p=config.mosaic,
+                        mosaic_epochs=max(0, config.epochs - config.close_mosaic))
 
     average: WeightAverage | None = None
     average_state: dict[str, torch.Tensor] | None = None

@@ -13,6 +13,7 @@ from harvestcli.core.nn.data.detection import (
     epoch_order,
     inference_shape,
     letterbox,
+    mosaic,
     samples_from_dataset,
     split_by_photo,
 )
@@ -55,6 +56,41 @@ def test_augment_boxes_follow_the_object():
             patch = out[int(y1) + 1:int(y2) - 1, int(x1) + 1:int(x2) - 1]
             if patch.size:
                 assert (patch[..., 0] > 150).mean() > 0.7
+
+
+def test_mosaic_boxes_follow_the_objects():
+    # four images, each with one red square: every box the mosaic keeps lies on red pixels
+    parts = [_image_with_box() for _ in range(4)]
+    aug = AugmentConfig(brightness=0, contrast=0, saturation=0, rotate_p=0)
+    kept = 0
+    for seed in range(20):
+        out, b, c = mosaic(parts, rng=np.random.default_rng(seed), imgsz=128, aug=aug)
+        assert out.shape == (128, 128, 3) and out.dtype == np.uint8
+        assert (b >= 0).all() and (b <= 128).all() and len(b) == len(c)
+        kept += len(b)
+        for x1, y1, x2, y2 in b:
+            patch = out[int(y1) + 1:int(y2) - 1, int(x1) + 1:int(x2) - 1]
+            if patch.size:
+                assert (patch[..., 0] > 150).mean() > 0.7
+    assert kept > 20  # more than one square per mosaic on average
+
+
+def test_mosaic_only_when_asked_and_before_its_last_epochs(tiny_dataset):
+    ds = load_dataset(tiny_dataset)
+    samples = samples_from_dataset(ds, category_ids=[1])
+    plain = TrainDataset(samples, imgsz=64, seed=3)
+    off = TrainDataset(samples, imgsz=64, seed=3, aug=AugmentConfig(mosaic_p=0.0))
+    on = TrainDataset(samples, imgsz=64, seed=3, aug=AugmentConfig(mosaic_p=1.0, mosaic_epochs=2))
+    for epoch in (0, 2):
+        for d in (plain, off, on):
+            d.set_epoch(epoch)
+        same_on = all(np.array_equal(plain[i][0].numpy(), on[i][0].numpy()) for i in range(len(samples)))
+        # mosaic_p 0 draws nothing from the RNG: the same images as before the option existed
+        assert all(np.array_equal(plain[i][0].numpy(), off[i][0].numpy()) for i in range(len(samples)))
+        assert same_on == (epoch >= 2)  # epoch 2 is past mosaic_epochs: single images again
+    on.set_epoch(0)
+    again = TrainDataset(samples, imgsz=64, seed=3, aug=AugmentConfig(mosaic_p=1.0, mosaic_epochs=2))
+    assert all(np.array_equal(on[i][1].numpy(), again[i][1].numpy()) for i in range(len(samples)))
 
 
 def test_crop_amplifies_scale():

@@ -50,6 +50,9 @@ class AugmentConfig:
     flip_p: float = 0.5  # horizontal
     min_visible: float = 0.4  # a box cut by the crop is kept when this fraction of it remains
     min_size: float = 2.0  # pixels, after resizing
+    mosaic_p: float = 0.0  # a training image is a mosaic of 4 (this one and 3 drawn) with this probability ...
+    mosaic_epochs: int | None = None  # ... in epochs below this index (None: every epoch)
+    mosaic_scale: float = 0.5  # the mosaic's zoom: g in [1 - s, 1 + s] times the letterbox scale
 
 
 def image_group(entry_extra: dict[str, Any], file_name: str) -> str:
@@ -211,13 +214,14 @@ def _crop_window(h: int, w: int, *, rng: np.random.Generator, aug: AugmentConfig
 
 
 def augment(image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, *, rng: np.random.Generator, imgsz: int,
-            aug: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            aug: AugmentConfig, window: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A training image (imgsz, imgsz, 3) uint8 with its boxes xyxy and classes, by one affine warp
-    (crop/letterbox + rotation + flip) and colour jitter."""
+    (crop/letterbox + rotation + flip) and colour jitter. `window` (x0, y0, side): this square instead of the
+    random crop (the mosaic's)."""
     import cv2
 
     h, w = image.shape[:2]
-    win = _crop_window(h, w, rng=rng, aug=aug, imgsz=imgsz)
+    win = window if window is not None else _crop_window(h, w, rng=rng, aug=aug, imgsz=imgsz)
     if win is None:
         k, px, py = letterbox_params(h, w, size_hw=(imgsz, imgsz))
         tx, ty = px, py
@@ -275,6 +279,60 @@ def jitter_colour(image: np.ndarray, *, rng: np.random.Generator, aug: AugmentCo
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
 
 
+def _clip_boxes(boxes: np.ndarray, classes: np.ndarray, *, region: tuple[float, float, float, float],
+                min_visible: float, min_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes clipped to region (x1, y1, x2, y2); those keeping under `min_visible` of their area (or thinner than
+    `min_size`) are dropped."""
+    if not len(boxes):
+        return boxes.reshape(0, 4), classes
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    cb = np.stack([np.clip(boxes[:, 0], region[0], region[2]), np.clip(boxes[:, 1], region[1], region[3]),
+                   np.clip(boxes[:, 2], region[0], region[2]), np.clip(boxes[:, 3], region[1], region[3])], 1)
+    cw, ch = cb[:, 2] - cb[:, 0], cb[:, 3] - cb[:, 1]
+    keep = (cw >= min_size) & (ch >= min_size) & (cw * ch >= min_visible * np.maximum(area, 1e-9))
+    return cb[keep].astype(np.float32), classes[keep]
+
+
+def mosaic(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], *, rng: np.random.Generator, imgsz: int,
+           aug: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four (image, boxes, classes) as one training image: each at its letterbox scale (longer side imgsz) in one
+    quadrant of a 2*imgsz canvas around a random centre, then a square of the canvas (side imgsz / g, g in
+    [1 - mosaic_scale, 1 + mosaic_scale], so fruit at g times the letterbox scale) through `augment` (rotation,
+    flip, colour). More scenes per step and fruit cut at new places: Ultralytics' mosaic, on LedNet's warp."""
+    import cv2
+
+    s = imgsz
+    canvas = np.full((2 * s, 2 * s, 3), PAD_VALUE, np.uint8)
+    xc, yc = (float(v) for v in rng.uniform(0.5 * s, 1.5 * s, size=2))
+    all_boxes, all_classes = [], []
+    for i, (image, boxes, classes) in enumerate(parts[:4]):
+        h, w = image.shape[:2]
+        k = s / max(h, w)
+        rw, rh = max(1, int(round(w * k))), max(1, int(round(h * k)))
+        img = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
+        # corner of the image at the centre: 0 top-left quadrant (its bottom-right corner), 1 top-right, ...
+        x0 = xc - rw if i in (0, 2) else xc
+        y0 = yc - rh if i in (0, 1) else yc
+        ix0, iy0 = int(round(x0)), int(round(y0))
+        cx0, cy0 = max(ix0, 0), max(iy0, 0)
+        cx1, cy1 = min(ix0 + rw, 2 * s), min(iy0 + rh, 2 * s)
+        if cx1 <= cx0 or cy1 <= cy0:
+            continue
+        canvas[cy0:cy1, cx0:cx1] = img[cy0 - iy0:cy1 - iy0, cx0 - ix0:cx1 - ix0]
+        b = boxes.reshape(-1, 4).astype(np.float64) * np.array([rw / w, rh / h, rw / w, rh / h]) + [ix0, iy0, ix0, iy0]
+        b, c = _clip_boxes(b, classes, region=(cx0, cy0, cx1, cy1), min_visible=aug.min_visible, min_size=aug.min_size)
+        all_boxes.append(b)
+        all_classes.append(c)
+    boxes = np.concatenate(all_boxes) if all_boxes else np.zeros((0, 4), np.float32)
+    classes = np.concatenate(all_classes) if all_classes else np.zeros((0,), np.int64)
+    g = rng.uniform(1 - aug.mosaic_scale, 1 + aug.mosaic_scale)
+    side = min(2.0 * s, s / g)
+    # the square around the canvas centre, shifted by up to 10% of imgsz, inside the canvas
+    x0 = float(np.clip(s - side / 2 + rng.uniform(-0.1, 0.1) * s, 0, 2 * s - side))
+    y0 = float(np.clip(s - side / 2 + rng.uniform(-0.1, 0.1) * s, 0, 2 * s - side))
+    return augment(canvas, boxes, classes, rng=rng, imgsz=imgsz, aug=aug, window=(x0, y0, side))
+
+
 class SeededDataset(torch.utils.data.Dataset):
     """Training samples whose random choices for sample `index` all come from `rng(index)`, seeded by (seed,
     epoch, index): the same examples whatever the worker count, and on resume. `set_epoch` before each epoch."""
@@ -304,12 +362,23 @@ class TrainDataset(SeededDataset):
         super().__init__(samples, imgsz=imgsz, seed=seed, augment_images=augment_images)
         self.aug = aug or AugmentConfig()
 
+    def _mosaic_now(self) -> bool:
+        # no draw from the RNG without mosaic: runs without it keep their examples bit for bit
+        a = self.aug
+        return a.mosaic_p > 0 and (a.mosaic_epochs is None or self.epoch < a.mosaic_epochs)
+
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.samples[index]
         img = read_rgb(s.path)
         if self.augment_images:
             rng = self.rng(index)
-            img, boxes, classes = augment(img, s.boxes, s.classes, rng=rng, imgsz=self.imgsz, aug=self.aug)
+            if self._mosaic_now() and rng.random() < self.aug.mosaic_p:
+                others = [self.samples[int(i)] for i in rng.integers(0, len(self.samples), size=3)]
+                parts = [(img, s.boxes, s.classes)] + [(read_rgb(o.path), o.boxes, o.classes) for o in others]
+                order = rng.permutation(4)  # this image in any quadrant
+                img, boxes, classes = mosaic([parts[int(i)] for i in order], rng=rng, imgsz=self.imgsz, aug=self.aug)
+            else:
+                img, boxes, classes = augment(img, s.boxes, s.classes, rng=rng, imgsz=self.imgsz, aug=self.aug)
         else:
             img, k, (px, py) = letterbox(img, size_hw=(self.imgsz, self.imgsz))
             boxes = s.boxes * k + np.array([px, py, px, py], np.float32)

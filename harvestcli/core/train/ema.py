@@ -24,8 +24,9 @@ class WeightAverage:
             raise ValueError(f"decay must lie in (0, 1), got {decay}")
         self.decay = decay
         self.updates = updates
-        source = state if state is not None else model.state_dict()
-        self.shadow = {k: v.detach().clone().to(model.state_dict()[k].device) for k, v in source.items()}
+        own = model.state_dict()
+        source = state if state is not None else own
+        self.shadow = {k: v.detach().clone().to(own[k].device) for k, v in source.items()}
 
     def current_decay(self) -> float:
         return min(self.decay, (1 + self.updates) / (10 + self.updates))

@@ -19,6 +19,9 @@
 # ASPP dilations are SPEC's 1, 2, 4 where the detector's are 1, 3, 6, so those kernels start from the detector's
 # and adapt); the mask embedding, mask decoder and branch head start from scratch. Backbone frozen for the first
 # 2/3 of the epochs (--freeze-epochs default), as the thesis freezes its pretrained one.
+# The shipped segmenter started from the from-scratch detector of commit 7195acc (`git show
+# 7195acc:harvestcli/data/lednet_lwnet.pt > det0.pt`, then DETECTOR=det0.pt to rerun it): since issue #25 the
+# bundled detector is itself this segmenter's detection path fine-tuned (scripts/train_default_detector.sh).
 # CPU: THREADS torch threads (default 1) + 1 data worker, bf16 autocast (the shared 2-core machine).
 # Fine-tuning (FINETUNE=N): N more epochs in RUN/finetune, `--init` from RUN's last epoch (every tensor), lr
 # FT_LR (default 2e-4), backbone frozen for the first FT_FREEZE epochs (default N/2).

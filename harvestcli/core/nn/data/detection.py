@@ -258,11 +258,8 @@ def augment(image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, *, rng: n
         hw = np.sqrt((ha * math.cos(t)) ** 2 + (hb * math.sin(t)) ** 2)
         hh = np.sqrt((ha * math.sin(t)) ** 2 + (hb * math.cos(t)) ** 2)
         nb = np.stack([cn[:, 0] - hw, cn[:, 1] - hh, cn[:, 0] + hw, cn[:, 1] + hh], 1)
-        area = (nb[:, 2] - nb[:, 0]) * (nb[:, 3] - nb[:, 1])
-        cb = np.clip(nb, 0, imgsz)
-        cw, ch = cb[:, 2] - cb[:, 0], cb[:, 3] - cb[:, 1]
-        keep = (cw >= aug.min_size) & (ch >= aug.min_size) & (cw * ch >= aug.min_visible * np.maximum(area, 1e-9))
-        boxes, classes = cb[keep].astype(np.float32), classes[keep]
+        boxes, classes = _clip_boxes(nb, classes, region=(0, 0, imgsz, imgsz), min_visible=aug.min_visible,
+                                     min_size=aug.min_size)
     out = jitter_colour(out, rng=rng, aug=aug)
     return out, boxes.reshape(-1, 4).astype(np.float32), classes
 

@@ -134,7 +134,7 @@ def train(
                                                "when the labels box the visible part of fruit cut by the image "
                                                "edge, as tiles cut from larger photos do.")] = 0.4,
     mosaic: Annotated[float, typer.Option("--mosaic", min=0.0, max=1.0, callback=finite, help="lednet: this share "
-                                          "of training images is a mosaic of four photos' (more scenes per step, "
+                                          "of training images is a mosaic of four photos (more scenes per step, "
                                           "fruit at 0.5-1.5x), except in the last --close-mosaic epochs.")] = 0.0,
     close_mosaic: Annotated[int, typer.Option("--close-mosaic", min=0, max=10000, help="With --mosaic: the last N "
                                               "epochs train on single images, as inference sees them.")] = 10,

@@ -272,7 +272,7 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
             for name, file_name in (per_source_inputs or {}).items():
                 given = kw.get(name)
                 if given is not None and (Path(given) / MANIFEST_NAME).is_file():
-                    kw[name] = Path(given) / out.name / file_name
+                    kw[name] = many.earlier_output(Path(given), source) / file_name  # by the source, not the name
             for name in per_source_files:
                 if kw.get(name) is not None:
                     kw[name] = out / Path(kw[name]).name
@@ -306,7 +306,10 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
             if engine == "ray":
                 many.import_ray()  # exit 2 with the install hint, before any work
             paths = many.expand_sources(sources)
-            if len(paths) == 1 and window is None:  # with --window one recording spreads too: DIR/<name>/
+            # one source runs as before, unless --window spreads it or DIR is a many-source run's: DIR/<name>/
+            given_out = kwargs.get(out_param)
+            into_many = given_out is not None and (Path(given_out) / many.MANIFEST_NAME).is_file()
+            if len(paths) == 1 and window is None and not into_many:
                 return fn(source=paths[0], **kwargs)
             return _run_many(command, fn.__module__, paths, kwargs, engine=engine, ray_opts=ray_opts,
                              fail_fast=fail_fast, out_param=out_param, InputError=InputError, window=window)
@@ -360,7 +363,8 @@ def _run_many(command, module, paths, kwargs, *, engine, ray_opts, fail_fast, ou
                                + (f", {totals['skipped']} skipped" if totals["skipped"] else "")
                                + f" → {totals['manifest']}", markup=False)
     if totals["failed"]:
-        first = next(u for u in units if u.status == "failed")
+        first = next(u for u in units if u.given and u.status == "failed")
+        why = first.reason if first.reason and first.reason.startswith(first.source) else f"{first.source}: {first.reason}"
         raise InputError(Path(totals["manifest"]), f"{totals['failed']} of {totals['sources']} sources failed "
-                         f"(first: {first.source}: {first.reason})")
+                         f"(first: {why})")
     return 0

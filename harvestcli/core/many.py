@@ -42,6 +42,9 @@ RAY_INSTALL_HINT = "--engine ray needs Ray: pip install 'harvestcli[cluster]' (o
 # test hook: a path; the first Ray unit to start while it does not exist creates it and kills its worker
 DIE_ONCE_ENV = "HARVEST_TEST_RAY_DIE_ONCE"
 _GLOB_CHARS = set("*?[")
+RESERVED_NAMES = (MANIFEST_NAME, MARKS_DIR, WINDOWS_DIR)  # DIR's own entries: never a source's folder
+NAME_MAX = 120
+STATUSES = ("done", "failed", "skipped", "pending")
 _SETTINGS = frozenset({"parameters", "imgsz", "batch", "workers", "seed", "every", "limit", "max_det", "tile"})
 
 # ---------------------------------------------------------------- sources and names
@@ -78,7 +81,7 @@ def expand_sources(args: Sequence[str | os.PathLike[str]]) -> list[Path]:
         if text.startswith("@") and len(text) > 1:
             listing = Path(text[1:])
             try:
-                lines = listing.read_text(encoding="utf-8").splitlines()
+                lines = listing.read_text(encoding="utf-8-sig").splitlines()  # -sig: Notepad's BOM
             except (OSError, UnicodeDecodeError) as err:
                 raise InputError(listing, f"cannot read the source list ({getattr(err, 'strerror', None) or err})") from err
             entries = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
@@ -95,25 +98,36 @@ def source_name(path: Path) -> str:
     """A source's folder name before it is made unique: its file or folder name without the suffix."""
     p = Path(os.path.abspath(path))
     name = p.name
-    if p.suffix and not p.is_dir():
+    try:
+        folder = p.is_dir()
+    except OSError:  # a name too long for the file system: it fails as a source, named by its stem
+        folder = False
+    if p.suffix and not folder:
         name = p.stem
     return name or "source"
 
 
-def unique_names(sources: Sequence[Path]) -> list[str]:
-    """File-safe folder names, unique (case-insensitively) in the order given, by the frame-stem rule of
-    core/names.py: the first keeps the plain name, later ones get `_2`, `_3`, ..."""
+def source_key(source: str | os.PathLike[str]) -> str:
+    """What identifies a source across runs (a manifest's `path`): its absolute, normalised path."""
+    return os.path.normcase(os.path.abspath(source))
+
+
+def unique_names(sources: Sequence[Path], *, taken: Sequence[str] = ()) -> list[str]:
+    """File-safe folder names, unique (case-insensitively) in the order given and against `taken` (an earlier
+    manifest's names), by the frame-stem rule of core/names.py: the first keeps the plain name, later ones get
+    `_2`, `_3`, ... Leading dots go (no `.`/`..`, no hidden folders), names stop at NAME_MAX characters (room
+    for the suffixes of the run's marker files), and DIR's own entries are never a name."""
     from harvestcli.core.names import file_safe
 
-    taken: set[str] = set()
+    used = {t.lower() for t in taken} | {r.lower() for r in RESERVED_NAMES}
     names = []
     for source in sources:
-        base = file_safe(source_name(source))
+        base = file_safe(source_name(source)).lstrip(".")[:NAME_MAX].rstrip("._-") or "source"
         stem, n = base, 1
-        while stem.lower() in taken or stem.lower() in (MARKS_DIR, WINDOWS_DIR):
+        while stem.lower() in used:
             n += 1
             stem = f"{base}_{n}"
-        taken.add(stem.lower())
+        used.add(stem.lower())
         names.append(stem)
     return names
 
@@ -145,6 +159,7 @@ class Unit:
     reason: str | None = None
     counts: dict[str, Any] = field(default_factory=dict)
     seconds: float | None = None
+    given: bool = True  # False: listed by the earlier manifest of a --resume but not named this time (kept as is)
 
 
 @dataclass
@@ -186,17 +201,18 @@ def run_unit(job: Job, name: str, source: str, resume: bool,
         out = window_out(Path(job.out), name, window[0])
         mark = Path(job.out) / MARKS_DIR / f"{name}.{window[0]}.started"
         options.update(start=window[1], end=window[2])
-    # a retry (Ray restarted a dead worker) resumes what the lost attempt wrote; one that wrote nothing starts fresh
-    retry = (mark.is_file() and mark.read_text(encoding="utf-8").strip() == job.run_id
-             and out.is_dir() and any(out.iterdir()))
-    if not mark.is_file():
-        mark.parent.mkdir(parents=True, exist_ok=True)
-        mark.write_text(job.run_id + "\n", encoding="utf-8")
-    if job.die_once and not os.path.exists(job.die_once):
-        Path(job.die_once).write_text(name + "\n", encoding="utf-8")
-        os._exit(1)  # the test hook: a worker dies on its first unit, once
     t0 = time.perf_counter()
-    try:
+    try:  # the marker too: a folder it cannot be written in fails this unit alone
+        # a retry (Ray restarted a dead worker) resumes what the lost attempt wrote; one that wrote nothing starts
+        # fresh
+        retry = (mark.is_file() and mark.read_text(encoding="utf-8").strip() == job.run_id
+                 and out.is_dir() and any(out.iterdir()))
+        if not mark.is_file():
+            mark.parent.mkdir(parents=True, exist_ok=True)
+            mark.write_text(job.run_id + "\n", encoding="utf-8")
+        if job.die_once and not os.path.exists(job.die_once):
+            Path(job.die_once).write_text(name + "\n", encoding="utf-8")
+            os._exit(1)  # the test hook: a worker dies on its first unit, once
         summary = fn(source=Path(source), out=out, resume=resume or retry, overwrite=job.overwrite and not retry,
                      options=options)
     except HarvestError as err:
@@ -226,58 +242,147 @@ def _one_line(msg: Any) -> str:
 
 
 def read_manifest(out: Path) -> dict[str, Any] | None:
+    """DIR's manifest, or None where there is none; InputError naming it when it is not one harvest writes
+    (unreadable, not JSON, or fields of the wrong kind: its folder names are what --overwrite removes)."""
     path = out / MANIFEST_NAME
-    if not path.is_file():
+    if not os.path.lexists(path):
         return None
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as err:
-        raise InputError(path, f"is not a readable manifest ({err})") from err
-    return data if isinstance(data, dict) else None
+        raise InputError(path, f"is not a readable manifest ({getattr(err, 'strerror', None) or err})") from None
+    problem = _manifest_problem(data)
+    if problem:
+        raise InputError(path, f"is not a harvest manifest ({problem})")
+    return data
+
+
+def _manifest_problem(data: Any) -> str | None:
+    if not isinstance(data, dict):
+        return "not a JSON object"
+    if not isinstance(data.get("command"), str):
+        return "no command"
+    units = data.get("units")
+    if not isinstance(units, list):
+        return "no list of units"
+    for i, e in enumerate(units):
+        if not isinstance(e, dict):
+            return f"unit {i + 1} is not an object"
+        name = e.get("name")
+        if not isinstance(name, str) or not _plain_name(name):
+            return f"unit {i + 1} has no plain folder name"
+        if e.get("out", name) != name:
+            return f"unit {i + 1}'s folder differs from its name"
+        if not isinstance(e.get("source"), str) or not isinstance(e.get("path", ""), str):
+            return f"unit {i + 1} has no source"
+        if e.get("status") not in STATUSES:
+            return f"unit {i + 1} has an unknown status"
+        if not isinstance(e.get("counts") or {}, dict):
+            return f"unit {i + 1}'s counts are not an object"
+    return None
+
+
+def _plain_name(name: str) -> bool:
+    """One path component that names a folder inside DIR (not DIR itself, its parent or DIR's own entries)."""
+    return (bool(name) and name not in (".", "..") and "/" not in name and "\\" not in name and "\0" not in name
+            and name.lower() not in {r.lower() for r in RESERVED_NAMES})
+
+
+def _unit_key(entry: dict[str, Any]) -> str:
+    return entry.get("path") or source_key(entry["source"])
+
+
+def earlier_output(run_dir: Path, source: str | os.PathLike[str]) -> Path:
+    """The folder an earlier many-source run in `run_dir` gave `source` (by its path, not by name: the same
+    name can mean another source in another run); InputError when its manifest lists no run of it."""
+    manifest = read_manifest(run_dir)
+    key = source_key(source)
+    for e in (manifest or {}).get("units", []):
+        if _unit_key(e) == key:
+            return run_dir / e["name"]
+    raise InputError(run_dir / MANIFEST_NAME, f"lists no run of {source}")
 
 
 def _write_manifest(out: Path, job: Job, units: list[Unit], engine: str) -> None:
     from harvestcli.core.atomic import write_json
 
-    by = {s: sum(u.status == s for u in units) for s in ("done", "failed", "skipped", "pending")}
+    by = {s: sum(u.status == s for u in units) for s in STATUSES}
     write_json(out / MANIFEST_NAME, {
         "command": job.command, "engine": engine, "sources": len(units), **by,
-        "units": [{"name": u.name, "source": u.source, "out": u.name, "status": u.status, "reason": u.reason,
-                   "counts": u.counts, "seconds": u.seconds} for u in units],
+        "units": [{"name": u.name, "source": u.source, "path": source_key(u.source), "out": u.name,
+                   "status": u.status, "reason": u.reason, "counts": u.counts, "seconds": u.seconds}
+                  for u in units],
     }, indent=2)
 
 
 def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool, overwrite: bool) -> list[Unit]:
-    """One unit per source, named; with `resume`, the units an earlier manifest lists as done stay done and the
-    others resume their folders. An earlier manifest without --resume or --overwrite is refused (UsageError);
-    with --overwrite its units' folders are removed first."""
+    """The units of a run into `out`, named. Without an earlier manifest: one per source. With one, --resume
+    keeps its units and names (matched by the source's path, in any order): those done stay done (unless their
+    folder is gone), the others resume their folders, and sources it does not list join under names of their
+    own; units it lists that are not named this time stay in it untouched (`given` False). An earlier manifest
+    without --resume or --overwrite is refused, and one of another command with --resume (UsageError); with
+    --overwrite its units' folders are removed first. No source's folder may be a source or hold one: a run
+    into the sources' own folder is refused before anything is written or removed."""
     import shutil
 
     if resume and overwrite:
         raise UsageError("--resume and --overwrite contradict each other")
-    names = unique_names(sources)
-    units = [Unit(name=n, source=str(s)) for n, s in zip(names, sources)]
     old = read_manifest(out)
     if old is not None and not (resume or overwrite):
         raise UsageError(f"{out} already holds the results of an earlier run ({MANIFEST_NAME}): pass --resume to "
                          "continue it, --overwrite to replace it, or choose another --out")
+    if old is not None and resume and old["command"] != command:
+        raise UsageError(f"{out / MANIFEST_NAME} is the manifest of `harvest {old['command']}`, not of "
+                         f"`harvest {command}`: choose another --out")
+    earlier = old["units"] if old is not None and resume else []
+    units = [Unit(name=e["name"], source=e["source"], status=e["status"], reason=e.get("reason"),
+                  counts=dict(e.get("counts") or {}), seconds=e.get("seconds"), given=False) for e in earlier]
+    by_key = {_unit_key(e): u for e, u in zip(earlier, units)}
+    new_sources = [s for s in sources if source_key(s) not in by_key]
+    for s, name in zip(new_sources, unique_names(new_sources, taken=[u.name for u in units])):
+        by_key[source_key(s)] = Unit(name=name, source=str(s))
+        units.append(by_key[source_key(s)])
+    for s in sources:
+        u = by_key[source_key(s)]
+        u.given, u.source = True, str(s)
+    _refuse_sources_inside(out, [u.name for u in units if u.given]
+                           + ([e["name"] for e in old["units"]] if old is not None and overwrite else []), sources)
     if old is not None and overwrite:
-        for entry in old.get("units", []):
-            d = out / str(entry.get("out", ""))
-            if entry.get("out") and d.is_dir() and d.parent == out:
+        for e in old["units"]:
+            d = out / e["name"]
+            if d.is_symlink():
+                d.unlink()  # the link, not what it points to
+            elif d.is_dir():
                 shutil.rmtree(d)
         (out / MANIFEST_NAME).unlink(missing_ok=True)
         shutil.rmtree(out / WINDOWS_DIR, ignore_errors=True)
-    if old is not None and resume:
-        before = {(e.get("name"), e.get("source")): e for e in old.get("units", [])}
+    if resume:
         for u in units:
-            e = before.get((u.name, u.source))
-            if e is not None and e.get("status") == "done":
-                u.status, u.counts, u.seconds = "done", dict(e.get("counts") or {}), e.get("seconds")
-            else:
-                u.resume = (out / u.name).is_dir() or (out / WINDOWS_DIR / u.name).is_dir()  # or its windows
+            if not u.given:
+                continue
+            begun = (out / u.name).is_dir() or (out / WINDOWS_DIR / u.name).is_dir()  # or its windows
+            if u.status == "done" and not (out / u.name).is_dir():
+                u.status = "pending"  # its folder was removed since: run it again
+            u.resume = u.status != "done" and begun
     shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
     return units
+
+
+def _refuse_sources_inside(out: Path, names: Sequence[str], sources: Sequence[Path]) -> None:
+    """UsageError when a source's folder DIR/NAME is a source or holds one (--out the sources' own folder):
+    writing there would mix outputs into a recording, and --overwrite would remove it."""
+    held: dict[str, Path] = {}  # each source and every folder above it -> the source
+    for s in sources:
+        p = Path(os.path.realpath(s))
+        for q in (p, *p.parents):
+            held.setdefault(os.path.normcase(str(q)), Path(s))
+    for name in names:
+        d = out / name
+        inside = held.get(os.path.normcase(os.path.realpath(d)))
+        if inside is not None:
+            what = "is" if os.path.realpath(inside) == os.path.realpath(d) else "holds"
+            raise UsageError(f"--out {out}: {d}, the folder for a source's outputs, {what} the source {inside}; "
+                             "choose another --out")
 
 
 # ---------------------------------------------------------------- engines
@@ -293,8 +398,9 @@ class RayOptions:
 def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: bool = False,
              ray_options: RayOptions | None = None,
              on_unit: Callable[[Unit], None] | None = None) -> dict[str, Any]:
-    """Run every unit not yet done with `engine`, writing DIR/manifest.json as each finishes; returns the
-    manifest's totals. `on_unit(unit)` is told each finished unit (the command prints a line)."""
+    """Run every unit of this run (`given`) not yet done with `engine`, writing DIR/manifest.json as each
+    finishes; returns the totals of this run's units. `on_unit(unit)` is told each finished unit (the command
+    prints a line)."""
     if engine not in ENGINES:
         raise UsageError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if job.window_s is not None and engine != "ray":
@@ -302,7 +408,7 @@ def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: b
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     job.die_once = os.environ.get(DIE_ONCE_ENV) or None
-    todo = [u for u in units if u.status != "done"]
+    todo = [u for u in units if u.given and u.status != "done"]
     for u in todo:
         u.status, u.reason = "pending", None
     _write_manifest(out, job, units, engine)
@@ -323,18 +429,20 @@ def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: b
         else:
             _run_ray(job, tasks, collect, ray_options or RayOptions())
     finally:
-        if fail_fast and any(u.status == "failed" for u in units):
-            for u in units:
+        if fail_fast and any(u.status == "failed" for u in todo):
+            for u in todo:
                 if u.status == "pending":
                     u.status = "skipped"
         _write_manifest(out, job, units, engine)
-    if not any(u.status == "pending" for u in units):
+    if not any(u.status == "pending" for u in todo):
         import shutil
 
         shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
-        shutil.rmtree(out / WINDOWS_DIR, ignore_errors=True)
-    return {s: sum(u.status == s for u in units) for s in ("done", "failed", "skipped", "pending")} | {
-        "sources": len(units), "manifest": str(out / MANIFEST_NAME)}
+        if not any(u.status == "pending" for u in units):
+            shutil.rmtree(out / WINDOWS_DIR, ignore_errors=True)
+    given = [u for u in units if u.given]  # this run's sources (a --resume's manifest may list more)
+    return {s: sum(u.status == s for u in given) for s in STATUSES} | {
+        "sources": len(given), "manifest": str(out / MANIFEST_NAME)}
 
 
 def _run_local(job: Job, tasks: list[Task], collect: Collector) -> None:

@@ -58,6 +58,23 @@ def test_train_rejects_bad_input(tmp_path, run_cli):
     assert code == 3 and "last.pt" in err and "not a harvestcli checkpoint" in err
 
 
+def test_train_refuses_boxes_it_would_drop_and_sizes_that_are_not_the_files(tmp_path, run_cli):
+    data = _tiny(tmp_path / "d", n=2)
+    d = json.loads(data.read_text())
+    d["categories"] = [{"id": 5, "name": "apple"}]  # apples, but not under SPEC's id 1: all would be left out
+    for a in d["annotations"]:
+        a["category_id"] = 5
+    (tmp_path / "d" / "cat5.json").write_text(json.dumps(d))
+    code, _, err = run_cli("train", tmp_path / "d" / "cat5.json", "--out", tmp_path / "r", "--epochs", "1")
+    assert code == 3 and "cat5.json" in err and "no box of category 1" in err and "5 (apple)" in err
+    d = json.loads(data.read_text())
+    d["images"][0]["width"] = 128  # the boxes would be read in pixels the file does not have
+    (tmp_path / "d" / "wh.json").write_text(json.dumps(d))
+    code, _, err = run_cli("train", tmp_path / "d" / "wh.json", "--out", tmp_path / "r", "--epochs", "1")
+    assert code == 3 and "declared 128x64 but the file is 64x64" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r" / "weights").exists()
+
+
 def test_train_mask_only_refuses_what_it_cannot_use(tmp_path, run_cli):
     data = _tiny(tmp_path / "d", n=2)
     code, _, err = run_cli("train", data, "--out", tmp_path / "r", "--model", "dasnet-v2", "--mask-only")

@@ -101,7 +101,7 @@ def load_seed(seed: str | Path):
     apples = [a for a in ds.annotations if a.category_id == 1 and not a.iscrowd]
     if not apples:
         raise InputError(seed, "boxes no apples (the seed needs at least one apple box, category 1)")
-    _check_images(ds, str(seed))
+    _check_images(ds, str(seed), category_ids=[1])
     return merge_datasets([ds])
 
 

@@ -44,7 +44,7 @@ def draw_overlay(image: np.ndarray, *, masks: np.ndarray, semantic: np.ndarray |
     for m, c in zip(masks, cols):
         out[m] = (out[m] * (1 - ALPHA) + c * ALPHA).astype(np.uint8)
     k = width / float(w)
-    size = (int(round(w * k)), int(round(h * k)))
+    size = (max(1, int(round(w * k))), max(1, int(round(h * k))))
     out = cv2.resize(out, size, interpolation=cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
     thick = max(1, int(round(width / 400)))
     scale = max(0.4, width / 1100)

@@ -3,6 +3,7 @@ absolute file names), its images checked to exist, and without --val whole photo
 
 from __future__ import annotations
 
+from harvestcli.core.errors import InputError
 from harvestcli.core.nn.data.detection import merge_datasets, split_by_photo
 from harvestcli.core.records import Dataset
 from harvestcli.core.train.config import TrainConfig
@@ -16,10 +17,20 @@ def _load(paths: list[str], images: str | None = None) -> list[tuple[str, Datase
     return [(p, load_dataset(p, images_dir=images)) for p in paths]
 
 
-def _check_images(ds: Dataset, label: str) -> None:
+def _check_images(ds: Dataset, label: str, *, category_ids: list[int]) -> None:
+    """InputError naming `label` for missing images, a declared size that is not the file's (the boxes are in
+    the declared pixels), or boxes none of which is of a category this run learns (they would all be left out,
+    and the model would learn that there is nothing to find)."""
     from harvestcli.core.io.formats._common import check_images_exist
 
-    check_images_exist(ds, label_file=label)  # names the folders searched; recording frames: use `harvest extract`
+    check_images_exist(ds, label_file=label, sizes=True)  # names the folders searched; frames: `harvest extract`
+    theirs = {a.category_id for a in ds.annotations if not a.iscrowd}
+    semantic = any(im.extra.get("semantic_file") for im in ds.images)  # a segmenter learns its branches too
+    if theirs and not theirs & set(category_ids) and not semantic:
+        names = {c["id"]: c.get("name") for c in ds.categories}
+        shown = ", ".join(f"{c} ({names.get(c) or '?'})" for c in sorted(theirs)[:4])
+        raise InputError(label, f"has no box of category {', '.join(map(str, category_ids))} (apple), the one "
+                         f"harvest train learns; its boxes are of category {shown}")
 
 
 def prepare_data(config: TrainConfig) -> tuple[Dataset, Dataset | None]:
@@ -27,11 +38,11 @@ def prepare_data(config: TrainConfig) -> tuple[Dataset, Dataset | None]:
     (`val_fraction`) are split off (seeded)."""
     trains = _load(config.data, config.images)
     for p, ds in trains:
-        _check_images(ds, p)
+        _check_images(ds, p, category_ids=list(config.category_ids))
     if config.val:
         vals = _load(config.val, config.images)
         for p, ds in vals:
-            _check_images(ds, p)
+            _check_images(ds, p, category_ids=list(config.category_ids))
         return merge_datasets([d for _, d in trains]), merge_datasets([d for _, d in vals])
     tr, va = [], []
     for _, ds in trains:

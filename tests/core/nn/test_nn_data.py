@@ -121,3 +121,11 @@ def test_letterbox_and_inference_shape():
     assert out.shape == (320, 320, 3) and k == pytest.approx(0.5) and (px, py) == (0.0, 40.0)
     assert inference_shape(480, 640, imgsz=640) == (480, 640)
     assert inference_shape(500, 640, imgsz=320) == (256, 320)
+
+
+@pytest.mark.parametrize("hw", [(20, 20000), (20000, 20), (1, 1)])
+def test_letterbox_of_an_extreme_aspect_keeps_at_least_one_pixel_row(hw):
+    img = np.full((*hw, 3), 200, np.uint8)
+    out, k, (px, py) = letterbox(img, size_hw=(384, 384))
+    assert out.shape == (384, 384, 3) and k == pytest.approx(384 / max(hw))
+    assert (out == 200).any()  # the image is there, not only padding

@@ -63,13 +63,20 @@ def safe_relpath(file_name: str) -> str:
     parts = PurePosixPath(norm).parts
     if norm.startswith("/") and "@" not in norm and Path(norm).suffix:
         # an absolute path to a real file: keep its base name
-        base = _UNSAFE_CHARS.sub("_", parts[-1]).strip("_")
-        if base:
+        base = _safe_base(parts[-1])
+        if base != "image":
             return base
     clean = [p for p in parts if p not in ("", "/", ".", "..")]
     if clean and "@" not in norm and all(_SAFE_PART.match(p) for p in clean):
         return "/".join(clean)
-    return _UNSAFE_CHARS.sub("_", file_name).strip("_") or "image"
+    return _safe_base(file_name)
+
+
+def _safe_base(name: str) -> str:
+    """`name` with odd characters made `_`; never empty, never hidden: a name of only such characters
+    (`苹果.jpg` -> `.jpg`) becomes `image.jpg`, a file every reader sees, with its suffix."""
+    base = _UNSAFE_CHARS.sub("_", name).strip("_")
+    return "image" + base if not base or base.startswith(".") else base
 
 
 def output_names(ds: Dataset, *, strip_dir: str | None = None) -> dict[int, str]:

@@ -205,6 +205,10 @@ def _parse_segmentation(seg: Any, *, where: str, path: Path, image: ImageEntry |
             return rle_from_counts(counts, height=int(size[0]), width=int(size[1]))
         if not isinstance(counts, str):
             raise InputError(path, f"{where}: RLE 'counts' must be a string or a list")
+        runs = _compressed_runs(counts)
+        if runs is None or any(r < 0 for r in runs) or sum(runs) != int(size[0]) * int(size[1]):
+            raise InputError(path, f"{where}: RLE 'counts' is not a valid compressed RLE of a "
+                             f"{int(size[1])}x{int(size[0])} mask")
         return {"size": [int(size[0]), int(size[1])], "counts": counts}
     if isinstance(seg, list):
         if image is None:
@@ -215,6 +219,33 @@ def _parse_segmentation(seg: Any, *, where: str, path: Path, image: ImageEntry |
                 raise InputError(path, f"{where}: a polygon needs an even number (>= 6) of coordinates")
         return rle_from_polygons(polys, height=image.height, width=image.width)
     raise InputError(path, f"{where}: 'segmentation' must be an RLE object or a list of polygons")
+
+
+def _compressed_runs(text: str) -> list[int] | None:
+    """The run lengths of COCO's compressed RLE string (the format of its MaskApi rleFrString: 5 bits per
+    character from '0', a continuation bit, a sign bit on the last, each run after the second a difference to
+    the run two before), or None where the string is malformed. pycocotools decodes without checking, and fails
+    later with an error naming no file; this check names it at load."""
+    runs: list[int] = []
+    p, n = 0, len(text)
+    while p < n:
+        x, k, more = 0, 0, True
+        while more:
+            if p >= n:
+                return None  # a value cut off
+            c = ord(text[p]) - 48
+            if not 0 <= c < 64:
+                return None
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p += 1
+            k += 1
+            if not more and c & 0x10:
+                x |= -1 << (5 * k)
+        if len(runs) > 2:
+            x += runs[-2]
+        runs.append(x)
+    return runs
 
 
 def rle_from_counts(counts: list[int], *, height: int, width: int) -> dict[str, Any]:
@@ -294,7 +325,7 @@ def dataset_from_dict(data: Any, *, path: Path) -> Dataset:
             raise InputError(path, f"images[{i}]: duplicate image id {im.id}")
         by_id[im.id] = im
     cats = data.get("categories")
-    if cats is None:
+    if cats is None or cats == []:  # none given: SPEC's (1 apple, 2 branch)
         categories = [dict(c) for c in CATEGORIES]
     else:
         if not isinstance(cats, list) or not all(isinstance(c, dict) and "id" in c for c in cats):

@@ -173,9 +173,8 @@ def letterbox(image: np.ndarray, *, size_hw: tuple[int, int]) -> tuple[np.ndarra
 
     h, w = image.shape[:2]
     k, px, py = letterbox_params(h, w, size_hw=size_hw)
-    m = np.array([[k, 0, px - 0.5 + 0.5 * k], [0, k, py - 0.5 + 0.5 * k]], dtype=np.float64)
     interp = cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR
-    nw, nh = int(round(w * k)), int(round(h * k))
+    nw, nh = max(1, int(round(w * k))), max(1, int(round(h * k)))  # a 20000x20 image keeps one row
     if (nw, nh) == (w, h):
         resized = image
     else:
@@ -183,7 +182,6 @@ def letterbox(image: np.ndarray, *, size_hw: tuple[int, int]) -> tuple[np.ndarra
     out = np.full((size_hw[0], size_hw[1], 3), PAD_VALUE, np.uint8)
     x0, y0 = int(round(px)), int(round(py))
     out[y0:y0 + nh, x0:x0 + nw] = resized[: size_hw[0] - y0, : size_hw[1] - x0]
-    del m
     return out, k, (float(x0), float(y0))
 
 

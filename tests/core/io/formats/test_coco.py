@@ -41,6 +41,9 @@ def test_round_trip_masks_bit_exact(tmp_path):
         ({"score": float("nan")}, r"annotations\[0\]: 'score'"),
         ({"image_id": 9}, r"annotations\[0\]: image_id 9"),
         ({"segmentation": {"size": [4, 4], "counts": "0"}}, r"mask size 4x4 differs"),
+        ({"segmentation": {"size": [8, 10], "counts": "!!!!garbage"}}, r"not a valid compressed RLE of a 10x8"),
+        ({"segmentation": {"size": [8, 10], "counts": "52"}}, r"not a valid compressed RLE"),  # 5 + 2 != 80
+        ({"segmentation": {"size": [8, 10], "counts": "a"}}, r"not a valid compressed RLE"),  # a value cut off
         ({"bbox": [0, 0, 1]}, r"'bbox' must be"),
     ],
 )
@@ -107,3 +110,13 @@ def test_resolve_image_file_accepts_backslashes(tmp_path, where):
     (tmp_path / where / "sub/x.jpg").write_bytes(b"")
     assert resolve_image_file(tmp_path, "sub\\x.jpg") == tmp_path / where / "sub/x.jpg"
     assert resolve_image_file(tmp_path, "sub\\y.jpg") == tmp_path / "sub\\y.jpg"  # nowhere: the plain path
+
+
+def test_an_empty_category_list_means_specs_categories(tmp_path):
+    data = _ds()
+    data["categories"] = []
+    ds = load_coco(_write(tmp_path, data))
+    assert [(c["id"], c["name"]) for c in ds.categories][:2] == [(1, "apple"), (2, "branch")]
+    data["annotations"][0]["category_id"] = 7
+    with pytest.raises(InputError, match="category_id 7 is not among"):
+        load_coco(_write(tmp_path, data))

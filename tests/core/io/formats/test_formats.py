@@ -131,6 +131,8 @@ def test_detect_empty_folder_and_missing(tmp_path):
         ("/camera/color/image_raw@1700000000123456789", "camera_color_image_raw_1700000000123456789"),
         ("../up/c.png", "up/c.png"),
         ("/abs/d.png", "d.png"),
+        ("苹果.jpg", "image.jpg"),  # only odd characters: a visible name with its suffix, not '.jpg'
+        ("/photos/梨.jpg", "image.jpg"),
     ],
 )
 def test_safe_relpath(name, rel):
@@ -141,6 +143,9 @@ def test_output_names_unique_by_stem():
     ds = Dataset(images=[ImageEntry(id=1, file_name="a.png", width=1, height=1),
                          ImageEntry(id=2, file_name="a.jpg", width=1, height=1)], annotations=[])
     assert output_names(ds) == {1: "a.png", 2: "a_2.jpg"}
+    ds = Dataset(images=[ImageEntry(id=1, file_name="苹果.jpg", width=1, height=1),
+                         ImageEntry(id=2, file_name="梨.jpg", width=1, height=1)], annotations=[])
+    assert output_names(ds) == {1: "image.jpg", 2: "image_2.jpg"}
 
 
 def test_polygon_trace_is_exact_on_random_masks():

@@ -17,6 +17,7 @@ except ImportError:  # pragma: no cover
 
 from harvestcli import __version__
 from harvestcli.core.errors import HarvestError, InputError
+from harvestcli.core.paths import replacing_outputs
 
 # A write the system refused for want of room (full disk, `ulimit -f`, quota): a known failure (exit 4), not bad
 # input.
@@ -146,8 +147,12 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     debug = os.environ.get("HARVEST_DEBUG", "") not in ("", "0")
     try:
-        result = app(args=argv, prog_name="harvest", standalone_mode=False)
-        return int(result) if isinstance(result, int) else 0
+        with replacing_outputs():  # an --overwrite that fails puts the earlier outputs back
+            result = app(args=argv, prog_name="harvest", standalone_mode=False)
+            code = int(result) if isinstance(result, int) else 0
+            if code:
+                raise typer.Exit(code)
+        return code
     except typer.Exit as err:
         return err.exit_code
     except typer.Abort:

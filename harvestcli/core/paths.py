@@ -5,16 +5,23 @@ that does not exist yet is fine when the nearest existing ancestor is a folder (
 
 `claim_output_dir` / `claim_output_file` add the one rule every writing command follows (SPEC §3): an output that
 already holds results is never replaced silently. `--resume` continues it, `--overwrite` replaces it (a folder's
-earlier outputs, and only those, are removed first, so none goes stale), and otherwise the command refuses
+earlier outputs, and only those, are taken out first, so none goes stale), and otherwise the command refuses
 (UsageError, exit 2). An empty folder or an empty file holds no results.
+
+Inside `replacing_outputs()` (cli.main runs every command in one, core/many.py every source) the earlier outputs
+are not removed at once but moved into DIR/.replaced/: they go when the command succeeds, and come back (the new
+run's outputs removed) when it fails, so a replacement that stops on bad input loses nothing. Outside one they
+are removed at once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import stat
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from harvestcli.core.errors import InputError, UsageError
@@ -113,12 +120,103 @@ def claim_output_dir(path: str | os.PathLike[str], command: str, *, resume: bool
         more = f" and {len(results) - 3} more" if len(results) > 3 else ""
         raise _refusal(f"{p} already holds the results of an earlier run ({shown}{more})",
                        resumable=resumable, option=option)
-    for f in found:
-        if f.is_dir() and not f.is_symlink():
-            shutil.rmtree(f)
-        else:
-            f.unlink(missing_ok=True)
+    if _FRAMES:
+        _hold(p, found, patterns)
+    else:
+        for f in found:
+            _remove(f)
     return p
+
+
+def _remove(f: Path) -> None:
+    if f.is_dir() and not f.is_symlink():
+        shutil.rmtree(f)
+    else:
+        f.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------- replacing without losing
+
+HELD_NAME = ".replaced"  # DIR/.replaced/: the earlier outputs an --overwrite run replaces, until it succeeds
+
+
+@dataclass
+class _Held:
+    folder: Path  # the output folder
+    patterns: tuple[str, ...]  # what its command writes (the new run's outputs, removed if it fails)
+    names: list[str]  # what was moved into folder/HELD_NAME
+
+
+_FRAMES: list[list[_Held]] = []
+
+
+@contextlib.contextmanager
+def replacing_outputs() -> Iterator[None]:
+    """Run a command in it: the outputs its --overwrite claims are held (DIR/.replaced/) while it runs, removed
+    when it ends normally, put back when it raises (a HarvestError, a bug; not Ctrl-C, after which the new,
+    resumable run stays, as a resume expects)."""
+    frame: list[_Held] = []
+    _FRAMES.append(frame)
+    try:
+        yield
+    except KeyboardInterrupt:
+        _release(frame)
+        raise
+    except BaseException as err:
+        code = err.code if isinstance(err, SystemExit) else getattr(err, "exit_code", 1)  # click's Exit too
+        if code in (0, None):
+            _release(frame)
+        else:
+            _restore(frame)
+        raise
+    else:
+        _release(frame)
+    finally:
+        _FRAMES.remove(frame)
+
+
+def _held_now(folder: Path) -> _Held | None:
+    return next((h for frame in _FRAMES for h in frame if h.folder == folder), None)
+
+
+def _hold(folder: Path, found: list[Path], patterns: tuple[str, ...]) -> None:
+    held_dir = folder / HELD_NAME
+    entry = _held_now(folder)
+    if entry is None:
+        if os.path.lexists(held_dir):  # left by a replacement that was killed: this one replaces it too
+            _remove(held_dir)
+        held_dir.mkdir()
+        entry = _Held(folder=folder, patterns=patterns, names=[])
+        _FRAMES[-1].append(entry)
+    else:
+        entry.patterns = tuple(dict.fromkeys(entry.patterns + patterns))
+    for f in found:
+        if os.path.lexists(held_dir / f.name):
+            _remove(f)
+        else:
+            os.replace(f, held_dir / f.name)  # the same file system: a rename, no copy
+            entry.names.append(f.name)
+
+
+def _release(frame: list[_Held]) -> None:
+    for h in frame:
+        shutil.rmtree(h.folder / HELD_NAME, ignore_errors=True)
+
+
+def _restore(frame: list[_Held]) -> None:
+    for h in reversed(frame):
+        held_dir = h.folder / HELD_NAME
+        if not held_dir.is_dir():
+            continue
+        try:
+            for f in sorted({hit for pat in h.patterns for hit in h.folder.glob(pat)}):
+                if f != held_dir:
+                    _remove(f)  # the failed run's outputs
+            for name in h.names:
+                os.replace(held_dir / name, h.folder / name)
+            held_dir.rmdir()
+        except OSError:
+            pass  # what could not come back stays in DIR/.replaced/, not lost
 
 
 def claim_output_file(path: str | os.PathLike[str], *, resume: bool = False, overwrite: bool = False,

@@ -190,3 +190,79 @@ def test_demo_twice_refuses_then_overwrite_replaces(run_cli, tmp_path, monkeypat
     code, _, err = run_cli("demo", "--out", out, "--no-progress", "--device", "cpu", "--overwrite")
     assert code == 0, err
     assert (out / "report.html").is_file()
+
+
+@pytest.mark.parametrize("command", [c for c in WRITERS if c != "synth"])  # synth needs no input: it would succeed
+def test_an_overwrite_that_fails_on_bad_input_keeps_the_earlier_results(run_cli, tmp_path, command):
+    """--overwrite moves the earlier outputs aside (DIR/.replaced/) and puts them back when the run fails."""
+    args, earlier, _ = _cases(tmp_path)[command]
+    out = tmp_path / "out"
+    if command in ("convert", "evaluate"):  # their case's empty data set is good input
+        (tmp_path / "bad.json").write_text('{"images": [')
+        args = [tmp_path / "bad.json" if a == tmp_path / "in.json" and i == 1 else a for i, a in enumerate(args)]
+
+    def state():
+        return (sorted((str(p), p.is_dir() or p.read_text()) for p in out.rglob("*")),
+                earlier.is_dir() or earlier.read_text())
+
+    before = state()
+    code, _, err = run_cli(*args, "--overwrite")
+    assert code not in (0, 1), err  # bad input, not a bug
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert state() == before
+    assert not (out / ".replaced").exists()
+
+
+def test_replacing_outputs_removes_the_held_results_on_success_and_keeps_the_new_run_after_ctrl_c(tmp_path):
+    from harvestcli.core.errors import InputError
+    from harvestcli.core.paths import claim_output_dir, replacing_outputs
+
+    out = tmp_path / "det"
+    out.mkdir()
+
+    def earlier():
+        (out / "predictions.json").write_text("old")
+        (out / "overlays").mkdir(exist_ok=True)
+        (out / "overlays" / "a.jpg").write_text("old")
+        (out / "notes.txt").write_text("mine")
+
+    earlier()
+    (out / ".replaced").mkdir()  # left by a replacement that was killed
+    (out / ".replaced" / "stale").write_text("x")
+    with pytest.raises(InputError):
+        with replacing_outputs():
+            claim_output_dir(out, "detect", overwrite=True)
+            assert sorted(p.name for p in out.iterdir()) == [".replaced", "notes.txt"]
+            (out / "predictions.part.jsonl").write_text("new, half")
+            raise InputError(tmp_path / "x.jpg", "truncated")
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "overlays", "predictions.json"]
+    assert (out / "predictions.json").read_text() == "old" and (out / "overlays" / "a.jpg").is_file()
+    with replacing_outputs():
+        claim_output_dir(out, "detect", overwrite=True)
+        (out / "predictions.json").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "predictions.json"]
+    assert (out / "predictions.json").read_text() == "new"
+    earlier()
+    with pytest.raises(KeyboardInterrupt):
+        with replacing_outputs():
+            claim_output_dir(out, "detect", overwrite=True)
+            (out / "predictions.part.jsonl").write_text("new, half")
+            raise KeyboardInterrupt
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "predictions.part.jsonl"]  # --resume goes on
+
+
+def test_a_many_source_overwrite_keeps_the_earlier_outputs_of_a_source_that_now_fails(run_cli, tmp_path):
+    import shutil
+
+    samples = Path(__file__).resolve().parents[2] / "samples"
+    folder, bag = samples / "synth", tmp_path / "b.bag"
+    shutil.copyfile(samples / "synth_ros1" / "recording.bag", bag)
+    out = tmp_path / "o"
+    assert run_cli("extract", folder, bag, "--out", out, "--no-progress", "--limit", "1")[0] == 0
+    kept = (out / "b" / "images.json").read_text()
+    bag.write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 64)  # the bag is broken since
+    code, _, err = run_cli("extract", folder, bag, "--out", out, "--no-progress", "--limit", "2", "--overwrite")
+    assert code == 3, err
+    assert (out / "b" / "images.json").read_text() == kept and not (out / "b" / ".replaced").exists()
+    m = json.loads((out / "manifest.json").read_text())
+    assert [u["status"] for u in m["units"]] == ["done", "failed"] and m["units"][0]["counts"]["frames"] == 2

@@ -243,7 +243,7 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
     import typing
 
     def deco(fn):
-        from harvestcli.core import many
+        from harvestcli.core import many, many_ray
 
         hints = typing.get_type_hints(fn, include_extras=True)
         sig = inspect.signature(fn)
@@ -293,7 +293,7 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
         def wrapper(**kwargs):
             sources = kwargs.pop("sources")
             engine = kwargs.pop("engine")
-            ray_opts = many.RayOptions(address=kwargs.pop("ray_address"), workers=kwargs.pop("ray_workers"),
+            ray_opts = many_ray.RayOptions(address=kwargs.pop("ray_address"), workers=kwargs.pop("ray_workers"),
                                        threads_per_worker=kwargs.pop("threads_per_worker"))
             fail_fast = kwargs.pop("fail_fast")
             window = kwargs.pop("window", None)
@@ -304,7 +304,7 @@ def many_sources(command: str, *, out_param: str = "out", per_source_files: tupl
                 raise UsageError(f"--engine must be one of {', '.join(many.ENGINES)}, got {engine!r}")
             check_window_options(command, window, engine=engine, options=kwargs)
             if engine == "ray":
-                many.import_ray()  # exit 2 with the install hint, before any work
+                many_ray.import_ray()  # exit 2 with the install hint, before any work
             paths = many.expand_sources(sources)
             # one source runs as before, unless --window spreads it or DIR is a many-source run's: DIR/<name>/
             given_out = kwargs.get(out_param)

@@ -8,8 +8,8 @@ The work unit is one source. `run_many` runs the units with an engine:
 - `ray`: the units are spread over Ray actors (a local Ray, or a cluster with `address`), each actor loading the
   model once and running the same unit function, so each source's folder holds the same bytes as with `local`.
   An actor that dies is restarted and its unit retried by Ray; the retry resumes the unit's folder (the
-  commands' own frame-level --resume), so no frame is lost or written twice. Ray is imported only here, only
-  for this engine.
+  commands' own frame-level --resume), so no frame is lost or written twice. That engine is core/many_ray.py,
+  imported (with Ray) only for it.
 
 A long recording can be cut into windows of frames (`Job.window_s`, --window): each window is a unit of its own
 for the engine, and the driver merges a source's windows into its folder (core/many_windows.py).
@@ -33,12 +33,13 @@ from pathlib import Path
 from typing import Any
 
 from harvestcli.core.errors import HarvestError, InputError, UsageError
+from harvestcli.core.many_ray import RayOptions, one_line, run_ray
 from harvestcli.core.many_windows import WINDOWS_DIR, Collector, Task, plan_tasks, window_out
+from harvestcli.core.paths import replacing_outputs
 
 MANIFEST_NAME = "manifest.json"
 MARKS_DIR = ".many"  # DIR/.many/<name>.started: a unit that began in this run (a Ray retry resumes it)
 ENGINES = ("local", "ray")
-RAY_INSTALL_HINT = "--engine ray needs Ray: pip install 'harvestcli[cluster]' (or pip install ray)"
 # test hook: a path; the first Ray unit to start while it does not exist creates it and kills its worker
 DIE_ONCE_ENV = "HARVEST_TEST_RAY_DIE_ONCE"
 _GLOB_CHARS = set("*?[")
@@ -213,18 +214,19 @@ def run_unit(job: Job, name: str, source: str, resume: bool,
         if job.die_once and not os.path.exists(job.die_once):
             Path(job.die_once).write_text(name + "\n", encoding="utf-8")
             os._exit(1)  # the test hook: a worker dies on its first unit, once
-        summary = fn(source=Path(source), out=out, resume=resume or retry, overwrite=job.overwrite and not retry,
-                     options=options)
+        with replacing_outputs():  # an --overwrite of this source that fails puts its earlier outputs back
+            summary = fn(source=Path(source), out=out, resume=resume or retry,
+                         overwrite=job.overwrite and not retry, options=options)
     except HarvestError as err:
-        return {"status": "failed", "reason": _one_line(err), "counts": {}, "seconds": _secs(t0)}
+        return {"status": "failed", "reason": one_line(err), "counts": {}, "seconds": _secs(t0)}
     except OSError as err:
         where = f"{err.filename}: " if getattr(err, "filename", None) else ""
-        return {"status": "failed", "reason": _one_line(f"{where}{err.strerror or err}"), "counts": {},
+        return {"status": "failed", "reason": one_line(f"{where}{err.strerror or err}"), "counts": {},
                 "seconds": _secs(t0)}
     except Exception as err:  # noqa: BLE001 - one bad source must not stop the others; named in the manifest
         if os.environ.get("HARVEST_DEBUG", "") not in ("", "0"):
             raise  # the traceback, as for one source
-        return {"status": "failed", "reason": _one_line(f"{type(err).__name__}: {err}"), "counts": {},
+        return {"status": "failed", "reason": one_line(f"{type(err).__name__}: {err}"), "counts": {},
                 "seconds": _secs(t0)}
     mark.unlink(missing_ok=True)
     counts = {k: v for k, v in (summary or {}).items()
@@ -233,12 +235,17 @@ def run_unit(job: Job, name: str, source: str, resume: bool,
     return {"status": "done", "reason": None, "counts": counts, "seconds": _secs(t0)}
 
 
+def run_unit_in_worker(job: Job, name: str, source: str, resume: bool,
+                       window: tuple[int, float | None, float | None] | None = None) -> dict[str, Any]:
+    """`run_unit` in a Ray worker process, whose models are kept for its whole life (`shared`)."""
+    global _SHARED
+    if _SHARED is None:
+        _SHARED = {}
+    return run_unit(job, name, source, resume, window)
+
+
 def _secs(t0: float) -> float:
     return round(time.perf_counter() - t0, 3)
-
-
-def _one_line(msg: Any) -> str:
-    return " ".join(str(msg).split())
 
 
 def read_manifest(out: Path) -> dict[str, Any] | None:
@@ -328,6 +335,8 @@ def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool
     if resume and overwrite:
         raise UsageError("--resume and --overwrite contradict each other")
     old = read_manifest(out)
+    if old is not None and not (resume or overwrite) and _never_started(old, out):
+        old = None  # a run that stopped before its first source (Ray not reached, a bad option): nothing to keep
     if old is not None and not (resume or overwrite):
         raise UsageError(f"{out} already holds the results of an earlier run ({MANIFEST_NAME}): pass --resume to "
                          "continue it, --overwrite to replace it, or choose another --out")
@@ -348,7 +357,10 @@ def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool
     _refuse_sources_inside(out, [u.name for u in units if u.given]
                            + ([e["name"] for e in old["units"]] if old is not None and overwrite else []), sources)
     if old is not None and overwrite:
+        mine = {u.name for u in units}
         for e in old["units"]:
+            if e["name"] in mine:
+                continue  # that unit replaces its own outputs (and keeps them if it fails)
             d = out / e["name"]
             if d.is_symlink():
                 d.unlink()  # the link, not what it points to
@@ -366,6 +378,11 @@ def plan_units(sources: Sequence[Path], out: Path, *, command: str, resume: bool
             u.resume = u.status != "done" and begun
     shutil.rmtree(out / MARKS_DIR, ignore_errors=True)
     return units
+
+
+def _never_started(manifest: dict[str, Any], out: Path) -> bool:
+    return all(e["status"] == "pending" and not os.path.lexists(out / e["name"]) for e in manifest["units"]) and \
+        not os.path.lexists(out / WINDOWS_DIR)
 
 
 def _refuse_sources_inside(out: Path, names: Sequence[str], sources: Sequence[Path]) -> None:
@@ -386,13 +403,6 @@ def _refuse_sources_inside(out: Path, names: Sequence[str], sources: Sequence[Pa
 
 
 # ---------------------------------------------------------------- engines
-
-
-@dataclass
-class RayOptions:
-    address: str | None = None
-    workers: int | None = None
-    threads_per_worker: int = 1
 
 
 def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: bool = False,
@@ -427,7 +437,7 @@ def run_many(job: Job, units: list[Unit], *, engine: str = "local", fail_fast: b
         if engine == "local":
             _run_local(job, tasks, collect)
         else:
-            _run_ray(job, tasks, collect, ray_options or RayOptions())
+            run_ray(job, tasks, collect, ray_options or RayOptions(), runner=run_unit_in_worker)
     finally:
         if fail_fast and any(u.status == "failed" for u in todo):
             for u in todo:
@@ -454,109 +464,3 @@ def _run_local(job: Job, tasks: list[Task], collect: Collector) -> None:
                 return
     finally:
         _SHARED = saved
-
-
-def import_ray():
-    """The `ray` module, or UsageError (exit 2) saying how to install it."""
-    try:
-        import ray  # noqa: PLC0415 - the optional extra, only for --engine ray
-    except ImportError:
-        raise UsageError(RAY_INSTALL_HINT) from None
-    return ray
-
-
-class _Worker:
-    """A Ray actor: holds the models its units load (`shared`) for its whole life."""
-
-    def __init__(self, threads: int) -> None:
-        global _SHARED
-        _SHARED = {}
-        self.threads = threads
-        os.environ["OMP_NUM_THREADS"] = str(threads)  # torch, when a unit imports it, starts with these
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-    def run(self, job: Job, name: str, source: str, resume: bool,
-            window: tuple[int, float | None, float | None] | None = None) -> dict[str, Any]:
-        import sys
-
-        if "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(self.threads)
-        return run_unit(job, name, source, resume, window)
-
-
-def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """HarvestError at once for a HOST:PORT (or ray://HOST:PORT) nothing listens on: Ray itself retries for
-    minutes, printing warnings. `auto` is left to Ray (it fails fast when no cluster runs here)."""
-    import socket
-
-    hostport = address.split("://", 1)[-1]
-    if address == "auto" or ":" not in hostport:
-        return
-    host, _, port = hostport.rpartition(":")
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
-    except (OSError, ValueError) as err:
-        raise HarvestError(f"cannot reach Ray at {address}: {getattr(err, 'strerror', None) or err}") from None
-
-
-def _run_ray(job: Job, todo: list[Task], collect: Collector, opts: RayOptions) -> None:
-    import logging
-
-    ray = import_ray()
-    from harvestcli.core.cores import usable_cores
-
-    threads = max(1, opts.threads_per_worker)
-    started = False
-    if not ray.is_initialized():
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                                  "logging_level": logging.ERROR, "configure_logging": True}
-        if opts.address:
-            _check_reachable(opts.address)
-            kwargs["address"] = opts.address
-        else:
-            kwargs["num_cpus"] = max(usable_cores(), (opts.workers or 1) * threads)
-        try:
-            ray.init(**kwargs)
-        except Exception as err:  # noqa: BLE001 - a cluster that cannot be reached: one line
-            raise HarvestError(f"cannot start or join Ray{' at ' + opts.address if opts.address else ''}: "
-                               f"{_one_line(err)}") from None
-        started = True
-    try:
-        n_cpus = int(ray.cluster_resources().get("CPU", 1))
-        n_workers = opts.workers or max(1, n_cpus // threads)
-        n_workers = max(1, min(n_workers, len(todo)))
-        if not todo:
-            return
-        Worker = ray.remote(num_cpus=threads, max_restarts=3, max_task_retries=3)(_Worker)
-        actors = [Worker.remote(threads) for _ in range(n_workers)]
-        queue = list(todo)
-        running: dict[Any, tuple[Task, Any]] = {}
-
-        def submit(actor: Any) -> None:
-            while queue and not collect.wanted(queue[0]):
-                queue.pop(0)  # a window of a source that already failed
-            if queue:
-                t = queue.pop(0)
-                running[actor.run.remote(job, t.unit.name, t.unit.source, t.resume, t.window)] = (t, actor)
-
-        for actor in actors:
-            submit(actor)
-        stop = False
-        while running:
-            ready, _ = ray.wait(list(running), num_returns=1)
-            ref = ready[0]
-            t, actor = running.pop(ref)
-            try:
-                result = ray.get(ref)
-            except Exception as err:  # noqa: BLE001 - a worker lost for good: the unit failed
-                result = {"status": "failed", "reason": _one_line(f"Ray worker lost: {err}")[:300], "counts": {},
-                          "seconds": None}
-            if collect.done(t, result):
-                stop = True
-            if not stop:
-                submit(actor)
-        for actor in actors:
-            ray.kill(actor)
-    finally:
-        if started:
-            ray.shutdown()

@@ -118,7 +118,7 @@ def cut(times: list[int], window_s: float, *, start: float | None, end: float | 
     message that starts a batch of the whole run (its index a multiple of `batch`), so every window runs the
     batches the whole run runs (a network's float sums depend on what is batched together). The first window
     keeps `start` and the last `end` as given (None: open), so together they read the whole selection."""
-    step = max(1, int(round(window_s * 1e9)))
+    step = max(1, int(round(min(window_s, 1e9) * 1e9)))  # 1e9 s (31 years) is one window: no int overflow
     lo = int(round(start * 1e9)) if start is not None else 0
     batch = max(1, batch)
     edges: list[int] = []

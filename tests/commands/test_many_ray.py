@@ -53,6 +53,25 @@ def test_an_address_nothing_listens_on_fails_at_once(run_cli, tmp_path):
     assert code == 4 and "cannot reach Ray" in err and len(err.strip().splitlines()) == 1
 
 
+def test_an_address_that_answers_but_is_no_ray_fails_at_once(run_cli, tmp_path):
+    """Ray would retry such a port for minutes, printing warnings (a web server here)."""
+    import http.server
+    import threading
+
+    class Quiet(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        code, _, err = run_cli("extract", *SOURCES, "--out", tmp_path / "o", "--engine", "ray", "--ray-address",
+                               f"127.0.0.1:{server.server_address[1]}")
+    finally:
+        server.shutdown()
+    assert code == 4 and "not as a Ray cluster" in err and len(err.strip().splitlines()) == 1
+
+
 def test_ray_gives_the_bytes_of_local(local_ray, local_run, run_cli, tmp_path):
     out, local = local_run / "o", local_run / "local"
     code, stdout, err = _detect(run_cli, local_run, "--json")
@@ -83,3 +102,15 @@ def test_a_worker_killed_mid_run_is_retried_with_the_same_outputs(local_ray, loc
     local.pop("manifest.json")
     assert got == local
     assert [u["status"] for u in units(local_run / "x")] == ["done"] * 3
+
+
+def test_more_than_the_cluster_holds_is_refused_or_capped_not_waited_for(local_ray, local_run, run_cli):
+    """Actors hold their CPUs until the run ends: one bigger than every node, or more than the nodes hold, would
+    wait for ever. The refused run left only pending units, so the rerun needs no --resume."""
+    code, _, err = _detect(run_cli, local_run, "--threads-per-worker", "4")
+    assert code == 2 and "more than any Ray node has CPUs (2)" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli("detect", *SOURCES, "--out", local_run / "o", "--no-progress", "--limit", "2", "--engine",
+                           "ray", "--ray-workers", "3", "--threads-per-worker", "1")
+    assert code == 0, err
+    for name in NAMES:
+        assert tree(local_run / "o" / name) == tree(local_run / "local" / name)

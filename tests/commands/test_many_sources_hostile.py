@@ -12,15 +12,7 @@ from pathlib import Path
 import pytest
 
 from tests.commands.conftest import tree
-
-SAMPLES = Path(__file__).resolve().parents[2] / "samples"
-FOLDER = SAMPLES / "synth"
-ROS1 = SAMPLES / "synth_ros1" / "recording.bag"
-ROS2 = SAMPLES / "synth_ros2" / "recording"
-
-
-def manifest(out: Path) -> dict:
-    return json.loads((out / "manifest.json").read_text())
+from tests.commands.test_many_sources import FOLDER, ROS1, ROS2, manifest
 
 
 def test_names_stay_inside_dir_and_off_its_own_entries():
@@ -128,15 +120,20 @@ def test_a_manifest_of_the_wrong_shape_is_named_and_nothing_is_removed(run_cli, 
     assert (out / "a").is_dir() and sorted(p.name for p in tmp_path.iterdir()) == ["o"]
 
 
-def test_overwrite_removes_a_linked_folder_as_a_link(run_cli, tmp_path):
-    out, elsewhere = tmp_path / "o", tmp_path / "elsewhere"
+def test_overwrite_of_a_linked_folder_writes_through_the_link(run_cli, tmp_path):
+    """A source's folder that is a link to another disk stays one: its outputs are replaced there (an internal
+    error before), and a folder of a unit no longer named is unlinked, its target left alone."""
+    out, elsewhere, other = tmp_path / "o", tmp_path / "elsewhere", tmp_path / "other"
     assert run_cli("extract", ROS1, FOLDER, "--out", out, "--no-progress", "--limit", "1")[0] == 0
     shutil.move(out / "synth", elsewhere)
     os.symlink(elsewhere, out / "synth")
-    code, _, err = run_cli("extract", ROS1, FOLDER, "--out", out, "--no-progress", "--limit", "1", "--overwrite")
+    shutil.move(out / "recording", other)
+    os.symlink(other, out / "recording")
+    code, _, err = run_cli("extract", FOLDER, "--out", out, "--no-progress", "--limit", "2", "--overwrite")
     assert code == 0, err
-    assert (elsewhere / "images.json").is_file()  # the link's target kept
-    assert (out / "synth").is_dir() and not (out / "synth").is_symlink()
+    assert (out / "synth").is_symlink() and json.loads((elsewhere / "images.json").read_text())
+    assert len(list((elsewhere / "color").rglob("*.png"))) == 2  # the new run's, through the link
+    assert not os.path.lexists(out / "recording") and (other / "images.json").is_file()
 
 
 def test_one_source_into_a_many_source_dir_keeps_its_layout(run_cli, tmp_path):
@@ -172,3 +169,17 @@ def test_a_bom_in_the_source_list_is_not_part_of_the_first_path(run_cli, tmp_pat
     code, _, err = run_cli("extract", f"@{listing}", "--out", tmp_path / "o", "--no-progress", "--limit", "1")
     assert code == 0, err
     assert [u["source"] for u in manifest(tmp_path / "o")["units"]] == [str(ROS1), str(FOLDER)]
+
+
+def test_a_run_that_stopped_before_its_first_source_does_not_block_the_rerun(run_cli, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "manifest.json").write_text(json.dumps({"command": "extract", "units": [
+        {"name": "recording", "source": str(ROS1), "status": "pending"},
+        {"name": "synth", "source": str(FOLDER), "status": "pending"}]}))
+    code, _, err = run_cli("extract", ROS1, FOLDER, "--out", out, "--no-progress", "--limit", "1")
+    assert code == 0, err
+    (out / "manifest.json").write_text(json.dumps({"command": "extract", "units": [
+        {"name": "recording", "source": str(ROS1), "status": "pending"}]}))  # a unit folder exists: results
+    code, _, err = run_cli("extract", ROS1, FOLDER, "--out", out, "--no-progress", "--limit", "1")
+    assert code == 2 and "--resume" in err

@@ -33,6 +33,7 @@ def test_windows_are_half_open_on_batch_starts_and_keep_the_runs_own_start_and_e
     assert cut(TIMES, 0.1, start=None, end=None, batch=3) == [(None, 0.3), (0.3, None)]
     assert cut(TIMES[1:], 0.1, start=0.05, end=0.35) == [(0.05, 0.2), (0.2, 0.3), (0.3, 0.35)]
     assert cut(TIMES, 0.2, start=None, end=None, batch=4) == [(None, None)]  # one batch: whole
+    assert cut(TIMES, 1e300, start=None, end=None) == [(None, None)]  # longer than any recording: no overflow
     assert cut([0, 0, 0, 0], 0.001, start=None, end=None) == [(None, None)]  # one stamp: no edge between
     times = list(range(0, 7_200 * 10**9, 10**8))  # 2 hours at 10 frames/s: every edge back to the same ns
     edges = cut(times, 0.1, start=None, end=None)

@@ -56,8 +56,11 @@ def paired_frames(messages: Iterator[tuple[str, int, Any]], *, color: str, color
                   depth: str | None, depth_type: str | None, info_topic: str | None,
                   decode: dict[str, Callable[[Any], Any]], content_key: Callable[[Any], bytes | None] | None,
                   every: int, limit: int | None, max_dt_ns: int, state: StreamState,
-                  make_frame: MakeFrame) -> Iterator[Frame]:
+                  make_frame: MakeFrame, color_range: tuple[int | None, int | None] = (None, None)) -> Iterator[Frame]:
     """Frames from `messages` (topic, log time, payload), every `every`-th colour message, at most `limit`.
+    `color_range` [lo, hi) in log time: colour messages outside it are left out, while the depth and CameraInfo
+    messages around it still pair (a --start/--end range, or a --window, reads a margin around itself so that
+    its edge frames pair as in the whole recording).
 
     A colour frame is finalised once no later depth can pair better (depth stamps grow: once one at or after
     the colour stamp has come, every later one is farther away), or when too many wait, or after LOOKAHEAD_NS.
@@ -76,8 +79,11 @@ def paired_frames(messages: Iterator[tuple[str, int, Any]], *, color: str, color
     index = -1
     emitted = 0
     lookahead_ns = max(LOOKAHEAD_NS, 4 * max_dt_ns)
+    lo, hi = color_range
     for topic, log_ns, payload in messages:
         if topic == color:
+            if (lo is not None and log_ns < lo) or (hi is not None and log_ns >= hi):
+                continue
             index += 1
             if index % every or (limit is not None and emitted + len(pending) >= limit):
                 if not pending and limit is not None and emitted >= limit:

@@ -26,7 +26,7 @@ from typing import Any
 from harvestcli.core.errors import InputError
 from harvestcli.core.io.kinds import regular_file_problem
 from harvestcli.core.io.recording._types import RecordingReader, TopicEntry
-from harvestcli.core.io.recording.pairing import Pending, StreamState, paired_frames
+from harvestcli.core.io.recording.pairing import LOOKAHEAD_NS, Pending, StreamState, paired_frames
 from harvestcli.core.io.recording.topics import TopicPlan, choose_topics, is_depth, strip_slash
 from harvestcli.core.io.source_api import RecordingInfo, RgbdPairing, Source, SourceOptions, TopicRow, selected_count
 from harvestcli.core.progress import ProgressFn
@@ -289,8 +289,13 @@ class RecordingSource(Source):
             decode = {t: reader.decoder(t) for t in topics}
             content_key = getattr(reader, "content_key", None)
             self._stream = StreamState()
+            # a margin around a range: the depth (and CameraInfo) its edge frames pair with may lie outside it
+            margin = max(LOOKAHEAD_NS, 4 * max_dt_ns)
+            read_start = None if start_ns is None else start_ns - margin
+            read_stop = None if stop_ns is None else stop_ns + margin
             yield from paired_frames(
-                reader.messages(topics, start_ns=start_ns, stop_ns=stop_ns), color=plan.color,
+                reader.messages(topics, start_ns=read_start, stop_ns=read_stop), color=plan.color,
+                color_range=(start_ns, stop_ns),
                 color_type=plan.color_type, depth=plan.depth, depth_type=plan.depth_type, info_topic=info_topic,
                 decode=decode, content_key=content_key, every=opts.every, limit=opts.limit, max_dt_ns=max_dt_ns,
                 state=self._stream, make_frame=lambda item, match: self._frame(plan, item, match, info_order))

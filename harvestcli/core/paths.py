@@ -172,11 +172,13 @@ def replacing_outputs() -> Iterator[None]:
     else:
         _release(frame)
     finally:
-        _FRAMES.remove(frame)
+        del _FRAMES[next(i for i in range(len(_FRAMES) - 1, -1, -1) if _FRAMES[i] is frame)]  # by identity:
+        # two frames holding nothing are equal lists
 
 
 def _held_now(folder: Path) -> _Held | None:
-    return next((h for frame in _FRAMES for h in frame if h.folder == folder), None)
+    here = os.path.realpath(folder)  # the same folder however it is spelled
+    return next((h for frame in _FRAMES for h in frame if os.path.realpath(h.folder) == here), None)
 
 
 def _hold(folder: Path, found: list[Path], patterns: tuple[str, ...]) -> None:

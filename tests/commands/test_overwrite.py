@@ -266,3 +266,29 @@ def test_a_many_source_overwrite_keeps_the_earlier_outputs_of_a_source_that_now_
     assert (out / "b" / "images.json").read_text() == kept and not (out / "b" / ".replaced").exists()
     m = json.loads((out / "manifest.json").read_text())
     assert [u["status"] for u in m["units"]] == ["done", "failed"] and m["units"][0]["counts"]["frames"] == 2
+
+
+def test_nested_replacements_each_keep_their_own_outputs(tmp_path):
+    """A many-source run: the command's frame around one frame per source; a source that fails gets its own
+    outputs back, and what the outer frame holds is released by the outer frame alone."""
+    from harvestcli.core.errors import InputError
+    from harvestcli.core.paths import _FRAMES, claim_output_dir, replacing_outputs
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        d.mkdir()
+        (d / "predictions.json").write_text("old")
+    with replacing_outputs():
+        with pytest.raises(InputError):
+            with replacing_outputs():  # holds nothing: an empty frame, equal to the outer one as a list
+                raise InputError(a, "bad")
+        with replacing_outputs():
+            claim_output_dir(b, "detect", overwrite=True)
+            (b / "predictions.json").write_text("new")
+        with pytest.raises(InputError):
+            with replacing_outputs():
+                claim_output_dir(a / ".." / "a", "detect", overwrite=True)  # another spelling of a
+                claim_output_dir(a, "detect", overwrite=True)
+                raise InputError(a, "bad")
+    assert (a / "predictions.json").read_text() == "old" and (b / "predictions.json").read_text() == "new"
+    assert not (a / ".replaced").exists() and not (b / ".replaced").exists() and not _FRAMES

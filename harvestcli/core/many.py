@@ -35,7 +35,7 @@ from typing import Any
 from harvestcli.core.errors import HarvestError, InputError, UsageError
 from harvestcli.core.many_ray import RayOptions, one_line, run_ray
 from harvestcli.core.many_windows import WINDOWS_DIR, Collector, Task, plan_tasks, window_out
-from harvestcli.core.paths import replacing_outputs
+from harvestcli.core.paths import ARGS_NAME, replacing_outputs
 
 MANIFEST_NAME = "manifest.json"
 MARKS_DIR = ".many"  # DIR/.many/<name>.started: a unit that began in this run (a Ray retry resumes it)
@@ -228,6 +228,8 @@ def run_unit(job: Job, name: str, source: str, resume: bool,
             raise  # the traceback, as for one source
         return {"status": "failed", "reason": one_line(f"{type(err).__name__}: {err}"), "counts": {},
                 "seconds": _secs(t0)}
+    if retry and not resume:
+        _args_as_given(out)
     mark.unlink(missing_ok=True)
     counts = {k: v for k, v in (summary or {}).items()
               if isinstance(v, int) and not isinstance(v, bool) and k not in _SETTINGS
@@ -242,6 +244,24 @@ def run_unit_in_worker(job: Job, name: str, source: str, resume: bool,
     if _SHARED is None:
         _SHARED = {}
     return run_unit(job, name, source, resume, window)
+
+
+def _args_as_given(out: Path) -> None:
+    """A retry resumed its lost attempt's folder, so the command wrote `resume: true` into args.yaml; the run was
+    not a --resume, and an unbroken run's args.yaml says so: the same bytes, as the merge of --window's parts
+    gives them too (detect/merge.merge_args)."""
+    import yaml
+
+    from harvestcli.core.atomic import write_yaml
+
+    path = out / ARGS_NAME
+    try:
+        args = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError):
+        return  # no settings file (extract writes none), or not ours to mend
+    if isinstance(args, dict) and args.get("resume") is True:
+        args["resume"] = False
+        write_yaml(path, args)
 
 
 def _secs(t0: float) -> float:

@@ -211,3 +211,28 @@ def test_a_retried_unit_resumes_what_its_lost_attempt_wrote(run_cli, tmp_path, m
     result = many.run_unit(job, "recording", str(ROS1), False)
     assert result["status"] == "failed" and "--resume" in result["reason"]
     assert tree(out / "recording") == kept
+
+
+def test_a_retry_records_the_resume_the_user_gave(tmp_path, monkeypatch):
+    """A retried unit resumes its folder, but args.yaml says what the user asked: an unbroken run's bytes."""
+    from harvestcli.core import many
+    from harvestcli.core.atomic import write_yaml
+
+    def fake(*, source, out, resume, overwrite, options):
+        out.mkdir(parents=True, exist_ok=True)
+        write_yaml(out / "args.yaml", {"source": str(source), "resume": resume, "conf": 0.5})
+        (out / "predictions.json").write_text("{}")
+        return {"images": 1}
+
+    monkeypatch.setitem(many._UNIT_FUNCTIONS, "fake", fake)
+    monkeypatch.setattr("importlib.import_module", lambda name: None)
+    job = many.Job(command="fake", module="fake", out=str(tmp_path), options={})
+    assert many.run_unit(job, "rec", "rec.bag", False)["status"] == "done"
+    unbroken = (tmp_path / "rec" / "args.yaml").read_bytes()
+    (tmp_path / many.MARKS_DIR).mkdir(exist_ok=True)
+    (tmp_path / many.MARKS_DIR / "rec.started").write_text(job.run_id + "\n")  # a lost attempt of this run
+    assert many.run_unit(job, "rec", "rec.bag", False)["status"] == "done"
+    assert (tmp_path / "rec" / "args.yaml").read_bytes() == unbroken
+    (tmp_path / many.MARKS_DIR / "rec.started").write_text(job.run_id + "\n")
+    assert many.run_unit(job, "rec", "rec.bag", True)["status"] == "done"  # a --resume says so
+    assert b"resume: true" in (tmp_path / "rec" / "args.yaml").read_bytes()
